@@ -1,0 +1,154 @@
+"""Render a synthetic BOP dataset of the demo objects with pybullet's CPU renderer.
+
+Usage:
+    python -m synth.cli --out data/demo --split train --scenes 300 --frames-per-scene 10
+    python -m synth.cli --out data/demo --split test --scenes 30 --frames-per-scene 5 --depth-noise
+
+Writes, under --out:
+    models/obj_XXXXXX.ply (mm), models/models_info.json   the BOP models (written once)
+    models_sim/                                            the same meshes as OBJ in metres (pybullet)
+    camera.json, <split>/XXXXXX/...                        scenes in the BOP layout
+    <split>/generation.json                                the exact settings of the split
+
+Scenes are seeded by (seed, split name, scene id), so train and test never share a scene and a
+rerun reproduces the same data. A scene is complete once its scene_gt_info.json exists; a rerun
+skips complete scenes, so an interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import time
+import zlib
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from posecore.bop.models import load_model
+from synth.noise import DepthNoise
+from synth.objects import DEMO_OBJECTS, write_demo_models
+from synth.scenes import SceneConfig, render_scene
+
+_WORKER: dict = {}
+
+
+def scene_seed(seed: int, split: str, scene_id: int) -> np.random.SeedSequence:
+    """Returns the seed of one scene; distinct splits give distinct scenes."""
+    return np.random.SeedSequence([seed, zlib.crc32(split.encode()), scene_id])
+
+
+def _init_worker(root: str, cfg: SceneConfig, obj_ids: list[int]) -> None:
+    models_dir = Path(root) / "models"
+    meshes = {}
+    for obj_id in obj_ids:
+        mesh = load_model(models_dir, obj_id)  # vertices in metres, the same as the OBJ's
+        obj_path = Path(root) / "models_sim" / f"obj_{obj_id:06d}" / f"obj_{obj_id:06d}.obj"
+        meshes[obj_id] = (obj_path, np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces))
+    _WORKER.update(root=Path(root), cfg=cfg, meshes=meshes)
+
+
+def _render_one(job: tuple[str, int, int]) -> tuple[int, float]:
+    split, scene_id, seed = job
+    t0 = time.perf_counter()
+    scene_dir = _WORKER["root"] / split / f"{scene_id:06d}"
+    n = render_scene(scene_dir, _WORKER["cfg"], _WORKER["meshes"], scene_seed(seed, split, scene_id))
+    return n, time.perf_counter() - t0
+
+
+def generate(out: Path, split: str, n_scenes: int, cfg: SceneConfig, seed: int = 0,
+             workers: int | None = None, obj_ids: list[int] | None = None,
+             first_scene: int = 0, progress: bool = True) -> dict:
+    """Renders scenes first_scene .. first_scene + n_scenes - 1 of a split; returns a summary.
+
+    Complete scenes (with scene_gt_info.json) are skipped.
+    """
+    out = Path(out)
+    objects = tuple(o for o in DEMO_OBJECTS if obj_ids is None or o.obj_id in obj_ids)
+    if not objects:
+        raise ValueError(f"no demo object has an id in {obj_ids}")
+    if not (out / "models" / "models_info.json").exists():
+        write_demo_models(out, objects)
+    ids = [o.obj_id for o in objects]
+    (out / split).mkdir(parents=True, exist_ok=True)
+    settings = {"split": split, "seed": seed, "n_scenes": n_scenes, "first_scene": first_scene,
+                "obj_ids": ids, "config": asdict(cfg)}
+    (out / split / "generation.json").write_text(json.dumps(settings, indent=2, default=str))
+    _write_camera_json(out, cfg)
+
+    todo = [(split, s, seed) for s in range(first_scene, first_scene + n_scenes)
+            if not (out / split / f"{s:06d}" / "scene_gt_info.json").exists()]
+    n_frames_todo = len(todo) * cfg.frames_per_scene
+    workers = workers or min(len(os.sched_getaffinity(0)), max(1, len(todo)))
+    t0 = time.perf_counter()
+    bar = tqdm(total=n_frames_todo, unit="frame", desc=f"{split}", disable=not progress)
+    if workers == 1 or len(todo) <= 1:
+        _init_worker(str(out), cfg, ids)
+        results = (_render_one(j) for j in todo)
+        for n, _ in results:
+            bar.update(n)
+    else:
+        ctx = mp.get_context("spawn")  # pybullet clients must not be forked mid-use
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(str(out), cfg, ids)) as pool:
+            for n, _ in pool.imap_unordered(_render_one, todo):
+                bar.update(n)
+    bar.close()
+    elapsed = time.perf_counter() - t0
+    return {"split": split, "scenes_rendered": len(todo), "scenes_skipped": n_scenes - len(todo),
+            "frames_rendered": n_frames_todo, "seconds": round(elapsed, 1), "workers": workers}
+
+
+def _write_camera_json(out: Path, cfg: SceneConfig) -> None:
+    from synth.render import PinholeCamera
+
+    K = PinholeCamera(cfg.width, cfg.height, cfg.fov_v_deg, np.eye(3), np.zeros(3)).K
+    cam = {"cx": K[0, 2], "cy": K[1, 2], "fx": K[0, 0], "fy": K[1, 1],
+           "width": cfg.width, "height": cfg.height, "depth_scale": cfg.depth_scale_mm}
+    (out / "camera.json").write_text(json.dumps(cam, indent=2))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m synth.cli", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--out", type=Path, required=True, help="dataset root (BOP layout)")
+    ap.add_argument("--split", default="train", help="split folder name, e.g. train or test")
+    ap.add_argument("--scenes", type=int, default=10, help="number of scenes to render")
+    ap.add_argument("--first-scene", type=int, default=0, help="id of the first scene")
+    ap.add_argument("--frames-per-scene", type=int, default=10, help="camera views per scene")
+    ap.add_argument("--width", type=int, default=640, help="image width, px")
+    ap.add_argument("--height", type=int, default=480, help="image height, px")
+    ap.add_argument("--fov", type=float, default=43.6, help="vertical field of view, degrees")
+    ap.add_argument("--objects", type=int, nargs="+", default=None, help="object ids to use (default: all 8)")
+    ap.add_argument("--objects-per-scene", type=int, nargs=2, default=(3, 6), metavar=("MIN", "MAX"))
+    ap.add_argument("--distractors", type=int, nargs=2, default=(0, 4), metavar=("MIN", "MAX"),
+                    help="unannotated clutter primitives per scene")
+    ap.add_argument("--depth-noise", action="store_true", help="axial depth noise and edge dropouts")
+    ap.add_argument("--color-jitter", type=float, default=0.0, help="brightness/contrast/tint jitter strength, 0 = off")
+    ap.add_argument("--seed", type=int, default=0, help="base seed")
+    ap.add_argument("--workers", type=int, default=None, help="processes (default: usable CPUs)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
+    if args.scenes < 1 or args.frames_per_scene < 1:
+        raise SystemExit("--scenes and --frames-per-scene must be >= 1")
+    if args.width < 16 or args.height < 16:
+        raise SystemExit("--width and --height must be >= 16 px")
+    cfg = replace(SceneConfig(), width=args.width, height=args.height, fov_v_deg=args.fov,
+                  frames_per_scene=args.frames_per_scene,
+                  objects_per_scene=tuple(args.objects_per_scene),
+                  distractors_per_scene=tuple(args.distractors),
+                  depth_noise=DepthNoise() if args.depth_noise else None,
+                  color_jitter=args.color_jitter)
+    summary = generate(args.out, args.split, args.scenes, cfg, seed=args.seed, workers=args.workers,
+                       obj_ids=args.objects, first_scene=args.first_scene)
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()
