@@ -1,0 +1,35 @@
+# Two commands do all the set-up on a fresh machine (see README):
+#   make demo   the main job
+#   make test   the test suite
+# Both create .venv and install the project into it on first use.
+
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-train-dev
+DEMO_DATA ?= data/demo
+
+.PHONY: setup demo test data clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[train,dev]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+# Until the demo model exists: render a small test split and draw its ground truth.
+demo: $(STAMP)
+	$(PY) -m synth.cli --out $(DEMO_DATA) --split test --scenes 2 --frames-per-scene 3
+	$(PY) -m synth.preview --dataset $(DEMO_DATA) --split test --scene 0 --im 0 --out $(DEMO_DATA)/preview.png
+
+# The demo training and test splits (see README for the times measured here).
+data: $(STAMP)
+	$(PY) -m synth.cli --out $(DEMO_DATA) --split train --scenes 400 --frames-per-scene 10 --color-jitter 0.15
+	$(PY) -m synth.cli --out $(DEMO_DATA) --split test --scenes 40 --frames-per-scene 5 --seed 1
+
+clean:
+	rm -rf $(VENV) .pytest_cache
