@@ -32,7 +32,7 @@ from tqdm import tqdm
 from posecore.bop.models import load_model
 from synth.noise import DepthNoise
 from synth.objects import DEMO_OBJECTS, write_demo_models
-from synth.scenes import SceneConfig, render_scene
+from synth.scenes import SceneConfig, SimObject, render_scene
 
 _WORKER: dict = {}
 
@@ -48,7 +48,7 @@ def _init_worker(root: str, cfg: SceneConfig, obj_ids: list[int]) -> None:
     for obj_id in obj_ids:
         mesh = load_model(models_dir, obj_id)  # vertices in metres, the same as the OBJ's
         obj_path = Path(root) / "models_sim" / f"obj_{obj_id:06d}" / f"obj_{obj_id:06d}.obj"
-        meshes[obj_id] = (obj_path, np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces))
+        meshes[obj_id] = SimObject.from_mesh(obj_path, mesh.vertices, mesh.faces, mesh.colors)
     _WORKER.update(root=Path(root), cfg=cfg, meshes=meshes)
 
 

@@ -50,6 +50,24 @@ class SceneConfig:
     min_visib_px: int = 0
 
 
+@dataclass(frozen=True)
+class SimObject:
+    """What a worker needs to place one object: its OBJ (metres), colour and mesh for silhouettes."""
+
+    obj_path: Path
+    rgba: tuple[float, float, float, float]  # multiplies the texture where the OBJ has one
+    vertices_m: np.ndarray
+    faces: np.ndarray
+
+    @staticmethod
+    def from_mesh(obj_path: Path, vertices_m: np.ndarray, faces: np.ndarray, colors: np.ndarray | None):
+        """Uniformly coloured meshes render in their colour; textured (or varied) ones in white light."""
+        rgba = (1.0, 1.0, 1.0, 1.0)
+        if colors is not None and len(colors) and np.ptp(colors, axis=0).max() == 0:
+            rgba = (*(np.asarray(colors[0], np.float64) / 255.0).tolist(), 1.0)
+        return SimObject(Path(obj_path), rgba, np.asarray(vertices_m, np.float64), np.asarray(faces))
+
+
 @dataclass
 class _Body:
     body_id: int
@@ -70,10 +88,9 @@ def _random_quat_xyzw(rng: np.random.Generator) -> list[float]:
 class SceneBuilder:
     """Builds, settles and renders one scene in its own pybullet DIRECT client."""
 
-    def __init__(self, cfg: SceneConfig, sim_meshes: dict[int, tuple[Path, np.ndarray, np.ndarray]],
-                 rng: np.random.Generator):
+    def __init__(self, cfg: SceneConfig, sim_meshes: dict[int, SimObject], rng: np.random.Generator):
         self.cfg, self.rng = cfg, rng
-        self.sim_meshes = sim_meshes  # obj_id -> (OBJ path, vertices (V,3) m, faces (F,3))
+        self.sim_meshes = sim_meshes
         self.client = p.connect(p.DIRECT)
         self.bodies: list[_Body] = []
 
@@ -93,13 +110,14 @@ class SceneBuilder:
         n_obj = int(rng.integers(cfg.objects_per_scene[0], cfg.objects_per_scene[1] + 1))
         obj_ids = rng.choice(sorted(self.sim_meshes), size=min(n_obj, len(self.sim_meshes)), replace=False)
         for k, obj_id in enumerate(sorted(int(o) for o in obj_ids)):
-            path, vertices_m, faces = self.sim_meshes[obj_id]
-            vis = p.createVisualShape(p.GEOM_MESH, fileName=str(path), physicsClientId=c)
-            col = p.createCollisionShape(p.GEOM_MESH, fileName=str(path), physicsClientId=c)
+            sim = self.sim_meshes[obj_id]
+            vis = p.createVisualShape(p.GEOM_MESH, fileName=str(sim.obj_path), rgbaColor=list(sim.rgba),
+                                      physicsClientId=c)
+            col = p.createCollisionShape(p.GEOM_MESH, fileName=str(sim.obj_path), physicsClientId=c)
             body = p.createMultiBody(0.2, col, vis, basePosition=self._drop_position(k),
                                      baseOrientation=_random_quat_xyzw(rng), physicsClientId=c)
             p.changeDynamics(body, -1, lateralFriction=0.8, physicsClientId=c)
-            self.bodies.append(_Body(body, obj_id, vertices_m, faces))
+            self.bodies.append(_Body(body, obj_id, sim.vertices_m, sim.faces))
         n_dis = int(rng.integers(cfg.distractors_per_scene[0], cfg.distractors_per_scene[1] + 1))
         for k in range(n_dis):
             self._add_distractor(len(self.bodies) + k)
