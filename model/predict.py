@@ -1,0 +1,60 @@
+"""Run the torch network over samples and score the poses with the core's metric functions."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from posecore.metrics import PoseErrorRecord, add_m, adds_m, rotation_error_deg, translation_error_m
+from posecore.objects import ObjectModel
+
+
+@torch.no_grad()
+def predict_batch(net: torch.nn.Module, batch: dict, autocast_bf16: bool = False) -> dict[str, np.ndarray]:
+    """Returns R (B, 3, 3), t_m (B, 3) and pose_conf (B,) for a collated batch of PoseDataset samples."""
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast_bf16):
+        out = net(batch["points_obs"], batch["colors_obs"], batch["points_model"], batch["colors_model"])
+    R = out["R"].double().numpy()
+    t_norm = out["t_norm"].double().numpy()
+    scale = batch["scale_m"].numpy()[:, None]
+    t_m = batch["centre_m"].numpy() + scale * t_norm
+    conf = out.get("pose_confidence")
+    conf = conf.float().numpy() if conf is not None else np.full(len(R), np.nan)
+    return {"R": R, "t_m": t_m, "pose_conf": conf}
+
+
+def pose_records(R_est, t_est_m, R_gt, t_gt_m, obj: ObjectModel, visib_fract: float | None = None) -> PoseErrorRecord:
+    """Returns the metric record of one estimate (ADD, ADD-S, rotation / translation errors)."""
+    return PoseErrorRecord(
+        obj_id=obj.obj_id, adds_m=adds_m(R_est, t_est_m, R_gt, t_gt_m, obj.points_m),
+        add_m=add_m(R_est, t_est_m, R_gt, t_gt_m, obj.points_m), symmetric=obj.symmetric,
+        diameter_m=obj.diameter_m, re_deg=float(rotation_error_deg(R_est, R_gt)),
+        te_m=float(translation_error_m(t_est_m, t_gt_m)), visib_fract=visib_fract)
+
+
+def evaluate_dataset(net: torch.nn.Module, dataset, objects: dict[int, ObjectModel], batch_size: int = 16,
+                     max_samples: int | None = None, autocast_bf16: bool = False) -> tuple[list, list]:
+    """Returns (records, predictions) over a PoseDataset without augmentation.
+
+    The ground truth compared against is the crop's own (R, t in metres), not the normalised
+    tensors, so a normalisation bug cannot cancel out.
+    """
+    net.eval()
+    indices = range(len(dataset)) if max_samples is None else np.linspace(0, len(dataset) - 1, min(max_samples, len(dataset))).astype(int)
+    subset = torch.utils.data.Subset(dataset, list(indices))
+    records, preds = [], []
+    for batch in DataLoader(subset, batch_size=batch_size, shuffle=False):
+        t0 = time.perf_counter()
+        out = predict_batch(net, batch, autocast_bf16)
+        dt = (time.perf_counter() - t0) / len(out["R"])
+        for k, idx in enumerate(batch["index"].tolist()):
+            crop = dataset.crops[idx]
+            obj = objects[crop.obj_id]
+            records.append(pose_records(out["R"][k], out["t_m"][k], crop.R, crop.t_m, obj, crop.visib_fract))
+            preds.append({"scene_id": crop.scene_id, "im_id": crop.im_id, "gt_idx": crop.gt_idx,
+                          "obj_id": crop.obj_id, "R": out["R"][k], "t_m": out["t_m"][k],
+                          "score": float(out["pose_conf"][k]), "time_s": dt})
+    return records, preds
