@@ -23,12 +23,13 @@ test: $(STAMP)
 
 # Until the demo model exists: render a small test split and draw its ground truth.
 demo: $(STAMP)
-	$(PY) -m synth.cli --out $(DEMO_DATA) --split test --scenes 2 --frames-per-scene 3
-	$(PY) -m synth.preview --dataset $(DEMO_DATA) --split test --scene 0 --im 0 --out $(DEMO_DATA)/preview.png
+	$(PY) -m synth.cli --out data/preview --split test --scenes 2 --frames-per-scene 3
+	$(PY) -m synth.preview --dataset data/preview --split test --scene 0 --im 0 --out data/preview/preview.png
 
 # The demo training and test splits (see README for the times measured here).
 data: $(STAMP)
 	$(PY) -m synth.cli --out $(DEMO_DATA) --split train --scenes 400 --frames-per-scene 10 --color-jitter 0.15
+	$(PY) -m synth.cli --out $(DEMO_DATA) --split val --scenes 20 --frames-per-scene 5
 	$(PY) -m synth.cli --out $(DEMO_DATA) --split test --scenes 40 --frames-per-scene 5 --seed 1
 
 clean:

@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from posecore.bop.scene import BopSplit
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 @dataclass
@@ -37,6 +37,7 @@ class Crop:
     R: np.ndarray  # (3, 3) object -> camera
     t_m: np.ndarray  # (3,)
     visib_fract: float
+    image_wh: tuple[int, int] = (640, 480)  # the full frame's size, px (MSPD scales with width)
 
 
 def padded_box(bbox_xywh, shape_hw, margin: float = 0.15, min_margin_px: int = 4):
@@ -66,7 +67,7 @@ def extract_crops(root: Path, split: str, min_visib_fract: float = 0.1, min_px_v
             crops.append(Crop(scene_id, im_id, t.gt_idx, t.obj_id, rgb[y0:y1, x0:x1].copy(),
                               depth[y0:y1, x0:x1].copy(), float(cam.depth_scale_mm),
                               mask[y0:y1, x0:x1].copy(), cam.K, (x0, y0), t.pose.R, t.pose.t_m,
-                              float(t.info.visib_fract)))
+                              float(t.info.visib_fract), (mask.shape[1], mask.shape[0])))
     return crops
 
 

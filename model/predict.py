@@ -8,7 +8,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from posecore.metrics import PoseErrorRecord, add_m, adds_m, rotation_error_deg, translation_error_m
+from posecore.metrics import (PoseErrorRecord, add_m, adds_m, chamfer_distance_m, mspd_px, mssd_m,
+                              rotation_error_deg, translation_error_m)
 from posecore.objects import ObjectModel
 
 
@@ -17,22 +18,29 @@ def predict_batch(net: torch.nn.Module, batch: dict, autocast_bf16: bool = False
     """Returns R (B, 3, 3), t_m (B, 3) and pose_conf (B,) for a collated batch of PoseDataset samples."""
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast_bf16):
         out = net(batch["points_obs"], batch["colors_obs"], batch["points_model"], batch["colors_model"])
+    recon = {k: (None if out.get(k) is None else out[k].float().numpy())
+             for k in ("points_obs_in_object", "points_model_in_camera")}
     R = out["R"].double().numpy()
     t_norm = out["t_norm"].double().numpy()
     scale = batch["scale_m"].numpy()[:, None]
     t_m = batch["centre_m"].numpy() + scale * t_norm
     conf = out.get("pose_confidence")
     conf = conf.float().numpy() if conf is not None else np.full(len(R), np.nan)
-    return {"R": R, "t_m": t_m, "pose_conf": conf}
+    return {"R": R, "t_m": t_m, "pose_conf": conf, **recon}
 
 
-def pose_records(R_est, t_est_m, R_gt, t_gt_m, obj: ObjectModel, visib_fract: float | None = None) -> PoseErrorRecord:
-    """Returns the metric record of one estimate (ADD, ADD-S, rotation / translation errors)."""
+def pose_records(R_est, t_est_m, R_gt, t_gt_m, obj: ObjectModel, visib_fract: float | None = None,
+                 K: np.ndarray | None = None, image_width_px: float = 640.0) -> PoseErrorRecord:
+    """Returns the metric record of one estimate: ADD, ADD-S, RE, TE, MSSD and (with K) MSPD."""
+    p = obj.points_m
     return PoseErrorRecord(
-        obj_id=obj.obj_id, adds_m=adds_m(R_est, t_est_m, R_gt, t_gt_m, obj.points_m),
-        add_m=add_m(R_est, t_est_m, R_gt, t_gt_m, obj.points_m), symmetric=obj.symmetric,
+        obj_id=obj.obj_id, adds_m=adds_m(R_est, t_est_m, R_gt, t_gt_m, p),
+        add_m=add_m(R_est, t_est_m, R_gt, t_gt_m, p), symmetric=obj.symmetric,
         diameter_m=obj.diameter_m, re_deg=float(rotation_error_deg(R_est, R_gt)),
-        te_m=float(translation_error_m(t_est_m, t_gt_m)), visib_fract=visib_fract)
+        te_m=float(translation_error_m(t_est_m, t_gt_m)), visib_fract=visib_fract,
+        mssd_m=mssd_m(R_est, t_est_m, R_gt, t_gt_m, p, obj.syms_R, obj.syms_t_m),
+        mspd_px=None if K is None else mspd_px(R_est, t_est_m, R_gt, t_gt_m, p, K, obj.syms_R, obj.syms_t_m),
+        image_width_px=image_width_px)
 
 
 def evaluate_dataset(net: torch.nn.Module, dataset, objects: dict[int, ObjectModel], batch_size: int = 16,
@@ -53,8 +61,31 @@ def evaluate_dataset(net: torch.nn.Module, dataset, objects: dict[int, ObjectMod
         for k, idx in enumerate(batch["index"].tolist()):
             crop = dataset.crops[idx]
             obj = objects[crop.obj_id]
-            records.append(pose_records(out["R"][k], out["t_m"][k], crop.R, crop.t_m, obj, crop.visib_fract))
-            preds.append({"scene_id": crop.scene_id, "im_id": crop.im_id, "gt_idx": crop.gt_idx,
-                          "obj_id": crop.obj_id, "R": out["R"][k], "t_m": out["t_m"][k],
-                          "score": float(out["pose_conf"][k]), "time_s": dt})
+            records.append(pose_records(out["R"][k], out["t_m"][k], crop.R, crop.t_m, obj, crop.visib_fract,
+                                        crop.K, crop.image_wh[0]))
+            pred = {"scene_id": crop.scene_id, "im_id": crop.im_id, "gt_idx": crop.gt_idx,
+                    "obj_id": crop.obj_id, "R": out["R"][k], "t_m": out["t_m"][k],
+                    "score": float(out["pose_conf"][k]), "time_s": dt}
+            pred.update(_reconstruction_errors(out, k, batch, crop, obj))
+            preds.append(pred)
     return records, preds
+
+
+def _reconstruction_errors(out: dict, k: int, batch: dict, crop, obj: ObjectModel) -> dict:
+    """Returns the Chamfer distances (metres) of both FDA reconstructions against the ground truth.
+
+    P~Xo (observed points in the object frame) is compared with the observed points mapped into
+    the object frame by the GT pose; P~Yc (the complete model in the camera frame) with the
+    GT-posed model points. Both are predicted in normalised units and scaled back here.
+    """
+    scale, centre = float(batch["scale_m"][k]), batch["centre_m"][k].numpy()
+    res = {}
+    if out.get("points_obs_in_object") is not None:
+        obs_cam = batch["points_obs"][k].double().numpy() * scale + centre
+        obs_obj_gt = (obs_cam - crop.t_m) @ crop.R  # R^T (x - t), row-wise
+        res["cd_obs_in_object_m"] = chamfer_distance_m(out["points_obs_in_object"][k] * scale, obs_obj_gt)
+    if out.get("points_model_in_camera") is not None:
+        model_cam_gt = obj.points_m @ crop.R.T + crop.t_m
+        pred_cam = out["points_model_in_camera"][k] * scale + centre
+        res["cd_model_in_camera_m"] = chamfer_distance_m(pred_cam, model_cam_gt)
+    return res

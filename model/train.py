@@ -255,7 +255,7 @@ def main(argv: list[str] | None = None) -> None:
             step += 1
             samples += args.batch_size * world
             for k in LOSS_KEYS:
-                acc[k] += float(terms[k])
+                acc[k] += float(terms[k].detach())
             n_acc += 1
             bar.update(1)
             if is_main and step % args.log_every == 0:

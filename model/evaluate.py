@@ -1,0 +1,117 @@
+"""Evaluate a DCL-Net checkpoint on a BOP split: per-object tables, visibility breakdown, BOP CSV.
+
+Usage:
+    python -m model.evaluate --checkpoint runs/demo/best.pt --data data/demo --split test --out runs/demo/eval_test
+
+Writes into --out: metrics.md (tables with units), metrics.json (the same numbers and the
+settings), results.csv (BOP results format: scene_id,im_id,obj_id,score,R,t,time). Every metric
+comes from `posecore.metrics`; nothing is re-implemented here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model.crops import load_or_build_crops
+from model.dataset import PoseDataset
+from model.predict import evaluate_dataset
+from model.train import load_model_checkpoint
+from posecore.bop.results import PoseResult, write_results_csv
+from posecore.metrics import format_markdown, summarize
+from posecore.objects import load_object_models
+
+VISIB_BUCKETS = ((0.0, 0.3), (0.3, 0.6), (0.6, 0.9), (0.9, 1.01))
+
+
+def visibility_breakdown(records: list) -> list[dict]:
+    """Returns one 'mean over objects' row per visib_fract bucket that has records."""
+    rows = []
+    for lo, hi in VISIB_BUCKETS:
+        sub = [r for r in records if r.visib_fract is not None and lo <= r.visib_fract < hi]
+        if sub:
+            mean = dict(summarize(sub).mean)
+            mean["obj_id"] = f"visib {lo:.1f}-{min(hi, 1.0):.1f}"
+            rows.append(mean)
+    return rows
+
+
+def bop_results(preds: list[dict]) -> list[PoseResult]:
+    """Returns BOP result rows; `time` is the image's total inference time, as BOP defines it."""
+    per_image: dict[tuple[int, int], float] = {}
+    for p in preds:
+        key = (p["scene_id"], p["im_id"])
+        per_image[key] = per_image.get(key, 0.0) + p["time_s"]
+    return [PoseResult(scene_id=p["scene_id"], im_id=p["im_id"], obj_id=p["obj_id"], score=p["score"],
+                       R=p["R"], t_m=p["t_m"], time_s=per_image[(p["scene_id"], p["im_id"])]) for p in preds]
+
+
+def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, refine_iters: int | None = None,
+                        max_samples: int | None = None, bf16: bool = False, min_visib_fract: float = 0.1):
+    """Returns (summary dict, records, predictions) of a checkpoint on a split."""
+    net, cfg, _ = load_model_checkpoint(checkpoint)
+    if refine_iters is not None:
+        if refine_iters > cfg.refine_iters:
+            raise ValueError(f"the checkpoint has {cfg.refine_iters} refinement iterations, asked for {refine_iters}")
+        net.refine_iters = refine_iters
+    objects = load_object_models(data / "models", cfg.n_model, seed=0)
+    crops = load_or_build_crops(data, split, min_visib_fract=min_visib_fract)
+    dataset = PoseDataset(crops, objects, cfg.n_obs, seed=123)
+    t0 = time.perf_counter()
+    records, preds = evaluate_dataset(net, dataset, objects, max_samples=max_samples, autocast_bf16=bf16)
+    table = summarize(records)
+    cd = {k: float(np.mean([p[k] for p in preds if k in p])) for k in ("cd_obs_in_object_m", "cd_model_in_camera_m")
+          if any(k in p for p in preds)}
+    summary = {"checkpoint": str(checkpoint), "split": split, "n_targets": len(records),
+               "refine_iters": net.refine_iters, "bf16": bf16, "seconds": round(time.perf_counter() - t0, 1),
+               "mean": table.mean, "per_object": table.rows, "by_visibility": visibility_breakdown(records),
+               "chamfer_mean_m": cd, "model_config": cfg.to_dict()}
+    return summary, records, preds
+
+
+def write_outputs(out: Path, summary: dict, records: list, preds: list) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    table = summarize(records)
+    vis = table.__class__(columns=table.columns, rows=summary["by_visibility"], mean=table.mean)
+    cd = summary["chamfer_mean_m"]
+    md = [f"# {summary['checkpoint']} on `{summary['split']}` ({summary['n_targets']} targets, "
+          f"{summary['refine_iters']} refinement iterations)", "", format_markdown(table), "",
+          "## By visibility (visib_fract buckets; mean over objects, last row all)", "", format_markdown(vis), ""]
+    if cd:
+        md += ["## Reconstructions (Chamfer distance, mean over targets)", "",
+               "| P~Xo vs GT (mm) | P~Yc vs GT (mm) |", "|---:|---:|",
+               f"| {1000 * cd.get('cd_obs_in_object_m', float('nan')):.2f} | "
+               f"{1000 * cd.get('cd_model_in_camera_m', float('nan')):.2f} |", ""]
+    (out / "metrics.md").write_text("\n".join(md))
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=float))
+    write_results_csv(out / "results.csv", bop_results(preds))
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m model.evaluate", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--data", type=Path, required=True, help="BOP dataset root")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--out", type=Path, required=True, help="folder for metrics.md/json and results.csv")
+    ap.add_argument("--refine-iters", type=int, default=None, help="use fewer refinement iterations than trained")
+    ap.add_argument("--max-samples", type=int, default=None, help="evaluate an evenly spaced subset")
+    ap.add_argument("--min-visib-fract", type=float, default=0.1, help="skip targets less visible than this")
+    ap.add_argument("--bf16", action="store_true")
+    ap.add_argument("--threads", type=int, default=None)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads or len(os.sched_getaffinity(0)))
+    summary, records, preds = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.refine_iters,
+                                                  args.max_samples, args.bf16, args.min_visib_fract)
+    write_outputs(args.out, summary, records, preds)
+    print((args.out / "metrics.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,78 @@
+"""Crops -> dataset -> train CLI -> evaluate CLI on a tiny rendered split (tiny config, seconds)."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from model.crops import load_or_build_crops
+from model.dataset import Augment, PoseDataset
+from model.evaluate import main as evaluate_main
+from model.train import load_model_checkpoint, main as train_main
+from posecore.bop.results import HEADER, read_results_csv
+from posecore.objects import load_object_models
+from synth.cli import generate
+from synth.scenes import SceneConfig
+
+torch.set_num_threads(1)
+CFG = replace(SceneConfig(), width=160, height=120, frames_per_scene=3, objects_per_scene=(3, 4),
+              distractors_per_scene=(0, 1), distance_m=(0.35, 0.5))
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline")
+    generate(root, "train", 2, CFG, seed=3, workers=1, progress=False, obj_ids=[1, 5, 7, 8])
+    generate(root, "val", 1, CFG, seed=3, workers=1, progress=False, obj_ids=[1, 5, 7, 8])
+    return root
+
+
+@pytest.mark.parametrize("augment", [None, Augment()])
+def test_samples_are_consistent_with_their_ground_truth(data, augment):
+    """De-normalised observed points lie on the GT-posed model, with and without augmentation."""
+    objects = load_object_models(data / "models", 256)
+    crops = load_or_build_crops(data, "train", min_px_visib=60, progress=False)
+    ds = PoseDataset(crops, objects, n_obs=128, augment=augment, seed=1)
+    assert len(ds) >= 6
+    dense = load_object_models(data / "models", 2048, seed=5)
+    for i in range(len(ds)):
+        s = ds[i]
+        assert s["points_obs"].shape == (128, 3) and s["points_model"].shape == (256, 3)
+        obj = dense[int(s["obj_id"])]
+        model_norm = obj.points_m / obj.diameter_m
+        posed = model_norm @ s["R_gt"].double().numpy().T + s["t_gt_norm"].double().numpy()
+        dist = cKDTree(posed).query(s["points_obs"].double().numpy())[0] * obj.diameter_m
+        limit = 0.02 if augment is not None else 0.006  # metres; depth noise widens it
+        assert np.median(dist) < limit, (i, np.median(dist))
+
+
+def test_crop_cache_is_reused_and_keyed_by_settings(data):
+    a = load_or_build_crops(data, "val", min_px_visib=60, progress=False)
+    b = load_or_build_crops(data, "val", min_px_visib=60, progress=False)
+    c = load_or_build_crops(data, "val", min_px_visib=10_000, progress=False)
+    assert len(a) == len(b) > 0 and len(c) < len(a)
+
+
+def test_train_resume_and_evaluate_cli(data, tmp_path):
+    run = tmp_path / "run"
+    common = ["--threads", "1", "--log-every", "2", "--val-every", "4", "--val-samples", "8", "--batch-size", "4"]
+    train_main(["--data", str(data), "--preset", "tiny", "--out", str(run), "--max-steps", "4", *common])
+    for name in ("last.pt", "best.pt", "log.csv", "curve.png", "config.json"):
+        assert (run / name).is_file()
+    train_main(["--out", str(run), "--resume", "--max-steps", "6", *common])
+    log = (run / "log.csv").read_text().splitlines()
+    steps = [int(line.split(",")[1]) for line in log[1:] if line.startswith("train")]
+    assert steps == [2, 4, 6]  # resumed at step 4, no step logged twice
+    net, cfg, ckpt = load_model_checkpoint(run / "last.pt")
+    assert ckpt["schedule"]["step"] == 6 and cfg.n_obs == 64
+
+    out = tmp_path / "eval"
+    evaluate_main(["--checkpoint", str(run / "last.pt"), "--data", str(data), "--split", "val",
+                   "--out", str(out), "--threads", "1"])
+    md = (out / "metrics.md").read_text()
+    assert "ADD(-S) < 0.1 d (%)" in md and "By visibility" in md and "Chamfer" in md
+    assert (out / "results.csv").read_text().splitlines()[0] == HEADER
+    results = read_results_csv(out / "results.csv")
+    assert len(results) > 0 and all(np.allclose(r.R @ r.R.T, np.eye(3), atol=1e-5) for r in results)
