@@ -26,15 +26,6 @@ ABLATIONS = [
 ]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Two OpenMP threads on two shared, busy cores run these tiny graphs 5-20x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def make_batch(B=2, N=64, seed=0):
     """Synthetic fixed batch: a random box-like cloud (diameter 1), a random pose, the observation
     the posed points facing the camera (centred on their centroid), colours = position in the box.

@@ -22,14 +22,6 @@ TURN_X = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=F64))  # 180 degrees a
 TURN_Y = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=F64))  # 180 degrees about y
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def rand_rot(n, seed):
     return torch.from_numpy(Rotation.random(n, random_state=seed).as_matrix())
 

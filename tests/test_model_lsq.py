@@ -8,14 +8,6 @@ from model.lsq import weighted_kabsch
 from model.network import DCLNet
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def known_problem(dtype, B=3, N=40, seed=0):
     g = torch.Generator().manual_seed(seed)
     R = torch.from_numpy(Rotation.random(B, random_state=seed).as_matrix()).to(dtype)
