@@ -4,7 +4,8 @@ Readers return metres; writers take metres and write BOP's millimetres. See
 https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md.
 """
 
-from posecore.bop._io import atomic_write_text, bop_json_text, load_json
+from posecore.bop._io import bop_json_text, load_json
+from posecore.fileio import atomic_write_text
 from posecore.bop.models import (ModelInfo, load_model, model_path,
                                  read_models_info, write_models_info)
 from posecore.bop.results import (PoseResult, ResultsWriter, read_results_csv,

@@ -1,29 +1,9 @@
-"""Small file helpers shared by the BOP readers and writers: atomic writes and bop_toolkit's JSON layout."""
+"""JSON helpers shared by the BOP readers and writers: bop_toolkit's layout and errors naming the file."""
 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
-
-
-def atomic_write_text(path, text: str) -> None:
-    """Writes ``text`` to a temporary file in the same directory, then ``os.replace``s it."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def bop_json_text(content) -> str:

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from posecore.bop._io import atomic_write_text, bop_json_text, load_json
+from posecore.bop._io import bop_json_text, load_json
+from posecore.fileio import atomic_write_text
 from posecore.ply import Mesh, read_ply
 from posecore.symmetry import symmetry_transformations
 

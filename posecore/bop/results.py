@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from posecore.bop._io import atomic_write_text
+from posecore.fileio import atomic_write_text
 
 __all__ = ["HEADER", "PoseResult", "format_row", "write_results_csv", "read_results_csv",
            "ResultsWriter"]

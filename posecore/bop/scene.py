@@ -13,7 +13,8 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from posecore.bop._io import atomic_write_text, bop_json_text, load_json
+from posecore.bop._io import bop_json_text, load_json
+from posecore.fileio import atomic_write_text
 from posecore.imageio import read_depth, read_mask, read_rgb
 
 __all__ = ["CameraInfo", "GtPose", "GtInfo", "Target", "TestTarget", "BopScene", "BopSplit",
