@@ -75,11 +75,15 @@ def load_model_checkpoint(path: Path, map_location="cpu") -> tuple[DCLNet, DCLCo
     return net.eval(), cfg, ckpt
 
 
-def lr_at(step: int, total: int, base_lr: float, warmup: int = 200) -> float:
-    """Linear warm-up then cosine decay to 5 % of the base rate."""
+def lr_at(step: int, total: int, base_lr: float, warmup: int = 200, time_fraction: float = 0.0) -> float:
+    """Linear warm-up then cosine decay to 5 % of the base rate.
+
+    Progress is the larger of the step fraction and time_fraction (the share of a --max-minutes
+    budget used), so a time-limited run on a busy machine still ends its schedule annealed.
+    """
     if step < warmup:
         return base_lr * (step + 1) / warmup
-    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    progress = min(1.0, max(time_fraction, (step - warmup) / max(1, total - warmup)))
     return base_lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
@@ -237,8 +241,10 @@ def main(argv: list[str] | None = None) -> None:
             sampler = RandomSampler(train_set, generator=torch.Generator().manual_seed(args.seed + epoch))
         loader = DataLoader(train_set, batch_size=args.batch_size, sampler=sampler, drop_last=True)
         for batch in loader:
+            time_fraction = 0.0 if deadline is None else (time.perf_counter() - t_start) / (deadline - t_start)
+            lr = lr_at(step, total_steps, args.lr, time_fraction=time_fraction)
             for group in opt.param_groups:
-                group["lr"] = lr_at(step, total_steps, args.lr)
+                group["lr"] = lr
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
                 out_net = model(batch["points_obs"], batch["colors_obs"], batch["points_model"], batch["colors_model"])
             out_net = {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in out_net.items()}
@@ -260,7 +266,7 @@ def main(argv: list[str] | None = None) -> None:
             if is_main and step % args.log_every == 0:
                 now = time.perf_counter()
                 row = {"kind": "train", "step": step, "epoch": round(step / steps_per_epoch, 3), "samples": samples,
-                       "elapsed_s": round(elapsed_before + now - t_start, 1), "lr": f"{lr_at(step, total_steps, args.lr):.2e}",
+                       "elapsed_s": round(elapsed_before + now - t_start, 1), "lr": f"{lr:.2e}",
                        "samples_per_s": round(n_acc * args.batch_size * world / (now - t_log), 2),
                        **{k: f"{acc[k] / n_acc:.5f}" for k in LOSS_KEYS}}
                 writer.writerow(row)

@@ -76,3 +76,14 @@ def test_train_resume_and_evaluate_cli(data, tmp_path):
     assert (out / "results.csv").read_text().splitlines()[0] == HEADER
     results = read_results_csv(out / "results.csv")
     assert len(results) > 0 and all(np.allclose(r.R @ r.R.T, np.eye(3), atol=1e-5) for r in results)
+
+
+def test_schedule_warms_up_decays_and_follows_a_time_budget():
+    from model.train import lr_at
+
+    assert lr_at(0, 1000, 1e-3, warmup=100) == pytest.approx(1e-5)
+    assert lr_at(100, 1000, 1e-3, warmup=100) == pytest.approx(1e-3)
+    assert lr_at(1000, 1000, 1e-3, warmup=100) == pytest.approx(5e-5)
+    # a run that used its whole time budget at step 300 of 1000 ends annealed all the same
+    assert lr_at(300, 1000, 1e-3, warmup=100, time_fraction=1.0) == pytest.approx(5e-5)
+    assert lr_at(300, 1000, 1e-3, warmup=100, time_fraction=0.1) == lr_at(300, 1000, 1e-3, warmup=100)
