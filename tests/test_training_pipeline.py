@@ -87,3 +87,30 @@ def test_schedule_warms_up_decays_and_follows_a_time_budget():
     # a run that used its whole time budget at step 300 of 1000 ends annealed all the same
     assert lr_at(300, 1000, 1e-3, warmup=100, time_fraction=1.0) == pytest.approx(5e-5)
     assert lr_at(300, 1000, 1e-3, warmup=100, time_fraction=0.1) == lr_at(300, 1000, 1e-3, warmup=100)
+
+
+def test_fp16_release_loads_back_and_keeps_the_poses(tmp_path):
+    from model.config import DCLConfig
+    from model.network import DCLNet
+    from model.release import release
+    from model.train import save_checkpoint
+
+    torch.manual_seed(0)
+    cfg = DCLConfig.tiny()
+    net = DCLNet(cfg).eval()
+    opt = torch.optim.Adam(net.parameters())
+    save_checkpoint(tmp_path / "full.pt", net, opt, {"step": 1}, cfg, {"args": {}})
+    path = release(tmp_path / "full.pt", tmp_path / "rel", command="python -m model.train ...")
+    assert path.stat().st_size < (tmp_path / "full.pt").stat().st_size
+    stored = torch.load(path, weights_only=False)["model"]
+    assert all(v.dtype == torch.float16 for v in stored.values() if v.is_floating_point())
+    back, cfg_back, _ = load_model_checkpoint(path)
+    assert cfg_back == cfg
+    g = torch.Generator().manual_seed(1)
+    x = [torch.rand(2, 64, 3, generator=g) - 0.5, torch.rand(2, 64, 3, generator=g)] * 2
+    with torch.no_grad():
+        a, b = net(*x), back(*x)
+    from model.geometry import geodesic_angle
+
+    assert torch.rad2deg(geodesic_angle(a["R"], b["R"])).max() < 0.5  # fp16 weights of a random net
+    assert (a["t_norm"] - b["t_norm"]).abs().max() < 5e-3
