@@ -1,0 +1,254 @@
+"""Request bytes -> arrays: the frame spec, the images (sniffed before decoding) and the masks.
+
+Images are identified by their magic bytes, and a PNG's header is read before decoding so an
+8-bit depth image, a 16-bit colour image or a decompression bomb is refused by name without
+allocating it. Every failure is a ProblemError naming the offending field.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import io
+import json
+import struct
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from pydantic import ValidationError
+
+from posecore.camera import check_K
+from posecore.imageio import decode_mask, decode_rgb
+from service.problems import ProblemError, field_path
+from service.schemas import FrameSpec, JsonPoseRequest
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+JPEG_MAGIC = b"\xff\xd8\xff"
+NPY_MAGIC = b"\x93NUMPY"
+PNG_GREY = 0
+
+
+@dataclass(frozen=True)
+class ImageHeader:
+    format: str  # "png" | "jpeg" | "npy"
+    width: int
+    height: int
+    bit_depth: int  # per channel; 0 when unknown (npy)
+    colour_type: int  # PNG colour type, -1 otherwise
+
+
+@dataclass
+class Frame:
+    """A decoded frame: (H, W, 3) uint8 RGB, (H, W) depth, masks by name, K (3, 3)."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    depth_scale_mm: float
+    masks: dict[str, np.ndarray]
+    K: np.ndarray
+    spec: FrameSpec
+
+
+def validation_problem(err: ValidationError, prefix: str = "") -> ProblemError:
+    """Returns a validation_error ProblemError naming the first failing field."""
+    first = err.errors()[0]
+    field = field_path(prefix, *first.get("loc", ()))
+    n = len(err.errors())
+    more = f" (and {n - 1} more)" if n > 1 else ""
+    return ProblemError("validation_error", f"{field or 'body'}: {first.get('msg')}{more}", field)
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int, int]:
+    """Returns (width, height, bits) from a JPEG's SOF marker."""
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            i += 1
+            continue
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
+            i += 1 if marker == 0xFF else 2
+            continue
+        (length,) = struct.unpack(">H", data[i + 2:i + 4])
+        if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
+            if i + 9 > len(data):
+                break
+            bits, h, w = struct.unpack(">BHH", data[i + 4:i + 9])
+            return w, h, bits
+        i += 2 + length
+    raise ValueError("no JPEG frame header")
+
+
+def sniff(data: bytes, field: str) -> ImageHeader:
+    """Returns the header of PNG, JPEG or .npy bytes; ProblemError corrupt_image otherwise."""
+    if not data:
+        raise ProblemError("corrupt_image", f"{field}: no bytes", field)
+    try:
+        if data.startswith(PNG_MAGIC):
+            if data[12:16] != b"IHDR":
+                raise ValueError("no IHDR chunk")
+            w, h, bits, ctype = struct.unpack(">IIBB", data[16:26])
+            return ImageHeader("png", w, h, bits, ctype)
+        if data.startswith(JPEG_MAGIC):
+            w, h, bits = _jpeg_size(data)
+            return ImageHeader("jpeg", w, h, bits, -1)
+        if data.startswith(NPY_MAGIC):
+            return ImageHeader("npy", 0, 0, 0, -1)
+    except (ValueError, struct.error) as e:
+        raise ProblemError("corrupt_image", f"{field}: truncated or corrupt header ({e})", field) from None
+    raise ProblemError("corrupt_image", f"{field}: not a PNG, JPEG or .npy file", field)
+
+
+def _check_pixels(h: ImageHeader, field: str, max_pixels: int) -> None:
+    if h.width * h.height > max_pixels:
+        raise ProblemError("image_too_large", f"{field} is {h.width}x{h.height}, over the limit of "
+                           f"{max_pixels} pixels", field)
+    if h.format != "npy" and (h.width == 0 or h.height == 0):
+        raise ProblemError("corrupt_image", f"{field} has zero size {h.width}x{h.height}", field)
+
+
+def decode_rgb_part(data: bytes, max_pixels: int, field: str = "rgb") -> np.ndarray:
+    """Returns (H, W, 3) uint8 RGB from PNG or JPEG bytes."""
+    h = sniff(data, field)
+    if h.format == "npy":
+        raise ProblemError("bad_dtype", f"{field} must be a PNG or JPEG image, got a .npy", field)
+    if h.bit_depth != 8:
+        raise ProblemError("bad_dtype", f"{field} must be 8-bit, got {h.bit_depth}-bit", field)
+    _check_pixels(h, field, max_pixels)
+    try:
+        return decode_rgb(data)
+    except ValueError as e:
+        raise ProblemError("corrupt_image", f"{field}: {e}", field) from None
+
+
+def decode_mask_part(data: bytes, max_pixels: int, field: str) -> np.ndarray:
+    """Returns an (H, W) bool mask from PNG bytes (non-zero = object)."""
+    h = sniff(data, field)
+    if h.format != "png":
+        raise ProblemError("bad_dtype", f"{field} must be a PNG (lossless); JPEG edges would leak into "
+                           f"the mask, got {h.format}", field)
+    _check_pixels(h, field, max_pixels)
+    try:
+        return decode_mask(data)
+    except ValueError as e:
+        raise ProblemError("corrupt_image", f"{field}: {e}", field) from None
+
+
+def decode_depth_part(data: bytes, depth_unit: str, max_pixels: int, field: str = "depth") -> np.ndarray:
+    """Returns (H, W) uint16 ('scaled' PNG) or float32 metres ('m' .npy) depth."""
+    h = sniff(data, field)
+    if depth_unit == "scaled":
+        if h.format != "png" or h.bit_depth != 16 or h.colour_type != PNG_GREY:
+            got = (f"a {h.bit_depth}-bit {h.format.upper()} (colour type {h.colour_type})"
+                   if h.format == "png" else f"a {h.format} file")
+            raise ProblemError("bad_depth_dtype", f"depth_unit 'scaled' needs a single-channel 16-bit PNG, got "
+                               f"{got}; 8-bit depth is refused (almost always an image read by mistake)", field)
+        _check_pixels(h, field, max_pixels)
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None or img.ndim != 2 or img.dtype != np.uint16:
+            raise ProblemError("corrupt_image", f"{field}: could not decode the 16-bit PNG", field)
+        return img
+    if h.format != "npy":
+        raise ProblemError("bad_depth_dtype", f"depth_unit 'm' needs a float32 .npy in metres, got a "
+                           f"{h.format.upper()} (send 16-bit PNGs with depth_unit 'scaled')", field)
+    try:
+        arr = np.load(io.BytesIO(data), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise ProblemError("corrupt_image", f"{field}: corrupt .npy ({e})", field) from None
+    if not isinstance(arr, np.ndarray) or arr.dtype not in (np.float32, np.float64):
+        raise ProblemError("bad_depth_dtype", f"{field}: the .npy must hold float32 metres, got "
+                           f"{getattr(arr, 'dtype', type(arr))}", field)
+    if arr.ndim != 2:
+        raise ProblemError("shape_mismatch", f"{field}: the .npy must be (H, W), got {arr.shape}", field)
+    if arr.size > max_pixels:
+        raise ProblemError("image_too_large", f"{field} has {arr.size} pixels, over {max_pixels}", field)
+    return np.ascontiguousarray(arr, np.float32)
+
+
+def parse_spec(raw: str | bytes, field: str = "request") -> FrameSpec:
+    """Returns the FrameSpec of the multipart `request` part (JSON text)."""
+    try:
+        data = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ProblemError("validation_error", f"{field} is not valid JSON: {e}", field) from None
+    try:
+        return FrameSpec.model_validate(data)
+    except ValidationError as e:
+        raise validation_problem(e, field) from None
+
+
+def parse_json_request(body: bytes) -> tuple[FrameSpec, bytes, bytes, dict[str, bytes]]:
+    """Returns (spec, rgb bytes, depth bytes, mask bytes by name) of an application/json body."""
+    try:
+        data = json.loads(body)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ProblemError("validation_error", f"the body is not valid JSON: {e}") from None
+    try:
+        req = JsonPoseRequest.model_validate(data)
+    except ValidationError as e:
+        raise validation_problem(e) from None
+
+    def b64(s: str, field: str) -> bytes:
+        try:
+            return base64.b64decode(s, validate=True)
+        except (binascii.Error, ValueError):
+            raise ProblemError("corrupt_image", f"{field} is not valid base64", field) from None
+
+    spec = FrameSpec.model_validate(req.model_dump(exclude={"rgb", "depth", "masks"}))
+    masks = {name: b64(v, f"masks.{name}") for name, v in req.masks.items()}
+    return spec, b64(req.rgb, "rgb"), b64(req.depth, "depth"), masks
+
+
+def check_units(spec: FrameSpec) -> float:
+    """Returns the depth scale in mm per unit; ProblemError missing_units / validation_error."""
+    if spec.depth_unit is None:
+        raise ProblemError("missing_units", "depth_unit is required: 'scaled' (uint16 PNG with depth_scale_mm) "
+                           "or 'm' (float32 .npy in metres); it is never guessed", "depth_unit")
+    if spec.depth_unit == "scaled":
+        if spec.depth_scale_mm is None:
+            raise ProblemError("missing_units", "depth_unit 'scaled' needs depth_scale_mm (millimetres per "
+                               "depth unit: 1.0 for mm PNGs, 0.1 for YCB-V)", "depth_scale_mm")
+        if not (np.isfinite(spec.depth_scale_mm) and spec.depth_scale_mm > 0):
+            raise ProblemError("bad_depth_scale", f"depth_scale_mm must be > 0, got {spec.depth_scale_mm}",
+                               "depth_scale_mm")
+        return float(spec.depth_scale_mm)
+    if spec.depth_scale_mm is not None and spec.depth_scale_mm != 1000.0:
+        raise ProblemError("validation_error", "depth_scale_mm applies to depth_unit 'scaled' only; "
+                           "'m' depth is in metres", "depth_scale_mm")
+    return 1000.0
+
+
+def check_intrinsics(spec: FrameSpec) -> np.ndarray:
+    try:
+        return check_K(np.asarray(spec.K, np.float64))
+    except ValueError as e:
+        raise ProblemError("bad_intrinsics", str(e), "K") from None
+
+
+def decode_frame(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes], max_pixels: int) -> Frame:
+    """Returns the decoded frame after checking units, K, part references and sizes."""
+    scale = check_units(spec)
+    K = check_intrinsics(spec)
+    if not np.isfinite(spec.crop_offset_xy).all():
+        raise ProblemError("validation_error", f"crop_offset_xy must be finite, got {list(spec.crop_offset_xy)}",
+                           "crop_offset_xy")
+    for i, t in enumerate(spec.targets):
+        if t.mask not in masks:
+            raise ProblemError("missing_part", f"targets[{i}].mask names {t.mask!r}, but no such mask was "
+                               f"sent (have {sorted(masks)})", f"targets[{i}].mask")
+    rgb_img = decode_rgb_part(rgb, max_pixels)
+    depth_img = decode_depth_part(depth, spec.depth_unit, max_pixels)
+    if depth_img.shape != rgb_img.shape[:2]:
+        raise ProblemError("shape_mismatch", f"depth is {depth_img.shape[1]}x{depth_img.shape[0]}, rgb is "
+                           f"{rgb_img.shape[1]}x{rgb_img.shape[0]}; they must match", "depth")
+    decoded = {}
+    used = {t.mask for t in spec.targets}
+    for name in sorted(used):
+        field = next(f"targets[{i}].mask" for i, t in enumerate(spec.targets) if t.mask == name)
+        m = decode_mask_part(masks[name], max_pixels, field)
+        if m.shape != depth_img.shape:
+            raise ProblemError("shape_mismatch", f"mask {name!r} is {m.shape[1]}x{m.shape[0]}, the images are "
+                               f"{depth_img.shape[1]}x{depth_img.shape[0]}", field)
+        decoded[name] = m
+    return Frame(rgb_img, depth_img, scale, decoded, K, spec)

@@ -1,0 +1,106 @@
+"""Builds the Engine from an artefact folder: verify, open sessions, load the caches, warm up.
+
+Called once per process from the lifespan (after any fork). Order: manifest + graph hashes
+(``verify_files``), one onnxruntime session per graph, the feature cache of every exported object
+(``FeatureCache.ensure`` against its mesh when the BOP models folder is known: stale entries are
+rebuilt with this encoder and logged), the onboarded objects, a warm-up run, then ready.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from posecore.artifacts import ArtifactError, Manifest, read_manifest, verify_files
+from posecore.bop.models import model_path, read_models_info
+from posecore.feature_cache import CacheError, FeatureCache, MissingEntryError, StaleCacheError
+from service.catalog import CatalogEntry, ObjectCatalog
+from service.engine import Engine, EngineConfig
+from service.metrics import Metrics
+from service.network import OrtNetwork
+from service.onboarding import OnboardStore
+from service.pipeline import WarningLimits
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+
+def engine_config(settings: Settings) -> EngineConfig:
+    return EngineConfig(
+        max_batch=settings.max_batch, max_queue_delay_ms=settings.max_queue_delay_ms,
+        queue_limit=settings.queue_limit, max_image_pixels=settings.max_image_pixels,
+        max_targets=settings.max_targets,
+        limits=WarningLimits(settings.min_fit_score, tuple(settings.depth_range_m), settings.border_px))
+
+
+def load_network(manifest: Manifest, variant: str, threads: int) -> OrtNetwork:
+    if variant not in manifest.pose_files:
+        raise ArtifactError(f"pose variant {variant!r} is not in {manifest.root} (has {sorted(manifest.pose_files)})")
+    version = manifest.model_version + ("" if variant == "fp32" else f"-{variant}")
+    return OrtNetwork(manifest.path(manifest.encoder_file), manifest.path(manifest.pose_files[variant]),
+                      version, manifest.n_obs, manifest.n_model, manifest.model_feature_dim, threads)
+
+
+def load_export_objects(manifest: Manifest, cache: FeatureCache, models_dir) -> list[CatalogEntry]:
+    """Returns the exported objects; unusable ones stay listed as unavailable (and are logged)."""
+    infos = {}
+    if models_dir is not None:
+        try:
+            infos = read_models_info(models_dir / "models_info.json")
+        except (OSError, ValueError) as e:
+            log.error("models folder %s unusable (%s): features verified without meshes", models_dir, e)
+    out = []
+    for obj_id, meta in sorted(manifest.objects.items()):
+        info = infos.get(obj_id)
+        mesh = None if info is None else model_path(models_dir, obj_id)
+        try:
+            if mesh is not None and mesh.is_file():
+                feats, tag = cache.ensure(obj_id, mesh, info)
+            else:
+                feats, tag = cache.get(obj_id), "ok"  # encoder, sampling and checksum verified
+            if feats.features.shape != (manifest.n_model, manifest.model_feature_dim):
+                raise CacheError(f"features of object {obj_id} have shape {feats.features.shape}, the graphs "
+                                 f"take ({manifest.n_model}, {manifest.model_feature_dim})")
+        except CacheError as e:
+            status = (e.reason if isinstance(e, StaleCacheError)
+                      else "missing" if isinstance(e, MissingEntryError) else "corrupt")
+            log.error("object %d unavailable: feature cache %s: %s", obj_id, status, e,
+                      extra={"obj_id": obj_id, "cache": status})
+            out.append(CatalogEntry(obj_id, "export", status, None, float(meta["diameter_m"]), info, str(e)))
+            continue
+        except (OSError, ValueError) as e:  # a rebuild that could not read the mesh or write the entry
+            log.error("object %d unavailable: rebuilding its features failed: %s", obj_id, e)
+            out.append(CatalogEntry(obj_id, "export", "rebuild_failed", None, float(meta["diameter_m"]), info, str(e)))
+            continue
+        if tag != "ok":
+            log.warning("object %d: feature cache %s", obj_id, tag, extra={"obj_id": obj_id, "cache": tag})
+        out.append(CatalogEntry(obj_id, "export", tag, feats, feats.diameter_m, info))
+    return out
+
+
+def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
+    """Returns a warmed-up Engine for settings.model_dir; raises ArtifactError for a bad folder."""
+    t0 = time.perf_counter()
+    if settings.model_dir is None:
+        raise ArtifactError("no model folder: set POSE_MODEL_DIR or pass --model-dir")
+    manifest = read_manifest(settings.model_dir)
+    verify_files(manifest)
+    threads = settings.intra_op_threads
+    network = load_network(manifest, settings.pose_variant, threads)
+    cache = FeatureCache(manifest.path(manifest.features_dir), manifest.encoder_sha256, network.encode,
+                         manifest.n_model, manifest.sampling_seed)
+    entries = load_export_objects(manifest, cache, settings.models_path)
+    onboarding = None
+    if settings.onboard_path is not None:
+        root = settings.onboard_path
+        onboarding = OnboardStore(root, FeatureCache(root / "features", manifest.encoder_sha256, network.encode,
+                                                     manifest.n_model, manifest.sampling_seed))
+        entries += [e for e in onboarding.load() if e.obj_id not in {x.obj_id for x in entries}]
+    warm_s = network.warm_up((1, settings.max_batch))
+    engine = Engine(network, ObjectCatalog(entries), engine_config(settings), metrics, onboarding,
+                    info={"pose_variant": settings.pose_variant, "threads": threads})
+    n_ok = sum(e.available for e in entries)
+    log.info("loaded %s: %d/%d objects usable, %d threads, warm-up %.0f ms, %.1f s in all",
+             network.model_version, n_ok, len(entries), threads, warm_s * 1e3, time.perf_counter() - t0,
+             extra={"model_version": network.model_version, "objects": n_ok, "threads": threads})
+    return engine

@@ -1,0 +1,180 @@
+"""Request and response bodies of the HTTP API (pydantic), with the examples OpenAPI shows.
+
+Units are explicit everywhere: ``K`` in pixels, ``depth_unit`` + ``depth_scale_mm`` for depth,
+``t_unit`` for the answer's translation, ``diameter_mm`` for objects. Unknown fields are refused
+(a misspelt ``depth_scale`` must not silently fall back to a default).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+K_EXAMPLE = [572.4114, 0.0, 325.2611, 0.0, 573.57043, 242.04899, 0.0, 0.0, 1.0]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Target(Strict):
+    object_id: int = Field(..., ge=0, description="object id of the catalogue (GET /v1/objects)")
+    mask: str = Field(..., min_length=1, max_length=128,
+                      description="name of the mask image: a multipart part, or a key of `masks` in JSON")
+    bbox_xywh: list[float] | None = Field(
+        None, min_length=4, max_length=4,
+        description="optional (x, y, w, h) in full-image pixels; the mask is restricted to it")
+
+
+class Options(Strict):
+    t_unit: Literal["m", "mm"] = Field("m", description="unit of the answer's translation")
+    seed: int = Field(0, ge=0, le=2**32 - 1, description="point-sampling seed; same inputs + seed = same answer")
+    partial: bool = Field(False, description="report failed targets in the answer instead of failing the request")
+
+
+class FrameSpec(Strict):
+    """Everything about a frame except the image bytes (the multipart `request` part)."""
+
+    K: list[float] | list[list[float]] = Field(
+        ..., description="3x3 intrinsics of the FULL image, row-major: 9 numbers or 3 rows of 3")
+    depth_unit: Literal["scaled", "m"] | None = Field(
+        None, description="required. 'scaled': uint16 PNG, mm = value x depth_scale_mm; "
+                          "'m': float32 .npy in metres")
+    depth_scale_mm: float | None = Field(
+        None, description="millimetres per depth unit (1.0 for mm PNGs, 0.1 for YCB-V); required with 'scaled'")
+    crop_offset_xy: tuple[float, float] = Field(
+        (0.0, 0.0), description="(x0, y0) of the images' top-left pixel in the full image (for crops)")
+    targets: list[Target] = Field(..., min_length=1)
+    options: Options = Field(default_factory=Options)
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+        "K": K_EXAMPLE, "depth_unit": "scaled", "depth_scale_mm": 1.0, "crop_offset_xy": [0, 0],
+        "targets": [{"object_id": 1, "mask": "mask_0"}, {"object_id": 5, "mask": "mask_1"}],
+        "options": {"t_unit": "mm", "seed": 0},
+    }]})
+
+
+class JsonPoseRequest(FrameSpec):
+    """The application/json form: FrameSpec plus base64 images."""
+
+    rgb: str = Field(..., description="base64 PNG or JPEG, 8-bit RGB")
+    depth: str = Field(..., description="base64 16-bit PNG ('scaled') or float32 .npy ('m')")
+    masks: dict[str, str] = Field(..., description="mask name -> base64 PNG (non-zero = object)")
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+        "rgb": "<base64 PNG>", "depth": "<base64 16-bit PNG>", "masks": {"mask_0": "<base64 PNG>"},
+        "K": K_EXAMPLE, "depth_unit": "scaled", "depth_scale_mm": 1.0,
+        "targets": [{"object_id": 1, "mask": "mask_0"}], "options": {"t_unit": "mm"},
+    }]})
+
+
+class Warning_(BaseModel):
+    code: str = Field(..., description="few_points | depth_outliers | low_fit | near_border | "
+                                        "depth_out_of_range | missing_depth | symmetric_object")
+    message: str
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details (also used inside a target answer with options.partial)."""
+
+    type: str
+    code: str
+    title: str
+    status: int
+    detail: str
+    instance: str | None = None
+    request_id: str | None = None
+    field: str | None = None
+
+
+class TargetPose(BaseModel):
+    object_id: int
+    mask: str
+    R: list[list[float]] | None = Field(None, description="3x3 rotation object -> camera, row-major rows")
+    t: list[float] | None = Field(None, description="translation object -> camera, in t_unit")
+    t_unit: Literal["m", "mm"]
+    quat_wxyz: list[float] | None = Field(None, description="the rotation as a unit quaternion, w >= 0")
+    confidence: float | None = Field(None, description="the network's pose confidence (mean point confidence)")
+    fit_score: float | None = Field(
+        None, description="fraction of observed points within fit_threshold_mm of the posed model points")
+    fit_threshold_mm: float | None = None
+    n_points: int | None = Field(None, description="masked pixels with valid depth that were used")
+    warnings: list[Warning_] = Field(default_factory=list)
+    error: Problem | None = Field(None, description="why this target failed (options.partial only)")
+
+
+class Timing(BaseModel):
+    decode: float
+    preprocess: float
+    queue: float
+    inference: float
+    postprocess: float
+    total: float
+
+
+class PoseResponse(BaseModel):
+    request_id: str
+    model_version: str
+    results: list[TargetPose]
+    timing_ms: Timing
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "request_id": "7f3c9a0e2b6d4c1e9f8a7b6c5d4e3f2a", "model_version": "dclnet-demo-0123456789ab",
+        "results": [{
+            "object_id": 1, "mask": "mask_0", "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
+            "t": [12.5, -40.2, 512.0], "t_unit": "mm", "quat_wxyz": [1, 0, 0, 0], "confidence": 0.81,
+            "fit_score": 0.93, "fit_threshold_mm": 5.6, "n_points": 1840, "warnings": []}],
+        "timing_ms": {"decode": 2.1, "preprocess": 1.3, "queue": 0.1, "inference": 21.7,
+                      "postprocess": 0.6, "total": 26.3},
+    }]})
+
+
+class Symmetries(BaseModel):
+    discrete: list[list[float]] = Field(
+        default_factory=list, description="4x4 row-major transforms (16 numbers), translation in mm")
+    continuous: list[dict] = Field(
+        default_factory=list, description="[{axis: [x, y, z], offset_mm: [x, y, z]}]")
+
+
+class ObjectInfo(BaseModel):
+    object_id: int
+    diameter_mm: float
+    symmetric: bool
+    continuous_symmetry: bool
+    symmetries: Symmetries | None = Field(None, description="as declared, where known")
+    n_symmetry_transforms: int = Field(..., description="transforms used for ADD-S/MSSD (continuous ones sampled)")
+    n_points: int
+    source: Literal["export", "onboarded"]
+    cache_status: str = Field(..., description="ok | rebuilt:<reason> | <status> when unavailable")
+    available: bool
+    mesh_sha256: str | None = None
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "object_id": 5, "diameter_mm": 118.2, "symmetric": True, "continuous_symmetry": True,
+        "symmetries": {"discrete": [], "continuous": [{"axis": [0, 0, 1], "offset_mm": [0, 0, 0]}]},
+        "n_symmetry_transforms": 64, "n_points": 512, "source": "export", "cache_status": "ok",
+        "available": True, "mesh_sha256": "3b1f..."}]})
+
+
+class ObjectList(BaseModel):
+    objects: list[ObjectInfo]
+
+
+class SymmetrySpec(Strict):
+    """Symmetries of an onboarded object, in the mesh's unit (as mesh_unit says)."""
+
+    symmetries_discrete: list[list[float]] = Field(
+        default_factory=list, description="4x4 row-major transforms (16 numbers each), translation in mesh_unit")
+    symmetries_continuous: list[dict] = Field(
+        default_factory=list, description="[{axis: [x, y, z], offset: [x, y, z] in mesh_unit}]")
+
+
+class Health(BaseModel):
+    status: Literal["ok", "loading", "failed"]
+    detail: str | None = None
+    model_version: str | None = None
+
+
+class ObjectOnboarded(ObjectInfo):
+    warnings: list[Warning_] = Field(default_factory=list)

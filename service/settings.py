@@ -1,0 +1,87 @@
+"""Service settings, read from the environment (prefix ``POSE_``) by pydantic-settings.
+
+Every setting is also a CLI flag of ``python -m service`` where it matters at start-up. Lists
+(``POSE_API_KEYS``) are comma-separated. Settings are built in the entry point (``get_settings``),
+never at import time.
+"""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+
+def available_cpus() -> int:
+    """Returns the CPUs this process may run on (the container's, not the host's)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class Settings(BaseSettings):
+    """All knobs of one service process."""
+
+    model_config = SettingsConfigDict(env_prefix="POSE_", extra="ignore")
+
+    model_dir: Path | None = Field(None, description="artefact folder: manifest.json, *.onnx, features/")
+    models_dir: Path | None = Field(
+        None, description="BOP models folder of the exported objects (models_info.json + PLYs in mm): "
+                          "verifies their mesh hashes and rebuilds stale features; default <model_dir>/models "
+                          "if present, else features are verified without their meshes")
+    onboard_dir: Path | None = Field(
+        None, description="where onboarded objects (mesh + features) are kept; default <model_dir>/onboarded")
+    threads: int = Field(0, ge=0, description="onnxruntime intra-op threads; 0 = the CPUs this process may use")
+    pose_variant: Literal["fp32", "int8"] = "fp32"
+    max_batch: int = Field(1, ge=1, le=256, description="targets per onnxruntime call")
+    max_queue_delay_ms: float = Field(0.0, ge=0, le=1000, description="longest wait for a batch to fill")
+    queue_limit: int = Field(64, ge=1, description="targets waiting beyond this answer 503 queue_full")
+    max_upload_bytes: int = Field(32 * 1024 * 1024, ge=1024, description="request body limit (413 above)")
+    max_image_pixels: int = Field(4096 * 4096, ge=1, description="width x height limit of any image")
+    max_targets: int = Field(64, ge=1, description="targets per pose request")
+    api_keys: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="accepted keys (Authorization: Bearer or X-API-Key); empty = open")
+    log_format: Literal["json", "text"] = "json"
+    log_level: str = "INFO"
+    load_in_background: bool = Field(
+        True, description="answer /livez while loading; /readyz is 503 until loaded and warmed")
+    # warnings
+    min_fit_score: float = Field(0.5, ge=0, le=1, description="below this a 'low_fit' warning is added")
+    depth_range_m: tuple[float, float] = Field((0.1, 3.0), description="median target depth outside -> warning")
+    border_px: int = Field(2, ge=0, description="a mask this close to the image edge is reported as truncated")
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, v):
+        if isinstance(v, str):
+            return [k.strip() for k in v.split(",") if k.strip()]
+        return v
+
+    @property
+    def intra_op_threads(self) -> int:
+        return self.threads or available_cpus()
+
+    @property
+    def models_path(self) -> Path | None:
+        if self.models_dir is not None:
+            return self.models_dir
+        if self.model_dir is not None and (self.model_dir / "models" / "models_info.json").is_file():
+            return self.model_dir / "models"
+        return None
+
+    @property
+    def onboard_path(self) -> Path | None:
+        if self.onboard_dir is not None:
+            return self.onboard_dir
+        return None if self.model_dir is None else self.model_dir / "onboarded"
+
+
+@lru_cache
+def get_settings() -> Settings:
+    """Returns the process's settings, read from the environment once."""
+    return Settings()

@@ -1,0 +1,200 @@
+"""End to end: export a tiny random-init model on a rendered BOP scene, serve it with a real
+uvicorn on 127.0.0.1, and check the HTTP answer against the torch network on the same inputs.
+
+torch is used here only (the service never imports it). One export + one render per module.
+"""
+
+import json
+import socket
+import threading
+import time
+from dataclasses import replace
+
+import httpx
+import numpy as np
+import pytest
+import torch
+import uvicorn
+
+from export.parity import rotation_error_deg  # chord-based: exact far below 0.01 deg
+from export.pipeline import export_artifacts
+from model.config import DCLConfig
+from model.network import DCLNet
+from model.train import load_model_checkpoint
+from posecore.bop.scene import BopScene
+from posecore.feature_cache import feature_path, read_features
+from posecore.imageio import encode_depth, encode_mask, encode_rgb
+from posecore.preprocess import preprocess_crop
+from service.main import create_app
+from service.settings import Settings
+from synth.cli import generate
+from synth.scenes import SceneConfig
+
+SCENE = replace(SceneConfig(), width=160, height=120, frames_per_scene=1, objects_per_scene=(3, 3),
+                distractors_per_scene=(0, 0), distance_m=(0.35, 0.45))
+OBJ_IDS = [1, 5, 7]
+MIN_PX = 60
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def artefacts(tmp_path_factory):
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("e2e")
+    generate(root, "test", 1, SCENE, seed=2, workers=1, progress=False, obj_ids=OBJ_IDS)
+    torch.manual_seed(0)
+    cfg = DCLConfig.tiny()
+    ckpt = root / "tiny.pt"
+    torch.save({"config": cfg.to_dict(), "model": DCLNet(cfg).state_dict(), "args": {"preset": "tiny"},
+                "schedule": {"step": 0}}, ckpt)
+    export_artifacts(ckpt, root / "models", root / "art", parity_batches=(1,), threads=1)
+    return root
+
+
+@pytest.fixture(scope="module")
+def server(artefacts):
+    settings = Settings(model_dir=artefacts / "art", models_dir=artefacts / "models",
+                        onboard_dir=artefacts / "onboarded", threads=1, log_format="text")
+    port = free_port()
+    srv = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_config=None,
+                                        access_log=False, lifespan="on"))
+    thread = threading.Thread(target=srv.run, daemon=True)
+    thread.start()
+    url = f"http://127.0.0.1:{port}"
+    try:
+        with httpx.Client(base_url=url, timeout=10) as c:
+            deadline = time.monotonic() + 30
+            status = None
+            while time.monotonic() < deadline:
+                try:
+                    status = c.get("/readyz").status_code
+                    if status == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                time.sleep(0.05)
+            assert status == 200, "the service did not become ready"
+        yield url
+    finally:
+        srv.should_exit = True
+        thread.join(10)
+
+
+def frame_request(root):
+    scene = BopScene(root / "test" / "000000")
+    im = scene.im_ids()[0]
+    cam = scene.camera(im)
+    rgb, depth = scene.rgb(im), scene.depth_raw(im)
+    targets, masks, files = [], {}, {}
+    for k, gt in enumerate(scene.gt(im)):
+        m = scene.mask_visib(im, k)
+        if m.sum() < MIN_PX or gt.obj_id in [t["object_id"] for t in targets]:
+            continue
+        name = f"mask_{k}"
+        targets.append({"object_id": gt.obj_id, "mask": name})
+        masks[name] = m
+        files[name] = (f"{name}.png", encode_mask(m), "image/png")
+    assert len(targets) >= 2, "the rendered frame should show at least two objects"
+    request = {"K": cam.K.reshape(-1).tolist(), "depth_unit": "scaled", "depth_scale_mm": cam.depth_scale_mm,
+               "targets": targets, "options": {"t_unit": "mm", "seed": 7}}
+    files.update({"request": (None, json.dumps(request), "application/json"),
+                  "rgb": ("rgb.png", encode_rgb(rgb), "image/png"),
+                  "depth": ("depth.png", encode_depth(depth), "image/png")})
+    return files, (rgb, depth, cam, masks, targets)
+
+
+@torch.no_grad()
+def torch_pose(root, rgb, depth, cam, mask, obj_id, seed):
+    net, cfg, _ = load_model_checkpoint(root / "tiny.pt")
+    obj = read_features(feature_path(root / "art" / "features", obj_id))
+    cloud = preprocess_crop(rgb, depth, cam.depth_scale_mm, mask, cam.K, obj.diameter_m, cfg.n_obs, seed=seed)
+    out = net(torch.from_numpy(cloud.points_norm[None]), torch.from_numpy(cloud.colors[None]),
+              torch.from_numpy(obj.points_norm[None]), torch.from_numpy(obj.colors[None]))
+    R = out["R"][0].double().numpy()
+    t_m = cloud.centre_m + obj.diameter_m * out["t_norm"][0].double().numpy()
+    return R, t_m, float(out["pose_confidence"][0])
+
+
+def test_service_answers_a_rendered_frame_like_the_torch_model(server, artefacts):
+    files, (rgb, depth, cam, masks, targets) = frame_request(artefacts)
+    with httpx.Client(base_url=server, timeout=30) as c:
+        r = c.post("/v1/pose", files=files, headers={"X-Request-ID": "e2e-1"})
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert body["request_id"] == "e2e-1" and body["model_version"].startswith("dclnet-tiny-")
+        assert len(body["results"]) == len(targets)
+        for res, t in zip(body["results"], targets):
+            R_ref, t_ref_m, conf_ref = torch_pose(artefacts, rgb, depth, cam, masks[t["mask"]], t["object_id"], 7)
+            R = np.asarray(res["R"])
+            assert res["object_id"] == t["object_id"] and res["t_unit"] == "mm"
+            assert rotation_error_deg(R, R_ref)[0] < 0.01
+            assert np.abs(np.asarray(res["t"]) - t_ref_m * 1000).max() < 0.01
+            assert res["confidence"] == pytest.approx(conf_ref, abs=1e-4)
+            assert 0.0 <= res["fit_score"] <= 1.0 and res["n_points"] >= MIN_PX
+
+        objs = c.get("/v1/objects").json()["objects"]
+        assert [o["object_id"] for o in objs] == OBJ_IDS and all(o["cache_status"] == "ok" for o in objs)
+        assert c.get("/metrics").text.count('route="/v1/pose",method="POST",status="200"') == 1
+
+
+def test_service_rebuilds_a_stale_cache_entry_at_start(artefacts, tmp_path, caplog):
+    """A feature file from another encoder is rebuilt with this one, and logged, before ready."""
+    import shutil
+
+    from fastapi.testclient import TestClient
+    from posecore.feature_cache import write_features
+
+    art = tmp_path / "art"
+    shutil.copytree(artefacts / "art", art)
+    path = feature_path(art / "features", 5)
+    write_features(path, replace(read_features(path), encoder_sha256="0" * 64))
+    app = create_app(Settings(model_dir=art, models_dir=artefacts / "models", threads=1, load_in_background=False))
+    with TestClient(app) as c:
+        assert c.get("/readyz").status_code == 200
+        assert c.get("/v1/objects/5").json()["cache_status"] == "rebuilt:stale_encoder"
+    assert read_features(path).encoder_sha256 != "0" * 64
+    assert any("object 5: feature cache rebuilt:stale_encoder" in r.getMessage() for r in caplog.records)
+
+
+def test_service_refuses_tampered_graphs(artefacts, tmp_path):
+    import shutil
+
+    from fastapi.testclient import TestClient
+
+    art = tmp_path / "art"
+    shutil.copytree(artefacts / "art", art)
+    with open(art / "pose.onnx", "ab") as f:
+        f.write(b"\0")
+    app = create_app(Settings(model_dir=art, threads=1, load_in_background=False))
+    with TestClient(app) as c:
+        r = c.get("/readyz")
+        assert r.status_code == 503 and "sha256" in r.json()["detail"]
+        assert c.get("/livez").status_code == 200
+
+
+def test_a_corrupt_cache_entry_without_its_mesh_leaves_that_object_unavailable(artefacts, tmp_path):
+    import shutil
+
+    from fastapi.testclient import TestClient
+
+    art = tmp_path / "art"
+    shutil.copytree(artefacts / "art", art)
+    path = feature_path(art / "features", 7)
+    path.write_bytes(path.read_bytes()[:-100])
+    app = create_app(Settings(model_dir=art, threads=1, load_in_background=False))  # no models folder
+    with TestClient(app) as c:
+        assert c.get("/readyz").status_code == 200
+        objs = {o["object_id"]: o for o in c.get("/v1/objects").json()["objects"]}
+        assert objs[7]["cache_status"] == "corrupt" and not objs[7]["available"]
+        assert objs[1]["available"] and objs[1]["symmetries"] is None
+        files, _ = frame_request(artefacts)
+        request = json.loads(files["request"][1])
+        request["targets"] = [{"object_id": 7, "mask": request["targets"][0]["mask"]}]
+        files["request"] = (None, json.dumps(request), "application/json")
+        r = c.post("/v1/pose", files=files)
+        assert r.status_code == 503 and r.json()["code"] == "object_unavailable"

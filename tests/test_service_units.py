@@ -1,0 +1,208 @@
+"""Unit tests of the service's parts: batcher, metrics exposition, settings, logs, inputs, OBJ, fit score."""
+
+import asyncio
+import json
+import logging
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from posecore.imageio import encode_depth, encode_rgb
+from posecore.obj import parse_obj
+from service.__main__ import build_settings, parse_args
+from service.batcher import BatcherStopped, MicroBatcher, QueueFull
+from service.inputs import sniff
+from service.logs import JsonFormatter, RequestIdFilter, request_id_var
+from service.metrics import Counter, Histogram, Metrics
+from service.pipeline import fit_score
+from service.problems import ProblemError
+from service.settings import Settings, available_cpus
+
+
+# ----------------------------------------------------------------------------- batcher
+def run(coro):
+    return asyncio.run(coro)
+
+
+def test_batcher_groups_concurrent_targets_up_to_max_batch():
+    sizes = []
+
+    def run_batch(xs):
+        sizes.append(len(xs))
+        return [x * 10 for x in xs]
+
+    b = MicroBatcher(run_batch, max_batch=4, max_delay_s=0.2, queue_limit=100)
+
+    async def main():
+        return await asyncio.gather(*(b.submit([i]) for i in range(6)))
+
+    out = run(main())
+    b.stop()
+    assert [o[0].result for o in out] == [0, 10, 20, 30, 40, 50]
+    assert sizes == [4, 2] and out[0][0].batch_size == 4
+    assert all(o[0].queue_s >= 0 and o[0].inference_s >= 0 for o in out)
+
+
+def test_batcher_without_delay_runs_one_at_a_time():
+    sizes = []
+    b = MicroBatcher(lambda xs: sizes.append(len(xs)) or xs, max_batch=1, max_delay_s=0.0)
+
+    async def main():
+        return await asyncio.gather(*(b.submit([i, i + 100]) for i in range(3)))
+
+    out = run(main())
+    b.stop()
+    assert sizes == [1] * 6 and [o.result for o in out[2]] == [2, 102]
+
+
+def test_batcher_does_not_wait_longer_than_the_delay():
+    b = MicroBatcher(lambda xs: xs, max_batch=64, max_delay_s=0.05)
+    t0 = time.perf_counter()
+    (o,) = run(b.submit(["x"]))
+    b.stop()
+    assert 0.04 <= time.perf_counter() - t0 < 1.0 and o.batch_size == 1
+
+
+def test_batcher_refuses_a_request_that_overflows_the_queue():
+    gate = threading.Event()
+    b = MicroBatcher(lambda xs: gate.wait(5) and xs, max_batch=1, queue_limit=2)
+
+    async def main():
+        first = asyncio.ensure_future(b.submit(["running"]))
+        await asyncio.sleep(0.05)  # the worker holds it; the queue is empty again
+        second = asyncio.ensure_future(b.submit(["a", "b"]))
+        await asyncio.sleep(0.01)
+        with pytest.raises(QueueFull) as err:
+            await b.submit(["c"])
+        assert err.value.retry_after_s >= 1 and err.value.waiting == 2
+        gate.set()
+        return await first, await second
+
+    first, second = run(main())
+    b.stop()
+    assert [o.result for o in second] == ["a", "b"]
+
+
+def test_batcher_hands_errors_to_every_request_of_the_batch():
+    def boom(xs):
+        raise ValueError("bad batch")
+
+    b = MicroBatcher(boom, max_batch=2, max_delay_s=0.05)
+
+    async def main():
+        return await asyncio.gather(b.submit([1]), b.submit([2]), return_exceptions=True)
+
+    out = run(main())
+    assert all(isinstance(e, ValueError) for e in out)
+    b.run_batch = lambda xs: xs  # the worker survived the failure
+    assert run(b.submit([3]))[0].result == 3
+    b.stop()
+
+
+def test_a_stopped_batcher_refuses_work():
+    b = MicroBatcher(lambda xs: xs)
+    b.stop()
+    with pytest.raises(BatcherStopped):
+        run(b.submit([1]))
+
+
+# ----------------------------------------------------------------------------- metrics
+def test_counter_and_histogram_render_the_text_format():
+    c = Counter("x_total", "things", ("kind",))
+    c.inc(kind='a"b')
+    c.inc(2, kind='a"b')
+    assert c.render() == ["# HELP x_total things", "# TYPE x_total counter", 'x_total{kind="a\\"b"} 3']
+    h = Histogram("lat_seconds", "latency", (0.1, 1.0))
+    for v in (0.05, 0.5, 5.0):
+        h.observe(v)
+    lines = h.render()
+    assert 'lat_seconds_bucket{le="0.1"} 1' in lines and 'lat_seconds_bucket{le="1"} 2' in lines
+    assert 'lat_seconds_bucket{le="+Inf"} 3' in lines and "lat_seconds_count 3" in lines
+    assert "lat_seconds_sum 5.55" in lines
+    with pytest.raises(ValueError):
+        c.inc(other="x")
+
+
+def test_metrics_render_every_family_once():
+    text = Metrics().render()
+    for name in ("pose_http_requests_total", "pose_batch_size", "pose_queue_wait_seconds", "pose_errors_total"):
+        assert text.count(f"# TYPE {name} ") == 1
+
+
+# ----------------------------------------------------------------------------- settings, CLI, logs
+def test_settings_come_from_the_environment(monkeypatch):
+    monkeypatch.setenv("POSE_API_KEYS", "a, b,")
+    monkeypatch.setenv("POSE_MAX_BATCH", "8")
+    monkeypatch.setenv("POSE_MAX_QUEUE_DELAY_MS", "2.5")
+    monkeypatch.setenv("POSE_POSE_VARIANT", "int8")
+    s = Settings()
+    assert s.api_keys == ["a", "b"] and s.max_batch == 8 and s.max_queue_delay_ms == 2.5
+    assert s.pose_variant == "int8" and s.max_batch >= 1
+    assert Settings(threads=0).intra_op_threads == available_cpus() and Settings(threads=3).intra_op_threads == 3
+    monkeypatch.setenv("POSE_MAX_BATCH", "0")
+    with pytest.raises(ValueError):
+        Settings()
+
+
+def test_cli_flags_override_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("POSE_THREADS", "2")
+    monkeypatch.setenv("POSE_LOG_FORMAT", "text")
+    from service.settings import get_settings
+
+    get_settings.cache_clear()
+    try:
+        args = parse_args(["--model-dir", str(tmp_path), "--threads", "1", "--port", "9000"])
+        s = build_settings(args)
+    finally:
+        get_settings.cache_clear()
+    assert s.model_dir == tmp_path and s.threads == 1 and s.log_format == "text" and args.port == 9000
+
+
+def test_json_logs_carry_the_request_id():
+    rec = logging.LogRecord("service", logging.INFO, __file__, 1, "hello %s", ("x",), None)
+    rec.duration_ms = 1.5
+    token = request_id_var.set("rid-7")
+    try:
+        RequestIdFilter().filter(rec)
+    finally:
+        request_id_var.reset(token)
+    out = json.loads(JsonFormatter().format(rec))
+    assert out["msg"] == "hello x" and out["request_id"] == "rid-7" and out["duration_ms"] == 1.5
+
+
+# ----------------------------------------------------------------------------- inputs, OBJ, fit
+def test_sniff_reads_png_and_jpeg_headers_without_decoding():
+    png16 = sniff(encode_depth(np.zeros((5, 7), np.uint16)), "d")
+    assert (png16.format, png16.width, png16.height, png16.bit_depth, png16.colour_type) == ("png", 7, 5, 16, 0)
+    jpg = sniff(encode_rgb(np.zeros((9, 11, 3), np.uint8), ".jpg"), "rgb")
+    assert (jpg.format, jpg.width, jpg.height, jpg.bit_depth) == ("jpeg", 11, 9, 8)
+    for bad in (b"", b"GIF89a....", b"\x89PNG\r\n\x1a\n\0\0"):
+        with pytest.raises(ProblemError) as err:
+            sniff(bad, "rgb")
+        assert err.value.kind == "corrupt_image"
+
+
+def test_obj_parser_reads_polygons_colours_and_negative_indices():
+    m = parse_obj("# quad\nv 0 0 0 1 0 0\nv 1 0 0 0 1 0\nv 1 1 0 0 0 1\nv 0 1 0 1 1 1\nvt 0 0\nf -4/1 -3 -2 -1\n")
+    assert m.faces.tolist() == [[0, 1, 2], [0, 2, 3]] and m.colors[0].tolist() == [255, 0, 0]
+    for text in ("v 0 0\n", "v 0 0 0\nf 1 2 3\n", "f 1 2 3\n", "v 0 0 0\nf 0 0 0\n", "v a b c\n"):
+        with pytest.raises(ValueError):
+            parse_obj(text)
+
+
+def test_fit_score_counts_points_within_the_threshold():
+    model = np.array([[0, 0, 0], [0.01, 0, 0]], np.float64)
+    obs = np.array([[0, 0, 1.0], [0.0, 0, 1.004], [0.0, 0, 1.02]])
+    assert fit_score(obs, model, np.eye(3), np.array([0, 0, 1.0]), 0.005) == pytest.approx(2 / 3)
+
+
+def test_the_user_doc_lists_every_problem_code():
+    from pathlib import Path
+
+    from service.problems import PROBLEMS
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "API.md").read_text()
+    missing = [k for k in PROBLEMS if f"| `{k}` |" not in doc]
+    assert not missing, missing
