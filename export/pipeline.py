@@ -27,7 +27,7 @@ from export.runtime import OrtEncoder
 from model.config import DCLConfig
 from model.train import load_model_checkpoint
 from posecore.artifacts import FORMAT_VERSION, Manifest, read_manifest, sha256_file, write_manifest, verify_files
-from posecore.bop.models import load_model, model_path, read_models_info
+from posecore.bop.models import load_model, model_path, read_models_info, write_models_info
 from posecore.feature_cache import FeatureCache, feature_path, mesh_sha256
 
 log = logging.getLogger(__name__)
@@ -36,6 +36,7 @@ ENCODER_FILE = "object_encoder.onnx"
 POSE_FILE = "pose.onnx"
 POSE_INT8_FILE = "pose_int8.onnx"
 FEATURES_DIR = "features"
+MODELS_DIR = "models"  # a copy of the exported objects' BOP models (the service reads it)
 _PACKAGES = ("torch", "onnx", "onnxruntime", "onnxscript", "numpy")
 
 
@@ -161,6 +162,7 @@ def export_artifacts(
             log.info("features %d/%d: object %d (%.0f mm) -> %s", k + 1, len(ids), oid,
                      entry.diameter_m * 1000, rel)
 
+        _copy_models(models_dir, staging / MODELS_DIR, ids)
         batches = tuple(parity_batches) if pose_batch_dynamic else (1,)
         clouds = [(e.points_norm, e.colors) for e in entries[:8]]
         diameter = max(e.diameter_m for e in entries)
@@ -222,6 +224,20 @@ def export_artifacts(
         raise
     log.info("wrote %s (%s)", out_dir, manifest.model_version)
     return read_manifest(out_dir)
+
+
+def _copy_models(models_dir: Path, dest: Path, ids: Sequence[int]) -> None:
+    """Copies the exported objects' BOP models (PLY in mm, textures, models_info.json) into the
+    artefact folder, so the service can check meshes and rebuild stale cache entries on its own."""
+    dest.mkdir(parents=True, exist_ok=True)
+    infos = read_models_info(models_dir / "models_info.json")
+    write_models_info(dest / "models_info.json", {i: infos[i] for i in ids})
+    for oid in ids:
+        ply = model_path(models_dir, oid)
+        shutil.copy2(ply, dest / ply.name)
+        texture = load_model(models_dir, oid).texture_file
+        if texture is not None and Path(texture).is_file():
+            shutil.copy2(texture, dest / Path(texture).name)
 
 
 __all__ = ["export_artifacts", "ParityError", "ENCODER_FILE", "POSE_FILE", "POSE_INT8_FILE", "FEATURES_DIR"]

@@ -184,6 +184,7 @@ def test_a_corrupt_cache_entry_without_its_mesh_leaves_that_object_unavailable(a
 
     art = tmp_path / "art"
     shutil.copytree(artefacts / "art", art)
+    shutil.rmtree(art / "models")  # the export's copy of the meshes: without it nothing can rebuild
     path = feature_path(art / "features", 7)
     path.write_bytes(path.read_bytes()[:-100])
     app = create_app(Settings(model_dir=art, threads=1, load_in_background=False))  # no models folder
@@ -198,3 +199,21 @@ def test_a_corrupt_cache_entry_without_its_mesh_leaves_that_object_unavailable(a
         files["request"] = (None, json.dumps(request), "application/json")
         r = c.post("/v1/pose", files=files)
         assert r.status_code == 503 and r.json()["code"] == "object_unavailable"
+
+
+def test_the_artefact_folder_carries_its_models_so_a_corrupt_entry_is_rebuilt(artefacts, tmp_path):
+    import shutil
+
+    from fastapi.testclient import TestClient
+
+    art = tmp_path / "art"
+    shutil.copytree(artefacts / "art", art)
+    assert (art / "models" / "models_info.json").is_file()
+    path = feature_path(art / "features", 7)
+    path.write_bytes(path.read_bytes()[:-100])
+    app = create_app(Settings(model_dir=art, threads=1, load_in_background=False))
+    with TestClient(app) as c:
+        assert c.get("/readyz").status_code == 200
+        obj = c.get("/v1/objects/7").json()
+        assert obj["cache_status"] == "rebuilt:corrupt" and obj["available"]
+        assert obj["symmetries"] is not None
