@@ -52,11 +52,21 @@ def bop_results(preds: list[dict]) -> list[PoseResult]:
                        R=p["R"], t_m=p["t_m"], time_s=per_image[(p["scene_id"], p["im_id"])]) for p in preds]
 
 
-def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, refine_iters: int | None = None,
-                        max_samples: int | None = None, bf16: bool = False, min_visib_fract: float = 0.1):
-    """Returns (summary dict, records, predictions) of a checkpoint on a split."""
-    net, cfg, _ = load_model_checkpoint(checkpoint)
-    if refine_iters is not None:
+def evaluate_checkpoint(checkpoint: Path | None, data: Path, split: str, refine_iters: int | None = None,
+                        max_samples: int | None = None, bf16: bool = False, min_visib_fract: float = 0.1,
+                        artifacts: Path | None = None, variant: str = "fp32", threads: int = 1):
+    """Returns (summary dict, records, predictions) of a checkpoint (torch) or artefacts (onnxruntime)."""
+    if artifacts is not None:
+        from model.config import DCLConfig
+        from model.predict import OnnxPosePredictor
+
+        net = OnnxPosePredictor(artifacts, variant, threads)
+        cfg = DCLConfig.from_dict(net.manifest.config)
+        net.refine_iters = int(net.manifest.extra.get("refine_iters", cfg.refine_iters))
+        checkpoint = f"{artifacts} ({variant}, onnxruntime)"
+    else:
+        net, cfg, _ = load_model_checkpoint(checkpoint)
+    if refine_iters is not None and artifacts is None:
         if refine_iters > cfg.refine_iters:
             raise ValueError(f"the checkpoint has {cfg.refine_iters} refinement iterations, asked for {refine_iters}")
         net.refine_iters = refine_iters
@@ -96,7 +106,10 @@ def write_outputs(out: Path, summary: dict, records: list, preds: list) -> None:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m model.evaluate", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--checkpoint", type=Path, required=True)
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", type=Path, help="a torch checkpoint (evaluated in torch)")
+    src.add_argument("--artifacts", type=Path, help="an exported artefact folder (evaluated in onnxruntime)")
+    ap.add_argument("--variant", default="fp32", help="pose graph of the artefacts: fp32 or int8")
     ap.add_argument("--data", type=Path, required=True, help="BOP dataset root")
     ap.add_argument("--split", default="test")
     ap.add_argument("--out", type=Path, required=True, help="folder for metrics.md/json and results.csv")
@@ -108,7 +121,8 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads or len(os.sched_getaffinity(0)))
     summary, records, preds = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.refine_iters,
-                                                  args.max_samples, args.bf16, args.min_visib_fract)
+                                                  args.max_samples, args.bf16, args.min_visib_fract,
+                                                  args.artifacts, args.variant, args.threads or 1)
     write_outputs(args.out, summary, records, preds)
     print((args.out / "metrics.md").read_text())
 

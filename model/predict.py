@@ -13,11 +13,48 @@ from posecore.metrics import (PoseErrorRecord, add_m, adds_m, chamfer_distance_m
 from posecore.objects import ObjectModel
 
 
-@torch.no_grad()
-def predict_batch(net: torch.nn.Module, batch: dict, autocast_bf16: bool = False) -> dict[str, np.ndarray]:
-    """Returns R (B, 3, 3), t_m (B, 3) and pose_conf (B,) for a collated batch of PoseDataset samples."""
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast_bf16):
-        out = net(batch["points_obs"], batch["colors_obs"], batch["points_model"], batch["colors_model"])
+class OnnxPosePredictor:
+    """The exported pose graph as a drop-in for the torch network in `evaluate_dataset`.
+
+    Uses the artefact folder's cached per-object features (as the service does), so evaluating
+    with it measures exactly what is served: encoder features, graph and refinement included.
+    """
+
+    def __init__(self, artifacts_dir, variant: str = "fp32", threads: int = 1):
+        from export.runtime import ort_session
+        from posecore.artifacts import read_manifest, verify_files
+        from posecore.feature_cache import feature_path, read_features
+
+        self.manifest = read_manifest(artifacts_dir)
+        verify_files(self.manifest)
+        self.session = ort_session(self.manifest.path(self.manifest.pose_files[variant]), threads)
+        feats_dir = self.manifest.path(self.manifest.features_dir)
+        self.features = {oid: read_features(feature_path(feats_dir, oid)) for oid in self.manifest.objects}
+
+    def __call__(self, batch: dict) -> dict[str, np.ndarray]:
+        from export.runtime import run_pose
+
+        ids = batch["obj_id"].tolist()
+        missing = sorted(set(ids) - set(self.features))
+        if missing:
+            raise KeyError(f"objects {missing} are not in the artefacts")
+        out = run_pose(self.session, {
+            "points_obs": batch["points_obs"].numpy(), "colors_obs": batch["colors_obs"].numpy(),
+            "model_features": np.stack([self.features[i].features for i in ids]),
+            "points_model": np.stack([self.features[i].points_norm for i in ids])})
+        return out
+
+
+def predict_batch(net, batch: dict, autocast_bf16: bool = False) -> dict[str, np.ndarray]:
+    """Returns R (B, 3, 3), t_m (B, 3) and pose_conf (B,) for a collated batch of PoseDataset samples.
+
+    `net` is a torch DCLNet or an OnnxPosePredictor (the exported graph).
+    """
+    if isinstance(net, OnnxPosePredictor):
+        out = {k: torch.as_tensor(v) for k, v in net(batch).items()}
+    else:
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast_bf16):
+            out = net(batch["points_obs"], batch["colors_obs"], batch["points_model"], batch["colors_model"])
     recon = {k: (None if out.get(k) is None else out[k].float().numpy())
              for k in ("points_obs_in_object", "points_model_in_camera")}
     R = out["R"].double().numpy()
@@ -50,7 +87,8 @@ def evaluate_dataset(net: torch.nn.Module, dataset, objects: dict[int, ObjectMod
     The ground truth compared against is the crop's own (R, t in metres), not the normalised
     tensors, so a normalisation bug cannot cancel out.
     """
-    net.eval()
+    if isinstance(net, torch.nn.Module):
+        net.eval()
     indices = range(len(dataset)) if max_samples is None else np.linspace(0, len(dataset) - 1, min(max_samples, len(dataset))).astype(int)
     subset = torch.utils.data.Subset(dataset, list(indices))
     records, preds = [], []

@@ -114,3 +114,27 @@ def test_fp16_release_loads_back_and_keeps_the_poses(tmp_path):
 
     assert torch.rad2deg(geodesic_angle(a["R"], b["R"])).max() < 0.5  # fp16 weights of a random net
     assert (a["t_norm"] - b["t_norm"]).abs().max() < 5e-3
+
+
+def test_evaluation_through_onnxruntime_equals_torch(data, tmp_path):
+    """The exported artefacts, evaluated by the same code, give the torch figures (issue: 0.2 AUC)."""
+    import json
+
+    from export.pipeline import export_artifacts
+    from model.config import DCLConfig
+    from model.network import DCLNet
+    from model.train import save_checkpoint
+
+    torch.manual_seed(0)
+    cfg = DCLConfig.tiny()
+    net = DCLNet(cfg).eval()
+    save_checkpoint(tmp_path / "tiny.pt", net, torch.optim.Adam(net.parameters()), {"step": 0}, cfg, {"args": {}})
+    export_artifacts(tmp_path / "tiny.pt", data / "models", tmp_path / "art", parity_batches=(1,))
+    means = []
+    for src in (["--checkpoint", str(tmp_path / "tiny.pt")], ["--artifacts", str(tmp_path / "art")]):
+        out = tmp_path / ("ev" + src[0])
+        evaluate_main([*src, "--data", str(data), "--split", "val", "--out", str(out), "--threads", "1"])
+        means.append(json.loads((out / "metrics.json").read_text())["mean"])
+    assert means[0]["n"] == means[1]["n"] > 0
+    assert abs(means[0]["adds_auc"] - means[1]["adds_auc"]) < 0.2
+    assert abs(means[0]["re_mean_deg"] - means[1]["re_mean_deg"]) < 0.1
