@@ -8,8 +8,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from posecore.metrics import (PoseErrorRecord, add_m, adds_m, chamfer_distance_m, mspd_px, mssd_m,
-                              rotation_error_deg, translation_error_m)
+from posecore.evaluation import pose_error_record
+from posecore.metrics import chamfer_distance_m
 from posecore.objects import ObjectModel
 
 
@@ -66,20 +66,6 @@ def predict_batch(net, batch: dict, autocast_bf16: bool = False) -> dict[str, np
     return {"R": R, "t_m": t_m, "pose_conf": conf, **recon}
 
 
-def pose_records(R_est, t_est_m, R_gt, t_gt_m, obj: ObjectModel, visib_fract: float | None = None,
-                 K: np.ndarray | None = None, image_width_px: float = 640.0) -> PoseErrorRecord:
-    """Returns the metric record of one estimate: ADD, ADD-S, RE, TE, MSSD and (with K) MSPD."""
-    p = obj.points_m
-    return PoseErrorRecord(
-        obj_id=obj.obj_id, adds_m=adds_m(R_est, t_est_m, R_gt, t_gt_m, p),
-        add_m=add_m(R_est, t_est_m, R_gt, t_gt_m, p), symmetric=obj.symmetric,
-        diameter_m=obj.diameter_m, re_deg=float(rotation_error_deg(R_est, R_gt)),
-        te_m=float(translation_error_m(t_est_m, t_gt_m)), visib_fract=visib_fract,
-        mssd_m=mssd_m(R_est, t_est_m, R_gt, t_gt_m, p, obj.syms_R, obj.syms_t_m),
-        mspd_px=None if K is None else mspd_px(R_est, t_est_m, R_gt, t_gt_m, p, K, obj.syms_R, obj.syms_t_m),
-        image_width_px=image_width_px)
-
-
 def evaluate_dataset(net: torch.nn.Module, dataset, objects: dict[int, ObjectModel], batch_size: int = 16,
                      max_samples: int | None = None, autocast_bf16: bool = False) -> tuple[list, list]:
     """Returns (records, predictions) over a PoseDataset without augmentation.
@@ -99,7 +85,7 @@ def evaluate_dataset(net: torch.nn.Module, dataset, objects: dict[int, ObjectMod
         for k, idx in enumerate(batch["index"].tolist()):
             crop = dataset.crops[idx]
             obj = objects[crop.obj_id]
-            records.append(pose_records(out["R"][k], out["t_m"][k], crop.R, crop.t_m, obj, crop.visib_fract,
+            records.append(pose_error_record(out["R"][k], out["t_m"][k], crop.R, crop.t_m, obj, crop.visib_fract,
                                         crop.K, crop.image_wh[0]))
             pred = {"scene_id": crop.scene_id, "im_id": crop.im_id, "gt_idx": crop.gt_idx,
                     "obj_id": crop.obj_id, "R": out["R"][k], "t_m": out["t_m"][k],
