@@ -21,10 +21,9 @@ setup: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-# Until the demo model exists: render a small test split and draw its ground truth.
+# The main job: serve the bundled demo model (artifacts/demo) and query it with rendered frames.
 demo: $(STAMP)
-	$(PY) -m synth.cli --out data/preview --split test --scenes 2 --frames-per-scene 3
-	$(PY) -m synth.preview --dataset data/preview --split test --scene 0 --im 0 --out data/preview/preview.png
+	$(PY) -m clients.demo
 
 # The demo training and test splits (see README for the times measured here).
 data: $(STAMP)
