@@ -54,7 +54,8 @@ def bop_results(preds: list[dict]) -> list[PoseResult]:
 
 def evaluate_checkpoint(checkpoint: Path | None, data: Path, split: str, refine_iters: int | None = None,
                         max_samples: int | None = None, bf16: bool = False, min_visib_fract: float = 0.1,
-                        artifacts: Path | None = None, variant: str = "fp32", threads: int = 1):
+                        artifacts: Path | None = None, variant: str = "fp32", threads: int = 1,
+                        pose_head: str | None = None):
     """Returns (summary dict, records, predictions) of a checkpoint (torch) or artefacts (onnxruntime)."""
     if artifacts is not None:
         from model.config import DCLConfig
@@ -65,7 +66,7 @@ def evaluate_checkpoint(checkpoint: Path | None, data: Path, split: str, refine_
         net.refine_iters = int(net.manifest.extra.get("refine_iters", cfg.refine_iters))
         checkpoint = f"{artifacts} ({variant}, onnxruntime)"
     else:
-        net, cfg, _ = load_model_checkpoint(checkpoint)
+        net, cfg, _ = load_model_checkpoint(checkpoint, pose_head=pose_head)
     if refine_iters is not None and artifacts is None:
         if refine_iters > cfg.refine_iters:
             raise ValueError(f"the checkpoint has {cfg.refine_iters} refinement iterations, asked for {refine_iters}")
@@ -116,13 +117,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--refine-iters", type=int, default=None, help="use fewer refinement iterations than trained")
     ap.add_argument("--max-samples", type=int, default=None, help="evaluate an evenly spaced subset")
     ap.add_argument("--min-visib-fract", type=float, default=0.1, help="skip targets less visible than this")
-    ap.add_argument("--bf16", action="store_true")
-    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--pose-head", choices=("direct", "lsq"), default=None,
+                    help="replace the trained pose head: lsq = confidence-weighted Kabsch on the network's own "
+                         "FDA correspondences (torch only; default: the checkpoint's head)")
+    ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast (torch only)")
+    ap.add_argument("--threads", type=int, default=None, help="CPU threads (default: all usable)")
     args = ap.parse_args(argv)
+    if args.pose_head and args.artifacts:
+        ap.error("--pose-head needs --checkpoint (the lsq head has no ONNX export)")
     torch.set_num_threads(args.threads or len(os.sched_getaffinity(0)))
     summary, records, preds = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.refine_iters,
                                                   args.max_samples, args.bf16, args.min_visib_fract,
-                                                  args.artifacts, args.variant, args.threads or 1)
+                                                  args.artifacts, args.variant, args.threads or 1, args.pose_head)
     write_outputs(args.out, summary, records, preds)
     print((args.out / "metrics.md").read_text())
 

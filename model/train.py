@@ -66,12 +66,26 @@ def save_checkpoint(path: Path, net, opt, sched_state: dict, cfg: DCLConfig, ext
     tmp.replace(path)
 
 
-def load_model_checkpoint(path: Path, map_location="cpu") -> tuple[DCLNet, DCLConfig, dict]:
-    """Returns (network in eval mode, its config, the raw checkpoint)."""
+def load_model_checkpoint(path: Path, map_location="cpu", pose_head: str | None = None
+                          ) -> tuple[DCLNet, DCLConfig, dict]:
+    """Returns (network in eval mode, its config, the raw checkpoint).
+
+    ``pose_head="lsq"`` rebuilds a direct-regression network with the weighted least-squares fit
+    on its own FDA correspondences and confidences (the ablation at equal weights): the direct
+    head's weights are dropped, every other weight must load.
+    """
     ckpt = torch.load(path, map_location=map_location, weights_only=False)
     cfg = DCLConfig.from_dict(ckpt["config"])
+    state = {k: v.float() for k, v in ckpt["model"].items()}
+    if pose_head is None or pose_head == cfg.pose_head:
+        net = DCLNet(cfg)
+        net.load_state_dict(state)
+        return net.eval(), cfg, ckpt
+    cfg = DCLConfig.from_dict({**cfg.to_dict(), "pose_head": pose_head})
     net = DCLNet(cfg)
-    net.load_state_dict({k: v.float() for k, v in ckpt["model"].items()})
+    missing, _unused = net.load_state_dict(state, strict=False)
+    if missing:
+        raise ValueError(f"pose_head={pose_head!r} needs weights the checkpoint lacks: {missing[:5]}")
     return net.eval(), cfg, ckpt
 
 

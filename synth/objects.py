@@ -35,7 +35,9 @@ class DemoObject:
         size_m: the target length of the longest bounding-box side, metres.
         color_rgb: uniform colour (0..1) where the mesh has no texture.
         axis_to_z: rotation (axis-angle, radians) applied first, to bring a symmetry axis to z.
-        symmetry: "none", "continuous_z" (plus a 180° flip about x), or "box" (180° about x, y, z).
+        symmetry: "none", "continuous_z" (plus a 180° flip about x), "box" (180° about x, y, z), or
+            "cyclic4_y" (90°, 180°, 270° about y: the uniformly coloured 2x2 lego brick, whose outer
+            surface these turns keep within 3.4 mm, 2.8 % of its diameter; tests/test_synth.py).
     """
 
     obj_id: int
@@ -51,7 +53,7 @@ DEMO_OBJECTS: tuple[DemoObject, ...] = (
     DemoObject(1, "duck", "duck.obj", 0.12),
     DemoObject(2, "teddy", "teddy2_VHACD_CHs.obj", 0.16, (0.55, 0.35, 0.2)),
     DemoObject(3, "mug", "objects/mug.obj", 0.12, (0.2, 0.45, 0.85)),
-    DemoObject(4, "lego", "lego/lego.obj", 0.08, (0.9, 0.15, 0.1)),
+    DemoObject(4, "lego", "lego/lego.obj", 0.08, (0.9, 0.15, 0.1), symmetry="cyclic4_y"),
     DemoObject(5, "jenga", "jenga/jenga.obj", 0.15, (0.85, 0.7, 0.45), symmetry="box"),
     DemoObject(6, "bunny", "bunny.obj", 0.14, (0.75, 0.75, 0.7)),
     DemoObject(7, "can", "cylinder", 0.12, (0.8, 0.1, 0.15), symmetry="continuous_z"),
@@ -108,6 +110,16 @@ def symmetries_mm(obj: DemoObject) -> tuple[list[np.ndarray], list[tuple[np.ndar
         return [rot(0), rot(1), rot(2)], []
     if obj.symmetry == "continuous_z":
         return [rot(0)], [(np.array([0.0, 0.0, 1.0]), np.zeros(3))]
+    if obj.symmetry == "cyclic4_y":
+        turns = []
+        for k in (1, 2, 3):
+            c, s = np.cos(k * np.pi / 2), np.sin(k * np.pi / 2)
+            T = np.eye(4)
+            T[:3, :3] = np.round([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+            turns.append(T)
+        return turns, []
+    if obj.symmetry != "none":
+        raise ValueError(f"unknown symmetry {obj.symmetry!r} for {obj.name}")
     return [], []
 
 

@@ -34,7 +34,36 @@ def test_demo_object_set_is_real_sized_with_declared_symmetries(dataset):
         assert info.diameter_m >= info.size_m.max()
     assert any(len(i.symmetries_continuous) for i in infos.values())
     assert any(len(i.symmetries_discrete) and not len(i.symmetries_continuous) for i in infos.values())
-    assert sum(not i.is_symmetric for i in infos.values()) >= 5
+    assert sum(not i.is_symmetric for i in infos.values()) >= 4
+
+
+def _turn(axis: int, quarter_turns: int) -> np.ndarray:
+    a = quarter_turns * np.pi / 2
+    i, j = [k for k in range(3) if k != axis]
+    R = np.eye(3)
+    R[i, i] = R[j, j] = np.cos(a)
+    R[i, j], R[j, i] = -np.sin(a), np.sin(a)
+    return R
+
+
+def test_declared_symmetries_are_the_turns_that_keep_the_surface(dataset):
+    """Each declared discrete symmetry keeps the sampled surface within 3 % of the diameter, and no
+    quarter or half turn about a model axis does so for an object declared without symmetry."""
+    infos = read_models_info(dataset / "models" / "models_info.json")
+    rng = np.random.default_rng(0)
+    for oid, info in infos.items():
+        model = load_model(dataset / "models", oid)
+        pts = sample_surface(model.vertices, model.faces, 20000, rng)[0]
+        tree = cKDTree(pts)
+        bound = 0.03 * info.diameter_m
+        for T in info.symmetries_discrete:
+            dev = tree.query(pts @ T[:3, :3].T + T[:3, 3])[0].max()
+            assert dev < bound, f"object {oid}: declared symmetry moves the surface by {dev * 1000:.1f} mm"
+        if not info.is_symmetric:
+            for axis in range(3):
+                for k in (1, 2):
+                    dev = tree.query(pts @ _turn(axis, k).T)[0].max()
+                    assert dev > bound, f"object {oid} is near-symmetric ({dev * 1000:.1f} mm) but declares none"
 
 
 def test_ground_truth_matches_rendered_depth_within_1mm(dataset):

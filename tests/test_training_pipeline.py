@@ -1,5 +1,6 @@
 """Crops -> dataset -> train CLI -> evaluate CLI on a tiny rendered split (tiny config, seconds)."""
 
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -76,6 +77,18 @@ def test_train_resume_and_evaluate_cli(data, tmp_path):
     assert (out / "results.csv").read_text().splitlines()[0] == HEADER
     results = read_results_csv(out / "results.csv")
     assert len(results) > 0 and all(np.allclose(r.R @ r.R.T, np.eye(3), atol=1e-5) for r in results)
+
+    # the least-squares ablation on the same weights: the direct head dropped, every other weight kept
+    lsq, lsq_cfg, _ = load_model_checkpoint(run / "last.pt", pose_head="lsq")
+    assert lsq_cfg.pose_head == "lsq" and lsq.pose_head is None
+    shared = {k: v for k, v in net.state_dict().items() if k in lsq.state_dict()}
+    assert len(shared) == len(lsq.state_dict()) and all(torch.equal(v, lsq.state_dict()[k]) for k, v in shared.items())
+    out_lsq = tmp_path / "eval_lsq"
+    evaluate_main(["--checkpoint", str(run / "last.pt"), "--data", str(data), "--split", "val",
+                   "--out", str(out_lsq), "--threads", "1", "--pose-head", "lsq"])
+    summary = json.loads((out_lsq / "metrics.json").read_text())
+    assert summary["model_config"]["pose_head"] == "lsq"
+    assert summary["n_targets"] == json.loads((out / "metrics.json").read_text())["n_targets"]
 
 
 def test_schedule_warms_up_decays_and_follows_a_time_budget():
