@@ -2,6 +2,7 @@
 
 Usage:
     python -m clients.batch --dataset data/demo --split test --url http://127.0.0.1:8080 --out out/demo
+    python -m clients.batch --dataset data/demo --split test --engine ray --model-dir artifacts/demo --out out/demo
     python -m clients.batch --dataset data/ycbv --split test --bop19-targets --mask-dir seg/ycbv \
         --url http://10.0.0.5:8080 --url http://10.0.0.6:8080 --concurrency 8 --out out/ycbv
     python -m clients.batch --frames captures/ --models-dir models/ --overlays out/vis --overlay-every 10 --out out/cap
@@ -17,6 +18,11 @@ Outputs (in --out, or --csv / --jsonl):
                    time = the image's time in s, the same on every row of the image)
     results.jsonl  one line per completed image: everything the service returned (request id,
                    model version, per-target warnings and errors, timings) plus the image's CSV rows
+
+Engines: --engine http (default) sends each image to the service; --engine ray runs the same
+preprocessing and onnxruntime inference in Ray Data workers (local, or --ray-address auto for a
+cluster), writing the same CSV and journal (clients/ray_engine.py lists the few record fields that
+differ). Either engine resumes the other's outputs.
 
 Kill it at any moment and run the same command again: completed images are skipped, a
 half-written line is dropped, missing CSV rows are restored from the journal, nothing is
@@ -53,6 +59,7 @@ from posecore.bop.results import PoseResult, format_row
 log = logging.getLogger("clients.batch")
 
 SCORES = ("confidence", "fit", "product")
+ENGINES = ("http", "ray")
 TIME_SOURCES = ("server", "client")
 
 
@@ -67,6 +74,7 @@ class Outcome:
     error: PoseServiceError | None = None
     transient: bool = False
     wall_s: float = 0.0  # request time including retries
+    extra: dict = field(default_factory=dict)  # more journal fields (the ray engine: engine, worker)
 
 
 def estimate_frame(job: FrameJob, pool: EndpointPool, seed: int = 0) -> Outcome:
@@ -124,6 +132,7 @@ def journal_record(o: Outcome, score: str, time_source: str) -> dict:
     else:
         e = o.error
         rec.update(request_id=e.request_id, attempts=e.attempts, response=None, error=e.problem.to_json())
+    rec.update(o.extra)
     return rec
 
 
@@ -436,6 +445,24 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--eval-min-visib-fract", type=float, default=0.1,
                      help="--evaluate: ground-truth instances less visible than this are not scored")
 
+    eng = ap.add_argument_group("engine (--engine ray: the same preprocessing and onnxruntime inference in Ray "
+                                "Data workers, no service; needs the ray extra; see clients/ray_engine.py)")
+    eng.add_argument("--engine", choices=ENGINES, default="http",
+                     help="http: send every image to the service (--url); ray: run the model itself on a "
+                          "Ray cluster (--model-dir) (default: http)")
+    eng.add_argument("--model-dir", type=Path, default=None,
+                     help="--engine ray: the exported artefact folder (manifest.json, *.onnx, features/), at the "
+                          "same path on every node")
+    eng.add_argument("--ray-address", default=None,
+                     help="--engine ray: the cluster to join: 'auto' (the one this machine belongs to) or the "
+                          "head's HOST:PORT; default: start a local Ray instance for this run")
+    eng.add_argument("--ray-workers", type=int, default=None,
+                     help="--engine ray: worker actors, each with its own onnxruntime session (default: the "
+                          "cluster's CPUs / --ray-threads)")
+    eng.add_argument("--ray-batch-size", type=int, default=4, help="--engine ray: frames per map_batches call")
+    eng.add_argument("--ray-threads", type=int, default=1,
+                     help="--engine ray: onnxruntime threads (and CPUs reserved) per worker")
+
     run = ap.add_argument_group("run")
     run.add_argument("--limit", type=int, default=None,
                      help="estimate at most N images this run (0: only check and repair the outputs)")
@@ -500,9 +527,16 @@ def _install_stop_handlers(stop: threading.Event) -> dict:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
+    rcfg = None
     try:
         plan = make_plan(args)
         cfg = config_from_args(args)
+        if args.engine == "ray":  # clients/ray_engine.py imports ray only when it runs
+            from clients.ray_engine import ray_config_from_args
+
+            rcfg = ray_config_from_args(args)
+        elif args.model_dir is not None:
+            raise ValueError("--model-dir is for --engine ray (the http engine asks the service)")
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -510,7 +544,12 @@ def main(argv: list[str] | None = None) -> int:
     old = _install_stop_handlers(stop)
     interrupted = False
     try:
-        stats = run_batch(plan, cfg, stop)
+        if rcfg is not None:
+            from clients.ray_engine import run_ray_batch
+
+            stats = run_ray_batch(plan, cfg, rcfg, stop)
+        else:
+            stats = run_batch(plan, cfg, stop)
         interrupted = stop.is_set()  # only the signal handler sets it
     except (JournalError, ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
@@ -533,7 +572,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             from clients.evaluate import run_evaluation
 
-            n_points = _service_n_points(cfg)
+            n_points = _service_n_points(cfg) if rcfg is None else _manifest_n_points(rcfg.model_dir)
             targets = args.dataset / "test_targets_bop19.json" if args.bop19_targets else args.targets_file
             ev, text = run_evaluation(args.dataset, args.split, cfg.csv_path, cfg.models_dir, n_points, targets,
                                       args.eval_min_visib_fract, args.obj_ids)
@@ -546,6 +585,13 @@ def main(argv: list[str] | None = None) -> int:
     if interrupted:
         return 130
     return 1 if stats.images_transient or stats.images_error else 0
+
+
+def _manifest_n_points(model_dir) -> int:
+    """Returns the model's N_Y points from its artefact folder (the ray engine's --evaluate)."""
+    from posecore.artifacts import read_manifest
+
+    return read_manifest(model_dir).n_model
 
 
 def _service_n_points(cfg: BatchConfig) -> int:
