@@ -3,8 +3,8 @@
 Usage:
     python -m clients.batch --dataset data/demo --split test --url http://127.0.0.1:8080 --out out/demo
     python -m clients.batch --dataset data/demo --split test --engine ray --model-dir artifacts/demo --out out/demo
-    python -m clients.batch --dataset data/ycbv --split test --bop19-targets --mask-dir seg/ycbv \
-        --url http://10.0.0.5:8080 --url http://10.0.0.6:8080 --concurrency 8 --out out/ycbv
+    python -m clients.batch --dataset data/ycbv --split test --bop19-targets --mask-dir seg/ycbv \\
+        --url http://pose-a:8080 --url http://pose-b:8080 --concurrency 8 --out out/ycbv
     python -m clients.batch --frames captures/ --models-dir models/ --overlays out/vis --overlay-every 10 --out out/cap
 
 Inputs (see clients/sources.py for the exact layouts): a BOP split with ground truth (targets

@@ -1,7 +1,7 @@
 """Score a BOP results CSV against a split's ground truth and print the model's metrics table.
 
 Usage:
-    python -m clients.evaluate --dataset data/demo --split test --results out/results.csv \
+    python -m clients.evaluate --dataset data/demo --split test --results out/results.csv \\
         [--model-dir artifacts/demo] [--targets-file data/demo/test_targets_bop19.json] [--min-visib-fract 0.1]
 
 The table is ``posecore.metrics.format_markdown(summarize(records))`` with records from
