@@ -6,14 +6,14 @@
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
-STAMP := $(VENV)/.installed-train-dev
+STAMP := $(VENV)/.installed-train-dev-ray
 DEMO_DATA ?= data/demo
 
-.PHONY: setup demo test data clean
+.PHONY: setup demo test data clean container-check
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[train,dev]"
+	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[train,dev,ray]"
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -30,6 +30,10 @@ data: $(STAMP)
 	$(PY) -m synth.cli --out $(DEMO_DATA) --split train --scenes 400 --frames-per-scene 10 --color-jitter 0.15
 	$(PY) -m synth.cli --out $(DEMO_DATA) --split val --scenes 20 --frames-per-scene 5
 	$(PY) -m synth.cli --out $(DEMO_DATA) --split test --scenes 40 --frames-per-scene 5 --seed 1
+
+# Builds the service image with buildah, runs it on 127.0.0.1 and checks its poses (deploy/README.md).
+container-check: $(STAMP)
+	bash deploy/container_check.sh
 
 clean:
 	rm -rf $(VENV) .pytest_cache
