@@ -18,7 +18,8 @@ ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PYTHONDONTWRITEBYTECODE=1
 WORKDIR /src
 # Only what the serving path needs: `pip install .` then finds just posecore* and service*
-# (pyproject's include list), so the base dependencies are installed and no extra (train/dev).
+# (pyproject's include list), so the base dependencies are installed and no extra: no torch, and
+# no OpenCV or scipy either (the `cv` extra; images are decoded with Pillow, geometry is numpy).
 COPY pyproject.toml README.md ./
 COPY posecore ./posecore
 COPY service ./service
@@ -29,10 +30,14 @@ RUN set -eu; \
     /opt/venv/bin/python -m pip install --no-compile . ; \
     /opt/venv/bin/python -m pip uninstall --yes pip setuptools wheel >/dev/null 2>&1 || true; \
     site=$(/opt/venv/bin/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])"); \
-    find "$site/numpy" "$site/scipy" -depth -type d -name tests -exec rm -rf {} +; \
+    find "$site/numpy" -depth -type d -name tests -exec rm -rf {} +; \
     rm -rf "$site/onnxruntime/transformers" "$site/onnxruntime/quantization" "$site/onnxruntime/tools"; \
-    /opt/venv/bin/python -c "import torch" 2>/dev/null && { echo "torch must not be in the image" >&2; exit 1; }; \
-    /opt/venv/bin/python -c "import service.main, posecore, onnxruntime, cv2, scipy.spatial; print('imports ok')"; \
+    for m in torch cv2 scipy; do \
+        if /opt/venv/bin/python -c "import $m" 2>/dev/null; then echo "$m must not be in the image" >&2; exit 1; fi; \
+    done; \
+    /opt/venv/bin/python -c "import sys, numpy, onnxruntime, PIL, service.main, posecore.imageio, posecore.mesh; \
+bad = sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'cv2', 'scipy'}); assert not bad, bad; \
+print('imports ok (no torch, cv2 or scipy): numpy', numpy.__version__, 'onnxruntime', onnxruntime.__version__, 'Pillow', PIL.__version__)"; \
     /opt/venv/bin/python -m compileall -q -j 0 /opt/venv/lib /opt/dclpose >/dev/null
 
 # ---- runtime ----------------------------------------------------------------------------------

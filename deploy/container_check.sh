@@ -7,13 +7,14 @@
 #
 # Steps: (a) apt-get install buildah + debootstrap if missing; (b) a minimal Debian bookworm base
 # image (debootstrap, cached as $BASE_IMAGE_NAME and reused); (c) buildah bud of ./Dockerfile on
-# it; (d) the image size; (e) buildah inspect: non-root USER, HEALTHCHECK on /livez, ENTRYPOINT,
-# port 8080; (f) the image's ENTRYPOINT + CMD run in a container on 127.0.0.1:<free port> (host
-# network), /readyz awaited, the image's HEALTHCHECK command run, then `python -m clients.demo
-# --url ...` on the host (.venv; it renders the frames with pybullet if missing) posts the frames,
-# and the check fails unless at least $MIN_OK_FRACTION of the targets (and >= $MIN_TARGETS
-# targets) are within ADD(-S) < 0.1 d; (g) the server stopped by its pid, the container removed,
-# the image removed (KEEP_IMAGE=1 keeps it) and dangling layers pruned. The base image is kept.
+# it; (d) the image size, and du of the venv, its largest packages and the model; (e) buildah
+# inspect: non-root USER, HEALTHCHECK on /livez, ENTRYPOINT, port 8080; (f) the image's
+# ENTRYPOINT + CMD run in a container on 127.0.0.1:<free port> (host network), /readyz awaited,
+# the image's HEALTHCHECK command run, then `python -m clients.demo --url ...` on the host (.venv;
+# it renders the frames with pybullet if missing) posts the frames, and the check fails unless at
+# least $MIN_OK_FRACTION of the targets (and >= $MIN_TARGETS targets) are within ADD(-S) < 0.1 d;
+# (g) the server stopped by its pid, the container removed, the image removed (KEEP_IMAGE=1 keeps
+# it) and dangling layers pruned. The base image is kept.
 #
 # Knobs (environment): IMAGE, BASE_IMAGE_NAME, CA_BUNDLE, PY, READY_TIMEOUT, BUILD_TIMEOUT,
 # MIN_OK_FRACTION, MIN_TARGETS, KEEP_IMAGE, REBUILD_BASE=1 (make the base again).
@@ -154,6 +155,13 @@ log "(c) built in $((SECONDS - TB)) s"
 SIZE=$("${B[@]}" images --format '{{.Size}}' "$IMAGE" | head -1)
 BASE_SIZE=$("${B[@]}" images --format '{{.Size}}' "$BASE_IMAGE_NAME" | head -1)
 log "(d) image size: $SIZE (base image $BASE_SIZE)"
+# where the rest goes: the venv and its largest packages, the model (du -sm inside the image)
+SIZE_CTR=$("${B[@]}" from --pull=never --quiet "$IMAGE")
+timeout 120 "${B[@]}" run --isolation chroot "$SIZE_CTR" -- sh -c \
+    'du -sm /opt/venv /models | awk "{printf \"%s %s MB; \", \$2, \$1}"; echo;
+     cd /opt/venv/lib/python3*/site-packages && du -sm -- * | sort -rn | head -8 |
+     awk "{printf \"%s %s MB; \", \$2, \$1}"; echo' 2>&1 | sed 's/^/    /' || log "(d) note: could not measure the venv"
+"${B[@]}" rm "$SIZE_CTR" >/dev/null
 
 # (e) metadata that buildah run does not apply: check it here --------------------------------
 "${B[@]}" inspect --type image "$IMAGE" >"$WORK/inspect.json"

@@ -1,7 +1,9 @@
 """posecore: the torch-free core shared by training, export, the service and the clients.
 
-Everything the serving path needs lives here and imports only numpy, scipy and opencv:
-camera geometry, rotations, the crop -> network-input preprocessing, BOP I/O and metrics.
+Everything the serving path needs lives here and imports only numpy and Pillow: camera geometry,
+rotations, the crop -> network-input preprocessing, image and BOP I/O, mesh geometry and metrics.
+OpenCV and scipy (the ``cv`` extra) are optional: ``draw`` needs OpenCV; ``imageio`` encodes with
+it and ``metrics`` uses scipy's cKDTree where they are installed (same arrays, same distances).
 
 Conventions (written once, used everywhere):
 

@@ -1,13 +1,14 @@
 """Mesh geometry helpers: surface sampling with colours, farthest point sampling, diameter, bbox.
 
-Units follow the input (metres inside the code). numpy / scipy only.
+Units follow the input (metres inside the code). numpy only (the serving path onboards meshes
+without scipy).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError
-from scipy.spatial.distance import cdist
+
+from .spatial import max_pairwise_distance
 
 __all__ = ["sample_surface", "farthest_point_sample", "mesh_diameter", "bbox_extents",
            "triangle_areas"]
@@ -107,40 +108,12 @@ def farthest_point_sample(points: np.ndarray, n: int, rng: np.random.Generator) 
     return idx
 
 
-def _max_pairwise(p: np.ndarray, chunk: int = 1024) -> float:
-    best = 0.0
-    for s in range(0, len(p), chunk):
-        best = max(best, float(cdist(p[s:s + chunk], p[s:]).max()))
-    return best
-
-
-def _hull_points(p: np.ndarray) -> np.ndarray:
-    """The convex hull's vertices; handles flat (2D) and collinear sets exactly."""
-    if len(p) < 5:
-        return p
-    try:
-        return p[ConvexHull(p).vertices]
-    except (QhullError, ValueError):
-        pass
-    c = p - p.mean(axis=0)
-    _, s, vt = np.linalg.svd(c, full_matrices=False)
-    if s[0] == 0:
-        return p[:1]
-    if s[1] <= 1e-12 * s[0]:                 # collinear: the two extremes along the line
-        proj = c @ vt[0]
-        return p[[int(np.argmin(proj)), int(np.argmax(proj))]]
-    try:
-        return p[ConvexHull(c @ vt[:2].T).vertices]
-    except (QhullError, ValueError):
-        return p
-
-
 def mesh_diameter(vertices: np.ndarray) -> float:
-    """The largest distance between two vertices (exact, via the convex hull's vertices)."""
-    p = np.unique(np.asarray(vertices, np.float64).reshape(-1, 3), axis=0)
-    if len(p) < 2:
-        return 0.0
-    return _max_pairwise(_hull_points(p))
+    """The largest distance between two vertices (exact; :func:`posecore.spatial.max_pairwise_distance`).
+
+    0.0 for fewer than two distinct vertices; ValueError for NaN or infinite vertices.
+    """
+    return max_pairwise_distance(np.asarray(vertices, np.float64).reshape(-1, 3))
 
 
 def bbox_extents(vertices: np.ndarray):

@@ -1,4 +1,5 @@
-"""Pose-error metrics in the style of bop_toolkit ``pose_error.py``, numpy + scipy only.
+"""Pose-error metrics in the style of bop_toolkit ``pose_error.py``, numpy only (scipy's
+cKDTree speeds up the nearest-neighbour distances where it is installed).
 
 Conventions: poses map object -> camera, ``X_cam = R @ X_obj + t``; every distance is in
 metres (``_m``), image distances in pixels (``_px``), angles in degrees (``_deg``); every rate
@@ -12,9 +13,9 @@ from dataclasses import dataclass
 from typing import Iterable, Mapping, Optional, Union
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .rotations import geodesic_angle_deg
+from .spatial import nearest_distances
 
 #: BOP 2019 MSSD thresholds, as fractions of the object diameter (0.05, 0.10, ..., 0.50).
 MSSD_THRESHOLD_FRACTIONS = np.round(np.arange(1, 11) * 0.05, 10)
@@ -54,6 +55,16 @@ def _errors_1d(values, name: str) -> np.ndarray:
     return a
 
 
+def _nearest_m(query: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(M,) distance from each query point to its nearest point: scipy's cKDTree where scipy is
+    installed (faster on large sets), else the exact numpy brute force (the same distances)."""
+    try:
+        from scipy.spatial import cKDTree  # optional (the `cv` extra): not needed to serve
+    except ImportError:
+        return nearest_distances(query, points)
+    return cKDTree(points).query(query, k=1)[0]
+
+
 def _transform(points_m: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return points_m @ R.T + t
 
@@ -77,12 +88,12 @@ def add_m(R_est, t_est, R_gt, t_gt, points_m) -> float:
 def adds_m(R_est, t_est, R_gt, t_gt, points_m) -> float:
     """Return ADD-S in metres: mean over GT-posed points of the nearest estimated-posed point.
 
-    mean_p min_q ||(R_gt p + t_gt) - (R_est q + t_est)|| over model points p, q (exact k-d tree
-    nearest neighbours); ADD-S <= ADD. Args and units as :func:`add_m`.
+    mean_p min_q ||(R_gt p + t_gt) - (R_est q + t_est)|| over model points p, q (exact nearest
+    neighbours); ADD-S <= ADD. Args and units as :func:`add_m`.
     """
     R_est, t_est, R_gt, t_gt = _pose_pair(R_est, t_est, R_gt, t_gt)
     pts = _points(points_m, "points_m")
-    dist, _ = cKDTree(_transform(pts, R_est, t_est)).query(_transform(pts, R_gt, t_gt), k=1)
+    dist = _nearest_m(_transform(pts, R_gt, t_gt), _transform(pts, R_est, t_est))
     return float(np.mean(dist))
 
 
@@ -144,8 +155,8 @@ def chamfer_distance_m(points_a_m, points_b_m) -> float:
     """
     a = _points(points_a_m, "points_a_m")
     b = _points(points_b_m, "points_b_m")
-    d_ab, _ = cKDTree(b).query(a, k=1)
-    d_ba, _ = cKDTree(a).query(b, k=1)
+    d_ab = _nearest_m(a, b)
+    d_ba = _nearest_m(b, a)
     return float(0.5 * (d_ab.mean() + d_ba.mean()))
 
 

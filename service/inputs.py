@@ -14,12 +14,11 @@ import json
 import struct
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from pydantic import ValidationError
 
 from posecore.camera import check_K
-from posecore.imageio import decode_mask, decode_rgb
+from posecore.imageio import decode_depth, decode_mask, decode_rgb
 from service.problems import ProblemError, field_path
 from service.schemas import FrameSpec, JsonPoseRequest
 
@@ -145,10 +144,10 @@ def decode_depth_part(data: bytes, depth_unit: str, max_pixels: int, field: str 
             raise ProblemError("bad_depth_dtype", f"depth_unit 'scaled' needs a single-channel 16-bit PNG, got "
                                f"{got}; 8-bit depth is refused (almost always an image read by mistake)", field)
         _check_pixels(h, field, max_pixels)
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-        if img is None or img.ndim != 2 or img.dtype != np.uint16:
-            raise ProblemError("corrupt_image", f"{field}: could not decode the 16-bit PNG", field)
-        return img
+        try:
+            return decode_depth(data)
+        except ValueError:
+            raise ProblemError("corrupt_image", f"{field}: could not decode the 16-bit PNG", field) from None
     if h.format != "npy":
         raise ProblemError("bad_depth_dtype", f"depth_unit 'm' needs a float32 .npy in metres, got a "
                            f"{h.format.upper()} (send 16-bit PNGs with depth_unit 'scaled')", field)

@@ -253,6 +253,28 @@ def test_runtime_stage_installs_no_torch():
     assert not [d for d in deps if re.match(r"(torch|pybullet|onnx\b|onnx[<>=!~ ]|trimesh)", d)]
 
 
+def test_image_gets_neither_opencv_nor_scipy_but_the_make_install_does():
+    import tomllib
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    names = lambda specs: {re.split(r"[<>=!~\[ ;]", s, maxsplit=1)[0].lower() for s in specs}  # noqa: E731
+    base, extras = names(project["dependencies"]), project["optional-dependencies"]
+    assert not base & {"opencv-python", "opencv-python-headless", "scipy"}, base
+    assert {"pillow", "numpy", "onnxruntime"} <= base
+    assert names(extras["cv"]) == {"opencv-python-headless", "scipy"}
+    # `make setup` / `make test` install the extras named in the Makefile: they hold OpenCV and scipy
+    make = (ROOT / "Makefile").read_text()
+    (installed,) = re.findall(r'pip install [^\n]*-e "\.\[([a-z,-]+)\]"', make)
+    have = set().union(*(names(extras[e]) for e in installed.split(",")))
+    assert names(extras["cv"]) <= have, installed
+    # the builder proves it: it refuses cv2 and scipy and imports the service without them
+    _, stages = dockerfile_stages()
+    (run,) = [a for kw, a in stages[0] if kw == "RUN" and "pip install" in a]
+    assert "for m in torch cv2 scipy" in run and "must not be in the image" in run
+    check = re.search(r'python -c "(import sys, [^"]*)"', run).group(1)
+    assert "service.main" in check and not re.search(r"import [^;]*\b(cv2|scipy)\b", check)
+
+
 def test_dockerignore_keeps_local_state_out():
     lines = {s.strip() for s in (ROOT / ".dockerignore").read_text().splitlines()}
     for name in (".git", ".venv", "data", "runs", "checkpoints", ".pytest_cache"):

@@ -1,5 +1,7 @@
-"""The serving path (posecore, service, clients) must import with torch made unimportable."""
+"""The serving path (posecore, service, clients) must import with torch made unimportable, and the
+service must serve with OpenCV and scipy unimportable too (the image has neither)."""
 
+import json
 import subprocess
 import sys
 import textwrap
@@ -57,3 +59,95 @@ def test_the_blocker_really_blocks():
     code = SCRIPT.format(forbidden=FORBIDDEN, packages=("synth",))
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode != 0 and "not allowed on the serving path" in out.stderr
+
+
+# The service image installs only the base dependencies: no OpenCV, no scipy (pyproject's `cv`
+# extra). With those blocked as well, every serving module must import, the bundled demo model
+# must load (onnxruntime), answer a pose request and onboard a mesh (its diameter without scipy),
+# and the typed errors must stay the same. Only the modules listed here may need the extra.
+NOT_SERVED = FORBIDDEN + ("cv2", "scipy")
+NEEDS_CV_EXTRA = {"posecore.draw", "clients.overlays"}  # pose overlays drawn with OpenCV
+
+SERVE_SCRIPT = textwrap.dedent(
+    """
+    import importlib, json, pkgutil, sys, tempfile, time
+    from importlib.abc import MetaPathFinder
+    from pathlib import Path
+
+    BLOCKED = {blocked!r}
+
+    class Block(MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name.split(".")[0] in BLOCKED:
+                raise ImportError(f"{{name}} is not installed in the service image")
+            return None
+
+    sys.meta_path.insert(0, Block())
+    root = Path({root!r})
+    sys.path.insert(0, str(root / "tests"))
+    failed = {{}}
+    for pkg_name in ("posecore", "service", "clients"):
+        pkg = importlib.import_module(pkg_name)
+        for mod in pkgutil.walk_packages(pkg.__path__, pkg_name + "."):
+            try:
+                importlib.import_module(mod.name)
+            except ImportError as e:
+                failed[mod.name] = str(e)
+
+    from fastapi.testclient import TestClient
+
+    from posecore import imageio
+    from service.main import create_app
+    from service.settings import Settings
+    from test_service_support import box_ply_bytes, frame_arrays, json_body, multipart, spec
+
+    out = {{"failed": failed, "codecs": imageio.available_codecs()}}
+    with tempfile.TemporaryDirectory() as tmp:
+        settings = Settings(model_dir=root / "artifacts" / "demo", onboard_dir=Path(tmp) / "onboarded", threads=1)
+        with TestClient(create_app(settings)) as c:
+            t0 = time.time()
+            while c.get("/readyz").status_code != 200:
+                assert time.time() - t0 < 240, c.get("/readyz").text
+                time.sleep(0.2)
+            r = c.post("/v1/pose", files=multipart())
+            out["pose"] = [r.status_code, r.json()]
+            r = c.post("/v1/pose", json=json_body())
+            out["pose_json"] = r.status_code
+            r = c.post("/v1/objects", files={{"mesh": ("box.ply", box_ply_bytes(80.0))}}, data={{"mesh_unit": "mm"}})
+            out["onboard"] = [r.status_code, r.json()]
+            new_id = r.json().get("object_id")
+            r = c.post("/v1/pose", files=multipart(spec(targets=[{{"object_id": new_id, "mask": "mask_0"}}])))
+            out["pose_onboarded"] = r.status_code
+            _, depth, mask = frame_arrays()
+            errors = {{"corrupt": multipart(rgb=b"not an image"),
+                      "eight_bit_depth": multipart(depth=imageio.encode_mask(depth > 0)),
+                      "sixteen_bit_rgb": multipart(rgb=imageio.encode_depth(depth))}}
+            out["errors"] = {{}}
+            for k, files in errors.items():
+                r = c.post("/v1/pose", files=files)
+                out["errors"][k] = [r.status_code, r.json().get("code")]
+    out["leaked"] = sorted({{m.split(".")[0] for m in sys.modules if m.split(".")[0] in BLOCKED}})
+    print(json.dumps(out))
+    """
+)
+
+
+def test_service_serves_without_opencv_and_scipy():
+    code = SERVE_SCRIPT.format(blocked=NOT_SERVED, root=str(ROOT))
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-4000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(res["failed"]) == NEEDS_CV_EXTRA, res["failed"]
+    assert all("cv2" in why for why in res["failed"].values()), res["failed"]
+    assert res["codecs"] == ["pillow"] and res["leaked"] == []
+    status, body = res["pose"]
+    assert status == 200, body
+    pose = body["results"][0]
+    assert [len(row) for row in pose["R"]] == [3, 3, 3] and len(pose["t"]) == 3 and pose["object_id"] == 1
+    assert res["pose_json"] == 200
+    status, body = res["onboard"]
+    assert status == 201, body
+    assert abs(body["diameter_mm"] - 80 * 3 ** 0.5) < 1e-3
+    assert res["pose_onboarded"] == 200
+    assert res["errors"] == {"corrupt": [422, "corrupt_image"], "eight_bit_depth": [422, "bad_depth_dtype"],
+                             "sixteen_bit_rgb": [422, "bad_dtype"]}

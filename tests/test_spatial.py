@@ -1,0 +1,119 @@
+"""posecore.spatial (numpy only) against scipy's cKDTree / cdist, and the metrics without scipy."""
+
+import builtins
+
+import numpy as np
+import pytest
+
+from posecore import metrics as M
+from posecore.mesh import mesh_diameter
+from posecore.spatial import max_pairwise_distance, nearest_distances
+
+scipy_spatial = pytest.importorskip("scipy.spatial", reason="scipy is not installed (the `cv` extra)")
+from scipy.spatial.distance import cdist  # noqa: E402
+
+
+def point_sets():
+    rng = np.random.default_rng(11)
+    sphere = rng.normal(size=(3000, 3))
+    sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
+    box = rng.uniform(-1, 1, (8000, 3))
+    box[np.arange(len(box)), rng.integers(0, 3, len(box))] = rng.choice([-1.0, 1.0], len(box))
+    return {
+        "normal": rng.normal(size=(700, 3)),
+        "sphere": sphere * 0.07,
+        "box_surface": box * [0.03, 0.05, 0.11],
+        "elongated": rng.normal(size=(5000, 3)) * [1e-3, 1e-2, 2.0],
+        "flat": np.c_[rng.uniform(size=(900, 2)), np.zeros(900)],
+        "line": np.outer(np.linspace(-1, 2, 300), [1.0, 2.0, 2.0]),
+        "duplicates": np.repeat(rng.normal(size=(40, 3)), 30, axis=0),
+        "integer_grid": np.stack(np.meshgrid(*[np.arange(12.0)] * 3), -1).reshape(-1, 3),
+        "far_offset": rng.normal(size=(800, 3)) * 0.05 + [1e3, -2e3, 5e2],
+        "two": np.array([[0.0, 0, 0], [1e-9, 0, 0]]),
+        "one": np.array([[1.0, 2.0, 3.0]]),
+    }
+
+
+def cdist_max(p: np.ndarray) -> float:
+    return max(float(cdist(p[s:s + 1000], p).max()) for s in range(0, len(p), 1000))
+
+
+@pytest.mark.parametrize("name", sorted(point_sets()))
+def test_max_pairwise_distance_equals_cdist(name):
+    p = point_sets()[name]
+    ref = cdist_max(p)
+    assert max_pairwise_distance(p) == ref
+    assert mesh_diameter(p) == ref
+
+
+def test_max_pairwise_distance_in_other_dimensions_and_edge_cases():
+    rng = np.random.default_rng(5)
+    for d in (1, 2, 5):
+        p = rng.normal(size=(600, d))
+        assert max_pairwise_distance(p) == float(cdist(p, p).max())
+    assert max_pairwise_distance(np.zeros((0, 3))) == 0.0
+    assert max_pairwise_distance(np.ones((5, 3))) == 0.0
+    with pytest.raises(ValueError, match="finite"):
+        max_pairwise_distance(np.array([[0.0, 0, 0], [np.nan, 0, 0]]))
+    with pytest.raises(ValueError, match="shape"):
+        max_pairwise_distance(np.zeros(3))
+
+
+@pytest.mark.parametrize("name", ["normal", "sphere", "box_surface", "flat", "duplicates", "far_offset"])
+def test_nearest_distances_equal_ckdtree(name):
+    p = point_sets()[name]
+    rng = np.random.default_rng(1)
+    q = p[rng.integers(0, len(p), 512)] + rng.normal(scale=0.01, size=(512, 3))
+    ref = scipy_spatial.cKDTree(p).query(q, k=1)[0]
+    got = nearest_distances(q, p)
+    np.testing.assert_array_equal(got, ref)
+    np.testing.assert_array_equal(nearest_distances(q, p, chunk_elements=len(p) * 7 + 3), ref)  # ragged chunks
+    assert np.all(nearest_distances(p[:50], p) == 0.0)
+
+
+def test_nearest_distances_checks_its_input():
+    with pytest.raises(ValueError, match="empty"):
+        nearest_distances(np.zeros((2, 3)), np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="same dimension"):
+        nearest_distances(np.zeros((2, 3)), np.zeros((4, 2)))
+    assert nearest_distances(np.zeros((0, 3)), np.zeros((4, 3))).shape == (0,)
+
+
+def _poses(n, seed):
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    R = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                  2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                  2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(n, 3, 3)
+    return R, rng.normal(scale=0.05, size=(n, 3)) + [0, 0, 0.6]
+
+
+def test_metrics_give_the_same_adds_and_chamfer_without_scipy(monkeypatch):
+    rng = np.random.default_rng(2)
+    pts = rng.normal(size=(1500, 3)) * [0.02, 0.04, 0.06]
+    R, t = _poses(6, 3)
+    with_scipy = [M.adds_m(R[i], t[i], R[0], t[0], pts) for i in range(6)]
+    cd = M.chamfer_distance_m(pts, pts[:700] + 0.001)
+    real_import = builtins.__import__
+
+    def fake_import(name, *args, **kwargs):
+        if name.split(".")[0] == "scipy":
+            raise ImportError(f"no module named {name!r} (blocked by the test)")
+        return real_import(name, *args, **kwargs)
+
+    calls = []
+
+    def spy(query, points):
+        calls.append(len(query))
+        return nearest_distances(query, points)
+
+    monkeypatch.setattr(builtins, "__import__", fake_import)
+    monkeypatch.setattr(M, "nearest_distances", spy)
+    with pytest.raises(ImportError):
+        import scipy.spatial  # noqa: F401  (the block works)
+    assert [M.adds_m(R[i], t[i], R[0], t[0], pts) for i in range(6)] == with_scipy
+    assert M.chamfer_distance_m(pts, pts[:700] + 0.001) == cd
+    assert calls == [1500] * 6 + [1500, 700]  # the numpy fallback gave every distance
+    assert with_scipy[0] == 0.0
