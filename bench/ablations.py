@@ -28,13 +28,14 @@ import time
 from datetime import date
 from pathlib import Path
 
-# (name, config overrides): trained from scratch
+# (name, config overrides, extra training arguments): trained from scratch
 TRAINED = [
-    ("both", []),
-    ("none", ["fda=none"]),
-    ("p2p", ["fda=p2p"]),
-    ("c2c", ["fda=c2c"]),
-    ("both_noconf", ["use_confidence=false"]),
+    ("both", [], []),
+    ("none", ["fda=none"], []),
+    ("p2p", ["fda=p2p"], []),
+    ("c2c", ["fda=c2c"], []),
+    ("both_noconf", ["use_confidence=false"], []),
+    ("both_seed1", [], ["--seed", "1"]),  # the default again with another seed: the seed-to-seed spread
 ]
 # (row label, trained variant, extra evaluate arguments)
 ROWS = [
@@ -46,6 +47,7 @@ ROWS = [
     ("both, least squares (weighted Kabsch) instead of direct", "both", ["--pose-head", "lsq"]),
     ("both, refinement 0 iterations", "both", ["--refine-iters", "0"]),
     ("both, refinement 1 iteration", "both", ["--refine-iters", "1"]),
+    ("FDA both, training seed 1 (the spread between seeds)", "both_seed1", []),
 ]
 
 
@@ -85,7 +87,7 @@ def main(argv: list[str] | None = None) -> None:
     threads = ["--threads", str(args.threads)] if args.threads else []
 
     wall = {}
-    for name, overrides in TRAINED:
+    for name, overrides, extra_train in TRAINED:
         if args.only and name not in args.only:
             continue
         run_dir = args.out / name
@@ -95,7 +97,7 @@ def main(argv: list[str] | None = None) -> None:
                  "--out", str(run_dir), "--max-steps", str(args.steps), "--batch-size", str(args.batch_size),
                  "--seed", str(args.seed), "--bf16", "--val-split", "", *threads,
                  *(["--resume"] if (run_dir / "last.pt").exists() else []),
-                 *(["--set", *overrides] if overrides else [])])
+                 *(["--set", *overrides] if overrides else []), *extra_train])
             wall[name] = time.perf_counter() - t0
         for _label, variant, extra in ROWS:
             if variant != name:

@@ -50,6 +50,7 @@ from posecore.preprocess import preprocess_crop  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 MAX_DURATION_S = 120.0
 CONCURRENCY = (1, 4, 16)
+STAGES = ("decode", "preprocess", "queue", "inference", "postprocess", "total")
 
 
 def free_port() -> int:
@@ -115,7 +116,7 @@ def raw_onnxruntime(artifacts: Path, frames: dict[int, dict], threads: int, repe
 
 class Server:
     def __init__(self, artifacts: Path, threads: int, max_batch: int, delay_ms: float, queue_limit: int,
-                 log: Path):
+                 log: Path, spinning: bool = True):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.cmd = [sys.executable, "-m", "service", "--model-dir", str(artifacts), "--host", "127.0.0.1",
@@ -123,13 +124,14 @@ class Server:
                     "--max-queue-delay-ms", str(delay_ms), "--queue-limit", str(queue_limit),
                     "--log-format", "text", "--log-level", "WARNING"]
         self.log = log
+        self.env = {**os.environ, "POSE_ORT_SPINNING": "true" if spinning else "false"}
         self.proc: subprocess.Popen | None = None
 
     def start(self, timeout_s: float = 60.0) -> float:
         """Starts the server; returns seconds from spawn to the first /readyz 200."""
         with open(self.log, "ab") as log:
             t0 = time.perf_counter()
-            self.proc = subprocess.Popen(self.cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+            self.proc = subprocess.Popen(self.cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=self.env)
         deadline = t0 + timeout_s
         with httpx.Client(timeout=1.0) as c:
             while time.perf_counter() < deadline:
@@ -228,6 +230,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--configs", default="1:0,4:2,8:4",
                     help="batching settings to compare, MAX_BATCH:MAX_QUEUE_DELAY_MS comma-separated; "
                          "the first one also gives the per-object table")
+    ap.add_argument("--spin-modes", nargs="+", choices=("on", "off"), default=["on"],
+                    help="onnxruntime intra-op spinning of the servers (POSE_ORT_SPINNING); each --configs entry "
+                         "runs once per mode")
     ap.add_argument("--duration", type=float, default=30.0, help="seconds of the concurrency-16 point (max 120)")
     ap.add_argument("--short-duration", type=float, default=10.0, help="seconds of the concurrency 1 and 4 points")
     ap.add_argument("--max-requests", type=int, default=20000, help="request cap of every load point")
@@ -259,13 +264,14 @@ def main(argv: list[str] | None = None) -> int:
                            "processor": platform.processor() or platform.machine(), "python": platform.python_version()},
                "date_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"), "args": {
                    k: str(v) for k, v in vars(args).items()}, "raw": raw, "configs": []}
-    for max_batch, delay in configs:
+    for (max_batch, delay), spin in [(c, m) for c in configs for m in args.spin_modes]:
         srv = Server(args.artifacts, args.threads, int(max_batch), delay, 64,
-                     args.out / f"server_b{int(max_batch)}_d{delay:g}.log")
-        print(f"server max_batch={int(max_batch)} delay={delay:g} ms", flush=True)
+                     args.out / f"server_b{int(max_batch)}_d{delay:g}_spin{spin}.log", spinning=spin == "on")
+        print(f"server max_batch={int(max_batch)} delay={delay:g} ms spinning {spin}", flush=True)
         cold = srv.start()
         try:
-            entry = {"max_batch": int(max_batch), "delay_ms": delay, "cold_start_s": round(cold, 2), "points": []}
+            entry = {"max_batch": int(max_batch), "delay_ms": delay, "spinning": spin, "cold_start_s": round(cold, 2),
+                     "points": []}
             for c in CONCURRENCY:
                 dur = args.duration if c == 16 else args.short_duration
                 point = asyncio.run(load(srv.url, forms, c, dur, args.max_requests))
@@ -278,7 +284,9 @@ def main(argv: list[str] | None = None) -> int:
         results["configs"].append(entry)
 
     print(f"overload: queue limit {args.overload_queue_limit}, {args.overload_clients} clients", flush=True)
-    srv = Server(args.artifacts, args.threads, 1, 0, args.overload_queue_limit, args.out / "server_overload.log")
+    first_batch, first_delay = configs[0]
+    srv = Server(args.artifacts, args.threads, int(first_batch), first_delay, args.overload_queue_limit,
+                 args.out / "server_overload.log", spinning=args.spin_modes[0] == "on")
     srv.start()
     try:
         before = srv.rss_mb()
@@ -305,9 +313,9 @@ def main(argv: list[str] | None = None) -> int:
     per_obj = md_table(["object", "HTTP p50 (ms)", "HTTP p99 (ms)", "raw preprocess (ms)", "raw pose graph (ms)",
                         "HTTP p50 / raw pose graph"], [obj_row(oid) for oid in obj_ids])
     conc = md_table(
-        ["max batch", "delay (ms)", "clients", "requests/s", "p50 (ms)", "p99 (ms)", "errors", "cold start (s)",
-         "peak RSS (MB)"],
-        [[e["max_batch"], f"{e['delay_ms']:g}", p["clients"], p["requests_per_s"], p["p50_ms"], p["p99_ms"],
+        ["max batch", "delay (ms)", "ORT spinning", "clients", "requests/s", "p50 (ms)", "p99 (ms)", "errors",
+         "cold start (s)", "peak RSS (MB)"],
+        [[e["max_batch"], f"{e['delay_ms']:g}", e["spinning"], p["clients"], p["requests_per_s"], p["p50_ms"], p["p99_ms"],
           sum(v for k, v in p["status_counts"].items() if k != "200"), e["cold_start_s"], f"{e['peak_rss_mb']:.0f}"]
          for e in results["configs"] for p in e["points"]])
     ov = results["overload"]
@@ -320,7 +328,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{ov['rss_before_mb']:.0f} / {ov['rss_after_mb']:.0f} / {ov['peak_rss_mb']:.0f}", ov["alive_after"],
           ov["readyz_after"]]])
     c1_p50 = c1["p50_ms"]
-    overhead = (f"HTTP overhead at concurrency 1 (max batch {base['max_batch']}): p50 {c1_p50} ms end to end vs "
+    overhead = (f"HTTP overhead at concurrency 1 (max batch {base['max_batch']}, spinning {base['spinning']}): p50 {c1_p50} ms end to end vs "
                 f"{raw_pose:.2f} ms raw pose graph + {raw_pre:.2f} ms preprocessing (medians over objects) in "
                 f"this process: end-to-end / pose graph = {c1_p50 / raw_pose:.2f}, "
                 f"end-to-end / (preprocessing + pose graph) = {c1_p50 / (raw_pose + raw_pre):.2f}.")
@@ -328,7 +336,12 @@ def main(argv: list[str] | None = None) -> int:
     head = (f"{results['date_utc']}, {m['node']} ({m['cpus']} CPUs, {m['processor']}, Python {m['python']}), "
             f"server threads {args.threads}; command: `python bench/service_bench.py "
             f"{' '.join(argv if argv is not None else sys.argv[1:])}`")
+    stages = md_table(["max batch", "delay (ms)", "ORT spinning", "clients", *STAGES],
+                      [[e["max_batch"], f"{e['delay_ms']:g}", e["spinning"], p["clients"],
+                        *[p["server_timing_ms_mean"].get(k, "") for k in STAGES]]
+                       for e in results["configs"] for p in e["points"]])
     text = "\n\n".join([head, "Per object, concurrency 1:", per_obj, overhead,
+                        "Server stages (mean ms per request, from the answers' timing_ms):", stages,
                         "Concurrency and batching:", conc, "Overload:", overload]) + "\n"
     print(text)
     (args.out / "tables.md").write_text(text)

@@ -33,12 +33,12 @@ def engine_config(settings: Settings) -> EngineConfig:
         limits=WarningLimits(settings.min_fit_score, tuple(settings.depth_range_m), settings.border_px))
 
 
-def load_network(manifest: Manifest, variant: str, threads: int) -> OrtNetwork:
+def load_network(manifest: Manifest, variant: str, threads: int, spinning: bool = True) -> OrtNetwork:
     if variant not in manifest.pose_files:
         raise ArtifactError(f"pose variant {variant!r} is not in {manifest.root} (has {sorted(manifest.pose_files)})")
     version = manifest.model_version + ("" if variant == "fp32" else f"-{variant}")
     return OrtNetwork(manifest.path(manifest.encoder_file), manifest.path(manifest.pose_files[variant]),
-                      version, manifest.n_obs, manifest.n_model, manifest.model_feature_dim, threads)
+                      version, manifest.n_obs, manifest.n_model, manifest.model_feature_dim, threads, spinning)
 
 
 def load_export_objects(manifest: Manifest, cache: FeatureCache, models_dir) -> list[CatalogEntry]:
@@ -86,7 +86,7 @@ def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
     manifest = read_manifest(settings.model_dir)
     verify_files(manifest)
     threads = settings.intra_op_threads
-    network = load_network(manifest, settings.pose_variant, threads)
+    network = load_network(manifest, settings.pose_variant, threads, settings.ort_spinning)
     cache = FeatureCache(manifest.path(manifest.features_dir), manifest.encoder_sha256, network.encode,
                          manifest.n_model, manifest.sampling_seed)
     entries = load_export_objects(manifest, cache, settings.models_path)

@@ -35,9 +35,15 @@ class PoseNetwork(Protocol):
              points_model: np.ndarray) -> dict[str, np.ndarray]: ...
 
 
-def session_options(threads: int) -> ort.SessionOptions:
-    """Returns CPU session options with `threads` intra-op threads and one inter-op thread."""
+def session_options(threads: int, spinning: bool = True) -> ort.SessionOptions:
+    """Returns CPU session options with `threads` intra-op threads and one inter-op thread.
+
+    spinning=False stops the intra-op threads from busy-waiting after each call: a lone graph call
+    can be slightly slower, but the threads no longer take the cores that decoding, preprocessing
+    and the event loop need between calls (bench/service_bench.py --spin-modes measures both).
+    """
     opts = ort.SessionOptions()
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     opts.intra_op_num_threads = int(threads)
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
@@ -55,8 +61,8 @@ class OrtNetwork:
     """The object encoder and the pose graph of one artefact folder."""
 
     def __init__(self, encoder_path: Path, pose_path: Path, model_version: str, n_obs: int,
-                 n_model: int, feature_dim: int, threads: int):
-        opts = session_options(threads)
+                 n_model: int, feature_dim: int, threads: int, spinning: bool = True):
+        opts = session_options(threads, spinning)
         providers = ["CPUExecutionProvider"]
         self.encoder = ort.InferenceSession(str(encoder_path), opts, providers=providers)
         self.pose_session = ort.InferenceSession(str(pose_path), opts, providers=providers)

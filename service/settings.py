@@ -37,6 +37,9 @@ class Settings(BaseSettings):
     onboard_dir: Path | None = Field(
         None, description="where onboarded objects (mesh + features) are kept; default <model_dir>/onboarded")
     threads: int = Field(0, ge=0, description="onnxruntime intra-op threads; 0 = the CPUs this process may use")
+    ort_spinning: bool = Field(False, description="onnxruntime intra-op threads busy-wait between calls "
+                               "(POSE_ORT_SPINNING; off by default: on 2 cores spinning threads slow decoding and preprocessing, "
+                               "p50 at concurrency 1 was 69 ms with it and 44 ms without, docs/BENCHMARKS.md)")
     pose_variant: Literal["fp32", "int8"] = "fp32"
     max_batch: int = Field(1, ge=1, le=256, description="targets per onnxruntime call")
     max_queue_delay_ms: float = Field(0.0, ge=0, le=1000, description="longest wait for a batch to fill")

@@ -206,3 +206,14 @@ def test_the_user_doc_lists_every_problem_code():
     doc = (Path(__file__).resolve().parents[1] / "docs" / "API.md").read_text()
     missing = [k for k in PROBLEMS if f"| `{k}` |" not in doc]
     assert not missing, missing
+
+
+def test_session_options_spinning_follows_the_setting():
+    from service.network import session_options
+    from service.settings import Settings
+
+    assert Settings().ort_spinning is False  # the default measured best on 2 cores (docs/BENCHMARKS.md)
+    for spin, value in ((True, "1"), (False, "0")):
+        opts = session_options(2, spin)
+        assert opts.get_session_config_entry("session.intra_op.allow_spinning") == value
+        assert opts.intra_op_num_threads == 2 and opts.inter_op_num_threads == 1
