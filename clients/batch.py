@@ -260,28 +260,37 @@ def _catalogue(pool: EndpointPool) -> dict[int, object]:
     raise last  # type: ignore[misc]
 
 
+def overlay_writer(cfg: BatchConfig, n_jobs: int):
+    """Returns (OverlayWriter or None, the plan indices to draw) for --overlays."""
+    if cfg.overlays_dir is None:
+        return None, set()
+    from clients.overlays import OverlayWriter, overlay_indices
+
+    if cfg.models_dir is None:
+        raise ValueError("--overlays needs --models-dir (or a --dataset with a models folder)")
+    return (OverlayWriter(cfg.overlays_dir, cfg.models_dir),
+            overlay_indices(n_jobs, cfg.overlay_every, cfg.overlay_sample))
+
+
+def jobs_to_run(plan: Plan, cfg: BatchConfig, journal: ResultJournal, stats: Stats) -> list:
+    """The plan's jobs not yet in the journal (after its repair and the resume check), capped by --limit."""
+    if journal.repaired:
+        stats.notes["csv repaired from the journal"] = journal.repaired
+    _check_resume(plan, journal, stats)
+    todo = [j for j in plan.jobs if j.key not in journal.done]
+    stats.skipped = len(plan.jobs) - len(todo)
+    return todo if cfg.limit is None else todo[:cfg.limit]
+
+
 def run_batch(plan: Plan, cfg: BatchConfig, stop: threading.Event | None = None) -> Stats:
     """Runs the plan against the service and returns the statistics (outputs written as it goes)."""
     stop = stop or threading.Event()
     stats = Stats(planned=len(plan.jobs), notes=dict((k, v) for k, v in plan.notes.items() if v))
     pool = EndpointPool(cfg.urls, cfg.api_key, cfg.timeout_s, cfg.retry, cfg.balance, stop)
-    overlay = None
-    if cfg.overlays_dir is not None:
-        from clients.overlays import OverlayWriter, overlay_indices
-
-        if cfg.models_dir is None:
-            raise ValueError("--overlays needs --models-dir (or a --dataset with a models folder)")
-        overlay = OverlayWriter(cfg.overlays_dir, cfg.models_dir)
-        wanted = overlay_indices(len(plan.jobs), cfg.overlay_every, cfg.overlay_sample)
+    overlay, wanted = overlay_writer(cfg, len(plan.jobs))
     t_start = time.monotonic()
     with ResultJournal(cfg.jsonl_path, cfg.csv_path, fsync=cfg.fsync, rebuild_csv=cfg.rebuild_csv) as journal:
-        if journal.repaired:
-            stats.notes["csv repaired from the journal"] = journal.repaired
-        _check_resume(plan, journal, stats)
-        todo = [j for j in plan.jobs if j.key not in journal.done]
-        stats.skipped = len(plan.jobs) - len(todo)
-        if cfg.limit is not None:
-            todo = todo[:cfg.limit]
+        todo = jobs_to_run(plan, cfg, journal, stats)
         if todo:
             catalogue = _catalogue(pool)
             unknown = Counter(t.obj_id for j in todo for t in j.targets
@@ -310,7 +319,7 @@ def run_batch(plan: Plan, cfg: BatchConfig, stop: threading.Event | None = None)
                         break
                     done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
                     for fut in done:
-                        _record(fut.result(), journal, stats, cfg, overlay, wanted if overlay else set())
+                        _record(fut.result(), journal, stats, cfg, overlay, wanted)
                         bar.update(1)
                         bar.set_postfix(targets=stats.targets_ok, failed=stats.images_transient + stats.images_error,
                                         refresh=False)
@@ -319,7 +328,7 @@ def run_batch(plan: Plan, cfg: BatchConfig, stop: threading.Event | None = None)
                 raise
             finally:  # journal what is in flight (bounded by the timeouts); on a clean end nothing is
                 for fut in pending:
-                    _record(fut.result(), journal, stats, cfg, overlay, wanted if overlay else set())
+                    _record(fut.result(), journal, stats, cfg, overlay, wanted)
                     bar.update(1)
                 bar.close()
     pool.close()

@@ -54,7 +54,7 @@ from types import SimpleNamespace
 import numpy as np
 from tqdm import tqdm
 
-from clients.batch import BatchConfig, Outcome, Stats, _check_resume, _record, _without
+from clients.batch import BatchConfig, Outcome, Stats, _record, _without, jobs_to_run, overlay_writer
 from clients.client import PoseAnswer, PoseServiceError, PoseTarget, build_pose_request
 from clients.journal import ResultJournal
 from clients.sources import FrameJob, Plan
@@ -290,23 +290,10 @@ def run_ray_batch(plan: Plan, cfg: BatchConfig, rcfg: RayConfig, stop: threading
     stats.notes["engine"] = "ray (latency = each image's time in its worker, file reads included; no HTTP)"
     manifest = read_manifest(rcfg.model_dir)
     verify_files(manifest)
-    overlay, wanted = None, set()
-    if cfg.overlays_dir is not None:
-        from clients.overlays import OverlayWriter, overlay_indices
-
-        if cfg.models_dir is None:
-            raise ValueError("--overlays needs --models-dir (or a --dataset with a models folder)")
-        overlay = OverlayWriter(cfg.overlays_dir, cfg.models_dir)
-        wanted = overlay_indices(len(plan.jobs), cfg.overlay_every, cfg.overlay_sample)
+    overlay, wanted = overlay_writer(cfg, len(plan.jobs))
     t_start = time.monotonic()
     with ResultJournal(cfg.jsonl_path, cfg.csv_path, fsync=cfg.fsync, rebuild_csv=cfg.rebuild_csv) as journal:
-        if journal.repaired:
-            stats.notes["csv repaired from the journal"] = journal.repaired
-        _check_resume(plan, journal, stats)
-        todo = [j for j in plan.jobs if j.key not in journal.done]
-        stats.skipped = len(plan.jobs) - len(todo)
-        if cfg.limit is not None:
-            todo = todo[:cfg.limit]
+        todo = jobs_to_run(plan, cfg, journal, stats)
         if todo:
             catalogue = export_catalogue(rcfg.model_dir, cfg.models_dir)
             unknown = Counter(t.obj_id for j in todo for t in j.targets

@@ -2,8 +2,8 @@
 posted over HTTP to a real uvicorn on 127.0.0.1 serving artifacts/demo; the answers are checked
 against the ground truth of the render.
 
-Measured with this render (seed 23, 18 targets): 7 of 18 within 1 cm and 5 degrees, median
-5.9 degrees and 3.9 mm, worst 13.5 mm; another seed (11) gave 16 of 24. The demo model's
+Measured with this render (seed 23, 18 targets; the test prints it): 7 of 18 within 1 cm and
+5 degrees, median 5.9 degrees and 3.9 mm, worst 13.5 mm. The demo model's
 translation meets 1 cm on every clean target, its rotation meets 5 degrees on only about half of
 them (rotation is its limit, docs/RESULTS.md). The bounds below guard that level with a margin:
 median translation < 1 cm, every translation < 3 cm, median rotation < 8 degrees, and at least
@@ -24,7 +24,7 @@ from service.main import create_app
 from service.settings import Settings
 from synth.cli import generate
 from synth.scenes import SceneConfig
-from tests.clients_support import ThreadServer
+from clients_support import ThreadServer, wait_ready
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "artifacts" / "demo"
@@ -48,15 +48,7 @@ def demo_url(tmp_path_factory):
     settings = Settings(model_dir=DEMO, onboard_dir=tmp_path_factory.mktemp("onboarded"), threads=1,
                         log_format="text")
     with ThreadServer(create_app(settings)) as srv:
-        with httpx.Client(base_url=srv.url, timeout=10) as c:
-            for _ in range(600):
-                if c.get("/readyz").status_code == 200:
-                    break
-                import time
-
-                time.sleep(0.05)
-            else:
-                pytest.fail("the demo service did not become ready in 30 s")
+        wait_ready(srv.url, timeout_s=30)
         yield srv.url
 
 

@@ -5,16 +5,12 @@ torch is used here only (the service never imports it). One export + one render 
 """
 
 import json
-import socket
-import threading
-import time
 from dataclasses import replace
 
 import httpx
 import numpy as np
 import pytest
 import torch
-import uvicorn
 
 from export.parity import rotation_error_deg  # chord-based: exact far below 0.01 deg
 from export.pipeline import export_artifacts
@@ -29,17 +25,12 @@ from service.main import create_app
 from service.settings import Settings
 from synth.cli import generate
 from synth.scenes import SceneConfig
+from clients_support import ThreadServer, wait_ready
 
 SCENE = replace(SceneConfig(), width=160, height=120, frames_per_scene=1, objects_per_scene=(3, 3),
                 distractors_per_scene=(0, 0), distance_m=(0.35, 0.45))
 OBJ_IDS = [1, 5, 7]
 MIN_PX = 60
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -60,29 +51,9 @@ def artefacts(tmp_path_factory):
 def server(artefacts):
     settings = Settings(model_dir=artefacts / "art", models_dir=artefacts / "models",
                         onboard_dir=artefacts / "onboarded", threads=1, log_format="text")
-    port = free_port()
-    srv = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_config=None,
-                                        access_log=False, lifespan="on"))
-    thread = threading.Thread(target=srv.run, daemon=True)
-    thread.start()
-    url = f"http://127.0.0.1:{port}"
-    try:
-        with httpx.Client(base_url=url, timeout=10) as c:
-            deadline = time.monotonic() + 30
-            status = None
-            while time.monotonic() < deadline:
-                try:
-                    status = c.get("/readyz").status_code
-                    if status == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                time.sleep(0.05)
-            assert status == 200, "the service did not become ready"
-        yield url
-    finally:
-        srv.should_exit = True
-        thread.join(10)
+    with ThreadServer(create_app(settings)) as srv:
+        wait_ready(srv.url, timeout_s=30)
+        yield srv.url
 
 
 def frame_request(root):
