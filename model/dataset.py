@@ -4,8 +4,12 @@ Every sample goes through `posecore.preprocess.preprocess_crop`, the same functi
 calls, so the network is trained on exactly the inputs it will be served.
 
 Augmentations (training only; each has its own probability / strength in `Augment`):
-- mask erosion (loose or tight segmentations), rectangular occlusion of the mask;
-- colour jitter and depth noise (the numpy functions of `synth.noise`);
+- segmenter-like masks (`synth.masks.corrupt_mask`, the same model the `test_masks` split is made
+  with): erosion, dilation all round, bleed on one side, a blob of the surroundings attached
+  (neighbour bleed), holes — so bled-in background and neighbour points reach the network and the
+  confidence head learns to down-weight them; rectangular occlusion of the mask;
+- colour jitter and depth noise (the numpy functions of `synth.noise`; the sensor preset with
+  lateral jitter, dark/specular holes and disparity quantisation);
 - pose perturbation: the centred observed cloud and the ground truth are rotated together by a
   small random rotation about the cloud's centre, widening the pose distribution.
 """
@@ -23,6 +27,7 @@ from model.crops import Crop
 from posecore.objects import ObjectModel
 from posecore.preprocess import PreprocessError, normalise_model_points, normalise_translation, preprocess_crop
 from posecore.rotations import axis_angle_to_matrix
+from synth.masks import MaskNoise, corrupt_mask
 from synth.noise import DepthNoise, apply_depth_noise, jitter_colors
 
 
@@ -32,6 +37,8 @@ class Augment:
 
     p_erode: float = 0.3
     max_erode_px: int = 3
+    p_mask_noise: float = 0.0
+    mask_noise: MaskNoise = MaskNoise()
     p_occlude: float = 0.3
     max_occlude_fract: float = 0.35
     color_jitter: float = 0.2
@@ -42,6 +49,17 @@ class Augment:
     @staticmethod
     def none() -> "Augment":
         return Augment(p_erode=0, p_occlude=0, color_jitter=0, p_depth_noise=0, rotate_deg=0)
+
+    @staticmethod
+    def realistic() -> "Augment":
+        """What the demo model is trained with: segmenter-like masks on 70 % of the samples (the
+        rest keep the exact or eroded mask), sensor depth noise on half of them."""
+        return Augment(p_mask_noise=0.7, depth_noise=DepthNoise.sensor())
+
+    @staticmethod
+    def masks_only() -> "Augment":
+        """Segmenter-like masks on every sample and nothing else (validation that looks like use)."""
+        return Augment(p_erode=0, p_mask_noise=1.0, p_occlude=0, color_jitter=0, p_depth_noise=0, rotate_deg=0)
 
 
 def _symmetry_set(obj: ObjectModel, s_max: int) -> tuple[np.ndarray, np.ndarray]:
@@ -82,7 +100,9 @@ class PoseDataset(Dataset):
         a = self.augment
         rgb, mask = crop.rgb, crop.mask_visib
         depth_m = crop.depth.astype(np.float64) * (crop.depth_scale_mm / 1000.0)
-        if a.p_erode > 0 and rng.random() < a.p_erode:
+        if a.p_mask_noise > 0 and rng.random() < a.p_mask_noise:
+            mask = corrupt_mask(mask, a.mask_noise, rng, allowed=depth_m > 0)
+        elif a.p_erode > 0 and rng.random() < a.p_erode:
             k = int(rng.integers(1, a.max_erode_px + 1))
             mask = cv2.erode(mask.astype(np.uint8), np.ones((2 * k + 1,) * 2, np.uint8)).astype(bool)
         if a.p_occlude > 0 and rng.random() < a.p_occlude:
@@ -97,7 +117,7 @@ class PoseDataset(Dataset):
         if a.color_jitter > 0:
             rgb = jitter_colors(rgb, a.color_jitter, rng)
         if a.p_depth_noise > 0 and rng.random() < a.p_depth_noise:
-            depth_m = apply_depth_noise(depth_m, a.depth_noise, rng)
+            depth_m = apply_depth_noise(depth_m, a.depth_noise, rng, rgb=rgb)
         return rgb, depth_m, mask
 
     def _observe(self, crop: Crop, rng: np.random.Generator, augment: bool):

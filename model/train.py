@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m model.train", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--data", type=Path, help="BOP dataset root (with models/)")
-    ap.add_argument("--train-split", default="train")
+    ap.add_argument("--train-split", default="train", help="split folder(s), comma-separated, e.g. train,train_cam")
     ap.add_argument("--val-split", default="val", help="split for validation during training ('' = none)")
     ap.add_argument("--val-samples", type=int, default=400, help="validation targets per evaluation")
     ap.add_argument("--preset", choices=("tiny", "demo", "paper"), default="demo")
@@ -152,6 +152,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--val-every", type=int, default=1000, help="steps between validations")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-augment", action="store_true")
+    ap.add_argument("--augment", choices=("realistic", "classic"), default="realistic",
+                    help="realistic: segmenter-like masks + sensor depth noise (the demo model's); "
+                         "classic: erosion and occlusion only (the first demo model's)")
+    ap.add_argument("--val-masks", choices=("exact", "segmenter"), default="segmenter",
+                    help="validation masks: exact, or corrupted like a segmenter's (what best.pt is chosen on)")
     ap.add_argument("--init", type=Path, default=None, help="start from this checkpoint's weights (not its schedule)")
     args = ap.parse_args(argv)
 
@@ -169,11 +174,17 @@ def main(argv: list[str] | None = None) -> None:
         run_args = ckpt["args"]
         cfg = DCLConfig.from_dict(ckpt["config"])
         given = set(sys.argv[1:] if argv is None else argv)
-        keep = ("data", "train_split", "val_split", "batch_size", "lr", "seed", "no_augment", "bf16")
+        keep = ("data", "train_split", "val_split", "batch_size", "lr", "seed", "no_augment", "augment",
+                "val_masks", "bf16")
         if not given & {"--epochs", "--max-steps"}:  # a resumed run may extend its schedule
             keep += ("epochs", "max_steps")
         for k in keep:
-            setattr(args, k, Path(run_args[k]) if k == "data" else run_args[k])
+            if k in run_args:  # runs started before an option existed keep its old default
+                setattr(args, k, Path(run_args[k]) if k == "data" else run_args[k])
+            elif k == "augment":
+                args.augment = "classic"
+            elif k == "val_masks":
+                args.val_masks = "exact"
     else:
         if args.data is None:
             raise SystemExit("--data is required unless --resume")
@@ -181,11 +192,14 @@ def main(argv: list[str] | None = None) -> None:
     is_main = rank == 0
 
     objects = load_object_models(args.data / "models", cfg.n_model, seed=0)
-    train_crops = load_or_build_crops(args.data, args.train_split, progress=is_main)
-    train_set = PoseDataset(train_crops, objects, cfg.n_obs, None if args.no_augment else Augment(), seed=args.seed)
+    train_crops = [c for split in str(args.train_split).split(",") if split
+                   for c in load_or_build_crops(args.data, split.strip(), progress=is_main)]
+    augment = None if args.no_augment else (Augment.realistic() if args.augment == "realistic" else Augment())
+    train_set = PoseDataset(train_crops, objects, cfg.n_obs, augment, seed=args.seed)
     val_set = None
     if args.val_split and (args.data / args.val_split).is_dir():
-        val_set = PoseDataset(load_or_build_crops(args.data, args.val_split, progress=is_main), objects, cfg.n_obs, seed=123)
+        val_set = PoseDataset(load_or_build_crops(args.data, args.val_split, progress=is_main), objects, cfg.n_obs,
+                              Augment.masks_only() if args.val_masks == "segmenter" else None, seed=123)
 
     net = DCLNet(cfg)
     if args.init is not None and ckpt is None:
