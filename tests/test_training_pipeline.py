@@ -30,7 +30,7 @@ def data(tmp_path_factory):
     return root
 
 
-@pytest.mark.parametrize("augment", [None, Augment()])
+@pytest.mark.parametrize("augment", [None, Augment(), Augment.realistic()])
 def test_samples_are_consistent_with_their_ground_truth(data, augment):
     """De-normalised observed points lie on the GT-posed model, with and without augmentation."""
     objects = load_object_models(data / "models", 256)
@@ -47,6 +47,31 @@ def test_samples_are_consistent_with_their_ground_truth(data, augment):
         dist = cKDTree(posed).query(s["points_obs"].double().numpy())[0] * obj.diameter_m
         limit = 0.02 if augment is not None else 0.006  # metres; depth noise widens it
         assert np.median(dist) < limit, (i, np.median(dist))
+
+
+def test_realistic_augmentation_bleeds_off_object_points_in(data):
+    """Segmenter-like masks put points that are not on the object in front of the network (the
+    confidence head must learn to ignore them); exact masks put none there."""
+    objects = load_object_models(data / "models", 256)
+    crops = load_or_build_crops(data, "train", min_px_visib=60, progress=False)
+    dense = load_object_models(data / "models", 4096, seed=5)
+
+    def off_object_share(augment):
+        ds = PoseDataset(crops, objects, n_obs=128, augment=augment, seed=2)
+        shares = []
+        for i in range(len(ds)):
+            s = ds[i]
+            obj = dense[int(s["obj_id"])]
+            posed = (obj.points_m / obj.diameter_m) @ s["R_gt"].double().numpy().T + s["t_gt_norm"].double().numpy()
+            dist_m = cKDTree(posed).query(s["points_obs"].double().numpy())[0] * obj.diameter_m
+            shares.append(np.mean(dist_m > 0.01))
+        return np.array(shares)
+
+    exact = off_object_share(None)
+    realistic = off_object_share(Augment.masks_only())
+    assert exact.max() < 0.02
+    assert realistic.mean() > exact.mean() + 0.01 and realistic.max() > 0.05
+    assert np.median(realistic) < 0.5  # the object still dominates
 
 
 def test_crop_cache_is_reused_and_keyed_by_settings(data):
