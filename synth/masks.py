@@ -151,11 +151,6 @@ def attach_neighbour_blob(mask: np.ndarray, neighbour: np.ndarray, radius_px: in
     return out | (blob.astype(bool) & nb)
 
 
-def touching(mask: np.ndarray, region: np.ndarray, gap_px: int = 2) -> bool:
-    """Whether region has a pixel within gap_px of mask (and outside it)."""
-    return bool((np.asarray(region, bool) & dilate(mask, gap_px) & ~mask).any())
-
-
 def punch_holes(mask: np.ndarray, n_holes: int, max_radius_px: int, rng: np.random.Generator) -> np.ndarray:
     """The mask with n_holes discs (radius 1..max_radius_px) removed at random mask pixels."""
     out = mask.copy()

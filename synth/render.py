@@ -8,11 +8,16 @@ The facts that make the ground truth right (measured to 0.3 mm back-projection e
   (tests/test_render.py): this K gives 0.004 mm mean depth error, while the symmetric
   cx = W/2 - 0.5, cy = H/2 - 0.5 leaves a sub-pixel shift worth 1.6 mm at 320 x 240;
 - the view matrix is column-major OpenGL (camera looks down -z, y up): flip y and z for OpenCV.
+
+A principal point off that centre (`PinholeCamera.pp_shift_px`, whole pixels) is rendered as a
+window of a larger image: the camera renders (W + 2|sx|) x (H + 2|sy|) pixels at the same focal
+length and keeps the W x H window whose principal point lands at (W/2 + sx, H/2 - 1 + sy), so the
+measured convention above still holds exactly (tests/test_synth_splits.py checks it on a plane).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pybullet as p
@@ -29,6 +34,8 @@ class PinholeCamera:
         fov_v_deg: vertical field of view in degrees.
         R_w2c, t_w2c_m: world -> camera rotation and translation (metres), X_c = R X_w + t.
         near_m, far_m: clipping planes in metres.
+        pp_shift_px: (sx, sy) whole-pixel shift of the principal point from the tiny renderer's
+            (W/2, H/2 - 1); rendered as an off-centre window of a larger image.
     """
 
     width: int
@@ -38,14 +45,35 @@ class PinholeCamera:
     t_w2c_m: np.ndarray
     near_m: float = 0.05
     far_m: float = 4.0
+    pp_shift_px: tuple[int, int] = (0, 0)
+
+    @property
+    def focal_px(self) -> float:
+        """fx = fy in pixels, fixed by the vertical field of view of the W x H image."""
+        return self.height / (2.0 * np.tan(np.deg2rad(self.fov_v_deg) / 2.0))
 
     @property
     def K(self) -> np.ndarray:
         """Returns the (3, 3) intrinsics matching pybullet's projection."""
-        f = self.height / (2.0 * np.tan(np.deg2rad(self.fov_v_deg) / 2.0))
+        f = self.focal_px
+        sx, sy = self.pp_shift_px
         return np.array(
-            [[f, 0.0, self.width / 2.0], [0.0, f, self.height / 2.0 - 1.0], [0.0, 0.0, 1.0]]
+            [[f, 0.0, self.width / 2.0 + sx], [0.0, f, self.height / 2.0 - 1.0 + sy], [0.0, 0.0, 1.0]]
         )
+
+    def render_window(self) -> tuple["PinholeCamera", int, int]:
+        """Returns (centred camera to render, x0, y0): crop [y0:y0+H, x0:x0+W] of its image is this one's.
+
+        The larger camera keeps the focal length; its principal point is (Wb/2, Hb/2 - 1), so the
+        window at x0 = |sx| - sx, y0 = |sy| - sy has it at (W/2 + sx, H/2 - 1 + sy).
+        """
+        sx, sy = (int(v) for v in self.pp_shift_px)
+        if sx == 0 and sy == 0:
+            return self, 0, 0
+        Wb, Hb = self.width + 2 * abs(sx), self.height + 2 * abs(sy)
+        fov_b = float(np.rad2deg(2.0 * np.arctan(Hb / (2.0 * self.focal_px))))
+        big = replace(self, width=Wb, height=Hb, fov_v_deg=fov_b, pp_shift_px=(0, 0))
+        return big, abs(sx) - sx, abs(sy) - sy
 
     def view_matrix_gl(self) -> list[float]:
         """Returns pybullet's 16-float column-major view matrix (world -> OpenGL camera)."""
@@ -90,6 +118,11 @@ class Light:
 
 def render(camera: PinholeCamera, light: Light, client: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Returns (rgb (H, W, 3) uint8, depth_m (H, W) float64 with 0 = background, seg (H, W) int)."""
+    big, x0, y0 = camera.render_window()
+    if big is not camera:
+        rgb, depth_m, seg = render(big, light, client)
+        win = np.s_[y0:y0 + camera.height, x0:x0 + camera.width]
+        return rgb[win].copy(), depth_m[win].copy(), seg[win].copy()
     _, _, rgba, zbuf, seg = p.getCameraImage(
         camera.width,
         camera.height,

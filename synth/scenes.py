@@ -3,6 +3,17 @@
 A scene is simulated once (objects and distractors fall and settle), then rendered from
 `frames_per_scene` random viewpoints. Every object of the scene is listed in scene_gt.json for
 every frame (BOP style), visible or not; scene_gt_info.json says how much of it is visible.
+
+Options for realistic test splits (all off by default; a config without them renders exactly
+what it did before, random stream included):
+- `depth_noise`: the sensor model of synth.noise, given the frame's rgb (dark/specular holes);
+  scene_gt_info's px_count_valid then counts the pixels with a (noisy) depth measurement.
+- `mask_noise`: mask_visib/ holds segmenter-like masks (synth.masks.corrupt_mask, bleeding onto
+  pixels with depth and onto touching objects); the exact visible masks go to mask_visib_gt/
+  and scene_gt_info.json is still computed from them. mask/ stays the full silhouette.
+- `camera_variety`: per scene (or frame) a vertical FOV, a resolution, an off-centre principal
+  point and a camera distance range; K is per image in scene_camera.json, which also gets each
+  image's "width" and "height".
 """
 
 from __future__ import annotations
@@ -15,6 +26,7 @@ import numpy as np
 import pybullet as p
 import pybullet_data
 
+from posecore.bop._io import bop_json_text, load_json
 from posecore.bop.scene import (
     CameraInfo,
     GtInfo,
@@ -24,11 +36,53 @@ from posecore.bop.scene import (
     write_scene_gt_info,
 )
 from posecore.camera import project_points
+from posecore.fileio import atomic_write_text
 from posecore.imageio import write_depth, write_mask, write_rgb
+from synth.masks import MaskNoise, corrupt_mask, dilate
 from synth.noise import DepthNoise, apply_depth_noise, jitter_colors
 from synth.render import Light, PinholeCamera, look_at, render
 
 PLANE_TEXTURES = ("checker_blue.png", "tex256.png", "uvmap.png", "checker_grid.jpg", "cube.png")
+
+
+@dataclass(frozen=True)
+class CameraVariety:
+    """Cameras other than the default one, drawn per scene (or per frame).
+
+    Attributes:
+        fov_v_deg: range of the vertical field of view, degrees (uniform).
+        resolutions: (width, height) choices, drawn with equal probability.
+        pp_shift_fract: the principal point moves off the renderer's centre by up to this fraction
+            of the width (x) and height (y), uniform, in whole pixels.
+        distance_m: range of the camera's distance to the scene centre, metres (replaces
+            SceneConfig.distance_m).
+        per_frame: draw the intrinsics per frame instead of once per scene.
+    """
+
+    fov_v_deg: tuple[float, float] = (40.0, 70.0)
+    resolutions: tuple[tuple[int, int], ...] = ((640, 480), (1280, 720))
+    pp_shift_fract: float = 0.05
+    distance_m: tuple[float, float] = (0.3, 1.5)
+    per_frame: bool = False
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """One drawn camera: image size, vertical field of view and principal point shift (px)."""
+
+    width: int
+    height: int
+    fov_v_deg: float
+    pp_shift_px: tuple[int, int] = (0, 0)
+
+
+def draw_intrinsics(variety: CameraVariety, rng: np.random.Generator) -> Intrinsics:
+    """Returns a random camera of the variety."""
+    W, H = variety.resolutions[int(rng.integers(len(variety.resolutions)))]
+    fov = float(rng.uniform(*variety.fov_v_deg))
+    mx, my = int(variety.pp_shift_fract * W), int(variety.pp_shift_fract * H)
+    shift = (int(rng.integers(-mx, mx + 1)), int(rng.integers(-my, my + 1)))
+    return Intrinsics(int(W), int(H), fov, shift)
 
 
 @dataclass(frozen=True)
@@ -48,6 +102,8 @@ class SceneConfig:
     depth_noise: DepthNoise | None = None
     color_jitter: float = 0.0  # 0 = off; else the strength of brightness/contrast/tint jitter
     min_visib_px: int = 0
+    mask_noise: MaskNoise | None = None  # segmenter-like mask_visib (exact ones in mask_visib_gt/)
+    camera_variety: CameraVariety | None = None  # None: every frame uses width, height, fov_v_deg
 
 
 @dataclass(frozen=True)
@@ -93,6 +149,7 @@ class SceneBuilder:
         self.sim_meshes = sim_meshes
         self.client = p.connect(p.DIRECT)
         self.bodies: list[_Body] = []
+        self.plane_id: int | None = None
 
     def close(self) -> None:
         p.disconnect(self.client)
@@ -103,6 +160,7 @@ class SceneBuilder:
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         plane = p.loadURDF("plane.urdf", physicsClientId=c)
+        self.plane_id = plane
         tex = p.loadTexture(str(rng.choice(PLANE_TEXTURES)), physicsClientId=c)
         tint = [*(0.5 + 0.5 * rng.random(3)), 1.0]
         p.changeVisualShape(plane, -1, textureUniqueId=tex, rgbaColor=tint, physicsClientId=c)
@@ -154,12 +212,17 @@ class SceneBuilder:
             out.append((b.obj_id, _rotation_from_quat_xyzw(quat), np.asarray(pos, np.float64)))
         return out
 
-    def random_camera(self) -> PinholeCamera:
-        """Returns a camera 0.4-1.2 m from the scene centre at a random azimuth and elevation."""
+    def random_camera(self, intrinsics: Intrinsics | None = None) -> PinholeCamera:
+        """Returns a camera 0.4-1.2 m from the scene centre at a random azimuth and elevation.
+
+        With `intrinsics` (camera variety), that image size, FOV and principal point, at the
+        variety's distance range.
+        """
         cfg, rng = self.cfg, self.rng
         centre = np.mean([t for _, _, t in self.object_poses_world()], axis=0)
         target = centre + rng.normal(scale=0.03, size=3)
-        dist = rng.uniform(*cfg.distance_m)
+        dist_range = cfg.distance_m if cfg.camera_variety is None else cfg.camera_variety.distance_m
+        dist = rng.uniform(*dist_range)
         elev = np.deg2rad(rng.uniform(*cfg.elevation_deg))
         azim = rng.uniform(0, 2 * np.pi)
         eye = target + dist * np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
@@ -167,7 +230,10 @@ class SceneBuilder:
         roll = np.deg2rad(rng.uniform(-15, 15))  # a hand-held camera is rarely level
         Rz = np.array([[np.cos(roll), -np.sin(roll), 0], [np.sin(roll), np.cos(roll), 0], [0, 0, 1]])
         R_w2c = Rz @ R_w2c
-        return PinholeCamera(cfg.width, cfg.height, cfg.fov_v_deg, R_w2c, -R_w2c @ eye)
+        if intrinsics is None:
+            return PinholeCamera(cfg.width, cfg.height, cfg.fov_v_deg, R_w2c, -R_w2c @ eye)
+        return PinholeCamera(intrinsics.width, intrinsics.height, intrinsics.fov_v_deg, R_w2c, -R_w2c @ eye,
+                             pp_shift_px=intrinsics.pp_shift_px)
 
     def random_light(self) -> Light:
         rng = self.rng
@@ -202,6 +268,41 @@ def _bbox_xywh(mask: np.ndarray) -> list[int]:
     return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
 
 
+def _mask_rng(seed_seq: np.random.SeedSequence) -> np.random.Generator:
+    """A stream of its own for mask corruption: the frames do not depend on the mask settings."""
+    return np.random.default_rng(np.random.SeedSequence(seed_seq.entropy,
+                                                        spawn_key=(*seed_seq.spawn_key, 0x6D41534B)))
+
+
+def segmenter_masks(visib: list[np.ndarray], seg: np.ndarray, body_ids: list[int], depth_m: np.ndarray,
+                    noise: MaskNoise, rng: np.random.Generator, ignore_ids: tuple[int, ...] = ()) -> list[np.ndarray]:
+    """Returns a corrupted copy of each visible mask (empty ones stay empty).
+
+    Uses what the frame knows: a mask may bleed only onto pixels with depth (not the void beyond
+    the table), and its neighbour blobs are the visible pixels of the other bodies (annotated
+    objects and distractors; not the table, `ignore_ids`) that touch it.
+    """
+    allowed = depth_m > 0
+    out = []
+    for v, own in zip(visib, body_ids):
+        if not v.any():
+            out.append(v.copy())
+            continue
+        ring = dilate(v, 3) & ~v  # bodies within corrupt_mask's 2 px contact distance
+        ids = {int(i) for i in np.unique(seg[ring])} - {int(own), -1, *ignore_ids}
+        neighbours = [seg == i for i in sorted(ids)]
+        out.append(corrupt_mask(v, noise, rng, allowed=allowed, neighbours=neighbours))
+    return out
+
+
+def _add_image_sizes(path: Path, sizes: dict[int, tuple[int, int]]) -> None:
+    """Adds each image's "width" and "height" to scene_camera.json (extra keys BOP readers ignore)."""
+    content = {int(k): v for k, v in load_json(path).items()}
+    for im_id, (W, H) in sizes.items():
+        content[int(im_id)]["width"], content[int(im_id)]["height"] = int(W), int(H)
+    atomic_write_text(path, bop_json_text(content))
+
+
 def render_scene(scene_dir: Path, cfg: SceneConfig, sim_meshes, seed_seq: np.random.SeedSequence,
                  first_im_id: int = 0, on_frame=None) -> int:
     """Builds one scene, renders its frames into `scene_dir` in the BOP layout; returns the frame count.
@@ -209,43 +310,61 @@ def render_scene(scene_dir: Path, cfg: SceneConfig, sim_meshes, seed_seq: np.ran
     scene_gt_info.json is written last, so its presence marks a complete scene.
     """
     rng = np.random.default_rng(seed_seq)
-    for sub in ("rgb", "depth", "mask", "mask_visib"):
+    mask_rng = _mask_rng(seed_seq) if cfg.mask_noise is not None else None
+    subs = ["rgb", "depth", "mask", "mask_visib"] + (["mask_visib_gt"] if cfg.mask_noise is not None else [])
+    for sub in subs:
         (scene_dir / sub).mkdir(parents=True, exist_ok=True)
     builder = SceneBuilder(cfg, sim_meshes, rng)
     try:
         builder.build()
         poses_w = builder.object_poses_world()
-        cameras, gts, infos = {}, {}, {}
+        variety = cfg.camera_variety
+        intr = draw_intrinsics(variety, rng) if variety is not None else None
+        cameras, gts, infos, sizes = {}, {}, {}, {}
         for k in range(cfg.frames_per_scene):
             im_id = first_im_id + k
-            cam = builder.random_camera()
-            rgb, depth_m, seg = render(cam, builder.random_light(), builder.client)
+            if variety is not None and variety.per_frame and k > 0:
+                intr = draw_intrinsics(variety, rng)
+            cam = builder.random_camera(intr)
+            rgb, depth_clean, seg = render(cam, builder.random_light(), builder.client)
+            depth_m = depth_clean
+            if cfg.depth_noise is not None:  # the sensor's depth, holes on dark/specular rgb included
+                depth_m = apply_depth_noise(depth_clean, cfg.depth_noise, rng, rgb=rgb)
             K = cam.K
             gts[im_id], infos[im_id] = [], []
+            visibs = [seg == body.body_id for body in builder.bodies]
+            given = visibs
+            if cfg.mask_noise is not None:
+                given = segmenter_masks(visibs, seg, [b.body_id for b in builder.bodies], depth_clean,
+                                        cfg.mask_noise, mask_rng, ignore_ids=(builder.plane_id,))
             for gt_idx, (body, (obj_id, R_m2w, t_m2w)) in enumerate(zip(builder.bodies, poses_w)):
                 R = cam.R_w2c @ R_m2w
                 t = cam.R_w2c @ t_m2w + cam.t_w2c_m
-                visib = seg == body.body_id
+                visib = visibs[gt_idx]
+                name = f"{im_id:06d}_{gt_idx:06d}.png"
                 full = silhouette(body.vertices_m @ R.T + t, body.faces, K, depth_m.shape) | visib
-                write_mask(scene_dir / "mask" / f"{im_id:06d}_{gt_idx:06d}.png", full)
-                write_mask(scene_dir / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png", visib)
+                write_mask(scene_dir / "mask" / name, full)
+                write_mask(scene_dir / "mask_visib" / name, given[gt_idx])
+                if cfg.mask_noise is not None:
+                    write_mask(scene_dir / "mask_visib_gt" / name, visib)
                 n_all, n_visib = int(full.sum()), int(visib.sum())
                 gts[im_id].append(GtPose(obj_id=obj_id, R=R, t_m=t))
                 infos[im_id].append(GtInfo(
                     bbox_obj_xywh=_bbox_xywh(full), bbox_visib_xywh=_bbox_xywh(visib),
                     px_count_all=n_all, px_count_valid=int((full & (depth_m > 0)).sum()),
                     px_count_visib=n_visib, visib_fract=n_visib / n_all if n_all else 0.0))
-            if cfg.depth_noise is not None:
-                depth_m = apply_depth_noise(depth_m, cfg.depth_noise, rng)
             if cfg.color_jitter > 0:
                 rgb = jitter_colors(rgb, cfg.color_jitter, rng)
             depth_units = np.round(depth_m * 1000.0 / cfg.depth_scale_mm)
             write_rgb(scene_dir / "rgb" / f"{im_id:06d}.png", rgb)
             write_depth(scene_dir / "depth" / f"{im_id:06d}.png", np.clip(depth_units, 0, 65535).astype(np.uint16))
             cameras[im_id] = CameraInfo(K=K, depth_scale_mm=cfg.depth_scale_mm, R_w2c=cam.R_w2c, t_w2c_m=cam.t_w2c_m)
+            sizes[im_id] = (cam.width, cam.height)
             if on_frame is not None:
                 on_frame()
         write_scene_camera(scene_dir / "scene_camera.json", cameras)
+        if variety is not None:
+            _add_image_sizes(scene_dir / "scene_camera.json", sizes)
         write_scene_gt(scene_dir / "scene_gt.json", gts)
         write_scene_gt_info(scene_dir / "scene_gt_info.json", infos)
     finally:
