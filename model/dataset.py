@@ -4,10 +4,12 @@ Every sample goes through `posecore.preprocess.preprocess_crop`, the same functi
 calls, so the network is trained on exactly the inputs it will be served.
 
 Augmentations (training only; each has its own probability / strength in `Augment`):
-- segmenter-like masks (`synth.masks.corrupt_mask`, the same model the `test_masks` split is made
-  with): erosion, dilation all round, bleed on one side, a blob of the surroundings attached
-  (neighbour bleed), holes — so bled-in background and neighbour points reach the network and the
-  confidence head learns to down-weight them; rectangular occlusion of the mask;
+- segmenter-like masks (`synth.masks.corrupt_mask`, the function the `test_masks` split is made
+  with, at about twice its strength: `MaskNoise()` averages ~12 % of mask pixels off the object
+  where `MaskNoise.segmenter()` of the test split averages ~6 %): erosion, dilation all round,
+  bleed on one side, a blob of the surroundings attached (neighbour bleed), holes — so bled-in
+  background and neighbour points reach the network and the confidence head learns to
+  down-weight them; rectangular occlusion of the mask;
 - colour jitter and depth noise (the numpy functions of `synth.noise`; the sensor preset with
   lateral jitter, dark/specular holes and disparity quantisation);
 - pose perturbation: the centred observed cloud and the ground truth are rotated together by a

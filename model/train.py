@@ -178,6 +178,8 @@ def main(argv: list[str] | None = None) -> None:
                 "val_masks", "bf16")
         if not given & {"--epochs", "--max-steps"}:  # a resumed run may extend its schedule
             keep += ("epochs", "max_steps")
+        if "--train-split" in given:  # ... or add training data (e.g. a new train_cam split)
+            keep = tuple(k for k in keep if k != "train_split")
         for k in keep:
             if k in run_args:  # runs started before an option existed keep its old default
                 setattr(args, k, Path(run_args[k]) if k == "data" else run_args[k])
