@@ -8,10 +8,15 @@ Usage:
     python -m clients.batch --frames captures/ --models-dir models/ --overlays out/vis --overlay-every 10 --out out/cap
 
 Inputs (see clients/sources.py for the exact layouts): a BOP split with ground truth (targets
-from scene_gt.json + mask_visib, optionally test_targets_bop19.json and --min-visib-fract); the
-same split with --mask-dir (a segmenter's masks, in BOP's mask_visib naming or
-<scene>/<im>_<obj_id>_<k>.png); or --frames FOLDER (rgb/, depth/, masks/<stem>_<obj_id>_<k>.png,
-camera.json).
+from scene_gt.json + mask_visib, optionally test_targets_bop19.json); the same split with
+--mask-dir (a segmenter's masks, in BOP's mask_visib naming or <scene>/<im>_<obj_id>_<k>.png);
+or --frames FOLDER (rgb/, depth/, masks/<stem>_<obj_id>_<k>.png, camera.json).
+
+Targets that count: with ground truth, only the instances clients.evaluate scores are sent
+(posecore.bop.scene.TargetFilter: visib_fract >= 0.1 and >= 100 visible pixels by default, as
+model.crops; --min-visib-fract, --min-px-visib, --all-targets change it for both the run and
+--evaluate); the others are skipped and counted by reason in the summary's notes. Masks without
+ground truth (--frames, obj naming) are all sent.
 
 Outputs (in --out, or --csv / --jsonl):
     results.csv    BOP results: scene_id,im_id,obj_id,score,R,t,time (R row-major, t in mm,
@@ -55,6 +60,7 @@ from clients.client import PoseAnswer, PoseClient, PoseServiceError, PoseTarget,
 from clients.journal import JournalError, ResultJournal
 from clients.sources import MASK_NAMINGS, FrameJob, Plan, bop_plan, frames_plan, mask_dir_plan
 from posecore.bop.results import PoseResult, format_row
+from posecore.bop.scene import MIN_PX_VISIB, MIN_VISIB_FRACT, TargetFilter
 
 log = logging.getLogger("clients.batch")
 
@@ -403,7 +409,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="restrict to the images and objects of a BOP targets file (test_targets_bop19.json)")
     src.add_argument("--bop19-targets", action="store_true", help="use DATASET/test_targets_bop19.json")
     src.add_argument("--min-visib-fract", type=float, default=None,
-                     help="skip ground-truth instances less visible than this (needs scene_gt_info.json)")
+                     help=f"skip ground-truth instances less visible than this (default {MIN_VISIB_FRACT}, as "
+                          "clients.evaluate; scene_gt_info.json or the masks)")
+    src.add_argument("--min-px-visib", type=int, default=None,
+                     help=f"and those with fewer visible pixels (default {MIN_PX_VISIB}, as clients.evaluate)")
+    src.add_argument("--all-targets", action="store_true",
+                     help="send every ground-truth instance, however little of it is visible")
     src.add_argument("--mask-dir", type=Path, default=None,
                      help="masks from a segmenter instead of the split's mask_visib (naming: --mask-naming)")
     src.add_argument("--mask-naming", choices=MASK_NAMINGS, default="auto",
@@ -451,8 +462,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="BOP models folder for overlays and --evaluate (default DATASET/models)")
     out.add_argument("--evaluate", action="store_true",
                      help="after the run, print the metrics table against the ground truth (clients.evaluate)")
-    out.add_argument("--eval-min-visib-fract", type=float, default=0.1,
-                     help="--evaluate: ground-truth instances less visible than this are not scored")
+    out.add_argument("--eval-min-visib-fract", type=float, default=None,
+                     help="--evaluate: ground-truth instances less visible than this are not scored (default: "
+                          "the run's filter)")
 
     eng = ap.add_argument_group("engine (--engine ray: the same preprocessing and onnxruntime inference in Ray "
                                 "Data workers, no service; needs the ray extra; see clients/ray_engine.py)")
@@ -480,20 +492,40 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def target_filter_from_args(args) -> TargetFilter:
+    """The instances that count (``TargetFilter``): the defaults unless --min-visib-fract,
+    --min-px-visib or --all-targets say otherwise."""
+    if args.all_targets:
+        if args.min_visib_fract is not None or args.min_px_visib is not None:
+            raise ValueError("--all-targets excludes --min-visib-fract and --min-px-visib")
+        return TargetFilter.everything()
+    return TargetFilter(MIN_VISIB_FRACT if args.min_visib_fract is None else args.min_visib_fract,
+                        MIN_PX_VISIB if args.min_px_visib is None else args.min_px_visib)
+
+
+def _explicit_filter(args) -> bool:
+    return args.min_visib_fract is not None or args.min_px_visib is not None
+
+
 def make_plan(args) -> Plan:
     if args.frames is not None:
         if args.dataset is not None or args.mask_dir is not None:
             raise ValueError("--frames excludes --dataset and --mask-dir")
+        if _explicit_filter(args):
+            raise ValueError("--min-visib-fract / --min-px-visib need ground-truth instances; --frames has none")
         return frames_plan(args.frames, args.scene_id)
     if args.dataset is None:
         raise ValueError("give --dataset (a BOP split) or --frames")
     targets = args.targets_file
     if args.bop19_targets:
         targets = args.dataset / "test_targets_bop19.json"
+    flt = target_filter_from_args(args)
     if args.mask_dir is not None:
+        # obj naming has no ground truth: a filter the user asked for is an error there, the default is not
+        given = flt if (_explicit_filter(args) or args.all_targets) else None
         return mask_dir_plan(args.dataset, args.split, args.mask_dir, args.mask_naming, targets,
-                             args.min_visib_fract, args.obj_ids, args.scenes)
-    return bop_plan(args.dataset, args.split, targets, args.min_visib_fract, args.obj_ids, args.scenes)
+                             given, args.obj_ids, args.scenes)
+    return bop_plan(args.dataset, args.split, targets, flt, args.obj_ids, args.scenes)
 
 
 def config_from_args(args) -> BatchConfig:
@@ -546,8 +578,8 @@ def main(argv: list[str] | None = None) -> int:
             rcfg = ray_config_from_args(args)
         elif args.model_dir is not None:
             raise ValueError("--model-dir is for --engine ray (the http engine asks the service)")
-    except (ValueError, FileNotFoundError) as err:
-        print(f"error: {err}", file=sys.stderr)
+    except (ValueError, FileNotFoundError, KeyError) as err:  # bad inputs: one line, no traceback
+        print(f"error: {error_text(err)}", file=sys.stderr)
         return 2
     stop = threading.Event()
     old = _install_stop_handlers(stop)
@@ -581,19 +613,33 @@ def main(argv: list[str] | None = None) -> int:
         else:
             from clients.evaluate import run_evaluation
 
-            n_points = _service_n_points(cfg) if rcfg is None else _manifest_n_points(rcfg.model_dir)
-            targets = args.dataset / "test_targets_bop19.json" if args.bop19_targets else args.targets_file
-            ev, text = run_evaluation(args.dataset, args.split, cfg.csv_path, cfg.models_dir, n_points, targets,
-                                      args.eval_min_visib_fract, args.obj_ids)
+            flt = target_filter_from_args(args)
+            if args.eval_min_visib_fract is not None:
+                flt = TargetFilter(args.eval_min_visib_fract, flt.min_px_visib)
+            try:
+                n_points = _service_n_points(cfg) if rcfg is None else _manifest_n_points(rcfg.model_dir)
+                targets = args.dataset / "test_targets_bop19.json" if args.bop19_targets else args.targets_file
+                ev, text = run_evaluation(args.dataset, args.split, cfg.csv_path, cfg.models_dir, n_points,
+                                          targets, flt.min_visib_fract, args.obj_ids, flt.min_px_visib,
+                                          cfg.jsonl_path)
+            except (ValueError, FileNotFoundError, KeyError) as err:
+                print(f"error: --evaluate: {error_text(err)}", file=sys.stderr)
+                return 2
             print()
             print(text, end="")
-            summary["evaluation"] = {"n_gt": ev.n_gt, "n_missed": ev.n_missed, "n_model_points": n_points}
+            summary["evaluation"] = {**ev.counts_json(), "n_model_points": n_points}
     if args.summary_json is not None:
         args.summary_json.parent.mkdir(parents=True, exist_ok=True)
         args.summary_json.write_text(json.dumps(summary, indent=2))
     if interrupted:
         return 130
     return 1 if stats.images_transient or stats.images_error else 0
+
+
+def error_text(err: BaseException) -> str:
+    """The one-line message of an input error (a KeyError's without the quotes repr adds)."""
+    text = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+    return " ".join(text.split())
 
 
 def _manifest_n_points(model_dir) -> int:

@@ -3,19 +3,22 @@
 Three inputs, each turned into a list of ``FrameJob`` keyed by (scene_id, im_id) — the key of
 the BOP results CSV:
 
-1. A BOP split with ground truth (``bop_plan``): one target per ``scene_gt.json`` instance, its
-   mask ``mask_visib/{im_id:06d}_{gt_idx:06d}.png``; optionally restricted by
-   ``test_targets_bop19.json`` (its images and objects) and ``min_visib_fract``
-   (``scene_gt_info.json``).
+1. A BOP split with ground truth (``bop_plan``): one target per ``scene_gt.json`` instance that
+   counts (``posecore.bop.scene.TargetFilter``, by default visib_fract >= 0.1 and >= 100 visible
+   pixels: the instances ``clients.evaluate`` scores; the others are skipped and counted by
+   reason in ``Plan.notes``), its mask ``mask_visib/{im_id:06d}_{gt_idx:06d}.png``; optionally
+   restricted by ``test_targets_bop19.json`` (its images and objects).
 2. A BOP split with masks from elsewhere, e.g. a segmenter (``mask_dir_plan``), in one of two
    namings under MASK_DIR:
 
    - ``bop``: ``<scene_id:06d>/mask_visib/<im_id:06d>_<gt_idx:06d>.png`` — the split's own
      naming; the object of mask k is the split's ``scene_gt.json`` entry k (a drop-in
-     replacement of the ground-truth masks). A missing file skips that target.
+     replacement of the ground-truth masks), the same instances as ``bop_plan``. A missing file
+     skips that target (counted in ``Plan.notes``).
    - ``obj``: ``<scene_id:06d>/<im_id:06d>_<obj_id:06d>_<k:06d>.png`` (any number of digits) —
      one file per detected instance, the object id in the name; no ground truth needed (private
-     test sets). The images are those of the targets file, else of ``scene_camera.json``.
+     test sets), so no visibility filter: every mask is a target. The images are those of the
+     targets file, else of ``scene_camera.json``.
 
 3. A plain folder of frames (``frames_plan``)::
 
@@ -43,9 +46,11 @@ from typing import Iterable
 
 import numpy as np
 
-from posecore.bop.scene import BopSplit, GtPose, read_test_targets
+from posecore.bop.scene import BopSplit, GtPose, TargetFilter, read_test_targets
 
 MASK_NAMINGS = ("auto", "bop", "obj")
+#: Plan.notes key of the ground-truth instances a BOP plan leaves out (reason -> count)
+SKIPPED_NOTE = "targets skipped, not counted (clients.evaluate does not score them either)"
 _OBJ_MASK = re.compile(r"^(?P<im>\d+)_(?P<obj>\d+)_(?P<k>\d+)\.png$")
 _FRAME_MASK = re.compile(r"^(?P<stem>.+)_(?P<obj>\d+)_(?P<k>\d+)\.png$")
 _RGB_EXTS = (".png", ".jpg", ".jpeg")
@@ -103,13 +108,15 @@ def _numbered(jobs: list[FrameJob]) -> list[FrameJob]:
     return out
 
 
-def bop_plan(root, split: str, targets_file=None, min_visib_fract: float | None = None,
+def bop_plan(root, split: str, targets_file=None, target_filter: TargetFilter = TargetFilter(),
              obj_ids: Iterable[int] | None = None, scene_ids: Iterable[int] | None = None) -> Plan:
-    """Returns the frames of a BOP split with their ground-truth instances and mask_visib masks."""
+    """Returns the frames of a BOP split with their ground-truth instances that count
+    (``target_filter``; ``TargetFilter.everything()`` for all) and their mask_visib masks."""
     bop = BopSplit(root, split)
     per_image: dict[tuple[int, int], list] = defaultdict(list)
-    for t in bop.targets(obj_ids=obj_ids, min_visib_fract=min_visib_fract, targets_file=targets_file,
-                         scene_ids=scene_ids):
+    counted, skipped = bop.counted_targets(target_filter, obj_ids=obj_ids, targets_file=targets_file,
+                                           scene_ids=scene_ids)
+    for t in counted:
         if t.gt_idx is None:
             raise ValueError(f"scene {t.scene_id} image {t.im_id} has no ground truth, so no masks: pass "
                              f"--mask-dir with a segmenter's masks")
@@ -122,7 +129,7 @@ def bop_plan(root, split: str, targets_file=None, min_visib_fract: float | None 
                               None if t.info is None else t.info.visib_fract) for t in targets)
         jobs.append(FrameJob(0, sid, im, f"{sid:06d}/{im:06d}", sc.rgb_path(im), sc.depth_path(im), cam.K,
                              cam.depth_scale_mm, jts, tuple(sc.gt(im))))
-    return Plan(_numbered(jobs), f"bop:{Path(root) / split}", has_gt=True)
+    return Plan(_numbered(jobs), f"bop:{Path(root) / split}", {SKIPPED_NOTE: dict(skipped)}, has_gt=True)
 
 
 def _detect_naming(mask_dir: Path) -> str:
@@ -133,9 +140,13 @@ def _detect_naming(mask_dir: Path) -> str:
 
 
 def mask_dir_plan(root, split: str, mask_dir, naming: str = "auto", targets_file=None,
-                  min_visib_fract: float | None = None, obj_ids: Iterable[int] | None = None,
+                  target_filter: TargetFilter | None = None, obj_ids: Iterable[int] | None = None,
                   scene_ids: Iterable[int] | None = None) -> Plan:
-    """Returns the frames of a BOP split with masks from mask_dir (see the module docstring)."""
+    """Returns the frames of a BOP split with masks from mask_dir (see the module docstring).
+
+    ``target_filter``: bop naming: which ground-truth instances count (None: the default
+    ``TargetFilter()``); obj naming has no ground truth, so an active filter is an error.
+    """
     mask_dir = Path(mask_dir)
     if not mask_dir.is_dir():
         raise FileNotFoundError(f"mask folder not found: {mask_dir}")
@@ -143,7 +154,7 @@ def mask_dir_plan(root, split: str, mask_dir, naming: str = "auto", targets_file
         raise ValueError(f"mask naming must be one of {MASK_NAMINGS}, got {naming!r}")
     naming = _detect_naming(mask_dir) if naming == "auto" else naming
     if naming == "bop":
-        plan = bop_plan(root, split, targets_file, min_visib_fract, obj_ids, scene_ids)
+        plan = bop_plan(root, split, targets_file, target_filter or TargetFilter(), obj_ids, scene_ids)
         jobs, missing = [], 0
         for j in plan.jobs:
             kept = []
@@ -157,10 +168,11 @@ def mask_dir_plan(root, split: str, mask_dir, naming: str = "auto", targets_file
                 jobs.append(FrameJob(0, j.scene_id, j.im_id, j.frame, j.rgb_path, j.depth_path, j.K,
                                      j.depth_scale_mm, tuple(kept), j.gt_poses))
         return Plan(_numbered(jobs), f"bop:{Path(root) / split} masks:{mask_dir} (bop naming)",
-                    {"targets_without_mask": missing}, has_gt=True)
+                    {**plan.notes, "targets_without_mask": missing}, has_gt=True)
 
-    if min_visib_fract is not None:
-        raise ValueError("--min-visib-fract needs ground-truth instances; masks named by object id have none")
+    if target_filter is not None and target_filter.active:
+        raise ValueError("--min-visib-fract / --min-px-visib need ground-truth instances; masks named by "
+                         "object id have none")
     bop = BopSplit(root, split)
     objs = None if obj_ids is None else {int(o) for o in obj_ids}
     scenes = None if scene_ids is None else {int(s) for s in scene_ids}

@@ -1,10 +1,18 @@
-"""Pose-error metrics in the style of bop_toolkit ``pose_error.py``, numpy only (scipy's
-cKDTree speeds up the nearest-neighbour distances where it is installed).
+"""Pose-error metrics equal to bop_toolkit ``pose_error.py``, numpy only (scipy's cKDTree and
+ConvexHull speed them up where scipy is installed; the values do not depend on it).
 
 Conventions: poses map object -> camera, ``X_cam = R @ X_obj + t``; every distance is in
 metres (``_m``), image distances in pixels (``_px``), angles in degrees (``_deg``); every rate
 (AUC, "< 2 cm", recalls) is a percentage in [0, 100]. ``t`` may be given as (3,) or (3, 1).
-Definitions follow DenseFusion's YCB evaluation (ADD, ADD-S, AUC) and bop_toolkit (MSSD, MSPD).
+
+Definitions: ``add_m`` / ``adds_m`` / ``mssd_m`` / ``mspd_px`` are bop_toolkit's ``add`` / ``adi`` /
+``mssd`` / ``mspd`` (the same formulas; score them over the model file's vertices, as BOP does:
+``posecore.evaluation.pose_error_record`` does); ``rotation_error_deg`` is its ``re`` (the raw
+geodesic angle) and ``rotation_error_sym_deg`` the symmetry-aware one; ``translation_error_m`` its
+``te``. "ADD(-S) < 0.1 d": ADD-S for objects with any declared symmetry (discrete or continuous),
+else ADD, below 0.1 x the models_info diameter. The AUC is YCB-Video's as DenseFusion reports it:
+the ADD-S accuracy-threshold curve over thresholds 0 .. 0.1 m, integrated exactly over the
+sorted distances (:func:`auc_adds`). MSSD / MSPD recalls use BOP 2019's thresholds.
 """
 
 from __future__ import annotations
@@ -21,6 +29,12 @@ from .spatial import nearest_distances
 MSSD_THRESHOLD_FRACTIONS = np.round(np.arange(1, 11) * 0.05, 10)
 #: BOP 2019 MSPD thresholds in pixels for a 640-pixel-wide image (5, 10, ..., 50).
 MSPD_THRESHOLDS_PX_AT_640 = np.arange(1, 11) * 5.0
+#: points x symmetries transformed at once in MSSD / MSPD (bounds the memory to ~ 50 MB a step)
+_CHUNK_POINTS = 2_000_000
+#: largest probe subset (points whose maxima bound MSSD / MSPD from below) without scipy
+_PROBE_POINTS = 1024
+#: probe points of the first, coarsest bound
+_FEW_PROBES = 48
 
 
 def _fixed(x, shapes: tuple, name: str) -> np.ndarray:
@@ -62,7 +76,8 @@ def _nearest_m(query: np.ndarray, points: np.ndarray) -> np.ndarray:
         from scipy.spatial import cKDTree  # optional (the `cv` extra): not needed to serve
     except ImportError:
         return nearest_distances(query, points)
-    return cKDTree(points).query(query, k=1)[0]
+    # exact nearest distances with any tree layout; this one builds fastest
+    return cKDTree(points, balanced_tree=False, compact_nodes=False).query(query, k=1)[0]
 
 
 def _transform(points_m: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -128,9 +143,56 @@ def auc_adds(distances_m, max_threshold_m: float = 0.1) -> float:
 
 
 def rotation_error_deg(R_est, R_gt) -> Union[float, np.ndarray]:
-    """Return the geodesic rotation error in degrees, in [0, 180] (batched over (..., 3, 3))."""
+    """Return the geodesic rotation error in degrees, in [0, 180] (batched over (..., 3, 3)):
+    bop_toolkit's ``re``, blind to symmetries (:func:`rotation_error_sym_deg` is not)."""
     err = geodesic_angle_deg(R_est, R_gt)
     return float(err) if np.ndim(err) == 0 else err
+
+
+def _angle_between_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle in degrees between vectors (..., 3), as atan2(|a x b|, a . b): accurate near 0."""
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
+
+
+def _geodesic_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+    """Geodesic angle (degrees) between (..., 3, 3) rotations, atan2 form (accurate near 0 and
+    180: sin from the skew part of R_a^T R_b, cos from its trace)."""
+    M = np.swapaxes(R_a, -1, -2) @ R_b
+    skew = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0],
+                     M[..., 1, 0] - M[..., 0, 1]], axis=-1)
+    return np.degrees(np.arctan2(0.5 * np.linalg.norm(skew, axis=-1),
+                                 0.5 * (np.trace(M, axis1=-2, axis2=-1) - 1.0)))
+
+
+def rotation_error_sym_deg(R_est, R_gt, syms_R=None, axes=None) -> float:
+    """Return the symmetry-aware rotation error in degrees, in [0, 180].
+
+    - No symmetry: the geodesic angle between R_est and R_gt.
+    - Discrete symmetries only: min over S in ``syms_R`` of the geodesic angle between R_est and
+      R_gt R_S (the poses the object cannot be told apart from).
+    - A continuous symmetry about axis a (object frame): the rotation about a is unobservable,
+      so the error is the angle between the axis in the camera frame as estimated and as true,
+      min over the discrete symmetries S (flips: a 180 deg turn that maps a to -a makes the
+      axis' sign irrelevant): min_S angle(R_gt a, R_est R_S^T a). This is exactly
+      min over theta of the geodesic angle between R_est and R_gt R_a(theta) R_S. With several
+      continuous axes, the minimum over the axes.
+
+    Args:
+        R_est, R_gt: (3, 3) object -> camera rotations.
+        syms_R: (K, 3, 3) discrete symmetry rotations with the identity (None: identity only);
+            without ``axes`` this may also be a full discretised set (continuous ones sampled).
+        axes: (C, 3) continuous-symmetry axes in the object frame (None or empty: none).
+    """
+    R_est = _fixed(R_est, ((3, 3),), "R_est")
+    R_gt = _fixed(R_gt, ((3, 3),), "R_gt")
+    sr, _ = _symmetries(syms_R, None)
+    ax = np.zeros((0, 3)) if axes is None else np.asarray(axes, np.float64).reshape(-1, 3)
+    if len(ax) == 0:
+        return float(_geodesic_deg(R_est, R_gt @ sr).min())
+    ax = ax / np.linalg.norm(ax, axis=1, keepdims=True)
+    true_axes = ax @ R_gt.T                                               # (C, 3): R_gt a
+    est_axes = np.einsum("ij,sjk,ck->sci", R_est, np.swapaxes(sr, 1, 2), ax)  # (S, C, 3): R_est S^T a
+    return float(_angle_between_deg(est_axes, true_axes[None]).min())
 
 
 def translation_error_m(t_est, t_gt) -> Union[float, np.ndarray]:
@@ -174,43 +236,118 @@ def _symmetries(syms_R, syms_t):
     return sr, st
 
 
-def _max_over_points_min_over_syms(R_est, t_est, R_gt, t_gt, points_m, syms_R, syms_t, proj):
-    """min over symmetries S of max_p ||proj(pose_est p) - proj(pose_gt S p)||."""
+def probe_indices(points_m) -> np.ndarray:
+    """Indices of the points that bound MSSD / MSPD from below: the convex hull's vertices where
+    scipy is installed (for MSSD the bound is then exact: a point distance between two rigid
+    poses is convex in the point, so its maximum over the points is attained on the hull), else
+    the extreme points along 13 directions and an even subset, at most ~1000 points.
+
+    Any subset gives the same MSSD / MSPD; only the speed depends on it.
+    """
+    pts = _points(points_m, "points_m")
+    try:
+        from scipy.spatial import ConvexHull, QhullError  # optional (the `cv` extra)
+    except ImportError:
+        ConvexHull = None
+    if ConvexHull is not None and len(pts) > 4:
+        try:
+            return np.sort(ConvexHull(pts).vertices).astype(np.int64)
+        except (QhullError, ValueError):  # flat or degenerate point sets
+            pass
+    dirs = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0], [1, 0, 1], [1, 0, -1],
+                     [0, 1, 1], [0, 1, -1], [1, 1, 1], [1, 1, -1], [1, -1, 1], [1, -1, -1]], np.float64)
+    proj = pts @ dirs.T
+    extremes = np.concatenate([proj.argmin(axis=0), proj.argmax(axis=0)])
+    even = np.linspace(0, len(pts) - 1, min(len(pts), _PROBE_POINTS)).astype(np.int64)
+    return np.unique(np.concatenate([extremes, even]))
+
+
+def _sym_maxima(R_sym, t_sym, pts, est, proj) -> np.ndarray:
+    """(S,) max over the points of ||proj(R_sym p + t_sym) - est||, chunked over symmetries."""
+    chunk = max(1, _CHUNK_POINTS // len(pts))
+    out = np.empty(len(R_sym))
+    for i in range(0, len(R_sym), chunk):
+        Rc = R_sym[i:i + chunk]
+        # one matrix product for the chunk: columns 3s .. 3s+2 of W are R_s^T, so row n of
+        # pts @ W holds (R_s p_n) for every s
+        W = np.swapaxes(Rc, 1, 2).transpose(1, 0, 2).reshape(3, 3 * len(Rc))
+        gt = proj((pts @ W).reshape(len(pts), len(Rc), 3) + t_sym[i:i + chunk])  # (N, s, D)
+        d = gt - est[:, None, :]
+        sq = d[..., 0] * d[..., 0]
+        for k in range(1, d.shape[-1]):
+            sq += d[..., k] * d[..., k]
+        out[i:i + chunk] = np.sqrt(sq.max(axis=0))  # sqrt is monotone: the max of the norms
+    return out
+
+
+def _max_over_points_min_over_syms(R_est, t_est, R_gt, t_gt, points_m, syms_R, syms_t, proj,
+                                   probe_idx=None):
+    """min over symmetries S of max_p ||proj(pose_est p) - proj(pose_gt S p)|| (bop_toolkit's
+    loop), computed exactly by branch and bound: a maximum over a subset of the points is a lower
+    bound of the maximum over all of them. The symmetries are bounded over a few probe points,
+    then, in increasing order of that bound, over the probe (``probe_idx``), then over every
+    point, until the next bound is no lower than the best full maximum (no symmetry left out
+    could beat it)."""
     R_est, t_est, R_gt, t_gt = _pose_pair(R_est, t_est, R_gt, t_gt)
     pts = _points(points_m, "points_m")
     sr, st = _symmetries(syms_R, syms_t)
     est = proj(_transform(pts, R_est, t_est))  # (N, D)
     R_sym = R_gt @ sr  # (S, 3, 3): the GT pose composed with each symmetry
     t_sym = st @ R_gt.T + t_gt  # (S, 3)
-    chunk = max(1, 2_000_000 // len(pts))  # bound memory to ~ 2e6 points per step
-    best = np.inf
-    for i in range(0, len(sr), chunk):
-        gt = proj(np.einsum("sij,nj->sni", R_sym[i:i + chunk], pts) + t_sym[i:i + chunk, None])
-        best = min(best, float(np.linalg.norm(gt - est, axis=-1).max(axis=-1).min()))
+    if len(sr) == 1:
+        return float(_sym_maxima(R_sym, t_sym, pts, est, proj)[0])
+    probe = probe_indices(pts) if probe_idx is None else np.asarray(probe_idx, np.int64)
+    few = probe[np.linspace(0, len(probe) - 1, min(len(probe), _FEW_PROBES)).astype(np.int64)]
+    levels = [few, probe, None]  # None: every point
+
+    def maxima(sel, level):
+        idx = levels[level]
+        return _sym_maxima(R_sym[sel], t_sym[sel], pts if idx is None else pts[idx],
+                           est if idx is None else est[idx], proj)
+
+    bound = maxima(np.arange(len(sr)), 0)
+    order = np.argsort(bound, kind="stable")
+    best, start, size = np.inf, 0, 1
+    while start < len(order) and bound[order[start]] < best:
+        sel = order[start:start + size]
+        for level in (1, 2):
+            sel = sel[bound[sel] < best]
+            if not len(sel):
+                break
+            bound[sel] = maxima(sel, level)
+        if len(sel):
+            best = min(best, float(bound[sel].min()))
+        start, size = start + size, min(2 * size, 64)
     return best
 
 
-def mssd_m(R_est, t_est, R_gt, t_gt, points_m, syms_R=None, syms_t=None) -> float:
+def mssd_m(R_est, t_est, R_gt, t_gt, points_m, syms_R=None, syms_t=None, probe_idx=None) -> float:
     """Return MSSD in metres: min over symmetries of the max 3D point distance (BOP 2019).
 
-    e = min_{S in syms} max_p ||(R_est p + t_est) - (R_gt (R_S p + t_S) + t_gt)||.
+    e = min_{S in syms} max_p ||(R_est p + t_est) - (R_gt (R_S p + t_S) + t_gt)||, bop_toolkit's
+    ``mssd`` (computed without scoring every symmetry over every point: see
+    :func:`probe_indices`; the value is the same).
 
     Args:
         R_est, R_gt: (3, 3); t_est, t_gt: (3,) or (3, 1), metres.
         points_m: (N, 3) model points (BOP uses the eval-model vertices), metres.
         syms_R: (S, 3, 3) symmetry rotations, identity included by the caller (None: identity).
         syms_t: (S, 3) symmetry offsets in metres (BOP's are mm: convert first; None: zeros).
+        probe_idx: indices of points_m for the lower bounds (None: :func:`probe_indices`; pass
+            them precomputed when scoring many poses of one object).
     """
     return _max_over_points_min_over_syms(
-        R_est, t_est, R_gt, t_gt, points_m, syms_R, syms_t, lambda x: x)
+        R_est, t_est, R_gt, t_gt, points_m, syms_R, syms_t, lambda x: x, probe_idx)
 
 
-def mspd_px(R_est, t_est, R_gt, t_gt, points_m, K, syms_R=None, syms_t=None) -> float:
+def mspd_px(R_est, t_est, R_gt, t_gt, points_m, K, syms_R=None, syms_t=None,
+            probe_idx=None) -> float:
     """Return MSPD in pixels: min over symmetries of the max 2D projection distance (BOP 2019).
 
     e = min_{S in syms} max_p ||pi(K, R_est p + t_est) - pi(K, R_gt (R_S p + t_S) + t_gt)||,
-    pi = perspective projection with intrinsics K. Args as :func:`mssd_m` plus
-    K: (3, 3) camera intrinsics in pixels. Points must lie in front of the camera.
+    pi = perspective projection with intrinsics K (bop_toolkit's ``mspd``). Args as
+    :func:`mssd_m` plus K: (3, 3) camera intrinsics in pixels. Points must lie in front of the
+    camera.
     """
     Km = _fixed(K, ((3, 3),), "K")
 
@@ -219,7 +356,7 @@ def mspd_px(R_est, t_est, R_gt, t_gt, points_m, K, syms_R=None, syms_t=None) -> 
         return uvw[..., :2] / uvw[..., 2:3]
 
     return _max_over_points_min_over_syms(
-        R_est, t_est, R_gt, t_gt, points_m, syms_R, syms_t, project)
+        R_est, t_est, R_gt, t_gt, points_m, syms_R, syms_t, project, probe_idx)
 
 
 def _mean_recall(errors, errors_name, scale, scale_name, thresholds_at_scale_1) -> float:
@@ -262,19 +399,25 @@ def mspd_recall(errors_px, image_width_px) -> float:
 
 @dataclass
 class PoseErrorRecord:
-    """Errors of one pose estimate against its ground truth (metres, degrees, pixels)."""
+    """Errors of one pose estimate against its ground truth (metres, degrees, pixels).
+
+    ``re_deg`` is the symmetry-aware rotation error (:func:`rotation_error_sym_deg`; equal to
+    the geodesic angle for an object without symmetry); ``re_raw_deg`` the raw geodesic angle
+    (bop_toolkit's ``re``), where the producer recorded it.
+    """
 
     obj_id: Union[int, str]
     adds_m: float          # ADD-S, metres
     add_m: float           # ADD, metres
     symmetric: bool        # use ADD-S for "ADD(-S)"
     diameter_m: float      # object diameter, metres
-    re_deg: float          # rotation error, degrees
+    re_deg: float          # rotation error, degrees, symmetry-aware
     te_m: float            # translation error, metres
     mssd_m: Optional[float] = None
     mspd_px: Optional[float] = None
     image_width_px: float = 640.0  # for the MSPD thresholds
     visib_fract: Optional[float] = None
+    re_raw_deg: Optional[float] = None  # raw geodesic rotation error, degrees
 
     @property
     def add_or_adds_m(self) -> float:
@@ -282,11 +425,12 @@ class PoseErrorRecord:
         return self.adds_m if self.symmetric else self.add_m
 
 
-#: Column key -> markdown header (with units), in display order.
+#: Column key -> markdown header (with units), in display order. "RE sym.": the rotation error
+#: is symmetry-aware (``PoseErrorRecord.re_deg``), not bop_toolkit's raw ``re``.
 HEADERS = {
     "obj_id": "object", "n": "n", "adds_auc": "ADD-S AUC (%, 0-10 cm)",
     "adds_lt_2cm": "ADD-S < 2 cm (%)", "add_s_lt_0_1d": "ADD(-S) < 0.1 d (%)",
-    "re_mean_deg": "RE mean (deg)", "re_median_deg": "RE median (deg)",
+    "re_mean_deg": "RE sym. mean (deg)", "re_median_deg": "RE sym. median (deg)",
     "te_mean_mm": "TE mean (mm)", "mssd_recall": "MSSD recall (%)",
     "mspd_recall": "MSPD recall (%)",
 }
@@ -340,9 +484,11 @@ def summarize(records: Iterable[Union[PoseErrorRecord, Mapping]],
               min_visib_fract: Optional[float] = None) -> SummaryTable:
     """Return a :class:`SummaryTable` of per-object metrics plus a 'mean over objects' row.
 
-    Columns: n, ADD-S AUC (0-10 cm, %), ADD-S < 2 cm (%), ADD(-S) < 0.1 diameter (%; ADD-S
-    for symmetric objects), mean / median rotation error (deg), mean translation error (mm),
-    and MSSD / MSPD recall (%) when some record carries ``mssd_m`` / ``mspd_px``.
+    Columns: n, ADD-S AUC (%; YCB-Video's as DenseFusion reports it: thresholds 0 .. 0.1 m,
+    exact integration over the sorted distances, :func:`auc_adds`), ADD-S < 2 cm (%),
+    ADD(-S) < 0.1 diameter (%; ADD-S for objects with any symmetry), mean / median
+    symmetry-aware rotation error (deg, ``re_deg``), mean translation error (mm), and MSSD / MSPD
+    recall (%) when some record carries ``mssd_m`` / ``mspd_px``.
 
     Args:
         records: PoseErrorRecord instances or mappings with the same keys.

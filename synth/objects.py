@@ -2,10 +2,16 @@
 
 Each object is prepared once per dataset: loaded, rotated so a symmetry axis (if any) is z,
 scaled to its real size, centred on its bounding-box centre (the BOP convention), and written
-twice from the SAME vertices: an OBJ in metres that pybullet renders (with its texture, if any)
-and a BOP PLY in millimetres with vertex colours. The pybullet body's link frame is the model
-frame (visual and collision frames are identity, inertial frame at the origin), so the body pose
-pybullet reports is the ground-truth model pose, with no centre-of-mass offset to undo.
+from the SAME surface: an OBJ in metres that pybullet renders (with its texture, if any), next
+to it the same mesh as a PLY in millimetres (``models_sim/obj_X/obj_X.ply``, for the generator's
+silhouettes), and the BOP PLY in millimetres with vertex colours, re-triangulated with dense,
+near-uniform vertices (no edge longer than MODEL_MAX_EDGE_M = 3 mm: 7,500-28,500 vertices per
+demo object) so that vertex-based metrics (ADD, ADD-S, MSSD, MSPD over the model's vertices, as
+bop_toolkit scores them) weigh the whole surface evenly. The subdivision keeps the original
+vertices and puts every new one on an original triangle (colours interpolated linearly), so the
+surface, the diameter and the bounding box are unchanged. The pybullet body's link frame is the
+model frame (visual and collision frames are identity, inertial frame at the origin), so the body
+pose pybullet reports is the ground-truth model pose, with no centre-of-mass offset to undo.
 """
 
 from __future__ import annotations
@@ -18,10 +24,12 @@ import pybullet_data
 import trimesh
 
 from posecore.bop.models import ModelInfo, write_models_info
-from posecore.mesh import mesh_diameter
+from posecore.mesh import mesh_diameter, subdivide_to_edge_length, weld_vertices
 from posecore.ply import write_ply
 
 DATA = Path(pybullet_data.getDataPath())
+#: the longest triangle edge of the BOP models (models/obj_*.ply), metres
+MODEL_MAX_EDGE_M = 0.003
 
 
 @dataclass(frozen=True)
@@ -99,6 +107,23 @@ def vertex_colors_rgb(mesh: trimesh.Trimesh) -> np.ndarray:
     return np.asarray(visual.vertex_colors)[:, :3].astype(np.uint8)
 
 
+def dense_model(mesh: trimesh.Trimesh, max_edge_m: float = MODEL_MAX_EDGE_M):
+    """Returns the BOP model of a prepared mesh: (vertices_m (V, 3), faces (F, 3), normals (V, 3),
+    colours (V, 3) uint8), re-triangulated so no edge is longer than ``max_edge_m`` (metres).
+
+    ``posecore.mesh.subdivide_to_edge_length`` keeps the surface and the original vertices
+    (first); colours are interpolated linearly and rounded once; vertices that then coincide in
+    position and colour (copies at texture seams and split-normal corners) are merged; normals
+    are the area-weighted face normals of the new mesh (trimesh's vertex normals).
+    """
+    v, f, attrs = subdivide_to_edge_length(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces),
+                                           max_edge_m, {"colors": vertex_colors_rgb(mesh)})
+    colors = np.clip(np.round(attrs["colors"]), 0, 255).astype(np.uint8)
+    v, f, attrs, _ = weld_vertices(v, f, {"colors": colors})
+    normals = np.asarray(trimesh.Trimesh(v, f, process=False).vertex_normals)
+    return v, f, normals, attrs["colors"]
+
+
 def symmetries_mm(obj: DemoObject) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
     """Returns (discrete 4x4 transforms in mm, continuous (axis, offset_mm)) as BOP declares them."""
     def rot(axis: int) -> np.ndarray:
@@ -123,8 +148,14 @@ def symmetries_mm(obj: DemoObject) -> tuple[list[np.ndarray], list[tuple[np.ndar
     return [], []
 
 
-def write_demo_models(dataset_root: Path, objects: tuple[DemoObject, ...] = DEMO_OBJECTS) -> dict[int, Path]:
-    """Writes models/ (BOP PLY in mm + models_info.json) and models_sim/ (OBJ in metres).
+def write_demo_models(dataset_root: Path, objects: tuple[DemoObject, ...] = DEMO_OBJECTS,
+                      max_edge_m: float = MODEL_MAX_EDGE_M) -> dict[int, Path]:
+    """Writes models/ (dense BOP PLY in mm + models_info.json) and models_sim/ (per object the
+    OBJ in metres pybullet renders and the same mesh as a PLY in mm, ``obj_X/obj_X.ply``).
+
+    models_info.json (diameter, bounding box, symmetries) is computed from the prepared mesh, which
+    the dense PLY's surface equals. Rewriting the models of an existing dataset (``python -m
+    synth.cli --out D --models-only``) changes models/ only: the OBJ and its PLY are the same.
 
     Returns:
         obj_id -> the OBJ file pybullet should load for that object.
@@ -137,12 +168,14 @@ def write_demo_models(dataset_root: Path, objects: tuple[DemoObject, ...] = DEMO
     for obj in objects:
         mesh = prepare_mesh(obj)
         vertices_m = np.asarray(mesh.vertices, np.float64)
-        write_ply(models_dir / f"obj_{obj.obj_id:06d}.ply", vertices_m * 1000.0,
-                  np.asarray(mesh.faces), normals=np.asarray(mesh.vertex_normals),
-                  colors=vertex_colors_rgb(mesh))
         sim_path = sim_dir / f"obj_{obj.obj_id:06d}" / f"obj_{obj.obj_id:06d}.obj"
         sim_path.parent.mkdir(exist_ok=True)
+        write_ply(sim_path.with_suffix(".ply"), vertices_m * 1000.0, np.asarray(mesh.faces),
+                  normals=np.asarray(mesh.vertex_normals), colors=vertex_colors_rgb(mesh))
         mesh.export(sim_path, include_texture=True)
+        dense_v, dense_f, dense_n, dense_c = dense_model(mesh, max_edge_m)
+        write_ply(models_dir / f"obj_{obj.obj_id:06d}.ply", dense_v * 1000.0, dense_f, normals=dense_n,
+                  colors=dense_c)
         sim_paths[obj.obj_id] = sim_path
         lo, hi = vertices_m.min(0), vertices_m.max(0)
         disc, cont = symmetries_mm(obj)
@@ -162,3 +195,26 @@ def _mm_to_m(T_mm: np.ndarray) -> np.ndarray:
     T = np.array(T_mm, np.float64)
     T[:3, 3] /= 1000.0
     return T
+
+
+def rewrite_models(dataset_root: Path, obj_ids: list[int] | None = None) -> dict:
+    """(Re)writes models/ and models_sim/ of a dataset without rendering; returns a summary.
+
+    The objects are ``obj_ids``, else those the dataset's models_info.json lists, else all demo
+    objects. Scenes are not touched: their ground truth refers to the same surfaces.
+    """
+    info_path = Path(dataset_root) / "models" / "models_info.json"
+    if obj_ids is None and info_path.is_file():
+        from posecore.bop.models import read_models_info
+
+        obj_ids = sorted(read_models_info(info_path))
+    objects = tuple(o for o in DEMO_OBJECTS if obj_ids is None or o.obj_id in obj_ids)
+    unknown = sorted(set(obj_ids or ()) - {o.obj_id for o in objects})
+    if unknown or not objects:
+        raise ValueError(f"no demo object has the id(s) {unknown or obj_ids}")
+    write_demo_models(Path(dataset_root), objects)
+    from posecore.bop.models import load_model
+
+    return {"models_written": [o.obj_id for o in objects], "max_edge_mm": MODEL_MAX_EDGE_M * 1000.0,
+            "vertices": {o.obj_id: len(load_model(Path(dataset_root) / "models", o.obj_id).vertices)
+                         for o in objects}}

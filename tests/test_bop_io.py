@@ -13,6 +13,7 @@ from posecore.bop import (BopScene, BopSplit, CameraInfo, GtInfo, GtPose, ModelI
                           read_results_csv, read_scene_camera, read_scene_gt, read_scene_gt_info,
                           write_models_info, write_results_csv, write_scene_camera,
                           write_scene_gt, write_scene_gt_info)
+from posecore.bop.scene import TargetFilter
 from posecore.bop.results import HEADER
 from posecore.symmetry import symmetry_transformations
 
@@ -301,3 +302,67 @@ def test_imageio_errors_and_bytes(tmp_path):
         imageio.decode_rgb(b"garbage")
     with pytest.raises(ValueError, match="65535"):
         imageio.write_depth(tmp_path / "e.png", np.array([[70000.0]]))
+
+
+# ----------------------------------------------------------------------------- scene_gt_info from masks
+def _strip_gt_info(fx, drop) -> None:
+    """Rewrites the fixture's scene_gt_info.json without the fields in ``drop``."""
+    raw = {str(i): [{k: v for k, v in e.items() if k not in drop} for e in lst] for i, lst in fx.gt_infos.items()}
+    (fx.scene_dir / "scene_gt_info.json").write_text(json.dumps(raw))
+
+
+def _expected(fx, im_id):
+    return [GtInfo(tuple(e["bbox_obj"]), tuple(e["bbox_visib"]), e["px_count_all"], e["px_count_valid"],
+                   e["px_count_visib"], e["visib_fract"]) for e in fx.gt_infos[im_id]]
+
+
+@pytest.mark.parametrize("drop", [("visib_fract",), ("px_count_visib", "bbox_visib"),
+                                  ("px_count_all", "bbox_obj", "px_count_valid", "visib_fract"), "file"])
+def test_missing_gt_info_fields_are_derived_from_the_masks(tmp_path, drop):
+    fx = write_ycbv_like(tmp_path / "ycbv")
+    if drop == "file":
+        (fx.scene_dir / "scene_gt_info.json").unlink()
+    else:
+        _strip_gt_info(fx, drop)
+    sc = BopScene(fx.scene_dir)
+    for im_id in fx.im_ids:
+        got = sc.gt_info(im_id)
+        want = _expected(fx, im_id)
+        for g, w in zip(got, want):
+            assert (g.bbox_obj_xywh, g.bbox_visib_xywh, g.px_count_all, g.px_count_valid, g.px_count_visib) == \
+                (w.bbox_obj_xywh, w.bbox_visib_xywh, w.px_count_all, w.px_count_valid, w.px_count_visib)
+            assert abs(g.visib_fract - w.visib_fract) < 1e-12
+    visible = list(BopSplit(fx.root, "test").targets(min_visib_fract=0.5))
+    assert {t.obj_id for t in visible} == {13}
+
+
+def test_underivable_gt_info_is_a_one_line_error_naming_file_and_field(tmp_path):
+    fx = write_ycbv_like(tmp_path / "ycbv")
+    _strip_gt_info(fx, ("visib_fract", "px_count_visib"))
+    (fx.scene_dir / "mask_visib" / "000001_000000.png").unlink()
+    with pytest.raises(ValueError) as e:
+        BopScene(fx.scene_dir).gt_info(1)
+    msg = str(e.value)
+    assert "\n" not in msg and "scene_gt_info.json image 1 gt 0" in msg and "'px_count_visib'" in msg
+    assert "mask_visib/000001_000000.png" in msg
+    # no file and no masks: the filter that needs them names the file and the field
+    (fx.scene_dir / "scene_gt_info.json").unlink()
+    import shutil
+
+    shutil.rmtree(fx.scene_dir / "mask_visib")
+    split = BopSplit(fx.root, "test")
+    assert [t.info for t in split.targets()] == [None] * 4  # nothing to filter: no info needed
+    with pytest.raises(ValueError, match=r"scene_gt_info.json: no entry for image 1 gt 0 .*'visib_fract'"):
+        split.counted_targets(TargetFilter())
+
+
+def test_target_filter_is_one_definition_with_reasons(ycbv):
+    split = BopSplit(ycbv.root, "test")
+    counted, skipped = split.counted_targets()  # visib_fract >= 0.1 and >= 100 visible px
+    assert [(t.im_id, t.obj_id) for t in counted] == [(1, 13), (2, 13)]
+    assert dict(skipped) == {"px_count_visib < 100": 2}  # the mostly occluded object 16
+    everything, none_skipped = split.counted_targets(TargetFilter.everything())
+    assert len(everything) == 4 and not none_skipped
+    strict, why = split.counted_targets(TargetFilter(0.5, None))
+    assert [t.obj_id for t in strict] == [13, 13] and dict(why) == {"visib_fract < 0.5": 2}
+    assert TargetFilter().reasons() == ["visib_fract < 0.1", "px_count_visib < 100"]

@@ -2,10 +2,21 @@
 
 Layout: ``<root>/<split>/<scene_id:06d>/{rgb|gray,depth,mask,mask_visib}/...``. Everything
 returned is in metres (``t_m``, ``depth_m``); the writers produce BOP's millimetres.
+
+A scene whose ``scene_gt_info.json`` lacks fields, or is missing, gets them from its masks, as
+bop_toolkit's ``calc_gt_info`` computes them: ``mask_visib`` gives px_count_visib and bbox_visib,
+``mask`` px_count_all and bbox_obj, ``mask`` and the depth image px_count_valid, and visib_fract
+= px_count_visib / px_count_all (0 when px_count_all is 0). What cannot be derived raises a
+one-line ``ValueError`` naming the file and the field.
+
+Which instances count (are estimated by the batch client and scored by the evaluators) is one
+definition, ``TargetFilter``: visib_fract >= 0.1 and >= 100 visible pixels by default, the
+selection ``model.crops.extract_crops`` trains and evaluates on.
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -18,10 +29,16 @@ from posecore.fileio import atomic_write_text
 from posecore.imageio import read_depth, read_mask, read_rgb
 
 __all__ = ["CameraInfo", "GtPose", "GtInfo", "Target", "TestTarget", "BopScene", "BopSplit",
-           "read_scene_camera", "read_scene_gt", "read_scene_gt_info", "read_test_targets",
-           "write_scene_camera", "write_scene_gt", "write_scene_gt_info"]
+           "TargetFilter", "read_scene_camera", "read_scene_gt", "read_scene_gt_info",
+           "read_test_targets", "write_scene_camera", "write_scene_gt", "write_scene_gt_info",
+           "GT_INFO_FIELDS", "MIN_VISIB_FRACT", "MIN_PX_VISIB"]
 
 MM_PER_M = 1000.0
+#: the fields of a scene_gt_info.json entry
+GT_INFO_FIELDS = ("bbox_obj", "bbox_visib", "px_count_all", "px_count_valid", "px_count_visib", "visib_fract")
+#: the instances that count by default: model.crops.extract_crops' selection (BOP also uses 0.1)
+MIN_VISIB_FRACT = 0.1
+MIN_PX_VISIB = 100
 _RGB_DIRS = ("rgb", "gray")
 _RGB_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 _DEPTH_EXTS = (".png", ".tif", ".tiff")
@@ -80,6 +97,63 @@ class Target:
     inst_count: int | None = None
 
 
+@dataclass(frozen=True)
+class TargetFilter:
+    """Which ground-truth instances count: the one definition the batch client (what it sends),
+    ``clients.evaluate`` and ``model.crops`` (what they score) share.
+
+    An instance counts if its visib_fract >= ``min_visib_fract`` and its px_count_visib >=
+    ``min_px_visib`` (``scene_gt_info.json``, or derived from the masks); None switches a test
+    off. Instances without ground truth (a private test set) are not filtered.
+    """
+
+    min_visib_fract: float | None = MIN_VISIB_FRACT
+    min_px_visib: int | None = MIN_PX_VISIB
+
+    @classmethod
+    def everything(cls) -> "TargetFilter":
+        """The filter that keeps every instance."""
+        return cls(None, None)
+
+    @property
+    def active(self) -> bool:
+        return self.min_visib_fract is not None or self.min_px_visib is not None
+
+    def reasons(self) -> list[str]:
+        """The skip reasons this filter can give, in the order they are tested."""
+        out = []
+        if self.min_visib_fract is not None:
+            out.append(f"visib_fract < {self.min_visib_fract:g}")
+        if self.min_px_visib is not None:
+            out.append(f"px_count_visib < {self.min_px_visib}")
+        return out
+
+    def skip_reason(self, target: Target) -> str | None:
+        """Returns why ``target`` does not count (e.g. "visib_fract < 0.1"), or None if it counts."""
+        if not self.active or target.pose is None:
+            return None
+        info = target.info
+        if info is None:
+            raise ValueError(f"scene {target.scene_id} image {target.im_id} gt {target.gt_idx}: "
+                             f"no scene_gt_info.json entry and no masks to derive it from")
+        if self.min_visib_fract is not None and info.visib_fract < self.min_visib_fract:
+            return f"visib_fract < {self.min_visib_fract:g}"
+        if self.min_px_visib is not None and info.px_count_visib < self.min_px_visib:
+            return f"px_count_visib < {self.min_px_visib}"
+        return None
+
+    def split(self, targets) -> tuple[list[Target], Counter]:
+        """Returns (the targets that count, Counter of skip reason -> instances skipped)."""
+        kept, skipped = [], Counter()
+        for t in targets:
+            why = self.skip_reason(t)
+            if why is None:
+                kept.append(t)
+            else:
+                skipped[why] += 1
+        return kept, skipped
+
+
 # ----------------------------------------------------------------------------- parsing
 def _int_keys(raw, path) -> dict:
     if not isinstance(raw, dict):
@@ -128,17 +202,30 @@ def read_scene_gt(path) -> dict[int, list[GtPose]]:
     return out
 
 
+def _gt_info(e: dict) -> GtInfo:
+    return GtInfo(bbox_obj_xywh=tuple(int(x) for x in e["bbox_obj"]),
+                  bbox_visib_xywh=tuple(int(x) for x in e["bbox_visib"]),
+                  px_count_all=int(e["px_count_all"]), px_count_valid=int(e["px_count_valid"]),
+                  px_count_visib=int(e["px_count_visib"]), visib_fract=float(e["visib_fract"]))
+
+
+def mask_bbox_xywh(mask: np.ndarray) -> list[int]:
+    """BOP's box of a mask, [x, y, w, h] in pixels; [-1, -1, -1, -1] for an empty mask."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return [-1, -1, -1, -1]
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+
+
 def read_scene_gt_info(path) -> dict[int, list[GtInfo]]:
+    """``scene_gt_info.json`` -> {im_id: [GtInfo per gt]}, every field required (``BopScene``
+    derives missing ones from the masks)."""
     out = {}
     for im_id, lst in sorted(_int_keys(load_json(path), path).items()):
         infos = []
         for gt_idx, e in enumerate(lst):
             try:
-                infos.append(GtInfo(
-                    bbox_obj_xywh=tuple(int(x) for x in e["bbox_obj"]),
-                    bbox_visib_xywh=tuple(int(x) for x in e["bbox_visib"]),
-                    px_count_all=int(e["px_count_all"]), px_count_valid=int(e["px_count_valid"]),
-                    px_count_visib=int(e["px_count_visib"]), visib_fract=float(e["visib_fract"])))
+                infos.append(_gt_info(e))
             except (KeyError, TypeError, ValueError) as err:
                 raise ValueError(f"{path} image {im_id} gt {gt_idx}: missing or bad field "
                                  f"{err}") from None
@@ -215,11 +302,6 @@ class BopScene:
         p = self.dir / "scene_gt.json"
         return read_scene_gt(p) if p.is_file() else {}
 
-    @cached_property
-    def gt_infos(self) -> dict[int, list[GtInfo]] | None:
-        p = self.dir / "scene_gt_info.json"
-        return read_scene_gt_info(p) if p.is_file() else None
-
     @property
     def has_gt(self) -> bool:
         return (self.dir / "scene_gt.json").is_file()
@@ -236,10 +318,103 @@ class BopScene:
     def gt(self, im_id: int) -> list[GtPose]:
         return self.gts.get(int(im_id), [])
 
+    @property
+    def gt_info_path(self) -> Path:
+        return self.dir / "scene_gt_info.json"
+
+    @cached_property
+    def _gt_info_raw(self) -> dict | None:
+        p = self.gt_info_path
+        return _int_keys(load_json(p), p) if p.is_file() else None
+
+    @cached_property
+    def _gt_info_cache(self) -> dict:
+        return {}
+
+    @property
+    def gt_infos(self) -> dict[int, list[GtInfo]] | None:
+        """{im_id: [GtInfo]} for every image with ground truth (fields missing from the file are
+        derived from the masks); None when there is neither a scene_gt_info.json nor masks."""
+        if self._gt_info_raw is None and not (self.dir / "mask_visib").is_dir():
+            return None
+        return {im_id: self.gt_info(im_id) for im_id in sorted(set(self.gts) | set(self._gt_info_raw or {}))}
+
+    def has_gt_info(self, im_id: int) -> bool:
+        """True if the image's GtInfo can be had: from the file or from its masks."""
+        raw = self._gt_info_raw
+        if raw is not None and int(im_id) in raw:
+            return True
+        return bool(self.gt(im_id)) and (self.dir / "mask_visib").is_dir()
+
     def gt_info(self, im_id: int) -> list[GtInfo]:
-        if self.gt_infos is None:
-            raise FileNotFoundError(f"no scene_gt_info.json in {self.dir}")
-        return self.gt_infos.get(int(im_id), [])
+        """The image's GtInfo, one per scene_gt.json instance: from scene_gt_info.json, with
+        missing fields (or a missing file) derived from the masks (see the module docstring)."""
+        im_id = int(im_id)
+        cache = self._gt_info_cache
+        if im_id not in cache:
+            raw = self._gt_info_raw
+            if raw is None and not (self.dir / "mask_visib").is_dir():
+                raise FileNotFoundError(f"no scene_gt_info.json in {self.dir}")
+            entries = (raw or {}).get(im_id)
+            n = max(len(self.gt(im_id)), len(entries or []))
+            cache[im_id] = [self._info_entry(im_id, k, entries[k] if entries and k < len(entries) else None)
+                            for k in range(n)]
+        return cache[im_id]
+
+    def _info_entry(self, im_id: int, gt_idx: int, entry) -> GtInfo:
+        """One GtInfo from a scene_gt_info.json entry (None: absent), missing fields from masks."""
+        where = f"{self.gt_info_path} image {im_id} gt {gt_idx}"
+        if entry is not None and not isinstance(entry, dict):
+            raise ValueError(f"{where}: expected an object, got {type(entry).__name__}")
+        e = dict(entry or {})
+        missing = [k for k in GT_INFO_FIELDS if k not in e]
+        if not missing:
+            try:
+                return _gt_info(e)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"{where}: bad field ({err})") from None
+        derived = self._derive(im_id, gt_idx, missing, e, where)
+        e.update(derived)
+        try:
+            return _gt_info(e)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{where}: bad field ({err})") from None
+
+    def _derive(self, im_id: int, gt_idx: int, missing: list, e: dict, where: str) -> dict:
+        """The missing scene_gt_info fields of one instance, from its masks (and depth)."""
+        out: dict = {}
+        need_visib = {"px_count_visib", "bbox_visib"} & set(missing) or (
+            "visib_fract" in missing and "px_count_visib" not in e)
+        need_full = {"px_count_all", "bbox_obj", "px_count_valid"} & set(missing) or (
+            "visib_fract" in missing and "px_count_all" not in e)
+
+        def load(visib: bool, field: str) -> np.ndarray:
+            p = self.mask_path(im_id, gt_idx, visib=visib)
+            if not p.is_file():
+                raise ValueError(f"{where}: no '{field}', and no {p} to derive it from")
+            return read_mask(p)
+
+        if need_visib:
+            field = next(f for f in ("px_count_visib", "bbox_visib", "visib_fract") if f in missing)
+            mv = load(True, field)
+            out.setdefault("px_count_visib", int(mv.sum()))
+            out.setdefault("bbox_visib", mask_bbox_xywh(mv))
+        if need_full:
+            field = next(f for f in ("px_count_all", "bbox_obj", "px_count_valid", "visib_fract") if f in missing)
+            m = load(False, field)
+            out["px_count_all"], out["bbox_obj"] = int(m.sum()), mask_bbox_xywh(m)
+            if "px_count_valid" in missing:
+                try:
+                    depth = self.depth_raw(im_id)
+                except FileNotFoundError as err:
+                    raise ValueError(f"{where}: no 'px_count_valid', and no depth image to derive it "
+                                     f"from ({err})") from None
+                out["px_count_valid"] = int((m & (depth > 0)).sum())
+        if "visib_fract" in missing:
+            visib = int(e.get("px_count_visib", out.get("px_count_visib", 0)))
+            full = int(e.get("px_count_all", out.get("px_count_all", 0)))
+            out["visib_fract"] = visib / full if full > 0 else 0.0
+        return {k: v for k, v in out.items() if k in missing}
 
     # -- paths
     def rgb_path(self, im_id: int) -> Path:
@@ -322,7 +497,8 @@ class BopSplit:
 
         ``targets_file`` (e.g. ``default_targets_path``) restricts to its (scene, image, object)
         entries; images without ground truth then give one Target per entry with pose None.
-        ``min_visib_fract`` needs ``scene_gt_info.json``.
+        ``min_visib_fract`` needs ``scene_gt_info.json`` or the masks (see ``BopScene.gt_info``).
+        Use :meth:`counted_targets` for the shared definition of the instances that count.
         """
         objs = None if obj_ids is None else {int(o) for o in obj_ids}
         scenes = None if scene_ids is None else {int(s) for s in scene_ids}
@@ -346,7 +522,7 @@ class BopSplit:
                     if objs is None or obj_id in objs:
                         yield Target(sid, im_id, None, obj_id, None, None, count)
                 continue
-            infos = sc.gt_infos.get(im_id) if sc.gt_infos is not None else None
+            infos = sc.gt_info(im_id) if sc.has_gt_info(im_id) else None
             if min_visib_fract is not None and infos is None:
                 raise ValueError(f"min_visib_fract needs scene_gt_info.json for image {im_id} "
                                  f"in {sc.dir}")
@@ -360,3 +536,18 @@ class BopSplit:
                     continue
                 count = wanted[pose.obj_id] if wanted is not None else None
                 yield Target(sid, im_id, gt_idx, pose.obj_id, pose, info, count)
+
+    def counted_targets(self, flt: TargetFilter = TargetFilter(), obj_ids: Iterable[int] | None = None,
+                        targets_file=None, scene_ids: Iterable[int] | None = None
+                        ) -> tuple[list[Target], Counter]:
+        """Returns (the ground-truth instances that count under ``flt``, Counter of skip reason ->
+        instances skipped), in :meth:`targets` order. The batch client sends these and
+        ``clients.evaluate`` scores these (``TargetFilter``'s defaults, as ``model.crops``)."""
+        targets = list(self.targets(obj_ids=obj_ids, targets_file=targets_file, scene_ids=scene_ids))
+        for t in targets:
+            if flt.active and t.pose is not None and t.info is None:
+                sc = self.scene(t.scene_id)
+                field = "visib_fract" if flt.min_visib_fract is not None else "px_count_visib"
+                raise ValueError(f"{sc.gt_info_path}: no entry for image {t.im_id} gt {t.gt_idx} and no "
+                                 f"{sc.dir / 'mask_visib'} to derive '{field}' from")
+        return flt.split(targets)
