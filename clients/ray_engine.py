@@ -12,8 +12,12 @@ Same inputs, same math, same outputs as ``--engine http``:
   service's pipeline: ``service.pipeline.prepare_target`` (which calls
   ``posecore.preprocess.preprocess_crop``), ``run_network`` on ``service.network.OrtNetwork``
   (the pose graph with the cached object features, loaded by ``service.loader``) and
-  ``finish_target`` (de-normalisation, fit score, warnings). The answer body has the service's
-  ``PoseResponse`` shape, so ``clients.batch`` turns it into the same CSV rows and journal records.
+  ``finish_target`` (de-normalisation, the ICP refinement, fit score, warnings). The answer body has
+  the service's ``PoseResponse`` shape, so ``clients.batch`` turns it into the same CSV rows and
+  journal records. The ICP follows ``POSE_ICP`` in the driver's environment (the service's default,
+  ``on``, without it), with each object's ICP model built once per worker from the mesh in
+  ``<model-dir>/models`` (the copy the export writes and the service reads by default), else from
+  its cached points, as the service does.
 
 What differs from the HTTP path, in the journal (``results.jsonl``): ``url`` is null and
 ``engine`` is ``"ray"`` (HTTP records have no ``engine`` key); ``worker`` names the worker
@@ -103,6 +107,7 @@ def ray_config_from_args(args) -> RayConfig:
     if args.ray_batch_size < 1 or args.ray_threads < 1:
         raise ValueError("--ray-batch-size and --ray-threads must be >= 1")
     read_manifest(args.model_dir)  # ArtifactError (a ValueError) now, not in every worker
+    icp_mode()  # a bad POSE_ICP now, too
     import_ray()  # RayUnavailable now, before any output is opened
     return RayConfig(Path(args.model_dir), args.ray_address, args.ray_workers, args.ray_batch_size,
                      args.ray_threads)
@@ -127,19 +132,27 @@ def _error(status: int | None, code: str, detail: str, request_id: str | None = 
 class PoseWorkerState:
     """One worker's network and object catalogue, loaded as the service loads them."""
 
-    def __init__(self, model_dir, threads: int = 1, pose_variant: str = "fp32", seed: int = 0):
+    def __init__(self, model_dir, threads: int = 1, pose_variant: str = "fp32", seed: int = 0,
+                 icp: str | None = None):
         from service.catalog import ObjectCatalog
         from service.engine import EngineConfig
         from service.loader import load_export_objects, load_network
+        from service.pipeline import IcpConfig
 
         manifest = read_manifest(model_dir)
         verify_files(manifest)
         self.network = load_network(manifest, pose_variant, threads)
         cache = FeatureCache(manifest.path(manifest.features_dir), manifest.encoder_sha256, self.network.encode,
                              manifest.n_model, manifest.sampling_seed)
-        # No models folder: features are verified (encoder, sampling, checksum), never rebuilt on a worker.
-        self.catalog = ObjectCatalog(load_export_objects(manifest, cache, None))
-        self.config = EngineConfig()  # the service's defaults: warning limits, image and target limits
+        # No models folder: features are verified (encoder, sampling, checksum), never rebuilt on a worker;
+        # the folder's copy of the meshes is read for the ICP models only.
+        self.catalog = ObjectCatalog(load_export_objects(manifest, cache, None,
+                                                         icp_models_dir=Path(manifest.root) / "models"))
+        # the service's defaults: warning limits, image and target limits, ICP
+        self.config = EngineConfig(icp=IcpConfig(icp_mode(icp)))
+        if self.config.icp.mode != "off":
+            for e in self.catalog.entries():
+                e.icp_model()  # once per object and worker, as the service does at load
         self.seed = int(seed)
         self.network.warm_up((1,))
 
@@ -194,7 +207,8 @@ class PoseWorkerState:
                     results.append({"object_id": t.object_id, "mask": t.mask, "t_unit": spec.options.t_unit,
                                     "error": problem_body(p.kind, p.detail, INSTANCE, rid, p.field)})
                 else:
-                    results.append(finish_target(p, by_index[i], spec.options.t_unit, t.mask, self.config.limits))
+                    results.append(finish_target(p, by_index[i], spec.options.t_unit, t.mask, self.config.limits,
+                                                 self.config.icp))
             t4 = time.perf_counter()
         except ProblemError as err:  # what the service answers with a problem+json for the whole frame
             return {**_error(PROBLEMS[err.kind].status, err.kind, err.detail, rid, err.field),
@@ -206,13 +220,24 @@ class PoseWorkerState:
         return {"body": body, "wall_s": time.perf_counter() - t_start}
 
 
+def icp_mode(mode: str | None = None) -> str:
+    """Returns the ICP mode: the given one, else POSE_ICP from the environment, else the service's default."""
+    from service.pipeline import ICP_MODES
+    from service.settings import Settings
+
+    mode = mode or os.environ.get("POSE_ICP") or Settings.model_fields["icp"].default
+    if mode not in ICP_MODES:
+        raise ValueError(f"POSE_ICP must be one of {', '.join(ICP_MODES)}, got {mode!r}")
+    return mode
+
+
 class PoseWorker:
     """The map_batches callable: one PoseWorkerState per actor, one JSON answer per frame."""
 
-    def __init__(self, model_dir: str, threads: int, pose_variant: str, seed: int):
+    def __init__(self, model_dir: str, threads: int, pose_variant: str, seed: int, icp: str | None = None):
         import ray
 
-        self.state = PoseWorkerState(model_dir, threads, pose_variant, seed)
+        self.state = PoseWorkerState(model_dir, threads, pose_variant, seed, icp)
         self.name = f"{ray.util.get_node_ip_address()}:{os.getpid()}"
 
     def __call__(self, batch: dict) -> dict:
@@ -327,7 +352,7 @@ def _stream(ray, todo: list[FrameJob], cfg: BatchConfig, rcfg: RayConfig, journa
         ds = ray.data.from_items(items, override_num_blocks=blocks).map_batches(
             PoseWorker, fn_constructor_kwargs={"model_dir": os.path.abspath(rcfg.model_dir),
                                                "threads": rcfg.threads, "pose_variant": rcfg.pose_variant,
-                                               "seed": cfg.seed},
+                                               "seed": cfg.seed, "icp": icp_mode()},
             compute=ray.data.ActorPoolStrategy(size=workers), batch_size=rcfg.batch_size, num_cpus=rcfg.threads,
             batch_format="numpy")
         bar = tqdm(total=len(todo), unit="img", desc="pose (ray)", disable=not cfg.progress, dynamic_ncols=True,

@@ -6,6 +6,11 @@ Usage:
 Writes into --out: metrics.md (tables with units), metrics.json (the same numbers and the
 settings), results.csv (BOP results format: scene_id,im_id,obj_id,score,R,t,time). Every metric
 comes from `posecore.metrics`; nothing is re-implemented here.
+
+--icp refines every pose with the service's ICP (`posecore.icp.refine_pose`, each object's model
+built from its mesh in <data>/models as the service builds it) from the observed points the network
+saw; the main tables and results.csv are then network + ICP, and metrics.md/json add the network
+alone on the same targets and what the ICP did (applied, why not, how far it moved, ms per target).
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import torch
 
 from model.crops import load_or_build_crops
 from model.dataset import PoseDataset
-from model.predict import evaluate_dataset
+from model.predict import IcpEval, build_icp_models, evaluate_dataset
 from model.train import load_model_checkpoint
 from posecore.bop.results import PoseResult, write_results_csv
 from posecore.metrics import format_markdown, summarize
@@ -55,8 +60,12 @@ def bop_results(preds: list[dict]) -> list[PoseResult]:
 def evaluate_checkpoint(checkpoint: Path | None, data: Path, split: str, refine_iters: int | None = None,
                         max_samples: int | None = None, bf16: bool = False, min_visib_fract: float = 0.1,
                         artifacts: Path | None = None, variant: str = "fp32", threads: int = 1,
-                        pose_head: str | None = None):
-    """Returns (summary dict, records, predictions) of a checkpoint (torch) or artefacts (onnxruntime)."""
+                        pose_head: str | None = None, icp: bool = False, icp_iterations: int | None = None):
+    """Returns (summary dict, records, predictions) of a checkpoint (torch) or artefacts (onnxruntime).
+
+    With icp, the records and predictions are network + ICP and the summary has ``icp`` (what it
+    did) and ``network_only`` (the network's own tables on the same targets).
+    """
     if artifacts is not None:
         from model.config import DCLConfig
         from model.predict import OnnxPosePredictor
@@ -74,8 +83,18 @@ def evaluate_checkpoint(checkpoint: Path | None, data: Path, split: str, refine_
     objects = load_object_models(data / "models", cfg.n_model, seed=0)
     crops = load_or_build_crops(data, split, min_visib_fract=min_visib_fract)
     dataset = PoseDataset(crops, objects, cfg.n_obs, seed=123)
+    icp_eval = None
+    if icp:
+        from posecore.icp import IcpParams
+
+        t_b = time.perf_counter()
+        models = build_icp_models(data / "models", objects)
+        params = IcpParams() if icp_iterations is None else IcpParams(max_iterations=icp_iterations)
+        icp_eval = IcpEval(models, params)
+        build_s = time.perf_counter() - t_b
     t0 = time.perf_counter()
-    records, preds = evaluate_dataset(net, dataset, objects, max_samples=max_samples, autocast_bf16=bf16)
+    records, preds = evaluate_dataset(net, dataset, objects, max_samples=max_samples, autocast_bf16=bf16,
+                                      icp=icp_eval)
     table = summarize(records)
     cd = {k: float(np.mean([p[k] for p in preds if k in p])) for k in ("cd_obs_in_object_m", "cd_model_in_camera_m")
           if any(k in p for p in preds)}
@@ -83,6 +102,11 @@ def evaluate_checkpoint(checkpoint: Path | None, data: Path, split: str, refine_
                "refine_iters": net.refine_iters, "bf16": bf16, "seconds": round(time.perf_counter() - t0, 1),
                "mean": table.mean, "per_object": table.rows, "by_visibility": visibility_breakdown(records),
                "chamfer_mean_m": cd, "model_config": cfg.to_dict()}
+    if icp_eval is not None:
+        net_table = summarize(icp_eval.records_net)
+        summary["icp"] = {**icp_eval.summary(), "models_build_s": round(build_s, 2)}
+        summary["network_only"] = {"mean": net_table.mean, "per_object": net_table.rows,
+                                   "by_visibility": visibility_breakdown(icp_eval.records_net)}
     return summary, records, preds
 
 
@@ -91,9 +115,22 @@ def write_outputs(out: Path, summary: dict, records: list, preds: list) -> None:
     table = summarize(records)
     vis = table.__class__(columns=table.columns, rows=summary["by_visibility"], mean=table.mean)
     cd = summary["chamfer_mean_m"]
+    icp = summary.get("icp")
     md = [f"# {summary['checkpoint']} on `{summary['split']}` ({summary['n_targets']} targets, "
-          f"{summary['refine_iters']} refinement iterations)", "", format_markdown(table), "",
+          f"{summary['refine_iters']} refinement iterations{', then ICP' if icp else ''})", "",
+          format_markdown(table), "",
           "## By visibility (visib_fract buckets; mean over objects, last row all)", "", format_markdown(vis), ""]
+    if icp:
+        net = summary["network_only"]
+        net_table = table.__class__(columns=table.columns, rows=net["per_object"], mean=net["mean"])
+        reasons = ", ".join(f"{k} {v}" for k, v in sorted(icp["not_applied"].items())) or "none"
+        md += ["## The network alone, same targets (before ICP)", "", format_markdown(net_table), "",
+               "## ICP (posecore.icp.refine_pose, as served)", "",
+               f"applied to {icp['applied']} of {icp['targets']} targets ({100 * icp['applied_fraction']:.1f} %); "
+               f"not applied: {reasons}; applied ones moved {icp['moved_mm_mean']:.2f} mm / "
+               f"{icp['moved_deg_mean']:.2f} deg on average; {icp['iterations_mean']:.1f} iterations; "
+               f"{icp['ms_median']:.2f} ms median, {icp['ms_mean']:.2f} ms mean per target "
+               f"(included in `time`); models built in {icp['models_build_s']:.1f} s.", ""]
     if cd:
         md += ["## Reconstructions (Chamfer distance, mean over targets)", "",
                "| P~Xo vs GT (mm) | P~Yc vs GT (mm) |", "|---:|---:|",
@@ -121,6 +158,9 @@ def main(argv: list[str] | None = None) -> None:
                     help="replace the trained pose head: lsq = confidence-weighted Kabsch on the network's own "
                          "FDA correspondences (torch only; default: the checkpoint's head)")
     ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast (torch only)")
+    ap.add_argument("--icp", action="store_true",
+                    help="refine every pose with the service's ICP (posecore.icp) and report both")
+    ap.add_argument("--icp-iterations", type=int, default=None, help="ICP iteration budget (default: the service's)")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (default: all usable)")
     args = ap.parse_args(argv)
     if args.pose_head and args.artifacts:
@@ -128,7 +168,8 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads or len(os.sched_getaffinity(0)))
     summary, records, preds = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.refine_iters,
                                                   args.max_samples, args.bf16, args.min_visib_fract,
-                                                  args.artifacts, args.variant, args.threads or 1, args.pose_head)
+                                                  args.artifacts, args.variant, args.threads or 1, args.pose_head,
+                                                  args.icp, args.icp_iterations)
     write_outputs(args.out, summary, records, preds)
     print((args.out / "metrics.md").read_text())
 

@@ -1,16 +1,67 @@
-"""Run the torch network over samples and score the poses with the core's metric functions."""
+"""Run the torch network over samples and score the poses with the core's metric functions.
+
+With an ``IcpEval`` the network's poses are refined by ``posecore.icp.refine_pose`` (the function the
+service runs) from the observed points the network saw, and both are scored on the same targets.
+"""
 
 from __future__ import annotations
 
 import time
+from collections import Counter
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
 from posecore.evaluation import pose_error_record
+from posecore.icp import IcpModel, IcpParams, refine_pose
 from posecore.metrics import chamfer_distance_m
 from posecore.objects import ObjectModel
+
+
+@dataclass
+class IcpEval:
+    """ICP after the network in an evaluation: per-object models, settings, and what it did.
+
+    ``records_net`` collects the network-only error records of the same targets (the returned
+    records are then the refined poses'), ``results`` every target's ``IcpResult``.
+    """
+
+    models: dict[int, IcpModel]
+    params: IcpParams = IcpParams()
+    records_net: list = field(default_factory=list)
+    results: list = field(default_factory=list)
+
+    def summary(self) -> dict:
+        """Returns what the refinement did over the targets (JSON-able)."""
+        res = self.results
+        applied = [r for r in res if r.applied]
+        ms = [r.seconds * 1e3 for r in res]
+        return {
+            "targets": len(res), "applied": len(applied),
+            "applied_fraction": len(applied) / len(res) if res else float("nan"),
+            "not_applied": dict(Counter(r.reason for r in res if not r.applied)),
+            "moved_mm_mean": float(np.mean([r.moved_mm for r in applied])) if applied else float("nan"),
+            "moved_deg_mean": float(np.mean([r.moved_deg for r in applied])) if applied else float("nan"),
+            "iterations_mean": float(np.mean([r.iterations for r in res])) if res else float("nan"),
+            "ms_median": float(np.median(ms)) if ms else float("nan"),
+            "ms_mean": float(np.mean(ms)) if ms else float("nan"),
+            "params": {k: getattr(self.params, k) for k in self.params.__dataclass_fields__},
+        }
+
+
+def build_icp_models(models_dir, objects: dict[int, ObjectModel], **kw) -> dict[int, IcpModel]:
+    """Returns obj_id -> the ICP model of its BOP mesh (as the service builds it)."""
+    from posecore.bop.models import model_path
+    from posecore.feature_cache import load_mesh_m
+    from posecore.icp import build_icp_model
+
+    out = {}
+    for oid, obj in objects.items():
+        mesh = load_mesh_m(model_path(models_dir, oid))
+        out[oid] = build_icp_model(mesh.vertices, mesh.faces, obj.diameter_m, **kw)
+    return out
 
 
 class OnnxPosePredictor:
@@ -67,11 +118,15 @@ def predict_batch(net, batch: dict, autocast_bf16: bool = False) -> dict[str, np
 
 
 def evaluate_dataset(net: torch.nn.Module, dataset, objects: dict[int, ObjectModel], batch_size: int = 16,
-                     max_samples: int | None = None, autocast_bf16: bool = False) -> tuple[list, list]:
+                     max_samples: int | None = None, autocast_bf16: bool = False,
+                     icp: IcpEval | None = None) -> tuple[list, list]:
     """Returns (records, predictions) over a PoseDataset without augmentation.
 
     The ground truth compared against is the crop's own (R, t in metres), not the normalised
-    tensors, so a normalisation bug cannot cancel out.
+    tensors, so a normalisation bug cannot cancel out. With ``icp`` the records and predictions are
+    the ICP-refined poses (the observed points: the sample's points_obs back in the camera frame,
+    metres, the ones the network saw), ``icp.records_net`` gets the network's own, and a
+    prediction's ``time_s`` includes its refinement.
     """
     if isinstance(net, torch.nn.Module):
         net.eval()
@@ -85,11 +140,22 @@ def evaluate_dataset(net: torch.nn.Module, dataset, objects: dict[int, ObjectMod
         for k, idx in enumerate(batch["index"].tolist()):
             crop = dataset.crops[idx]
             obj = objects[crop.obj_id]
-            records.append(pose_error_record(out["R"][k], out["t_m"][k], crop.R, crop.t_m, obj, crop.visib_fract,
+            R_k, t_k, dt_k = out["R"][k], out["t_m"][k], dt
+            if icp is not None:
+                icp.records_net.append(pose_error_record(R_k, t_k, crop.R, crop.t_m, obj, crop.visib_fract,
+                                                         crop.K, crop.image_wh[0]))
+                obs_cam = batch["points_obs"][k].double().numpy() * float(batch["scale_m"][k]) \
+                    + batch["centre_m"][k].numpy()
+                res = refine_pose(icp.models[crop.obj_id], obs_cam, R_k, t_k, icp.params)
+                icp.results.append(res)
+                R_k, t_k, dt_k = res.R, res.t, dt + res.seconds
+            records.append(pose_error_record(R_k, t_k, crop.R, crop.t_m, obj, crop.visib_fract,
                                         crop.K, crop.image_wh[0]))
             pred = {"scene_id": crop.scene_id, "im_id": crop.im_id, "gt_idx": crop.gt_idx,
-                    "obj_id": crop.obj_id, "R": out["R"][k], "t_m": out["t_m"][k],
-                    "score": float(out["pose_conf"][k]), "time_s": dt}
+                    "obj_id": crop.obj_id, "R": R_k, "t_m": t_k,
+                    "score": float(out["pose_conf"][k]), "time_s": dt_k}
+            if icp is not None:
+                pred["icp"] = icp.results[-1].summary()
             pred.update(_reconstruction_errors(out, k, batch, crop, obj))
             preds.append(pred)
     return records, preds

@@ -33,6 +33,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--max-batch", type=int)
     p.add_argument("--max-queue-delay-ms", type=float)
     p.add_argument("--queue-limit", type=int)
+    p.add_argument("--icp", choices=("auto", "on", "off"), help="ICP refinement after the network (POSE_ICP)")
     p.add_argument("--log-format", choices=("json", "text"))
     p.add_argument("--log-level")
     return p.parse_args(argv)

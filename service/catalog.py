@@ -3,18 +3,29 @@
 Entries come from the artefact folder's feature cache (``source="export"``) or from onboarding
 (``source="onboarded"``). An object whose cache entry could not be verified or rebuilt stays listed
 with ``available=False`` and its cache status, so a bad file is visible instead of silently gone.
+
+Each available entry also has its ICP model (``posecore.icp``), built once (``icp_model``: the
+engine builds every entry's at load, onboarding at once) and kept in memory: from the object's mesh
+where the entry knows it (``mesh_path``) and the mesh is the one its features were made from,
+otherwise from the cached feature points alone.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from posecore.bop.models import MM_PER_M, ModelInfo
-from posecore.feature_cache import ObjectFeatures
+from posecore.feature_cache import ObjectFeatures, load_mesh_m, mesh_sha256
+from posecore.icp import IcpModel, build_icp_model, build_icp_model_from_points
 from service.problems import ProblemError
+
+log = logging.getLogger(__name__)
+_ICP_LOCK = threading.Lock()
 
 
 def median_spacing_m(points_m: np.ndarray) -> float:
@@ -39,6 +50,7 @@ class CatalogEntry:
     diameter_m: float
     info: ModelInfo | None = None  # declared symmetries, where known
     detail: str = ""  # why an entry is unavailable
+    mesh_path: Path | None = None  # the BOP mesh (mm) the features were made from, where known (ICP)
     points_norm: np.ndarray = field(init=False, repr=False)
     spacing_m: float = field(init=False)
 
@@ -50,6 +62,38 @@ class CatalogEntry:
     @property
     def available(self) -> bool:
         return self.features is not None
+
+    def icp_model(self) -> IcpModel | None:
+        """Returns the object's ICP model (None if unavailable), built on the first call and kept."""
+        if self.features is None:
+            return None
+        model = self.__dict__.get("_icp")
+        if model is None:
+            with _ICP_LOCK:
+                model = self.__dict__.get("_icp")
+                if model is None:
+                    model = self._build_icp()
+                    object.__setattr__(self, "_icp", model)
+        return model
+
+    def _build_icp(self) -> IcpModel:
+        f = self.features
+        mesh = self.mesh_path
+        if mesh is not None and Path(mesh).is_file():
+            try:
+                if mesh_sha256(mesh) == f.mesh_sha256:
+                    m = load_mesh_m(mesh)
+                    model = build_icp_model(m.vertices, m.faces, self.diameter_m)
+                    log.info("object %d: ICP model from its mesh, %d points, %.1f MB, %.0f ms", self.obj_id,
+                             len(model.points), model.nbytes / 1e6, model.build_s * 1e3,
+                             extra={"obj_id": self.obj_id})
+                    return model
+                log.warning("object %d: %s is not the mesh its features were made from: ICP uses the cached "
+                            "points", self.obj_id, mesh, extra={"obj_id": self.obj_id})
+            except (OSError, ValueError) as e:
+                log.warning("object %d: no ICP model from %s (%s): ICP uses the cached points", self.obj_id,
+                            mesh, e, extra={"obj_id": self.obj_id})
+        return build_icp_model_from_points(f.points_m, self.diameter_m)
 
     def fit_threshold_m(self) -> float:
         """Returns 0.05 x diameter, raised to the model points' spacing when that is coarser."""

@@ -17,7 +17,7 @@ from service.catalog import ObjectCatalog
 from service.inputs import Frame, decode_frame
 from service.metrics import Metrics
 from service.network import PoseNetwork
-from service.pipeline import Prepared, WarningLimits, finish_target, prepare_target, run_network
+from service.pipeline import IcpConfig, Prepared, WarningLimits, finish_target, prepare_target, run_network
 from service.problems import ProblemError, problem_body
 from service.schemas import FrameSpec
 
@@ -32,6 +32,7 @@ class EngineConfig:
     max_image_pixels: int = 4096 * 4096
     max_targets: int = 64
     limits: WarningLimits = WarningLimits()
+    icp: IcpConfig = IcpConfig()
 
 
 class Engine:
@@ -47,6 +48,21 @@ class Engine:
         self.info = info or {}
         self.batcher = MicroBatcher(self._run_batch, config.max_batch, config.max_queue_delay_ms / 1e3,
                                     config.queue_limit, on_batch=self._observe_batch)
+        if onboarding is not None:
+            onboarding.on_entry = self.prepare_entry  # onboarded objects get their ICP model at once
+        self.icp_build_s = self.warm_icp()
+
+    def prepare_entry(self, entry) -> None:
+        """Builds what a catalogue entry needs beyond its features (its ICP model), once."""
+        if self.config.icp.mode != "off" and entry.available:
+            entry.icp_model()
+
+    def warm_icp(self) -> float:
+        """Builds every available entry's ICP model (once per entry); returns the seconds it took."""
+        t0 = time.perf_counter()
+        for e in self.catalog.entries():
+            self.prepare_entry(e)
+        return time.perf_counter() - t0
 
     @property
     def model_version(self) -> str:
@@ -112,7 +128,7 @@ class Engine:
             self.metrics.queue_depth.set(self.batcher.waiting)
         t2 = time.perf_counter()
         by_index = {p.index: o for p, o in zip(jobs, outcomes)}
-        limits = self.config.limits
+        limits, icp = self.config.limits, self.config.icp
 
         def finish() -> list[dict]:
             results = []
@@ -123,7 +139,7 @@ class Engine:
                     results.append({"object_id": t.object_id, "mask": t.mask, "t_unit": spec.options.t_unit,
                                     "error": problem_body(p.kind, p.detail, instance, request_id, p.field)})
                     continue
-                results.append(finish_target(p, by_index[i].result, spec.options.t_unit, t.mask, limits))
+                results.append(finish_target(p, by_index[i].result, spec.options.t_unit, t.mask, limits, icp))
                 self.metrics.targets.inc(outcome="ok")
             return results
 

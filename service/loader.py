@@ -19,7 +19,7 @@ from service.engine import Engine, EngineConfig
 from service.metrics import Metrics
 from service.network import OrtNetwork
 from service.onboarding import OnboardStore
-from service.pipeline import WarningLimits
+from service.pipeline import IcpConfig, WarningLimits
 from service.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -30,7 +30,8 @@ def engine_config(settings: Settings) -> EngineConfig:
         max_batch=settings.max_batch, max_queue_delay_ms=settings.max_queue_delay_ms,
         queue_limit=settings.queue_limit, max_image_pixels=settings.max_image_pixels,
         max_targets=settings.max_targets,
-        limits=WarningLimits(settings.min_fit_score, tuple(settings.depth_range_m), settings.border_px))
+        limits=WarningLimits(settings.min_fit_score, tuple(settings.depth_range_m), settings.border_px),
+        icp=IcpConfig(settings.icp))
 
 
 def load_network(manifest: Manifest, variant: str, threads: int, spinning: bool = True) -> OrtNetwork:
@@ -41,8 +42,12 @@ def load_network(manifest: Manifest, variant: str, threads: int, spinning: bool 
                       version, manifest.n_obs, manifest.n_model, manifest.model_feature_dim, threads, spinning)
 
 
-def load_export_objects(manifest: Manifest, cache: FeatureCache, models_dir) -> list[CatalogEntry]:
-    """Returns the exported objects; unusable ones stay listed as unavailable (and are logged)."""
+def load_export_objects(manifest: Manifest, cache: FeatureCache, models_dir, icp_models_dir=None) -> list[CatalogEntry]:
+    """Returns the exported objects; unusable ones stay listed as unavailable (and are logged).
+
+    Each entry's ``mesh_path`` (its ICP model's source) is the mesh in models_dir, or else in
+    icp_models_dir (read only for the ICP, never to verify or rebuild features).
+    """
     infos = {}
     if models_dir is not None:
         try:
@@ -74,7 +79,10 @@ def load_export_objects(manifest: Manifest, cache: FeatureCache, models_dir) -> 
             continue
         if tag != "ok":
             log.warning("object %d: feature cache %s", obj_id, tag, extra={"obj_id": obj_id, "cache": tag})
-        out.append(CatalogEntry(obj_id, "export", tag, feats, feats.diameter_m, info))
+        icp_mesh = mesh if mesh is not None and mesh.is_file() else None
+        if icp_mesh is None and icp_models_dir is not None and model_path(icp_models_dir, obj_id).is_file():
+            icp_mesh = model_path(icp_models_dir, obj_id)
+        out.append(CatalogEntry(obj_id, "export", tag, feats, feats.diameter_m, info, mesh_path=icp_mesh))
     return out
 
 
@@ -98,9 +106,10 @@ def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
         entries += [e for e in onboarding.load() if e.obj_id not in {x.obj_id for x in entries}]
     warm_s = network.warm_up((1, settings.max_batch))
     engine = Engine(network, ObjectCatalog(entries), engine_config(settings), metrics, onboarding,
-                    info={"pose_variant": settings.pose_variant, "threads": threads})
+                    info={"pose_variant": settings.pose_variant, "threads": threads, "icp": settings.icp})
     n_ok = sum(e.available for e in entries)
-    log.info("loaded %s: %d/%d objects usable, %d threads, warm-up %.0f ms, %.1f s in all",
-             network.model_version, n_ok, len(entries), threads, warm_s * 1e3, time.perf_counter() - t0,
+    log.info("loaded %s: %d/%d objects usable, %d threads, warm-up %.0f ms, ICP %s (models built in %.0f ms), "
+             "%.1f s in all", network.model_version, n_ok, len(entries), threads, warm_s * 1e3, settings.icp,
+             engine.icp_build_s * 1e3, time.perf_counter() - t0,
              extra={"model_version": network.model_version, "objects": n_ok, "threads": threads})
     return engine

@@ -127,6 +127,7 @@ class OnboardStore:
         self.models_dir = self.root / "models"
         self.cache = cache
         self._lock = threading.Lock()
+        self.on_entry = None  # called with each new entry before it is added (the engine builds its ICP model)
 
     @property
     def info_path(self) -> Path:
@@ -154,7 +155,7 @@ class OnboardStore:
             if tag != "ok":
                 log.warning("onboarded object %d: feature cache %s", obj_id, tag,
                             extra={"obj_id": obj_id, "cache": tag})
-            out.append(CatalogEntry(obj_id, "onboarded", tag, feats, feats.diameter_m, info))
+            out.append(CatalogEntry(obj_id, "onboarded", tag, feats, feats.diameter_m, info, mesh_path=mesh))
         return out
 
     def onboard(self, catalog: ObjectCatalog, mesh_bytes: bytes, filename: str | None, mesh_unit: str,
@@ -186,7 +187,9 @@ class OnboardStore:
             except OSError as e:
                 log.exception("onboarding object %d failed", obj_id)
                 raise ProblemError("onboarding_unavailable", f"could not store the object: {e.strerror or e}") from None
-            entry = CatalogEntry(obj_id, "onboarded", "ok", feats, feats.diameter_m, info)
+            entry = CatalogEntry(obj_id, "onboarded", "ok", feats, feats.diameter_m, info, mesh_path=path)
+            if self.on_entry is not None:
+                self.on_entry(entry)
             catalog.add(entry)
         log.info("onboarded object %d (diameter %.1f mm, %d vertices)", obj_id, diameter_m * 1e3,
                  len(mesh_m.vertices), extra={"obj_id": obj_id})

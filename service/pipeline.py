@@ -1,6 +1,10 @@
 """The three steps of one target: prepare (preprocess + checks), the batched network call, finish
-(de-normalise, quaternion, fit score, warnings). All blocking numpy; the engine runs them off the
-event loop.
+(de-normalise, ICP refinement, quaternion, fit score, warnings). All blocking numpy; the engine runs
+them off the event loop.
+
+The ICP (``posecore.icp.refine_pose``, ``POSE_ICP``) refines the network's pose against the object's
+model surface with the observed points the network saw (``ObservedCloud.points_cam_m``); the fit
+score is computed on the pose that is answered, after ICP.
 """
 
 from __future__ import annotations
@@ -9,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from posecore.icp import IcpParams, refine_pose
 from posecore.preprocess import ObservedCloud, PreprocessError, denormalise_translation, preprocess_crop
 from posecore.rotations import matrix_to_quat_wxyz
 from service.catalog import CatalogEntry
@@ -27,6 +32,19 @@ class Prepared:
     entry: CatalogEntry
     cloud: ObservedCloud
     warnings: list[dict] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class IcpConfig:
+    """``mode`` (``POSE_ICP``): "on" refines every target (with the object's mesh where the service
+    knows it, else its cached points); "auto" only objects with a mesh, and keeps the refined pose
+    only if the fit score does not drop; "off" answers the network's pose."""
+
+    mode: str = "on"
+    params: IcpParams = IcpParams()
+
+
+ICP_MODES = ("auto", "on", "off")
 
 
 @dataclass(frozen=True)
@@ -131,7 +149,37 @@ def fit_score(points_cam_m: np.ndarray, model_points_m: np.ndarray, R: np.ndarra
         return float(np.mean(nearest <= threshold_m))
 
 
-def finish_target(prep: Prepared, result: dict, t_unit: str, mask_name: str, limits: WarningLimits) -> dict:
+def _icp_block(reason: str | None = None, res=None, source: str | None = None) -> dict:
+    """Returns the answer's refinement.icp object."""
+    if res is None:
+        return {"applied": False, "reason": reason, "iterations": 0, "moved_mm": 0.0, "moved_deg": 0.0,
+                "inlier_fraction": None, "residual_before_mm": None, "residual_after_mm": None,
+                "source": source}
+    out = res.summary()
+    if reason is not None:  # refined, then refused here (auto: the fit got worse)
+        out.update(applied=False, reason=reason, moved_mm=0.0, moved_deg=0.0)
+    out["source"] = source
+    return out
+
+
+def refine_target(prep: Prepared, R: np.ndarray, t_m: np.ndarray, icp: IcpConfig
+                  ) -> tuple[np.ndarray, np.ndarray, dict, object]:
+    """Returns (R, t_m, the refinement.icp block, the IcpResult or None) of the network's pose."""
+    if icp.mode == "off":
+        return R, t_m, _icp_block("disabled"), None
+    model = prep.entry.icp_model()
+    if model is None:
+        return R, t_m, _icp_block("no_model"), None
+    if icp.mode == "auto" and model.source != "mesh":
+        return R, t_m, _icp_block("no_mesh", source=model.source), None
+    res = refine_pose(model, prep.cloud.points_cam_m, R, t_m, icp.params)
+    if not res.applied:
+        return R, t_m, _icp_block(res=res, source=model.source), res
+    return res.R, res.t, _icp_block(res=res, source=model.source), res
+
+
+def finish_target(prep: Prepared, result: dict, t_unit: str, mask_name: str, limits: WarningLimits,
+                  icp: IcpConfig = IcpConfig()) -> dict:
     """Returns the TargetPose body of one target."""
     R = np.asarray(result["R"], np.float64).reshape(3, 3)
     t_m = denormalise_translation(np.asarray(result["t_norm"], np.float64).reshape(3), prep.cloud.centre_m,
@@ -141,7 +189,15 @@ def finish_target(prep: Prepared, result: dict, t_unit: str, mask_name: str, lim
     if not (np.isfinite(R).all() and np.isfinite(t_m).all()):
         raise ProblemError("internal_error", f"the network returned a non-finite pose for target {prep.index}")
     tau = entry.fit_threshold_m()
-    fit = fit_score(prep.cloud.points_cam_m, entry.features.points_m, R, t_m, tau)
+    R_icp, t_icp, icp_info, res = refine_target(prep, R, t_m, icp)
+    fit = fit_score(prep.cloud.points_cam_m, entry.features.points_m, R_icp, t_icp, tau)
+    if icp.mode == "auto" and res is not None and res.applied:
+        fit_net = fit_score(prep.cloud.points_cam_m, entry.features.points_m, R, t_m, tau)
+        if fit < fit_net:  # keep the network's pose
+            icp_info = _icp_block("fit_worse", res, icp_info["source"])
+            fit = fit_net
+            R_icp, t_icp = R, t_m
+    R, t_m = R_icp, t_icp
     if fit < limits.min_fit_score:
         warnings.append(_warn("low_fit", f"only {100 * fit:.0f} % of the observed points lie within "
                               f"{tau * 1e3:.1f} mm of the posed model: the pose is likely wrong"))
@@ -159,5 +215,6 @@ def finish_target(prep: Prepared, result: dict, t_unit: str, mask_name: str, lim
         "quat_wxyz": matrix_to_quat_wxyz(R).tolist(),
         "confidence": float(np.asarray(result["pose_confidence"]).reshape(())),
         "fit_score": fit, "fit_threshold_mm": tau * 1e3, "n_points": int(prep.cloud.n_valid),
+        "refinement": {"icp": icp_info},
         "warnings": warnings,
     }

@@ -88,6 +88,28 @@ class Problem(BaseModel):
     field: str | None = None
 
 
+class IcpRefinement(BaseModel):
+    """What the ICP after the network did to this target's pose (``POSE_ICP``)."""
+
+    applied: bool = Field(..., description="the answered pose is the ICP-refined one")
+    reason: str | None = Field(
+        None, description="why not applied: disabled | no_model | no_mesh | invalid_input | too_few_points | "
+                          "few_inliers | moved_too_far | rotated_too_far | residual_worse | poor_fit | fit_worse")
+    iterations: int = Field(..., description="Gauss-Newton updates made")
+    moved_mm: float = Field(..., description="how far the refinement moved t (0 when not applied)")
+    moved_deg: float = Field(..., description="how far it turned R (0 when not applied)")
+    inlier_fraction: float | None = Field(None, description="observed points kept (non-zero weight) at the end")
+    residual_before_mm: float | None = Field(
+        None, description="median distance of the observed points to the model surface at the network's pose")
+    residual_after_mm: float | None = Field(None, description="the same at the refined pose")
+    source: Literal["mesh", "points"] | None = Field(
+        None, description="the model surface: the object's mesh, or its cached points when the mesh is unknown")
+
+
+class Refinement(BaseModel):
+    icp: IcpRefinement | None = None
+
+
 class TargetPose(BaseModel):
     object_id: int
     mask: str
@@ -100,6 +122,7 @@ class TargetPose(BaseModel):
         None, description="fraction of observed points within fit_threshold_mm of the posed model points")
     fit_threshold_mm: float | None = None
     n_points: int | None = Field(None, description="masked pixels with valid depth that were used")
+    refinement: Refinement | None = Field(None, description="what ran after the network (ICP)")
     warnings: list[Warning_] = Field(default_factory=list)
     error: Problem | None = Field(None, description="why this target failed (options.partial only)")
 
@@ -124,7 +147,11 @@ class PoseResponse(BaseModel):
         "results": [{
             "object_id": 1, "mask": "mask_0", "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
             "t": [12.5, -40.2, 512.0], "t_unit": "mm", "quat_wxyz": [1, 0, 0, 0], "confidence": 0.81,
-            "fit_score": 0.93, "fit_threshold_mm": 5.6, "n_points": 1840, "warnings": []}],
+            "fit_score": 0.93, "fit_threshold_mm": 5.6, "n_points": 1840,
+            "refinement": {"icp": {"applied": True, "reason": None, "iterations": 6, "moved_mm": 2.4,
+                                   "moved_deg": 1.1, "inlier_fraction": 0.94, "residual_before_mm": 2.1,
+                                   "residual_after_mm": 0.8, "source": "mesh"}},
+            "warnings": []}],
         "timing_ms": {"decode": 2.1, "preprocess": 1.3, "queue": 0.1, "inference": 21.7,
                       "postprocess": 0.6, "total": 26.3},
     }]})

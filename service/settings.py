@@ -53,6 +53,10 @@ class Settings(BaseSettings):
     log_level: str = "INFO"
     load_in_background: bool = Field(
         True, description="answer /livez while loading; /readyz is 503 until loaded and warmed")
+    icp: Literal["auto", "on", "off"] = Field(
+        "on", description="ICP refinement after the network (posecore.icp): 'on' every target (against the "
+                          "object's mesh where known, else its cached points), 'auto' only objects with a mesh "
+                          "and only where the fit score does not drop, 'off' the network's pose")
     # warnings
     min_fit_score: float = Field(0.5, ge=0, le=1, description="below this a 'low_fit' warning is added")
     depth_range_m: tuple[float, float] = Field((0.1, 3.0), description="median target depth outside -> warning")

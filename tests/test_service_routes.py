@@ -115,8 +115,49 @@ def test_pose_multipart_returns_the_pose_and_its_scores(client):
     assert res["confidence"] == pytest.approx(0.75)
     assert res["fit_score"] == 1.0 and res["fit_threshold_mm"] == pytest.approx(11.43, abs=0.01)
     assert res["n_points"] == 100 and res["warnings"] == [] and res["error"] is None
+    icp = res["refinement"]["icp"]  # the fake pose fits already: ICP runs and moves nothing
+    assert icp["applied"] is True and icp["reason"] is None and icp["source"] == "points"
+    assert icp["moved_mm"] < 1e-3 and icp["moved_deg"] < 1e-3 and icp["iterations"] >= 1
     assert set(body["timing_ms"]) == {"decode", "preprocess", "queue", "inference", "postprocess", "total"}
     assert all(v >= 0 for v in body["timing_ms"].values())
+
+
+class OffsetNetwork(FakeNetwork):
+    """The fake pose 3 mm too far from the camera (t_norm z = 0.03 diameters of 0.1 m)."""
+
+    def pose(self, points_obs, colors_obs, model_features, points_model):
+        out = super().pose(points_obs, colors_obs, model_features, points_model)
+        out["t_norm"][:, 2] = 0.03
+        return out
+
+
+@pytest.mark.parametrize("mode", ["on", "off", "auto"])
+def test_icp_refines_the_network_pose_unless_it_is_off(tmp_path, mode):
+    from service.pipeline import IcpConfig
+
+    app, engine = make_client(tmp_path, network=OffsetNetwork(), icp=IcpConfig(mode))
+    with TestClient(app) as c:
+        r = c.post("/v1/pose", files=multipart())
+    engine.close()
+    assert r.status_code == 200, r.text
+    (res,) = r.json()["results"]
+    icp = res["refinement"]["icp"]
+    network_t = expected_t_m() * 1000 + [0, 0, 3.0]
+    keys = {"applied", "reason", "iterations", "moved_mm", "moved_deg", "inlier_fraction", "residual_before_mm",
+            "residual_after_mm", "source"}
+    assert set(icp) == keys
+    if mode == "on":  # the observed patch lies at 500 mm: ICP takes the 3 mm back (the plane fixes z only)
+        assert icp["applied"] is True and icp["moved_mm"] == pytest.approx(3.0, abs=0.05)
+        assert icp["residual_before_mm"] == pytest.approx(3.0, abs=0.05) and icp["residual_after_mm"] < 0.05
+        np.testing.assert_allclose(res["t"], expected_t_m() * 1000, atol=0.05)
+        np.testing.assert_allclose(res["R"], np.eye(3), atol=1e-4)
+        assert res["fit_score"] == 1.0
+    else:  # off: the network's pose; auto: the fake objects have no mesh, so no ICP either
+        assert icp == {"applied": False, "reason": "disabled" if mode == "off" else "no_mesh", "iterations": 0,
+                       "moved_mm": 0.0, "moved_deg": 0.0, "inlier_fraction": None, "residual_before_mm": None,
+                       "residual_after_mm": None, "source": None if mode == "off" else "points"}
+        np.testing.assert_allclose(res["t"], network_t, atol=1e-3)
+        np.testing.assert_allclose(res["R"], np.eye(3), atol=1e-6)
 
 
 def test_pose_json_with_base64_images_gives_the_multipart_answer(client):
@@ -434,11 +475,16 @@ def test_onboard_a_ply_in_mm_then_estimate_with_it(client, tmp_path):
     assert body["symmetries"]["discrete"][0][5] == -1 and body["symmetric"]
     assert "unseen_object" in {w["code"] for w in body["warnings"]}
     assert client.get("/v1/objects/10").status_code == 200
+    # its ICP model was built from the mesh while onboarding, not by the pose request
+    assert client.engine.catalog.get(10).__dict__["_icp"].source == "mesh"
     r = client.post("/v1/pose", files=multipart(spec(targets=[{"object_id": 10, "mask": "mask_0"}])))
     assert r.status_code == 200, r.text
+    # the fake pose puts the box's centre on the observed patch, 4 cm from its faces: no fit to refine
+    icp = r.json()["results"][0]["refinement"]["icp"]
+    assert icp["source"] == "mesh" and icp["applied"] is False and icp["reason"] == "poor_fit"
     # persisted: a fresh store finds it, verified against its mesh
     (entry,) = client.engine.onboarding.load()
-    assert entry.obj_id == 10 and entry.cache_status == "ok"
+    assert entry.obj_id == 10 and entry.cache_status == "ok" and entry.icp_model().source == "mesh"
 
 
 def test_onboard_an_obj_in_metres_gets_the_next_id(client):

@@ -141,6 +141,15 @@ def test_settings_come_from_the_environment(monkeypatch):
     assert s.api_keys == ["a", "b"] and s.max_batch == 8 and s.max_queue_delay_ms == 2.5
     assert s.pose_variant == "int8" and s.max_batch >= 1
     assert Settings(threads=0).intra_op_threads == available_cpus() and Settings(threads=3).intra_op_threads == 3
+    assert s.icp == "on"  # the lead picks the default after measuring (docs/API.md)
+    monkeypatch.setenv("POSE_ICP", "off")
+    from service.loader import engine_config
+
+    assert Settings().icp == "off" and engine_config(Settings()).icp.mode == "off"
+    monkeypatch.setenv("POSE_ICP", "sometimes")
+    with pytest.raises(ValueError):
+        Settings()
+    monkeypatch.delenv("POSE_ICP")
     monkeypatch.setenv("POSE_MAX_BATCH", "0")
     with pytest.raises(ValueError):
         Settings()

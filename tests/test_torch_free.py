@@ -50,7 +50,7 @@ def test_serving_path_imports_without_torch():
     assert out.returncode == 0, out.stderr
     imported = out.stdout.split()
     for module in ("posecore.camera", "posecore.preprocess", "posecore.rotations", "posecore.metrics",
-                   "posecore.bop.scene", "posecore.bop.models", "posecore.bop.results"):
+                   "posecore.bop.scene", "posecore.bop.models", "posecore.bop.results", "posecore.icp"):
         assert module in imported
 
 
@@ -144,6 +144,7 @@ def test_service_serves_without_opencv_and_scipy():
     assert status == 200, body
     pose = body["results"][0]
     assert [len(row) for row in pose["R"]] == [3, 3, 3] and len(pose["t"]) == 3 and pose["object_id"] == 1
+    assert pose["refinement"]["icp"]["source"] == "mesh"  # the demo folder's meshes, without scipy
     assert res["pose_json"] == 200
     status, body = res["onboard"]
     assert status == 201, body
