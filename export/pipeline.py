@@ -163,6 +163,8 @@ def export_artifacts(
                      entry.diameter_m * 1000, rel)
 
         _copy_models(models_dir, staging / MODELS_DIR, ids)
+        models_info = {"file": f"{MODELS_DIR}/models_info.json",
+                       "sha256": sha256_file(staging / MODELS_DIR / "models_info.json")}
         batches = tuple(parity_batches) if pose_batch_dynamic else (1,)
         clouds = [(e.points_norm, e.colors) for e in entries[:8]]
         diameter = max(e.diameter_m for e in entries)
@@ -202,7 +204,7 @@ def export_artifacts(
             model_feature_dim=net.model_feature_dim, grid=cfg.grid, opset=opset,
             color_mean=tuple(cfg.color_mean), color_std=tuple(cfg.color_std),
             encoder_file=ENCODER_FILE, pose_files=pose_files, features_dir=FEATURES_DIR,
-            sampling_seed=int(sampling_seed), files=files, objects=objects,
+            sampling_seed=int(sampling_seed), files=files, objects=objects, models_info=models_info,
             extra={
                 "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                 "git_commit": git_commit(), "versions": package_versions(),

@@ -7,6 +7,8 @@ Layout written by ``export.export_artifacts`` and read by the service::
     <root>/pose.onnx              observation + one object's cached features -> R, t_norm, confidences
     <root>/pose_int8.onnx         only if shipped (``pose_files["int8"]``)
     <root>/features/obj_XXXXXX.npz  one feature-cache entry per object (``posecore.feature_cache``)
+    <root>/models/                a copy of the objects' BOP models; its models_info.json is hashed
+                                  in ``models_info`` (manifests written before that lack the key)
 
 Graph contract (names are the ONNX input / output names; all float32; B is dynamic; N_X = n_obs,
 N_Y = n_model and C = model_feature_dim are fixed):
@@ -68,6 +70,8 @@ class Manifest:
         files: relative path -> sha256 of every graph file.
         objects: obj_id -> {"file", "sha256", "mesh_sha256", "diameter_m"} of the cached features.
         extra: provenance and checks (package versions, git commit, created_utc, parity, ...).
+        models_info: {"file": "models/models_info.json", "sha256": ...} of the models copy, or None
+            (manifests written before it was added; such folders load, unverified, with a warning).
     """
 
     root: Path
@@ -88,6 +92,7 @@ class Manifest:
     files: dict
     objects: dict
     extra: dict = field(default_factory=dict)
+    models_info: dict | None = None
 
     def path(self, rel: str) -> Path:
         """Returns root / rel; ArtifactError if rel leaves the folder."""
@@ -107,6 +112,8 @@ class Manifest:
         d.pop("root")
         d["color_mean"], d["color_std"] = list(self.color_mean), list(self.color_std)
         d["objects"] = {str(k): v for k, v in sorted(self.objects.items())}
+        if d["models_info"] is None:  # the layout of manifests written before the key existed
+            d.pop("models_info")
         return d
 
 
@@ -158,6 +165,10 @@ def read_manifest(root) -> Manifest:
         missing = {"file", "sha256", "mesh_sha256", "diameter_m"} - set(entry)
         if missing:
             raise ArtifactError(f"{path}: object {oid} lacks {sorted(missing)}")
+    models_info = raw.get("models_info")
+    if models_info is not None and not (isinstance(models_info, dict) and isinstance(models_info.get("file"), str)
+                                        and isinstance(models_info.get("sha256"), str)):
+        raise ArtifactError(f"{path}: 'models_info' must be {{'file': str, 'sha256': str}}")
     return Manifest(
         root=root, format_version=raw["format_version"], model_version=raw["model_version"],
         config=raw["config"], n_obs=raw["n_obs"], n_model=raw["n_model"],
@@ -166,6 +177,7 @@ def read_manifest(root) -> Manifest:
         encoder_file=raw["encoder_file"], pose_files=dict(raw["pose_files"]),
         features_dir=raw["features_dir"], sampling_seed=raw["sampling_seed"],
         files=dict(raw["files"]), objects=objects, extra=dict(raw.get("extra", {})),
+        models_info=None if models_info is None else dict(models_info),
     )
 
 
@@ -192,3 +204,26 @@ def verify_files(manifest: Manifest, include_features: bool = False) -> None:
         if got != expected:
             raise ArtifactError(f"artefact file {rel} has sha256 {got[:12]}..., the manifest says "
                                 f"{expected[:12]}... (modified or truncated)")
+
+
+def check_models_info(manifest: Manifest, models_info_path) -> str:
+    """Checks a models_info.json against the manifest's ``models_info`` hash.
+
+    Returns "ok" (it is the manifest's file and its sha256 matches), "unverified" (it is the
+    manifest's file, but the manifest predates the hash) or "external" (another folder's file, e.g.
+    POSE_MODELS_DIR: the manifest says nothing about it).
+
+    Raises:
+        ArtifactError: the manifest's file with another sha256 (edited or replaced).
+    """
+    rel = (manifest.models_info or {}).get("file", "models/models_info.json")
+    path = Path(models_info_path).resolve()
+    if path != manifest.path(rel):
+        return "external"
+    if manifest.models_info is None:
+        return "unverified"
+    got = sha256_file(path)
+    if got != manifest.models_info["sha256"]:
+        raise ArtifactError(f"artefact file {rel} has sha256 {got[:12]}..., the manifest says "
+                            f"{manifest.models_info['sha256'][:12]}... (modified or replaced)")
+    return "ok"

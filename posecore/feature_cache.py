@@ -24,14 +24,14 @@ from typing import Callable
 
 import numpy as np
 
-from posecore.artifacts import atomic_write_bytes
+from posecore.artifacts import atomic_write_bytes, sha256_file
 from posecore.bop.models import MM_PER_M, ModelInfo
 from posecore.objects import sample_object_model
 from posecore.ply import Mesh, read_ply
 from posecore.preprocess import normalise_model_points
 
 ENTRY_VERSION = 1
-STATUSES = ("ok", "missing", "corrupt", "stale_mesh", "stale_encoder", "stale_params")
+STATUSES = ("ok", "missing", "corrupt", "stale_mesh", "stale_encoder", "stale_params", "hash_mismatch")
 
 Encoder = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """(points_norm (1, N, 3) float32, colors (1, N, 3) float32 in [0, 1]) -> features (1, N, C) float32."""
@@ -230,8 +230,14 @@ class FeatureCache:
     def path(self, obj_id: int) -> Path:
         return feature_path(self.features_dir, obj_id)
 
-    def _check(self, obj_id: int, mesh_path) -> tuple[str, ObjectFeatures | None, str]:
-        """Returns (status, entry or None, a human-readable reason)."""
+    def _check(self, obj_id: int, mesh_path, expected_sha256: str | None = None
+               ) -> tuple[str, ObjectFeatures | None, str]:
+        """Returns (status, entry or None, a human-readable reason).
+
+        ``expected_sha256`` (the manifest's hash of the exported file) is checked last: an entry that
+        is otherwise fine but is not the file the export wrote (rewritten for another object, a
+        rebuild, a zeroed hash in the manifest) is ``hash_mismatch``: rebuilt by ``ensure``, refused
+        by ``get``. Its internal checksum cannot tell: anyone can recompute it."""
         path = self.path(obj_id)
         try:
             e = read_features(path)
@@ -252,20 +258,27 @@ class FeatureCache:
             if got != e.mesh_sha256:
                 return "stale_mesh", e, (f"{path} was built from mesh {e.mesh_sha256[:12]}..., "
                                          f"{mesh_path} is now {got[:12]}...")
+        if expected_sha256 is not None:
+            got = sha256_file(path)
+            if got != expected_sha256:
+                return "hash_mismatch", e, (f"{path} has sha256 {got[:12]}..., the manifest says "
+                                            f"{str(expected_sha256)[:12]}... (not the exported file)")
         return "ok", e, ""
 
-    def status(self, obj_id: int, mesh_path=None) -> str:
-        """Returns one of STATUSES; the mesh hash is checked only when mesh_path is given."""
-        return self._check(obj_id, mesh_path)[0]
+    def status(self, obj_id: int, mesh_path=None, expected_sha256: str | None = None) -> str:
+        """Returns one of STATUSES; the mesh hash is checked only when mesh_path is given, the
+        file's own sha256 only when expected_sha256 is."""
+        return self._check(obj_id, mesh_path, expected_sha256)[0]
 
-    def get(self, obj_id: int, mesh_path=None) -> ObjectFeatures:
+    def get(self, obj_id: int, mesh_path=None, expected_sha256: str | None = None) -> ObjectFeatures:
         """Returns the verified entry.
 
         Raises:
             MissingEntryError / CacheError: no entry, or a corrupt one.
-            StaleCacheError: made from another encoder, sampling or (if mesh_path given) mesh.
+            StaleCacheError: made from another encoder, sampling or (if mesh_path given) mesh, or
+                (if expected_sha256 given) not the file with that sha256.
         """
-        status, entry, why = self._check(obj_id, mesh_path)
+        status, entry, why = self._check(obj_id, mesh_path, expected_sha256)
         if status == "ok":
             return entry
         if status == "missing":
@@ -293,13 +306,16 @@ class FeatureCache:
         write_features(self.path(obj_id), entry)
         return entry
 
-    def ensure(self, obj_id: int, mesh_path, info: ModelInfo) -> tuple[ObjectFeatures, str]:
+    def ensure(self, obj_id: int, mesh_path, info: ModelInfo, expected_sha256: str | None = None
+               ) -> tuple[ObjectFeatures, str]:
         """Returns (entry, "ok") if the cached entry is valid, else rebuilds it from the mesh file.
 
         mesh_path is a BOP PLY in millimetres. The returned tag is "ok" or "rebuilt:<reason>",
         reason one of STATUSES or "stale_info" (models_info diameter or symmetry type changed).
+        With expected_sha256 (the manifest's hash of the exported file) an entry that is not that
+        file is rebuilt ("rebuilt:hash_mismatch"), on every start while the manifest says otherwise.
         """
-        status, entry, _ = self._check(obj_id, mesh_path)
+        status, entry, _ = self._check(obj_id, mesh_path, expected_sha256)
         if status == "ok" and (
                 not np.isclose(entry.diameter_m, info.diameter_m, rtol=0, atol=1e-9)
                 or entry.symmetric != bool(info.is_symmetric)

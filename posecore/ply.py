@@ -68,6 +68,19 @@ class _Fmt(ValueError):
     pass
 
 
+MAX_ELEMENT_COUNT = 2**31 - 1  # records of one element
+MAX_LIST_LENGTH = 1 << 16      # entries of one list property in one record (e.g. a polygon's vertices)
+
+
+def _list_length(c, el: _Element) -> int:
+    """Returns a list property's length read from the file; _Fmt unless a non-negative integer
+    within MAX_LIST_LENGTH (an ascii file may hold 'inf', '-1' or '2.5' there)."""
+    c = float(c)
+    if not (np.isfinite(c) and c == int(c) and 0 <= c <= MAX_LIST_LENGTH):
+        raise _Fmt(f"bad list length {c:g} in element '{el.name}' (must be an integer in 0..{MAX_LIST_LENGTH})")
+    return int(c)
+
+
 # ----------------------------------------------------------------------------- header
 def _parse_header(data: bytes):
     if not data.startswith(b"ply"):
@@ -92,8 +105,9 @@ def _parse_header(data: bytes):
                 raise _Fmt(f"unknown format line {line!r}")
             fmt = words[1]
         elif key == "element":
-            if len(words) != 3 or not words[2].isdigit():
-                raise _Fmt(f"bad element line {line!r}")
+            if len(words) != 3 or not (words[2].isascii() and words[2].isdigit()) \
+                    or int(words[2]) > MAX_ELEMENT_COUNT:
+                raise _Fmt(f"bad element line {line!r} (the count must be an integer in 0..{MAX_ELEMENT_COUNT})")
             elements.append(_Element(words[1], int(words[2]), []))
         elif key == "property":
             if not elements:
@@ -140,7 +154,7 @@ def _read_binary_constant_lists(data, pos, el, bo):
             cdt = np.dtype(bo + p.count_dtype)
             if off + cdt.itemsize > len(data):
                 raise _Fmt(f"file truncated in element '{el.name}'")
-            c = int(np.frombuffer(data, cdt, count=1, offset=off)[0])
+            c = _list_length(np.frombuffer(data, cdt, count=1, offset=off)[0], el)
             fields += [(f"c{i}", cdt), (f"p{i}", bo + p.dtype, (c,))]
             off += cdt.itemsize + c * np.dtype(p.dtype).itemsize
         else:
@@ -172,6 +186,7 @@ def _read_binary_slow(data, pos, el, bo):
                 if p.count_dtype:
                     fc = bo + _STRUCT[p.count_dtype]
                     (c,) = struct.unpack_from(fc, data, pos)
+                    c = _list_length(c, el)
                     pos += struct.calcsize(fc)
                     fv = f"{bo}{c}{_STRUCT[p.dtype]}"
                     vals[p.name].extend(struct.unpack_from(fv, data, pos))
@@ -208,7 +223,7 @@ def _read_ascii(values: np.ndarray, cur: int, el: _Element):
         if p.count_dtype:
             if off >= len(values):
                 raise _Fmt(f"file truncated in element '{el.name}'")
-            c = int(values[off])
+            c = _list_length(values[off], el)
             layout.append((off - cur, c))
             off += 1 + c
         else:
@@ -233,7 +248,7 @@ def _read_ascii(values: np.ndarray, cur: int, el: _Element):
             if cur >= len(values):
                 raise _Fmt(f"file truncated in element '{el.name}'")
             if p.count_dtype:
-                c = int(values[cur])
+                c = _list_length(values[cur], el)
                 if cur + 1 + c > len(values):
                     raise _Fmt(f"file truncated in element '{el.name}'")
                 vals[p.name].append(values[cur + 1:cur + 1 + c])

@@ -18,6 +18,7 @@ import uvicorn
 
 from service.logs import configure_logging
 from service.main import create_app
+from service.server import uvicorn_config
 from service.settings import Settings, get_settings
 
 
@@ -54,8 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     configure_logging(settings.log_format, settings.log_level)
     app = create_app(settings)
-    uvicorn.run(app, host=args.host, port=args.port, log_config=None, access_log=False,
-                timeout_graceful_shutdown=10)
+    uvicorn.Server(uvicorn_config(app, settings, args.host, args.port)).run()
     return 0
 
 

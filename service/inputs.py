@@ -11,10 +11,12 @@ import base64
 import binascii
 import io
 import json
+import re
 import struct
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.lib import format as npy_format
 from pydantic import ValidationError
 
 from posecore.camera import check_K
@@ -26,6 +28,57 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC = b"\xff\xd8\xff"
 NPY_MAGIC = b"\x93NUMPY"
 PNG_GREY = 0
+MAX_JSON_DEPTH = 32  # the deepest valid request nests 4 levels; RecursionError far below Python's limit
+MAX_COORD_PX = 65536.0  # |crop offset| and bbox coordinates, in pixels
+FOCAL_RANGE_PX = (1e-3, 1e7)  # fx, fy; |cx|, |cy| <= FOCAL_RANGE_PX[1]
+DEPTH_SCALE_RANGE_MM = (1e-6, 1e4)  # depth_scale_mm (millimetres per depth unit)
+_JSON_TOKEN = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"|[\[\]{}]')
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _no_duplicates(pairs):
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise _DuplicateKey(k)
+        out[k] = v
+    return out
+
+
+def json_depth(raw: bytes) -> int:
+    """Returns the deepest nesting of [ and { in JSON text (brackets inside strings ignored)."""
+    depth = deepest = 0
+    for m in _JSON_TOKEN.finditer(raw):
+        c = m.group()
+        if c in (b"[", b"{"):
+            depth += 1
+            if depth > deepest:
+                deepest = depth
+                if deepest > MAX_JSON_DEPTH:  # no need to scan further
+                    return deepest
+        elif c in (b"]", b"}"):
+            depth -= 1
+    return deepest
+
+
+def load_json(raw: str | bytes, field: str | None, what: str):
+    """Returns the parsed JSON; ProblemError validation_error if malformed, nested deeper than
+    MAX_JSON_DEPTH or holding a duplicated key (never last-wins)."""
+    data = raw.encode("utf-8", errors="surrogatepass") if isinstance(raw, str) else bytes(raw)
+    if json_depth(data) > MAX_JSON_DEPTH:
+        raise ProblemError("validation_error", f"{what} nests JSON deeper than {MAX_JSON_DEPTH} levels", field)
+    try:
+        return json.loads(data, object_pairs_hook=_no_duplicates)
+    except _DuplicateKey as e:
+        raise ProblemError("validation_error", f"{what} has the key {e.args[0]!r} more than once in one "
+                           "object; each key must appear once", field) from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ProblemError("validation_error", f"{what} is not valid JSON: {e}", field) from None
+    except RecursionError:  # the depth scan should have caught it
+        raise ProblemError("validation_error", f"{what} nests JSON too deeply", field) from None
 
 
 @dataclass(frozen=True)
@@ -151,26 +204,46 @@ def decode_depth_part(data: bytes, depth_unit: str, max_pixels: int, field: str 
     if h.format != "npy":
         raise ProblemError("bad_depth_dtype", f"depth_unit 'm' needs a float32 .npy in metres, got a "
                            f"{h.format.upper()} (send 16-bit PNGs with depth_unit 'scaled')", field)
+    shape, dtype, offset = _npy_header(data, field)  # checked before anything is allocated
+    if dtype not in (np.float32, np.float64):
+        raise ProblemError("bad_depth_dtype", f"{field}: the .npy must hold float32 metres, got {dtype}", field)
+    if len(shape) != 2:
+        raise ProblemError("shape_mismatch", f"{field}: the .npy must be (H, W), got {shape}", field)
+    size = shape[0] * shape[1]
+    if size > max_pixels:
+        raise ProblemError("image_too_large", f"{field} is {shape[1]}x{shape[0]} ({size} pixels), over the "
+                           f"limit of {max_pixels} pixels", field)
+    if len(data) - offset < size * dtype.itemsize:
+        raise ProblemError("corrupt_image", f"{field}: the .npy is truncated ({len(data) - offset} data bytes "
+                           f"for shape {shape})", field)
     try:
         arr = np.load(io.BytesIO(data), allow_pickle=False)
     except (ValueError, OSError, EOFError) as e:
         raise ProblemError("corrupt_image", f"{field}: corrupt .npy ({e})", field) from None
-    if not isinstance(arr, np.ndarray) or arr.dtype not in (np.float32, np.float64):
-        raise ProblemError("bad_depth_dtype", f"{field}: the .npy must hold float32 metres, got "
-                           f"{getattr(arr, 'dtype', type(arr))}", field)
-    if arr.ndim != 2:
-        raise ProblemError("shape_mismatch", f"{field}: the .npy must be (H, W), got {arr.shape}", field)
-    if arr.size > max_pixels:
-        raise ProblemError("image_too_large", f"{field} has {arr.size} pixels, over {max_pixels}", field)
     return np.ascontiguousarray(arr, np.float32)
+
+
+def _npy_header(data: bytes, field: str) -> tuple[tuple[int, ...], np.dtype, int]:
+    """Returns (shape, dtype, data offset) of .npy bytes from the header alone."""
+    f = io.BytesIO(data)
+    try:
+        version = npy_format.read_magic(f)
+        if version == (1, 0):
+            shape, _, dtype = npy_format.read_array_header_1_0(f, max_header_size=4096)
+        elif version in ((2, 0), (3, 0)):
+            shape, _, dtype = npy_format.read_array_header_2_0(f, max_header_size=4096)
+        else:
+            raise ValueError(f"unsupported .npy version {version}")
+    except (ValueError, OSError, EOFError, SyntaxError, TypeError) as e:
+        raise ProblemError("corrupt_image", f"{field}: corrupt .npy header ({e})", field) from None
+    if dtype.hasobject:
+        raise ProblemError("bad_depth_dtype", f"{field}: the .npy must hold float32 metres, got {dtype}", field)
+    return tuple(int(n) for n in shape), dtype, f.tell()
 
 
 def parse_spec(raw: str | bytes, field: str = "request") -> FrameSpec:
     """Returns the FrameSpec of the multipart `request` part (JSON text)."""
-    try:
-        data = json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ProblemError("validation_error", f"{field} is not valid JSON: {e}", field) from None
+    data = load_json(raw, field, field)
     try:
         return FrameSpec.model_validate(data)
     except ValidationError as e:
@@ -179,10 +252,7 @@ def parse_spec(raw: str | bytes, field: str = "request") -> FrameSpec:
 
 def parse_json_request(body: bytes) -> tuple[FrameSpec, bytes, bytes, dict[str, bytes]]:
     """Returns (spec, rgb bytes, depth bytes, mask bytes by name) of an application/json body."""
-    try:
-        data = json.loads(body)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ProblemError("validation_error", f"the body is not valid JSON: {e}") from None
+    data = load_json(body, None, "the body")
     try:
         req = JsonPoseRequest.model_validate(data)
     except ValidationError as e:
@@ -208,9 +278,13 @@ def check_units(spec: FrameSpec) -> float:
         if spec.depth_scale_mm is None:
             raise ProblemError("missing_units", "depth_unit 'scaled' needs depth_scale_mm (millimetres per "
                                "depth unit: 1.0 for mm PNGs, 0.1 for YCB-V)", "depth_scale_mm")
+        lo, hi = DEPTH_SCALE_RANGE_MM
         if not (np.isfinite(spec.depth_scale_mm) and spec.depth_scale_mm > 0):
             raise ProblemError("bad_depth_scale", f"depth_scale_mm must be > 0, got {spec.depth_scale_mm}",
                                "depth_scale_mm")
+        if not lo <= spec.depth_scale_mm <= hi:
+            raise ProblemError("bad_depth_scale", f"depth_scale_mm must be in [{lo:g}, {hi:g}] mm per depth unit, "
+                               f"got {spec.depth_scale_mm:g}", "depth_scale_mm")
         return float(spec.depth_scale_mm)
     if spec.depth_scale_mm is not None and spec.depth_scale_mm != 1000.0:
         raise ProblemError("validation_error", "depth_scale_mm applies to depth_unit 'scaled' only; "
@@ -220,18 +294,39 @@ def check_units(spec: FrameSpec) -> float:
 
 def check_intrinsics(spec: FrameSpec) -> np.ndarray:
     try:
-        return check_K(np.asarray(spec.K, np.float64))
+        K = check_K(np.asarray(spec.K, np.float64))
     except ValueError as e:
         raise ProblemError("bad_intrinsics", str(e), "K") from None
+    lo, hi = FOCAL_RANGE_PX
+    if not (lo <= K[0, 0] <= hi and lo <= K[1, 1] <= hi):
+        raise ProblemError("bad_intrinsics", f"K focal lengths must be in [{lo:g}, {hi:g}] px, got "
+                           f"fx={K[0, 0]:g}, fy={K[1, 1]:g}", "K")
+    if not (abs(K[0, 2]) <= hi and abs(K[1, 2]) <= hi):
+        raise ProblemError("bad_intrinsics", f"K's principal point must be within {hi:g} px, got "
+                           f"cx={K[0, 2]:g}, cy={K[1, 2]:g}", "K")
+    return K
+
+
+def check_crop_offset(spec: FrameSpec, width: int | None = None, height: int | None = None) -> None:
+    """Refuses a non-finite crop offset, one over MAX_COORD_PX, or a crop outside any plausible image."""
+    off = spec.crop_offset_xy
+    if not np.isfinite(off).all():
+        raise ProblemError("validation_error", f"crop_offset_xy must be finite, got {list(off)}",
+                           "crop_offset_xy")
+    if max(abs(off[0]), abs(off[1])) > MAX_COORD_PX:
+        raise ProblemError("bad_argument", f"crop_offset_xy must be within +-{MAX_COORD_PX:g} px, got "
+                           f"{list(off)}", "crop_offset_xy")
+    if width is not None and height is not None and not (
+            off[0] + width > 0 and off[0] < MAX_COORD_PX and off[1] + height > 0 and off[1] < MAX_COORD_PX):
+        raise ProblemError("bad_argument", f"a {width}x{height} crop at {list(off)} lies outside the "
+                           f"full image (0..{MAX_COORD_PX:g} px)", "crop_offset_xy")
 
 
 def decode_frame(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes], max_pixels: int) -> Frame:
     """Returns the decoded frame after checking units, K, part references and sizes."""
     scale = check_units(spec)
     K = check_intrinsics(spec)
-    if not np.isfinite(spec.crop_offset_xy).all():
-        raise ProblemError("validation_error", f"crop_offset_xy must be finite, got {list(spec.crop_offset_xy)}",
-                           "crop_offset_xy")
+    check_crop_offset(spec)
     for i, t in enumerate(spec.targets):
         if t.mask not in masks:
             raise ProblemError("missing_part", f"targets[{i}].mask names {t.mask!r}, but no such mask was "
@@ -241,6 +336,7 @@ def decode_frame(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, byt
     if depth_img.shape != rgb_img.shape[:2]:
         raise ProblemError("shape_mismatch", f"depth is {depth_img.shape[1]}x{depth_img.shape[0]}, rgb is "
                            f"{rgb_img.shape[1]}x{rgb_img.shape[0]}; they must match", "depth")
+    check_crop_offset(spec, depth_img.shape[1], depth_img.shape[0])
     decoded = {}
     used = {t.mask for t in spec.targets}
     for name in sorted(used):

@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import time
 
-from posecore.artifacts import ArtifactError, Manifest, read_manifest, verify_files
+from posecore.artifacts import ArtifactError, Manifest, check_models_info, read_manifest, verify_files
 from posecore.bop.models import model_path, read_models_info
 from posecore.feature_cache import CacheError, FeatureCache, MissingEntryError, StaleCacheError
 from service.catalog import CatalogEntry, ObjectCatalog
@@ -59,10 +59,11 @@ def load_export_objects(manifest: Manifest, cache: FeatureCache, models_dir, icp
         info = infos.get(obj_id)
         mesh = None if info is None else model_path(models_dir, obj_id)
         try:
+            expected = meta["sha256"]  # the exported file's: a rewritten or swapped entry is not served
             if mesh is not None and mesh.is_file():
-                feats, tag = cache.ensure(obj_id, mesh, info)
-            else:
-                feats, tag = cache.get(obj_id), "ok"  # encoder, sampling and checksum verified
+                feats, tag = cache.ensure(obj_id, mesh, info, expected)
+            else:  # encoder, sampling, checksum and the manifest's sha256 verified
+                feats, tag = cache.get(obj_id, expected_sha256=expected), "ok"
             if feats.features.shape != (manifest.n_model, manifest.model_feature_dim):
                 raise CacheError(f"features of object {obj_id} have shape {feats.features.shape}, the graphs "
                                  f"take ({manifest.n_model}, {manifest.model_feature_dim})")
@@ -86,6 +87,23 @@ def load_export_objects(manifest: Manifest, cache: FeatureCache, models_dir, icp
     return out
 
 
+def verified_models_dir(manifest: Manifest, models_dir):
+    """Returns models_dir, or None where its models_info.json is the artefact's copy and does not
+    match the manifest's hash (logged: the objects are then verified against the manifest only)."""
+    if models_dir is None or not (models_dir / "models_info.json").is_file():
+        return models_dir
+    try:
+        state = check_models_info(manifest, models_dir / "models_info.json")
+    except ArtifactError as e:
+        log.error("%s: the models folder is ignored; features are verified against the manifest only", e)
+        return None
+    if state == "unverified":
+        log.warning("%s has no models_info hash (an export from before it was added): %s is used "
+                    "unverified; re-export to cover it", manifest.root / "manifest.json",
+                    models_dir / "models_info.json")
+    return models_dir
+
+
 def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
     """Returns a warmed-up Engine for settings.model_dir; raises ArtifactError for a bad folder."""
     t0 = time.perf_counter()
@@ -97,7 +115,7 @@ def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
     network = load_network(manifest, settings.pose_variant, threads, settings.ort_spinning)
     cache = FeatureCache(manifest.path(manifest.features_dir), manifest.encoder_sha256, network.encode,
                          manifest.n_model, manifest.sampling_seed)
-    entries = load_export_objects(manifest, cache, settings.models_path)
+    entries = load_export_objects(manifest, cache, verified_models_dir(manifest, settings.models_path))
     onboarding = None
     if settings.onboard_path is not None:
         root = settings.onboard_path

@@ -14,9 +14,11 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
+from service.deps import require_api_key
 from service.loader import load_engine
 from service.metrics import Metrics
 from service.middleware import ServiceMiddleware
@@ -28,7 +30,7 @@ from service.settings import Settings, get_settings
 log = logging.getLogger("service")
 
 HTTP_KINDS = {400: "bad_request", 401: "unauthorized", 404: "not_found", 405: "method_not_allowed",
-              413: "payload_too_large", 415: "unsupported_media_type", 422: "validation_error"}
+              408: "request_timeout", 413: "payload_too_large", 415: "unsupported_media_type", 422: "validation_error"}
 
 
 def _problem_response(request: Request, kind: str, detail: str, field: str | None = None,
@@ -53,10 +55,35 @@ async def _on_validation(request: Request, exc: RequestValidationError) -> JSONR
     return _problem_response(request, "validation_error", f"{field}: {first.get('msg', 'invalid')}{more}", field)
 
 
+ROUTERS = (pose.router, objects.router, health.router, metrics.router)
+
+
+def _all_routes(app: FastAPI) -> list:
+    """Returns the app's routes with methods: its own and those of the routers it includes."""
+    routes = [r for r in app.router.routes if getattr(r, "methods", None)]
+    return routes + [r for router in ROUTERS for r in router.routes if getattr(r, "methods", None)]
+
+
+def _allowed_methods(request: Request) -> list[str]:
+    """Returns the methods of every route whose path matches the request's (Starlette lists only
+    the first matching route's in a 405, e.g. GET alone for /v1/objects, which also takes POST)."""
+    methods: set[str] = set()
+    for route in _all_routes(request.app):
+        if route.matches(request.scope)[0] != Match.NONE:
+            methods |= set(route.methods)
+    return sorted(methods | {"OPTIONS"}) if methods else []
+
+
 async def _on_http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    headers = dict(getattr(exc, "headers", None) or {})
+    if exc.status_code == 405:
+        allowed = _allowed_methods(request)
+        if allowed:
+            headers["Allow"] = ", ".join(allowed)
+            if request.method == "OPTIONS":  # what a resource allows: 204 with Allow, no body
+                return Response(status_code=204, headers=headers)
     kind = HTTP_KINDS.get(exc.status_code, "bad_request" if exc.status_code < 500 else "internal_error")
-    return _problem_response(request, kind, str(exc.detail), headers=getattr(exc, "headers", None),
-                             status=exc.status_code)
+    return _problem_response(request, kind, str(exc.detail), headers=headers or None, status=exc.status_code)
 
 
 def _load(app: FastAPI) -> None:
@@ -92,6 +119,16 @@ async def lifespan(app: FastAPI):
         app.state.engine = None
 
 
+SECURITY_SCHEMES = {
+    "bearerAuth": {"type": "http", "scheme": "bearer",
+                   "description": "one of POSE_API_KEYS as `Authorization: Bearer <key>`"},
+    "apiKeyHeader": {"type": "apiKey", "in": "header", "name": "X-API-Key",
+                     "description": "one of POSE_API_KEYS as `X-API-Key: <key>`"},
+}
+# either scheme; {} = none, for instances without POSE_API_KEYS (the default: open)
+API_KEY_SECURITY = [{"bearerAuth": []}, {"apiKeyHeader": []}, {}]
+
+
 def _openapi(app: FastAPI):
     def build() -> dict:
         if app.openapi_schema:
@@ -110,6 +147,15 @@ def _openapi(app: FastAPI):
                 resp.get("content", {}).pop("application/json", None)
         comps.pop("HTTPValidationError", None)
         comps.pop("ValidationError", None)
+        schema["components"]["securitySchemes"] = SECURITY_SCHEMES
+        for router in ROUTERS:  # the /v1 routes take the API key (when POSE_API_KEYS is set)
+            if not any(d.dependency is require_api_key for d in router.dependencies):
+                continue
+            for route in router.routes:
+                for method in getattr(route, "methods", set()) - {"HEAD"}:
+                    op = schema["paths"].get(route.path_format, {}).get(method.lower())
+                    if op is not None:
+                        op["security"] = API_KEY_SECURITY
         app.openapi_schema = schema
         return schema
     return build
@@ -131,10 +177,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_exception_handler(ProblemError, _on_problem)
     app.add_exception_handler(RequestValidationError, _on_validation)
     app.add_exception_handler(StarletteHTTPException, _on_http)
-    app.add_middleware(ServiceMiddleware, metrics=app.state.metrics, max_body_bytes=settings.max_upload_bytes)
-    app.include_router(pose.router)  # /v1/..., behind the API key
-    app.include_router(objects.router)
-    app.include_router(health.router)
-    app.include_router(metrics.router)
+    app.add_middleware(ServiceMiddleware, metrics=app.state.metrics, max_body_bytes=settings.max_upload_bytes,
+                       request_timeout_s=settings.request_timeout_s)
+    for router in ROUTERS:  # pose and objects (/v1/...) are behind the API key
+        app.include_router(router)
     app.openapi = _openapi(app)
     return app

@@ -1,4 +1,10 @@
-"""The outermost ASGI layer: request ids, the body-size limit, metrics, access logs, last-resort 500.
+"""The outermost ASGI layer: request ids, the body-size limit, the body-time limit, metrics, access
+logs, last-resort 500.
+
+The body must arrive within ``request_timeout_s`` of the request's start (``POSE_REQUEST_TIMEOUT_S``):
+a client that sends less than its Content-Length, or trickles its body, is answered 408
+``request_timeout`` with ``Connection: close`` (uvicorn then closes the connection). The headers'
+time is bounded in ``service.server``.
 
 A plain ASGI middleware (not BaseHTTPMiddleware) so the request id context variable is visible in
 the route and streaming bodies are counted as they arrive.
@@ -6,6 +12,7 @@ the route and streaming bodies are counted as they arrive.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import re
@@ -26,6 +33,12 @@ class PayloadTooLarge(ProblemError):
         super().__init__("payload_too_large", detail or f"the request body is over {limit} bytes")
 
 
+class RequestTimeout(ProblemError):
+    def __init__(self, timeout_s: float, received: int):
+        super().__init__("request_timeout", f"the request body did not arrive within {timeout_s:g} s "
+                         f"({received} bytes received)", headers={"Connection": "close"})
+
+
 def _header(scope, name: bytes) -> str | None:
     for k, v in scope.get("headers", ()):
         if k.lower() == name:
@@ -34,10 +47,11 @@ def _header(scope, name: bytes) -> str | None:
 
 
 class ServiceMiddleware:
-    def __init__(self, app, metrics: Metrics, max_body_bytes: int):
+    def __init__(self, app, metrics: Metrics, max_body_bytes: int, request_timeout_s: float | None = None):
         self.app = app
         self.metrics = metrics
         self.max_body_bytes = max_body_bytes
+        self.request_timeout_s = request_timeout_s
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -59,14 +73,25 @@ class ServiceMiddleware:
 
         limit = self.max_body_bytes
         received = 0
+        timeout_s = self.request_timeout_s
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        body_done = False
 
         async def receive_wrapper():
-            nonlocal received
-            message = await receive()
+            nonlocal received, body_done
+            if body_done or deadline is None:  # after the body: waits for a disconnect, unbounded
+                message = await receive()
+            else:
+                try:
+                    message = await asyncio.wait_for(receive(), max(deadline - time.monotonic(), 0.0))
+                except asyncio.TimeoutError:
+                    raise RequestTimeout(timeout_s, received) from None
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > limit:
                     raise PayloadTooLarge(limit)
+                if not message.get("more_body", False):
+                    body_done = True
             return message
 
         try:

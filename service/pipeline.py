@@ -17,7 +17,7 @@ from posecore.icp import IcpParams, refine_pose
 from posecore.preprocess import ObservedCloud, PreprocessError, denormalise_translation, preprocess_crop
 from posecore.rotations import matrix_to_quat_wxyz
 from service.catalog import CatalogEntry
-from service.inputs import Frame
+from service.inputs import MAX_COORD_PX, Frame
 from service.network import PoseNetwork
 from service.problems import ProblemError, from_preprocess
 
@@ -81,6 +81,9 @@ def _bbox_mask(mask: np.ndarray, bbox_xywh, crop_offset_xy, field: str) -> np.nd
     x, y, w, h = (float(v) for v in bbox_xywh)
     if not (np.isfinite([x, y, w, h]).all() and w > 0 and h > 0):
         raise ProblemError("validation_error", f"bbox_xywh must have w, h > 0, got {list(bbox_xywh)}", field)
+    if max(abs(x), abs(y), w, h) > MAX_COORD_PX:
+        raise ProblemError("bad_argument", f"bbox_xywh values must be within +-{MAX_COORD_PX:g} px, got "
+                           f"{list(bbox_xywh)}", field)
     x0, y0 = crop_offset_xy
     c0, r0 = int(np.floor(x - x0)), int(np.floor(y - y0))
     c1, r1 = int(np.ceil(x - x0 + w)), int(np.ceil(y - y0 + h))

@@ -32,6 +32,7 @@ PROBLEMS: dict[str, ProblemKind] = {
     "missing_part": ProblemKind(422, "A referenced multipart part or image is missing"),
     "unsupported_media_type": ProblemKind(415, "Send multipart/form-data or application/json"),
     "payload_too_large": ProblemKind(413, "The request body is over the size limit"),
+    "request_timeout": ProblemKind(408, "The request body did not arrive in time"),
     # images
     "corrupt_image": ProblemKind(422, "An image could not be decoded"),
     "bad_depth_dtype": ProblemKind(422, "Depth must be a 16-bit PNG or a float32 .npy in metres"),

@@ -19,7 +19,9 @@ class Strict(BaseModel):
 
 
 class Target(Strict):
-    object_id: int = Field(..., ge=0, description="object id of the catalogue (GET /v1/objects)")
+    object_id: int = Field(..., ge=0, strict=True,
+                           description="object id of the catalogue (GET /v1/objects); a JSON integer "
+                                       "(\"2\", 2.0 and true are refused)")
     mask: str = Field(..., min_length=1, max_length=128,
                       description="name of the mask image: a multipart part, or a key of `masks` in JSON")
     bbox_xywh: list[float] | None = Field(
@@ -31,6 +33,24 @@ class Options(Strict):
     t_unit: Literal["m", "mm"] = Field("m", description="unit of the answer's translation")
     seed: int = Field(0, ge=0, le=2**32 - 1, description="point-sampling seed; same inputs + seed = same answer")
     partial: bool = Field(False, description="report failed targets in the answer instead of failing the request")
+
+
+def _frame_schema(examples: list[dict]):
+    """Returns the json_schema_extra of a frame model: its examples, and depth_unit marked required
+    (without null). The model itself lets it be absent so that its absence is answered as
+    missing_units, with the units explained, rather than as a generic validation_error."""
+    def extra(schema: dict) -> None:
+        schema["examples"] = examples
+        req = schema.setdefault("required", [])
+        if "depth_unit" not in req:
+            req.append("depth_unit")
+        prop = schema.get("properties", {}).get("depth_unit")
+        if prop is not None:
+            prop.pop("default", None)
+            options = [o for o in prop.pop("anyOf", []) if o.get("type") != "null"]
+            if len(options) == 1:
+                prop.update(options[0])
+    return extra
 
 
 class FrameSpec(Strict):
@@ -48,11 +68,11 @@ class FrameSpec(Strict):
     targets: list[Target] = Field(..., min_length=1)
     options: Options = Field(default_factory=Options)
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+    model_config = ConfigDict(extra="forbid", json_schema_extra=_frame_schema([{
         "K": K_EXAMPLE, "depth_unit": "scaled", "depth_scale_mm": 1.0, "crop_offset_xy": [0, 0],
         "targets": [{"object_id": 1, "mask": "mask_0"}, {"object_id": 5, "mask": "mask_1"}],
         "options": {"t_unit": "mm", "seed": 0},
-    }]})
+    }]))
 
 
 class JsonPoseRequest(FrameSpec):
@@ -62,11 +82,11 @@ class JsonPoseRequest(FrameSpec):
     depth: str = Field(..., description="base64 16-bit PNG ('scaled') or float32 .npy ('m')")
     masks: dict[str, str] = Field(..., description="mask name -> base64 PNG (non-zero = object)")
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+    model_config = ConfigDict(extra="forbid", json_schema_extra=_frame_schema([{
         "rgb": "<base64 PNG>", "depth": "<base64 16-bit PNG>", "masks": {"mask_0": "<base64 PNG>"},
         "K": K_EXAMPLE, "depth_unit": "scaled", "depth_scale_mm": 1.0,
         "targets": [{"object_id": 1, "mask": "mask_0"}], "options": {"t_unit": "mm"},
-    }]})
+    }]))
 
 
 class Warning_(BaseModel):

@@ -49,6 +49,14 @@ class Settings(BaseSettings):
     max_targets: int = Field(64, ge=1, description="targets per pose request")
     api_keys: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="accepted keys (Authorization: Bearer or X-API-Key); empty = open")
+    # slow or stuck clients (service.server, service.middleware)
+    header_timeout_s: float = Field(10.0, gt=0, le=3600, description="a connection whose request line and headers "
+                                    "have not all arrived this long after it opened (or after its last answer) is closed")
+    request_timeout_s: float = Field(60.0, gt=0, le=3600, description="the whole request body must arrive within "
+                                     "this time of the headers; else 408 request_timeout and the connection is closed")
+    keep_alive_s: float = Field(5.0, gt=0, le=3600, description="an idle keep-alive connection is closed after this")
+    limit_concurrency: int = Field(256, ge=0, description="open connections + requests in progress above which "
+                                   "uvicorn answers 503 at once; 0 = unlimited")
     log_format: Literal["json", "text"] = "json"
     log_level: str = "INFO"
     load_in_background: bool = Field(

@@ -127,13 +127,21 @@ class ServiceProcess:
 class ThreadServer:
     """An ASGI app served by uvicorn on 127.0.0.1 in a daemon thread, for a ``with`` block."""
 
-    def __init__(self, app, port: int | None = None, lifespan: str = "on"):
+    def __init__(self, app, port: int | None = None, lifespan: str = "on", settings=None):
+        """With ``settings``, the server is configured as ``python -m service`` configures it
+        (``service.server.uvicorn_config``: header timeout, keep-alive, concurrency limit)."""
         import uvicorn
 
         self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_config=None,
-                                                    access_log=False, lifespan=lifespan))
+        if settings is not None:
+            from service.server import uvicorn_config
+
+            config = uvicorn_config(app, settings, "127.0.0.1", self.port, lifespan=lifespan)
+        else:
+            config = uvicorn.Config(app, host="127.0.0.1", port=self.port, log_config=None, access_log=False,
+                                    lifespan=lifespan)
+        self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
     def __enter__(self) -> "ThreadServer":

@@ -139,6 +139,8 @@ def test_manifest_contents(exported):
     assert set(m.files) == {"object_encoder.onnx", "pose.onnx"}
     assert m.color_mean == tuple(DCLConfig.tiny().color_mean)
     assert sorted(m.objects) == [1, 5] and m.sampling_seed == 0
+    assert m.models_info == {"file": "models/models_info.json",
+                             "sha256": sha256_file(m.path("models/models_info.json"))}
     for oid, e in m.objects.items():
         assert e["file"] == f"features/obj_{oid:06d}.npz"
         assert e["sha256"] == sha256_file(m.path(e["file"]))
@@ -256,3 +258,27 @@ def test_int8_quantisation_runs(exported, tmp_path, mode):
         (e.points_norm, e.colors) for e in entries])
     for r in report.rows:  # int8 is not held to the fp32 tolerances; only sanity here
         assert np.isfinite(r["R_deg"]) and r["conf_obs"] < 0.1
+
+
+def test_models_info_hash_and_manifests_without_it(exported, tmp_path):
+    from posecore.artifacts import check_models_info
+
+    art = tmp_path / "art"
+    shutil.copytree(exported["art"], art)
+    m = read_manifest(art)
+    info = art / "models" / "models_info.json"
+    assert check_models_info(m, info) == "ok"
+    assert check_models_info(m, exported["models"] / "models_info.json") == "external"
+    info.write_text(info.read_text().replace("{", "{ ", 1))
+    with pytest.raises(ArtifactError, match="models_info.json"):
+        check_models_info(m, info)
+    raw = json.loads((art / "manifest.json").read_text())
+    del raw["models_info"]  # a manifest written before the key existed
+    (art / "manifest.json").write_text(json.dumps(raw))
+    old = read_manifest(art)
+    assert old.models_info is None and "models_info" not in old.to_json_dict()
+    assert check_models_info(old, info) == "unverified"
+    raw["models_info"] = "abc"
+    (art / "manifest.json").write_text(json.dumps(raw))
+    with pytest.raises(ArtifactError, match="models_info"):
+        read_manifest(art)

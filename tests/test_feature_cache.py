@@ -6,6 +6,7 @@ tests/test_export.py checks the same cache against the exported onnxruntime enco
 
 import json
 import os
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -233,3 +234,27 @@ def test_bad_encoder_output_is_refused(tmp_path, models):
     with pytest.raises(ValueError, match="encoder returned shape"):
         build(cache, models, 1)
     assert not cache.path(1).exists()
+
+
+def test_an_entry_that_is_not_the_manifests_file_is_refused_or_rebuilt(tmp_path, models):
+    """The manifest's sha256 of the exported file is checked last: an entry rewritten for another
+    object (self-consistent checksum and all) or a zeroed hash is never served as ok."""
+    cache = make_cache(tmp_path)
+    build(cache, models, 1)
+    built5 = build(cache, models, 5)
+    exported = artifacts.sha256_file(cache.path(5))
+    assert cache.status(5, expected_sha256=exported) == "ok"
+    # object 1's entry rewritten as object 5 (obj_id, mesh hash and checksum made consistent)
+    forged = replace(read_features(cache.path(1)), obj_id=5, mesh_sha256=built5.mesh_sha256)
+    write_features(cache.path(5), forged)
+    assert cache.status(5) == "ok"  # what the entry alone can tell
+    assert cache.status(5, expected_sha256=exported) == "hash_mismatch"
+    with pytest.raises(StaleCacheError) as err:
+        cache.get(5, expected_sha256=exported)
+    assert err.value.reason == "hash_mismatch"
+    info = read_models_info(models / "models_info.json")[5]
+    entry, tag = cache.ensure(5, model_path(models, 5), info, exported)
+    assert tag == "rebuilt:hash_mismatch"
+    assert_same(entry, built5)
+    assert cache.status(5, expected_sha256="0" * 64) == "hash_mismatch"  # a zeroed hash
+    assert cache.ensure(5, model_path(models, 5), info, "0" * 64)[1] == "rebuilt:hash_mismatch"

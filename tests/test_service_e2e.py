@@ -188,3 +188,87 @@ def test_the_artefact_folder_carries_its_models_so_a_corrupt_entry_is_rebuilt(ar
         obj = c.get("/v1/objects/7").json()
         assert obj["cache_status"] == "rebuilt:corrupt" and obj["available"]
         assert obj["symmetries"] is not None
+
+
+def _copy_art(artefacts, tmp_path):
+    import shutil
+
+    art = tmp_path / "art"
+    shutil.copytree(artefacts / "art", art)
+    return art
+
+
+def test_a_feature_file_rewritten_for_another_object_is_not_served(artefacts, tmp_path):
+    """An entry made consistent for object 5 from object 1's features passes every check the entry
+    alone allows; the manifest's sha256 refuses it (rebuilt from the mesh, or unavailable without)."""
+    import shutil
+
+    from fastapi.testclient import TestClient
+    from posecore.feature_cache import write_features
+
+    art = _copy_art(artefacts, tmp_path)
+    five = read_features(feature_path(art / "features", 5))
+    forged = replace(read_features(feature_path(art / "features", 1)), obj_id=5, mesh_sha256=five.mesh_sha256,
+                     diameter_m=five.diameter_m, symmetric=five.symmetric, continuous=five.continuous)
+    write_features(feature_path(art / "features", 5), forged)
+    app = create_app(Settings(model_dir=art, threads=1, load_in_background=False))  # art/models: rebuilt
+    with TestClient(app) as c:
+        obj = c.get("/v1/objects/5").json()
+        assert obj["cache_status"] == "rebuilt:hash_mismatch" and obj["available"]
+    np.testing.assert_allclose(read_features(feature_path(art / "features", 5)).features, five.features, atol=1e-5)
+    write_features(feature_path(art / "features", 5), forged)
+    shutil.rmtree(art / "models")  # nothing to rebuild from: unavailable, never served as ok
+    app = create_app(Settings(model_dir=art, threads=1, load_in_background=False))
+    with TestClient(app) as c:
+        obj = c.get("/v1/objects/5").json()
+        assert obj["cache_status"] == "hash_mismatch" and not obj["available"]
+        assert c.get("/v1/objects/1").json()["cache_status"] == "ok"
+
+
+def test_a_zeroed_feature_hash_in_the_manifest_is_refused(artefacts, tmp_path):
+    import shutil
+
+    from fastapi.testclient import TestClient
+
+    art = _copy_art(artefacts, tmp_path)
+    shutil.rmtree(art / "models")
+    raw = json.loads((art / "manifest.json").read_text())
+    raw["objects"]["7"]["sha256"] = "0" * 64
+    (art / "manifest.json").write_text(json.dumps(raw))
+    app = create_app(Settings(model_dir=art, threads=1, load_in_background=False))
+    with TestClient(app) as c:
+        assert c.get("/readyz").status_code == 200
+        obj = c.get("/v1/objects/7").json()
+        assert obj["cache_status"] == "hash_mismatch" and not obj["available"]
+
+
+def test_models_info_is_covered_by_the_manifest(artefacts, tmp_path, caplog):
+    """A models_info.json edited after the export is not used (logged); a manifest from before the
+    hash existed still loads, with a warning."""
+    from fastapi.testclient import TestClient
+    from posecore.artifacts import sha256_file
+
+    art = _copy_art(artefacts, tmp_path)
+    raw = json.loads((art / "manifest.json").read_text())
+    assert raw["models_info"] == {"file": "models/models_info.json",
+                                  "sha256": sha256_file(art / "models" / "models_info.json")}
+    info = json.loads((art / "models" / "models_info.json").read_text())
+    info["5"]["diameter"] *= 2  # would otherwise rebuild object 5 at twice its size
+    (art / "models" / "models_info.json").write_text(json.dumps(info))
+    app = create_app(Settings(model_dir=art, threads=1, load_in_background=False))
+    with TestClient(app) as c:
+        assert c.get("/readyz").status_code == 200
+        obj = c.get("/v1/objects/5").json()
+        assert obj["cache_status"] == "ok" and obj["symmetries"] is None  # the models folder was ignored
+    assert any("models/models_info.json has sha256" in r.getMessage() for r in caplog.records)
+
+    art2 = _copy_art(artefacts, tmp_path / "old")
+    raw = json.loads((art2 / "manifest.json").read_text())
+    del raw["models_info"]  # the layout before the key
+    (art2 / "manifest.json").write_text(json.dumps(raw))
+    caplog.clear()
+    app = create_app(Settings(model_dir=art2, threads=1, load_in_background=False))
+    with TestClient(app) as c:
+        objs = c.get("/v1/objects").json()["objects"]
+        assert all(o["cache_status"] == "ok" and o["symmetries"] is not None for o in objs)
+    assert any("no models_info hash" in r.getMessage() for r in caplog.records)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections import Counter
+
 from fastapi import Request
 from starlette.datastructures import UploadFile
 
@@ -20,8 +22,16 @@ def problems(*statuses: int) -> dict:
 
 
 async def read_form(request: Request, max_fields: int = 200):
-    """Returns the multipart form; a body over the size limit surfaces as payload_too_large."""
-    return await request.form(max_files=max_fields, max_fields=max_fields, max_part_size=4 * 1024 * 1024)
+    """Returns the multipart form; a body over the size limit surfaces as payload_too_large, a part
+    name sent more than once is a validation_error (never last-wins)."""
+    form = await request.form(max_files=max_fields, max_fields=max_fields, max_part_size=4 * 1024 * 1024)
+    counts = Counter(name for name, _ in form.multi_items())
+    dup = sorted(name for name, n in counts.items() if n > 1)
+    if dup:
+        await form.close()
+        raise ProblemError("validation_error", f"the part {dup[0]!r} was sent {counts[dup[0]]} times; each part "
+                           f"must be sent once" + (f" (also repeated: {dup[1:]})" if len(dup) > 1 else ""), dup[0])
+    return form
 
 
 async def file_bytes(form, name: str, what: str) -> bytes:

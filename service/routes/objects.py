@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import json
-
 from fastapi import APIRouter, Depends, Request, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from service.deps import EngineDep, require_api_key
-from service.inputs import validation_problem
+from service.inputs import load_json, validation_problem
 from service.problems import ProblemError
 from service.routes.common import file_bytes, problems, read_form, text_field
 from service.schemas import ObjectInfo, ObjectList, ObjectOnboarded, SymmetrySpec
@@ -78,10 +76,9 @@ def _parse_onboard_fields(form) -> tuple[str, int | None, SymmetrySpec]:
     raw_sym = text_field(form, "symmetries")
     sym = SymmetrySpec()
     if raw_sym is not None and raw_sym.strip():
+        data = load_json(raw_sym, "symmetries", "symmetries")
         try:
-            sym = SymmetrySpec.model_validate(json.loads(raw_sym))
-        except json.JSONDecodeError as e:
-            raise ProblemError("validation_error", f"symmetries is not valid JSON: {e}", "symmetries") from None
+            sym = SymmetrySpec.model_validate(data)
         except ValidationError as e:
             raise validation_problem(e, "symmetries") from None
     return unit, obj_id, sym

@@ -39,11 +39,16 @@ OPENAPI_BODY = {
                         "rgb": {"type": "string", "format": "binary", "description": "PNG or JPEG, 8-bit"},
                         "depth": {"type": "string", "format": "binary",
                                   "description": "16-bit PNG ('scaled') or float32 .npy in metres ('m')"},
+                        "mask_0": {"type": "string", "format": "binary",
+                                   "description": "a mask PNG (non-zero = object), of the images' size. Mask "
+                                                  "parts are named as targets[].mask says: mask_0 is the "
+                                                  "name the examples use; any other name is sent the same way"},
                     },
                     "additionalProperties": {"type": "string", "format": "binary",
                                              "description": "mask PNGs, named by targets[].mask"},
                 },
-                "encoding": {"request": {"contentType": "application/json"}},
+                "encoding": {"request": {"contentType": "application/json"},
+                             "mask_0": {"contentType": "image/png"}},
             },
             "application/json": {"schema": {"$ref": "#/components/schemas/JsonPoseRequest"}},
         },
@@ -54,7 +59,7 @@ OPENAPI_BODY = {
 async def _read_multipart(request: Request, max_parts: int):
     form = await read_form(request, max_parts)
     try:
-        raw = form.get("request")
+        raw = form.get("request")  # read_form refused a part sent twice
         if raw is None:
             raise ProblemError("missing_part", "no 'request' part (the JSON frame spec)", "request")
         if not isinstance(raw, str):
