@@ -38,7 +38,6 @@ from pathlib import Path
 from posecore.bop.results import PoseResult, read_results_csv
 from posecore.bop.scene import MIN_PX_VISIB, MIN_VISIB_FRACT, BopSplit, Target, TargetFilter
 from posecore.evaluation import add_or_adds_eval_m, pose_error_record
-from posecore.imageio import read_rgb
 from posecore.metrics import PoseErrorRecord, format_markdown, summarize
 from posecore.objects import ObjectModel, load_object_models
 
@@ -88,12 +87,19 @@ class Evaluation:
 
 
 def _image_width(split: BopSplit, scene_id: int, im_id: int, cache: dict) -> float:
-    if "root" not in cache:
-        cam = split.root / "camera.json"
-        cache["root"] = json.loads(cam.read_text()).get("width") if cam.is_file() else None
-    if cache["root"]:
-        return float(cache["root"])
-    return float(read_rgb(split.scene(scene_id).rgb_path(im_id)).shape[1])
+    """The width (px) of one image, from its own file's header (MSPD thresholds scale with it).
+
+    Read per image, not from the dataset's camera.json: a split may mix resolutions (BOP allows
+    per-image cameras; the generator's test_cam has 640 x 480 and 1280 x 720 frames). Pillow reads
+    only the header, so this costs no decode; cached per image.
+    """
+    key = (scene_id, im_id)
+    if key not in cache:
+        from PIL import Image
+
+        with Image.open(split.scene(scene_id).rgb_path(im_id)) as im:
+            cache[key] = float(im.size[0])
+    return cache[key]
 
 
 def target_filter(min_visib_fract: float | None = MIN_VISIB_FRACT,

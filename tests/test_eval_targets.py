@@ -95,3 +95,32 @@ def test_a_split_without_gt_info_is_scored_from_its_masks(ycbv, tmp_path, capsys
     out = json.loads((tmp_path / "e.json").read_text())
     assert out["n_gt"] == 2 and out["skipped_by_reason"] == {"px_count_visib < 100": 2}
     assert {t.obj_id for t in BopSplit(ycbv.root, "test").targets(min_visib_fract=0.5)} == {13}
+
+
+def test_mspd_width_is_each_images_own(tmp_path):
+    """A split that mixes resolutions (test_cam: 640 and 1280 px wide) scales MSPD per image, not by
+    the dataset's camera.json width."""
+    import json
+
+    import cv2
+
+    from clients.evaluate import _image_width
+    from posecore.bop.scene import BopSplit
+    from bop_fixture import write_bop_dataset
+
+    fx = write_bop_dataset(tmp_path, split="test", scene_id=0, im_ids=[0, 1], obj_ids=[1, 2],
+                           depth_scale=1.0, textured=False)
+    wide = np.zeros((720, 1280, 3), np.uint8)
+    cv2.imwrite(str(fx.scene_dir / "rgb" / "000001.png"), wide)
+    (tmp_path / "camera.json").write_text(json.dumps({"width": 640, "height": 480}))
+    bop, cache = BopSplit(tmp_path, "test"), {}
+    first = float(read_png_width(fx.scene_dir / "rgb" / "000000.png"))
+    assert _image_width(bop, 0, 0, cache) == first
+    assert _image_width(bop, 0, 1, cache) == 1280.0
+
+
+def read_png_width(path) -> int:
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return im.size[0]
