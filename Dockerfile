@@ -47,8 +47,8 @@ RUN set -eu; \
     groupadd --system --gid ${APP_UID} dclpose; \
     useradd --system --uid ${APP_UID} --gid ${APP_UID} --no-create-home --home-dir /nonexistent \
         --shell /usr/sbin/nologin dclpose; \
-    mkdir -p /var/lib/dclpose/onboarded; \
-    chown -R ${APP_UID}:${APP_UID} /var/lib/dclpose
+    mkdir -p /var/lib/dclpose/onboarded /var/cache/dclpose; \
+    chown -R ${APP_UID}:${APP_UID} /var/lib/dclpose /var/cache/dclpose
 COPY --from=builder /opt /opt
 # The bundled demo model; mount another export folder and point POSE_MODEL_DIR at it.
 COPY artifacts/demo /models/demo
@@ -56,6 +56,8 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     POSE_MODEL_DIR=/models/demo \
     POSE_ONBOARD_DIR=/var/lib/dclpose/onboarded \
+    POSE_CACHE_DIR=/var/cache/dclpose \
+    MALLOC_ARENA_MAX=2 \
     POSE_HOST=0.0.0.0 \
     POSE_PORT=8080 \
     POSE_LOG_FORMAT=json

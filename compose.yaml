@@ -16,7 +16,14 @@ services:
       POSE_THREADS: "2"
       POSE_MAX_BATCH: "1"
       POSE_LOG_FORMAT: json
-      # POSE_API_KEYS: "key-1,key-2"          # empty = open
+      # The /v1 routes need a key: `docker compose up` stops with this message when it is unset,
+      # e.g. POSE_API_KEYS="$(openssl rand -hex 32)" docker compose up -d  (or put it in .env)
+      POSE_API_KEYS: ${POSE_API_KEYS:?set POSE_API_KEYS to one or more comma-separated API keys}
+      POSE_CACHE_DIR: /var/cache/dclpose      # rebuilt feature entries (/models/demo is read-only)
+      POSE_MAX_DECODED_MB: "128"              # per request; POSE_MEMORY_POOL_MB for all in flight
+      POSE_MEMORY_POOL_MB: "384"              # 384 + idle ~260 MiB fits mem_limit 1g with headroom
+      POSE_MAX_CONCURRENT_ONBOARDING: "1"
+      MALLOC_ARENA_MAX: "2"
       # Another exported model (manifest.json, *.onnx, features/): mount it and point at it.
       # POSE_MODEL_DIR: /models/mymodel
     volumes:
@@ -27,6 +34,7 @@ services:
     read_only: true
     tmpfs:
       - /tmp
+      - /var/cache/dclpose:uid=10001,gid=10001,mode=0700,size=256m
     cap_drop:
       - ALL
     security_opt:

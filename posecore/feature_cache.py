@@ -218,10 +218,18 @@ class FeatureCache:
         encoder_sha256: sha256 of the encoder graph; entries from another encoder are stale.
         encode: the encoder (``Encoder``), used only to (re)build entries.
         n_points, seed: ``sample_object_model`` parameters (manifest n_model / sampling_seed).
+        fallback_dir: a writable folder for rebuilt entries where ``features_dir`` cannot be written
+            (a read-only model folder: the image's ``/models/demo``, a read-only volume). Entries
+            written there are never read back: they are what this process built from the mesh it
+            verified and the encoder it loaded, served from memory; the next start checks the
+            export's own entry again (and rebuilds again if it is still stale).
     """
 
-    def __init__(self, features_dir, encoder_sha256: str, encode: Encoder, n_points: int, seed: int):
+    def __init__(self, features_dir, encoder_sha256: str, encode: Encoder, n_points: int, seed: int,
+                 fallback_dir=None):
         self.features_dir = Path(features_dir)
+        self.fallback_dir = None if fallback_dir is None else Path(fallback_dir)
+        self.rebuilt: dict[int, Path] = {}  # obj_id -> where this process wrote its rebuilt entry
         self.encoder_sha256 = encoder_sha256
         self.encode = encode
         self.n_points = int(n_points)
@@ -303,7 +311,15 @@ class FeatureCache:
         if feats.ndim != 3 or feats.shape[:2] != (1, self.n_points):
             raise ValueError(f"the encoder returned shape {feats.shape}, expected (1, {self.n_points}, C)")
         entry = replace(entry, features=feats[0].astype(np.float32))
-        write_features(self.path(obj_id), entry)
+        path = self.path(obj_id)
+        try:
+            write_features(path, entry)
+        except OSError:
+            if self.fallback_dir is None:
+                raise
+            path = feature_path(self.fallback_dir, obj_id)  # read-only features_dir
+            write_features(path, entry)
+        self.rebuilt[int(obj_id)] = path
         return entry
 
     def ensure(self, obj_id: int, mesh_path, info: ModelInfo, expected_sha256: str | None = None

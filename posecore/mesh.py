@@ -112,12 +112,13 @@ def farthest_point_sample(points: np.ndarray, n: int, rng: np.random.Generator) 
     return idx
 
 
-def mesh_diameter(vertices: np.ndarray) -> float:
+def mesh_diameter(vertices: np.ndarray, max_cpu_s: float | None = None) -> float:
     """The largest distance between two vertices (exact; :func:`posecore.spatial.max_pairwise_distance`).
 
-    0.0 for fewer than two distinct vertices; ValueError for NaN or infinite vertices.
+    0.0 for fewer than two distinct vertices; ValueError for NaN or infinite vertices;
+    posecore.spatial.DiameterBudgetExceeded after ``max_cpu_s`` CPU seconds (None: no bound).
     """
-    return max_pairwise_distance(np.asarray(vertices, np.float64).reshape(-1, 3))
+    return max_pairwise_distance(np.asarray(vertices, np.float64).reshape(-1, 3), max_cpu_s)
 
 
 def bbox_extents(vertices: np.ndarray):

@@ -16,9 +16,15 @@ scipy's to the last bit (``tests/test_spatial.py`` checks that against scipy whe
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
-__all__ = ["nearest_distances", "max_pairwise_distance"]
+__all__ = ["nearest_distances", "max_pairwise_distance", "DiameterBudgetExceeded"]
+
+
+class DiameterBudgetExceeded(ValueError):
+    """max_pairwise_distance needed more CPU time than its ``max_cpu_s`` budget."""
 
 #: elements of the (rows x N) block of squared distances computed at once (8 MB of float64)
 CHUNK_ELEMENTS = 1 << 20
@@ -113,24 +119,58 @@ def _lower_bound_sq(p: np.ndarray) -> float:
     return best
 
 
-def max_pairwise_distance(points) -> float:
+#: relative slack of the radial filter (far above float64 rounding of the distances it compares)
+_RADIAL_SLACK = 1e-9
+
+
+def _far_candidates(p: np.ndarray, best_sq: float) -> np.ndarray:
+    """The points that can be an end of a pair farther than sqrt(best_sq) apart.
+
+    For any centre c, |a - b| <= |a - c| + |b - c| <= |a - c| + R with R = max |x - c|, so a point
+    with |a - c| + R < sqrt(best_sq) has no partner farther than the best pair already attained and
+    is dropped. Exact: the comparison keeps a relative slack of 1e-9 (rounding only keeps more points)
+    and both ends of the farthest pair always pass. Done about two centres (the bounding box's and
+    the centroid), it leaves the outer rim of round and ring-shaped meshes (a torus, a cylinder's
+    rims), where the box-pair search below is slowest."""
+    best = np.sqrt(best_sq) * (1.0 - _RADIAL_SLACK)
+    for centre in (0.5 * (p.min(axis=0) + p.max(axis=0)), p.mean(axis=0)):
+        r = np.sqrt(_sq_dists(p, centre[None])[:, 0])
+        keep = r + r.max() >= best
+        if keep.sum() < len(p):
+            p = p[keep]
+        if len(p) < 2:
+            break
+    return p
+
+
+def max_pairwise_distance(points, max_cpu_s: float | None = None) -> float:
     """The largest distance between two of ``points`` (N, D); 0.0 for fewer than two points.
 
     Exact; equals ``scipy.spatial.distance.cdist(points, points).max()``. Work grows with how many
     point pairs lie close to the diameter: milliseconds for CAD meshes of 10^5 vertices, more for
     a finely tessellated sphere (where every vertex is on the convex hull).
+
+    ``max_cpu_s`` bounds the work: DiameterBudgetExceeded once the calling thread has spent more CPU
+    seconds than that in the search (``time.thread_time``, so other threads' load does not count);
+    None = no bound.
     """
     p = _as_points(points, "points")
     if len(p) < 2:
         return 0.0
     if not np.isfinite(p).all():
         raise ValueError("points must be finite")
+    n_points = len(p)
     best = _lower_bound_sq(p)
+    p = _far_candidates(p, best)
     root = _node(p, np.arange(len(p)))
     # each stack entry is a pair of nodes (index set, box min, box max); the same node twice
     # stands for the pairs within one set
     stack = [(root, root)]
+    t_end = None if max_cpu_s is None else time.thread_time() + max_cpu_s
     while stack:
+        if t_end is not None and time.thread_time() > t_end:
+            raise DiameterBudgetExceeded(f"the exact diameter of these {n_points} points needs more than "
+                                         f"{max_cpu_s:g} CPU seconds")
         a, b = stack.pop()
         if _box_gap_sq(a[1], a[2], b[1], b[2]) <= best:
             continue  # no pair here is farther than the best one found

@@ -6,6 +6,9 @@ tests build an Engine around a fake ``PoseNetwork`` and hand it over ``dependenc
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import ctypes
 import logging
 import time
 from dataclasses import dataclass
@@ -14,14 +17,36 @@ from starlette.concurrency import run_in_threadpool
 
 from service.batcher import BatcherStopped, MicroBatcher, QueueFull
 from service.catalog import ObjectCatalog
-from service.inputs import Frame, decode_frame
+from service.inputs import Frame, check_frame, decode_frame
 from service.metrics import Metrics
 from service.network import PoseNetwork
-from service.pipeline import IcpConfig, Prepared, WarningLimits, finish_target, prepare_target, run_network
+from service.pipeline import (PREPROCESS_BYTES_PX, IcpConfig, Prepared, WarningLimits, finish_target,
+                              prepare_target, run_network)
 from service.problems import ProblemError, problem_body
 from service.schemas import FrameSpec
 
 log = logging.getLogger(__name__)
+
+#: requests reserving at least this much give freed memory back to the OS when they end (malloc_trim)
+TRIM_BYTES = 16 * 2**20
+
+
+def _load_malloc_trim():
+    try:
+        return ctypes.CDLL("libc.so.6").malloc_trim  # glibc only
+    except (OSError, AttributeError):
+        return None
+
+
+_MALLOC_TRIM = _load_malloc_trim()
+
+
+def release_memory() -> bool:
+    """Returns freed heap memory to the OS (glibc ``malloc_trim(0)``); False where unavailable."""
+    if _MALLOC_TRIM is None:
+        return False
+    _MALLOC_TRIM(0)
+    return True
 
 
 @dataclass
@@ -29,8 +54,12 @@ class EngineConfig:
     max_batch: int = 1
     max_queue_delay_ms: float = 0.0
     queue_limit: int = 64
-    max_image_pixels: int = 4096 * 4096
+    max_image_pixels: int = 4096 * 3072
     max_targets: int = 64
+    max_decoded_bytes: int = 128 * 2**20  # per request (POSE_MAX_DECODED_MB)
+    memory_pool_bytes: int = 384 * 2**20  # all requests in flight (POSE_MEMORY_POOL_MB)
+    memory_wait_s: float = 10.0
+    max_concurrent_onboarding: int = 1  # POSE_MAX_CONCURRENT_ONBOARDING
     limits: WarningLimits = WarningLimits()
     icp: IcpConfig = IcpConfig()
 
@@ -51,6 +80,9 @@ class Engine:
         if onboarding is not None:
             onboarding.on_entry = self.prepare_entry  # onboarded objects get their ICP model at once
         self.icp_build_s = self.warm_icp()
+        self.memory_in_use = 0  # bytes reserved by the pose requests in flight (event loop only)
+        self.onboarding_in_progress = 0  # POST /v1/objects in progress (event loop only)
+        self._memory_freed: asyncio.Condition | None = None
 
     def prepare_entry(self, entry) -> None:
         """Builds what a catalogue entry needs beyond its features (its ICP model), once."""
@@ -92,8 +124,65 @@ class Engine:
         for i, t in enumerate(spec.targets):
             self.catalog.usable(t.object_id, f"targets[{i}].object_id")
 
+    def frame_memory(self, spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes]) -> int:
+        """Returns the bytes a request may hold at its peak, from the image headers (nothing decoded):
+        its decoded images + the largest preprocessing working set its size allows (both capped by
+        ``max_decoded_bytes``); ProblemError image_too_large (and the other header checks) first."""
+        c = self.config
+        decoded, px = check_frame(spec, rgb, depth, masks, c.max_image_pixels, c.max_decoded_bytes)
+        return decoded + min(px * PREPROCESS_BYTES_PX, c.max_decoded_bytes)
+
+    @contextlib.asynccontextmanager
+    async def reserve_memory(self, nbytes: int):
+        """Holds ``nbytes`` of the memory pool while the block runs; waits up to ``memory_wait_s`` for
+        room, then ProblemError memory_busy (503, Retry-After). A request larger than the whole pool
+        runs alone."""
+        c = self.config
+        nbytes = min(int(nbytes), c.memory_pool_bytes)
+        if self._memory_freed is None:
+            self._memory_freed = asyncio.Condition()
+        cond = self._memory_freed
+
+        def fits() -> bool:
+            return self.memory_in_use + nbytes <= c.memory_pool_bytes
+
+        async with cond:
+            if not fits():
+                try:
+                    await asyncio.wait_for(cond.wait_for(fits), c.memory_wait_s)
+                except asyncio.TimeoutError:
+                    raise ProblemError(
+                        "memory_busy", f"this request needs {nbytes / 2**20:.0f} MiB and "
+                        f"{self.memory_in_use / 2**20:.0f} of {c.memory_pool_bytes / 2**20:.0f} MiB are held by "
+                        f"requests in progress (POSE_MEMORY_POOL_MB); retry shortly",
+                        headers={"Retry-After": "1"}) from None
+            self.memory_in_use += nbytes
+        try:
+            yield
+        finally:
+            async with cond:
+                self.memory_in_use -= nbytes
+                cond.notify_all()
+            if nbytes >= TRIM_BYTES:
+                await run_in_threadpool(release_memory)
+
+    @contextlib.contextmanager
+    def onboarding_slot(self):
+        """Holds one of ``max_concurrent_onboarding`` slots (event loop only: no await between the
+        check and the increment); ProblemError onboarding_busy (503, Retry-After) when all are taken."""
+        limit = self.config.max_concurrent_onboarding
+        if self.onboarding_in_progress >= limit:
+            raise ProblemError("onboarding_busy", f"{self.onboarding_in_progress} onboarding(s) in progress "
+                               f"(POSE_MAX_CONCURRENT_ONBOARDING={limit}); retry shortly",
+                               headers={"Retry-After": "5"})
+        self.onboarding_in_progress += 1
+        try:
+            yield
+        finally:
+            self.onboarding_in_progress -= 1
+
     def decode(self, spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes]) -> Frame:
-        return decode_frame(spec, rgb, depth, masks, self.config.max_image_pixels)
+        return decode_frame(spec, rgb, depth, masks, self.config.max_image_pixels, self.config.max_decoded_bytes)
 
     def _prepare_all(self, frame: Frame) -> list[Prepared | ProblemError]:
         spec = frame.spec
@@ -102,7 +191,7 @@ class Engine:
             entry = self.catalog.usable(t.object_id, f"targets[{i}].object_id")
             try:
                 out.append(prepare_target(frame, i, entry, self.network.n_obs, spec.options.seed,
-                                          self.config.limits))
+                                          self.config.limits, self.config.max_decoded_bytes))
             except ProblemError as err:
                 if not spec.options.partial:
                     raise

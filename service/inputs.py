@@ -100,6 +100,7 @@ class Frame:
     masks: dict[str, np.ndarray]
     K: np.ndarray
     spec: FrameSpec
+    depth_problem: str | None = None  # float depth with NaN / inf / negative values (float_depth_problem)
 
 
 def validation_problem(err: ValidationError, prefix: str = "") -> ProblemError:
@@ -223,6 +224,20 @@ def decode_depth_part(data: bytes, depth_unit: str, max_pixels: int, field: str 
     return np.ascontiguousarray(arr, np.float32)
 
 
+def float_depth_problem(depth: np.ndarray) -> str | None:
+    """Returns why float depth is unusable (NaN, infinite or negative values), or None.
+
+    Checked once for the whole image: each target is preprocessed on its mask's bounding box only,
+    and reports this (as ``invalid_depth``) as preprocessing the full image did."""
+    if depth.dtype == np.uint16:
+        return None
+    n_bad = int(np.count_nonzero(~np.isfinite(depth)))
+    if n_bad:
+        return f"depth has {n_bad} NaN or infinite values; encode missing depth as 0"
+    n_neg = int(np.count_nonzero(depth < 0))
+    return f"depth has {n_neg} negative values" if n_neg else None
+
+
 def _npy_header(data: bytes, field: str) -> tuple[tuple[int, ...], np.dtype, int]:
     """Returns (shape, dtype, data offset) of .npy bytes from the header alone."""
     f = io.BytesIO(data)
@@ -322,15 +337,76 @@ def check_crop_offset(spec: FrameSpec, width: int | None = None, height: int | N
                            f"full image (0..{MAX_COORD_PX:g} px)", "crop_offset_xy")
 
 
-def decode_frame(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes], max_pixels: int) -> Frame:
-    """Returns the decoded frame after checking units, K, part references and sizes."""
-    scale = check_units(spec)
-    K = check_intrinsics(spec)
+MIB = 1024 * 1024
+#: decoded bytes per pixel: rgb (H, W, 3) uint8, 'scaled' depth (H, W) uint16, 'm' depth float32, a mask bool
+RGB_BYTES_PX, DEPTH_PNG_BYTES_PX, DEPTH_NPY_BYTES_PX, MASK_BYTES_PX = 3, 2, 4, 1
+
+
+def _header_size(data: bytes, field: str) -> tuple[int, int]:
+    """Returns (width, height) from an image's header alone (PNG IHDR, JPEG SOF, .npy header)."""
+    h = sniff(data, field)
+    if h.format != "npy":
+        return h.width, h.height
+    shape, _, _ = _npy_header(data, field)
+    if len(shape) != 2:
+        raise ProblemError("shape_mismatch", f"{field}: the .npy must be (H, W), got {shape}", field)
+    return shape[1], shape[0]
+
+
+def decoded_bytes(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes], max_pixels: int,
+                  max_decoded_bytes: int | None = None) -> tuple[int, int]:
+    """Returns (bytes the decoded frame will hold: rgb + depth + every mask a target uses, pixels per
+    image), read from the image headers alone, before anything is decoded.
+
+    ProblemError ``image_too_large`` when one image has over ``max_pixels`` pixels or the total is over
+    ``max_decoded_bytes``, ``shape_mismatch`` when the headers disagree on the size."""
+    sizes = {"rgb": _header_size(rgb, "rgb"), "depth": _header_size(depth, "depth")}
+    used = sorted({t.mask for t in spec.targets if t.mask in masks})
+    for name in used:
+        field = next(f"targets[{i}].mask" for i, t in enumerate(spec.targets) if t.mask == name)
+        sizes[field] = _header_size(masks[name], field)
+    for field, (w, h) in sizes.items():
+        if w * h > max_pixels:
+            raise ProblemError("image_too_large", f"{field} is {w}x{h} ({w * h} pixels), over the limit of "
+                               f"{max_pixels} pixels (POSE_MAX_IMAGE_PIXELS)", field)
+    w, h = sizes["rgb"]
+    for field, size in sizes.items():
+        if size != (w, h):
+            raise ProblemError("shape_mismatch", f"{field} is {size[0]}x{size[1]}, rgb is {w}x{h}; every "
+                               "image and mask must have the same size", field)
+    px = w * h
+    depth_px = DEPTH_NPY_BYTES_PX if depth.startswith(NPY_MAGIC) else DEPTH_PNG_BYTES_PX
+    total = px * (RGB_BYTES_PX + depth_px + MASK_BYTES_PX * len(used))
+    if max_decoded_bytes is not None and total > max_decoded_bytes:
+        raise ProblemError(
+            "image_too_large", f"the decoded frame would hold {total / MIB:.1f} MiB ({w}x{h}: rgb "
+            f"{px * RGB_BYTES_PX / MIB:.1f} + depth {px * depth_px / MIB:.1f} + {len(used)} masks x "
+            f"{px * MASK_BYTES_PX / MIB:.1f} MiB), over the per-request limit of {max_decoded_bytes / MIB:g} MiB "
+            "(POSE_MAX_DECODED_MB): send smaller crops (with crop_offset_xy) or fewer masks per request", "body")
+    return total, px
+
+
+def check_frame(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes], max_pixels: int,
+                max_decoded_bytes: int | None = None) -> tuple[int, int]:
+    """Checks everything that needs no decoding (units, K, crop offset, mask references, image sizes
+    from their headers); returns :func:`decoded_bytes`."""
+    check_units(spec)
+    check_intrinsics(spec)
     check_crop_offset(spec)
     for i, t in enumerate(spec.targets):
         if t.mask not in masks:
             raise ProblemError("missing_part", f"targets[{i}].mask names {t.mask!r}, but no such mask was "
                                f"sent (have {sorted(masks)})", f"targets[{i}].mask")
+    return decoded_bytes(spec, rgb, depth, masks, max_pixels, max_decoded_bytes)
+
+
+def decode_frame(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes], max_pixels: int,
+                 max_decoded_bytes: int | None = None) -> Frame:
+    """Returns the decoded frame after checking units, K, part references and sizes (from the
+    headers, before decoding: :func:`decoded_bytes`)."""
+    check_frame(spec, rgb, depth, masks, max_pixels, max_decoded_bytes)
+    scale = check_units(spec)
+    K = check_intrinsics(spec)
     rgb_img = decode_rgb_part(rgb, max_pixels)
     depth_img = decode_depth_part(depth, spec.depth_unit, max_pixels)
     if depth_img.shape != rgb_img.shape[:2]:
@@ -346,4 +422,4 @@ def decode_frame(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, byt
             raise ProblemError("shape_mismatch", f"mask {name!r} is {m.shape[1]}x{m.shape[0]}, the images are "
                                f"{depth_img.shape[1]}x{depth_img.shape[0]}", field)
         decoded[name] = m
-    return Frame(rgb_img, depth_img, scale, decoded, K, spec)
+    return Frame(rgb_img, depth_img, scale, decoded, K, spec, float_depth_problem(depth_img))

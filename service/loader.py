@@ -29,7 +29,9 @@ def engine_config(settings: Settings) -> EngineConfig:
     return EngineConfig(
         max_batch=settings.max_batch, max_queue_delay_ms=settings.max_queue_delay_ms,
         queue_limit=settings.queue_limit, max_image_pixels=settings.max_image_pixels,
-        max_targets=settings.max_targets,
+        max_targets=settings.max_targets, max_decoded_bytes=int(settings.max_decoded_mb * 2**20),
+        memory_pool_bytes=int(settings.memory_pool_mb * 2**20), memory_wait_s=settings.memory_wait_s,
+        max_concurrent_onboarding=settings.max_concurrent_onboarding,
         limits=WarningLimits(settings.min_fit_score, tuple(settings.depth_range_m), settings.border_px),
         icp=IcpConfig(settings.icp))
 
@@ -79,7 +81,9 @@ def load_export_objects(manifest: Manifest, cache: FeatureCache, models_dir, icp
             out.append(CatalogEntry(obj_id, "export", "rebuild_failed", None, float(meta["diameter_m"]), info, str(e)))
             continue
         if tag != "ok":
-            log.warning("object %d: feature cache %s", obj_id, tag, extra={"obj_id": obj_id, "cache": tag})
+            where = cache.rebuilt.get(obj_id)
+            log.warning("object %d: feature cache %s%s", obj_id, tag, f" (written to {where})" if where else "",
+                        extra={"obj_id": obj_id, "cache": tag})
         icp_mesh = mesh if mesh is not None and mesh.is_file() else None
         if icp_mesh is None and icp_models_dir is not None and model_path(icp_models_dir, obj_id).is_file():
             icp_mesh = model_path(icp_models_dir, obj_id)
@@ -114,7 +118,8 @@ def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
     threads = settings.intra_op_threads
     network = load_network(manifest, settings.pose_variant, threads, settings.ort_spinning)
     cache = FeatureCache(manifest.path(manifest.features_dir), manifest.encoder_sha256, network.encode,
-                         manifest.n_model, manifest.sampling_seed)
+                         manifest.n_model, manifest.sampling_seed,
+                         fallback_dir=None if settings.cache_dir is None else settings.cache_dir / "features")
     entries = load_export_objects(manifest, cache, verified_models_dir(manifest, settings.models_path))
     onboarding = None
     if settings.onboard_path is not None:

@@ -27,6 +27,7 @@ import numpy as np
 from posecore.bop.models import MM_PER_M, ModelInfo, model_path, read_models_info, write_models_info
 from posecore.feature_cache import FeatureCache, load_mesh_m, mesh_sha256
 from posecore.mesh import bbox_extents, mesh_diameter, triangle_areas
+from posecore.spatial import DiameterBudgetExceeded
 from posecore.obj import parse_obj
 from posecore.ply import Mesh, read_ply, write_ply
 from service.catalog import CatalogEntry, ObjectCatalog
@@ -37,7 +38,9 @@ log = logging.getLogger(__name__)
 
 UNIT_TO_M = {"mm": 1.0 / MM_PER_M, "m": 1.0}
 DIAMETER_RANGE_M = (0.001, 10.0)
-MAX_VERTICES = 2_000_000
+#: CPU seconds the exact diameter may take (a 30k-vertex tessellated sphere: ~4 s; a 300k ring: ~1 s)
+DIAMETER_CPU_S = 20.0
+MAX_VERTICES = 500_000  # the exact diameter of a finely tessellated sphere grows ~n^1.8 (100k: ~36 s)
 UNSEEN_WARNING = {"code": "unseen_object", "message": "the network was not trained on this object: "
                   "expect lower accuracy than on the objects it was trained on"}
 
@@ -102,7 +105,12 @@ def check_mesh_m(mesh_m: Mesh, unit: str) -> tuple[float, list[dict]]:
         raise ProblemError("bad_mesh", "the mesh has no faces with positive area (a point cloud?)", "mesh")
     if not np.isfinite(v).all():
         raise ProblemError("bad_mesh", "the mesh has NaN or infinite vertices", "mesh")
-    d = mesh_diameter(v)
+    try:
+        d = mesh_diameter(v, DIAMETER_CPU_S)
+    except DiameterBudgetExceeded:
+        raise ProblemError("bad_mesh", f"the mesh's exact diameter needs more than {DIAMETER_CPU_S:g} CPU seconds "
+                           f"({len(v)} vertices, nearly all on its convex hull, e.g. a finely tessellated "
+                           "sphere): decimate it", "mesh") from None
     lo, hi = DIAMETER_RANGE_M
     if not lo <= d <= hi:
         hint = " (is mesh_unit 'm' for a mesh in millimetres?)" if d > hi else \

@@ -22,6 +22,9 @@ from service.network import PoseNetwork
 from service.problems import ProblemError, from_preprocess
 
 MISSING_DEPTH_FRACTION = 0.5
+#: peak bytes preprocess_crop allocates per pixel of its crop when every pixel is masked with depth
+#: (float64 depth, indices, points, distances: 114 B/px measured with tracemalloc on a full 1000 x 1000 mask)
+PREPROCESS_BYTES_PX = 120
 
 
 @dataclass
@@ -93,15 +96,32 @@ def _bbox_mask(mask: np.ndarray, bbox_xywh, crop_offset_xy, field: str) -> np.nd
 
 
 def prepare_target(frame: Frame, index: int, entry: CatalogEntry, n_obs: int, seed: int,
-                   limits: WarningLimits) -> Prepared:
+                   limits: WarningLimits, max_work_bytes: int | None = None) -> Prepared:
     """Returns the target's network inputs and pre-network warnings; ProblemError if unusable."""
     t = frame.spec.targets[index]
     mask = frame.masks[t.mask]
     if t.bbox_xywh is not None:
         mask = _bbox_mask(mask, t.bbox_xywh, frame.spec.crop_offset_xy, f"targets[{index}].bbox_xywh")
+    if frame.depth_problem is not None:
+        raise ProblemError("invalid_depth", frame.depth_problem, f"targets[{index}]")
+    # preprocess the mask's bounding box only (views, no copy): the same points in the same order as
+    # the full image (back-projection adds the crop offset), without full-image float64 depth per target
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if len(rows):
+        r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    else:  # empty mask: preprocess_crop names it (before any per-pixel work)
+        r0, c0, (r1, c1) = 0, 0, mask.shape
+    area = (r1 - r0) * (c1 - c0)
+    if len(rows) and max_work_bytes is not None and area * PREPROCESS_BYTES_PX > max_work_bytes:
+        raise ProblemError("image_too_large", f"the mask's bounding box is {c1 - c0}x{r1 - r0} px; preprocessing "
+                           f"it may need {area * PREPROCESS_BYTES_PX / 2**20:.0f} MiB, over the per-request limit of "
+                           f"{max_work_bytes / 2**20:g} MiB (POSE_MAX_DECODED_MB): send the images at a lower "
+                           "resolution (and scale K)", f"targets[{index}].mask")
+    x0, y0 = frame.spec.crop_offset_xy
     try:
-        cloud = preprocess_crop(frame.rgb, frame.depth, frame.depth_scale_mm, mask, frame.K,
-                                entry.diameter_m, n_obs, tuple(frame.spec.crop_offset_xy), seed)
+        cloud = preprocess_crop(frame.rgb[r0:r1, c0:c1], frame.depth[r0:r1, c0:c1], frame.depth_scale_mm,
+                                mask[r0:r1, c0:c1], frame.K, entry.diameter_m, n_obs,
+                                (float(x0) + c0, float(y0) + r0), seed)
     except PreprocessError as err:
         raise from_preprocess(err, f"targets[{index}]") from None
     if not (np.isfinite(cloud.points_norm).all() and np.isfinite(cloud.centre_m).all()):
@@ -109,7 +129,7 @@ def prepare_target(frame: Frame, index: int, entry: CatalogEntry, n_obs: int, se
                            "depth_scale_mm and crop_offset_xy", f"targets[{index}]")
     warnings = _preprocess_warnings(cloud)
     n_mask = int(mask.sum())
-    n_depth = int(np.count_nonzero(frame.depth[mask] > 0))
+    n_depth = int(np.count_nonzero(frame.depth[r0:r1, c0:c1][mask[r0:r1, c0:c1]] > 0))
     if n_mask and 1.0 - n_depth / n_mask > MISSING_DEPTH_FRACTION:
         warnings.append(_warn("missing_depth", f"{100 * (1 - n_depth / n_mask):.0f} % of the mask's pixels "
                               "have no depth"))

@@ -58,6 +58,8 @@ PROBLEMS: dict[str, ProblemKind] = {
     "not_found": ProblemKind(404, "No such resource"),
     "method_not_allowed": ProblemKind(405, "Method not allowed on this resource"),
     "queue_full": ProblemKind(503, "The inference queue is full; retry later"),
+    "memory_busy": ProblemKind(503, "Too many large frames are in progress; retry later"),
+    "onboarding_busy": ProblemKind(503, "Another object is being onboarded; retry later"),
     "not_ready": ProblemKind(503, "The model is not loaded yet"),
     "internal_error": ProblemKind(500, "Internal error (a bug; it has been logged)"),
 }

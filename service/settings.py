@@ -45,7 +45,19 @@ class Settings(BaseSettings):
     max_queue_delay_ms: float = Field(0.0, ge=0, le=1000, description="longest wait for a batch to fill")
     queue_limit: int = Field(64, ge=1, description="targets waiting beyond this answer 503 queue_full")
     max_upload_bytes: int = Field(32 * 1024 * 1024, ge=1024, description="request body limit (413 above)")
-    max_image_pixels: int = Field(4096 * 4096, ge=1, description="width x height limit of any image")
+    max_image_pixels: int = Field(4096 * 3072, ge=1, description="width x height limit of any image (default "
+                                  "4096 x 3072, the largest colour mode of common RGB-D cameras, e.g. Azure Kinect)")
+    max_decoded_mb: float = Field(128.0, gt=0, le=65536, description="per request: the decoded rgb + depth + masks "
+                                  "(from the image headers, before decoding) and each target's preprocessing "
+                                  "working set (120 bytes per pixel of its mask's box) must fit; else 422 image_too_large")
+    memory_pool_mb: float = Field(384.0, gt=0, le=65536, description="all pose requests in flight together: "
+                                  "each reserves its decoded bytes + its largest possible preprocessing working set "
+                                  "before decoding; a request that does not fit waits (memory_wait_s), then 503 memory_busy")
+    memory_wait_s: float = Field(10.0, ge=0, le=3600, description="longest wait for room in memory_pool_mb")
+    max_concurrent_onboarding: int = Field(1, ge=1, le=64, description="onboardings (mesh check, sampling, "
+                                           "encoding) at once; more answer 503 onboarding_busy with Retry-After")
+    cache_dir: Path | None = Field(None, description="writable folder for rebuilt feature-cache entries when the "
+                                   "model folder's features/ is read-only (POSE_CACHE_DIR)")
     max_targets: int = Field(64, ge=1, description="targets per pose request")
     api_keys: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="accepted keys (Authorization: Bearer or X-API-Key); empty = open")

@@ -174,7 +174,7 @@ def test_k8s_port_service_and_hpa_agree():
 
 def test_k8s_cpu_matches_threads_and_runs_as_non_root():
     c = pose_container()
-    env = {e["name"]: e["value"] for e in c["env"]}
+    env = {e["name"]: e.get("value") for e in c["env"]}
     threads = int(env["POSE_THREADS"])
     res = c["resources"]
     assert cpus(res["requests"]["cpu"]) == threads == cpus(res["limits"]["cpu"])
@@ -194,7 +194,7 @@ def test_compose_matches_k8s_and_the_image():
     assert svc["image"] == c["image"]
     env = {k: str(v) for k, v in svc["environment"].items()}
     assert float(svc["cpus"]) == int(env["POSE_THREADS"])
-    k8s_env = {e["name"]: e["value"] for e in c["env"]}
+    k8s_env = {e["name"]: e.get("value") for e in c["env"]}
     assert env["POSE_THREADS"] == k8s_env["POSE_THREADS"]
     published = [p.rsplit(":", 1)[-1] for p in svc["ports"]]
     assert str(PORT) in published
@@ -318,3 +318,63 @@ def test_threads_env_overrides():
     assert ep.resolve_threads({"POSE_THREADS": "3"}) == (3, "POSE_THREADS")
     n, source = ep.resolve_threads({})
     assert n >= 1 and source != "POSE_THREADS"
+
+
+# ---- secrets, cache, memory ---------------------------------------------------------------------
+
+def _mib(q: str) -> float:
+    units = {"Ki": 1 / 1024, "Mi": 1, "Gi": 1024, "k": 1e3 / 2**20, "M": 1e6 / 2**20, "G": 1e9 / 2**20}
+    for u, f in sorted(units.items(), key=lambda kv: -len(kv[0])):
+        if q.endswith(u):
+            return float(q[: -len(u)]) * f
+    return float(q) / 2**20
+
+
+def test_k8s_reads_the_api_keys_from_a_required_secret():
+    c = pose_container()
+    (key,) = [e for e in c["env"] if e["name"] == "POSE_API_KEYS"]
+    ref = key["valueFrom"]["secretKeyRef"]
+    assert ref["name"] and ref["key"] and not ref.get("optional", False)
+    assert "value" not in key
+    from service.settings import Settings
+    assert "api_keys" in Settings.model_fields  # the variable the service reads is POSE_API_KEYS
+    text = (ROOT / "deploy" / "README.md").read_text()
+    assert f"kubectl create secret generic {ref['name']}" in text and ref["key"] in text
+
+
+def test_k8s_mounts_a_writable_cache_dir_for_rebuilt_features():
+    c = pose_container()
+    env = {e["name"]: e.get("value") for e in c["env"]}
+    cache_dir = env["POSE_CACHE_DIR"]
+    pod = k8s_kind("Deployment")["spec"]["template"]["spec"]
+    volumes = {v["name"]: v for v in pod["volumes"]}
+    (mount,) = [m for m in c["volumeMounts"] if m["mountPath"] == cache_dir]
+    assert "emptyDir" in volumes[mount["name"]] and not mount.get("readOnly", False)
+    assert c["securityContext"]["readOnlyRootFilesystem"] is True  # why the cache dir is needed
+
+
+def test_k8s_memory_limit_covers_the_request_budgets():
+    c = pose_container()
+    env = {e["name"]: e.get("value") for e in c["env"]}
+    limit = _mib(c["resources"]["limits"]["memory"])
+    pool, per_request = float(env["POSE_MEMORY_POOL_MB"]), float(env["POSE_MAX_DECODED_MB"])
+    idle = 300  # MiB: measured idle RSS 150-260 MiB with the demo model (docs/API.md, "Memory")
+    assert 2 * per_request <= pool  # one request at both of its limits fits the pool
+    assert idle + pool + 128 <= limit  # + room for request bodies and allocator slack
+    assert env["MALLOC_ARENA_MAX"] == "2"
+    assert int(env["POSE_MAX_CONCURRENT_ONBOARDING"]) >= 1
+
+
+def test_compose_needs_an_api_key_and_has_a_cache_tmpfs():
+    svc = compose()["services"]["pose"]
+    env = svc["environment"]
+    assert env["POSE_API_KEYS"].startswith("${POSE_API_KEYS:?")  # `compose up` fails when unset
+    assert any(t.split(":")[0] == env["POSE_CACHE_DIR"] for t in svc["tmpfs"])
+    assert svc["read_only"] is True
+    assert env["POSE_MEMORY_POOL_MB"] == {e["name"]: e.get("value") for e in pose_container()["env"]}[
+        "POSE_MEMORY_POOL_MB"]
+
+
+def test_the_image_creates_the_cache_dir_for_the_app_user():
+    text = (ROOT / "Dockerfile").read_text()
+    assert "POSE_CACHE_DIR=/var/cache/dclpose" in text and "/var/cache/dclpose" in text.split("chown", 1)[1]

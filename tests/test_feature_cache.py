@@ -184,7 +184,7 @@ def test_ensure_returns_the_export_time_features(tmp_path, models):
         assert_same(entry, e)
     os.unlink(serving.path(5))  # lost entry: the rebuild is bit-identical (same seed, same encoder)
     entry, tag = serving.ensure(5, model_path(models, 5), infos[5])
-    assert tag == "rebuilt:missing"
+    assert tag.startswith("rebuilt:")  # "corrupt": the unreadable path
     assert_same(entry, exported[5])
 
 
@@ -258,3 +258,24 @@ def test_an_entry_that_is_not_the_manifests_file_is_refused_or_rebuilt(tmp_path,
     assert_same(entry, built5)
     assert cache.status(5, expected_sha256="0" * 64) == "hash_mismatch"  # a zeroed hash
     assert cache.ensure(5, model_path(models, 5), info, "0" * 64)[1] == "rebuilt:hash_mismatch"
+
+
+def test_a_read_only_features_dir_rebuilds_into_the_fallback_dir(tmp_path, models):
+    """A stale entry in a folder that cannot be written (the image's /models/demo) is rebuilt into
+    POSE_CACHE_DIR and served from memory; the fallback entry is never read back as trusted."""
+    blocker = tmp_path / "ro"
+    blocker.write_text("a file: nothing can be created below it, even by root")
+    info = read_models_info(models / "models_info.json")[5]
+    mesh = model_path(models, 5)
+    no_fallback = FeatureCache(blocker / "features", "enc-a", fake_encoder(), N, 0)
+    with pytest.raises(OSError):
+        no_fallback.ensure(5, mesh, info)
+    cache = FeatureCache(blocker / "features", "enc-a", fake_encoder(), N, 0, fallback_dir=tmp_path / "cache")
+    entry, tag = cache.ensure(5, mesh, info)
+    assert tag.startswith("rebuilt:")  # "corrupt": the unreadable path
+    assert cache.rebuilt[5] == feature_path(tmp_path / "cache", 5) and cache.rebuilt[5].is_file()
+    assert read_features(cache.rebuilt[5]).mesh_sha256 == mesh_sha256(mesh) == entry.mesh_sha256
+    # the next process checks the export's own entry again (still missing): rebuilt again, not trusted
+    again = FeatureCache(blocker / "features", "enc-a", fake_encoder(), N, 0, fallback_dir=tmp_path / "cache")
+    assert again.status(5, mesh) != "ok"
+    assert again.ensure(5, mesh, info)[1] == tag

@@ -117,3 +117,46 @@ def test_metrics_give_the_same_adds_and_chamfer_without_scipy(monkeypatch):
     assert M.chamfer_distance_m(pts, pts[:700] + 0.001) == cd
     assert calls == [1500] * 6 + [1500, 700]  # the numpy fallback gave every distance
     assert with_scipy[0] == 0.0
+
+
+def _ring(n, rng, noise=0.0):
+    """A torus-like ring (the shape the radial pre-filter prunes to its outer rim)."""
+    u, v = rng.uniform(0, 2 * np.pi, n), rng.uniform(0, 2 * np.pi, n)
+    p = np.stack([(0.1 + 0.03 * np.cos(v)) * np.cos(u), (0.1 + 0.03 * np.cos(v)) * np.sin(u),
+                  0.03 * np.sin(v)], 1)
+    return p + noise * rng.standard_normal(p.shape)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_radial_filter_keeps_the_exact_diameter_against_brute_force(seed):
+    """Small sets (brute force is cheap) of the shapes the filter prunes hardest: rings, a cylinder's
+    rims, an off-centre cloud and exact ties (a regular polygon): bit-equal to the brute-force max."""
+    rng = np.random.default_rng(seed)
+    k = np.arange(12) * (2 * np.pi / 12)
+    sets = [_ring(1500, rng), _ring(1500, rng, 1e-4),
+            np.concatenate([_ring(800, rng) * [1, 1, 0.1], rng.normal(0, 0.01, (300, 3))]),
+            rng.normal(0, 1, (1200, 3)) * [5, 1, 0.2] + [100, -3, 7],
+            np.stack([np.cos(k), np.sin(k), np.zeros(12)], 1),  # ties: 6 farthest pairs
+            np.repeat(rng.normal(0, 1, (50, 3)), 4, axis=0)]  # duplicated points
+    for p in sets:
+        assert max_pairwise_distance(p) == cdist_max(p)
+
+
+def test_the_diameter_of_a_large_ring_is_fast():
+    import time
+    p = _ring(300_000, np.random.default_rng(0))
+    t0 = time.process_time()
+    d = max_pairwise_distance(p)
+    assert time.process_time() - t0 < 20  # about 1 s here; a 100k torus took 5.7 s before the radial filter
+    assert 0.2599 < d <= 0.26
+
+
+def test_the_diameter_search_stops_at_its_cpu_budget():
+    from posecore.spatial import DiameterBudgetExceeded
+    i = np.arange(20_000) + 0.5  # a Fibonacci sphere: every point on the hull, nothing pruned
+    phi, th = np.arccos(1 - 2 * i / len(i)), np.pi * (1 + 5 ** 0.5) * i
+    p = np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], 1)
+    with pytest.raises(DiameterBudgetExceeded):
+        max_pairwise_distance(p, max_cpu_s=-1.0)
+    small = p[::100]
+    assert max_pairwise_distance(small, max_cpu_s=60.0) == cdist_max(small)

@@ -50,10 +50,34 @@ spec:
               value: "1"
             - name: POSE_LOG_FORMAT
               value: json
+            # The /v1 routes (pose, onboarding) need an API key: the Secret must exist before the
+            # pod starts (not optional), e.g.
+            #   kubectl create secret generic dclpose-api-keys --from-literal=keys="$(openssl rand -hex 32)"
+            - name: POSE_API_KEYS
+              valueFrom:
+                secretKeyRef:
+                  name: dclpose-api-keys
+                  key: keys
+            # Rebuilt feature-cache entries go here: /models/demo (and a read-only model volume)
+            # cannot be written, and an object whose entry is stale would otherwise be unavailable.
+            - name: POSE_CACHE_DIR
+              value: /var/cache/dclpose
+            # Memory per pod (limit 1Gi, idle RSS ~150-260 MiB): each pose request may decode at most
+            # POSE_MAX_DECODED_MB (checked from the image headers before decoding), and all requests
+            # in flight together hold at most POSE_MEMORY_POOL_MB (docs/API.md, "Memory").
+            - name: POSE_MAX_DECODED_MB
+              value: "128"
+            - name: POSE_MEMORY_POOL_MB
+              value: "384"
+            - name: POSE_MAX_CONCURRENT_ONBOARDING
+              value: "1"
+            - name: MALLOC_ARENA_MAX
+              value: "2"
             # Another model: mount its export folder (e.g. a read-only PVC at /models/mymodel)
             # and set POSE_MODEL_DIR=/models/mymodel; the image's default is the demo model.
-          # Measured peak RSS 212 MB (demo model, 640 x 480 frames, max batch 1); the headroom is for
-          # large frames, batching and onboarding.
+          # Measured peak RSS 212 MB (demo model, 640 x 480 frames, max batch 1); 416 MiB under four
+          # concurrent 4096 x 3072 frames at the decoded limit (bench/memory_probe.py); the rest is
+          # headroom for request bodies, batching and onboarding.
           resources:
             requests:
               cpu: "2"
@@ -91,9 +115,15 @@ spec:
               mountPath: /tmp
             - name: onboarded
               mountPath: /var/lib/dclpose/onboarded
+            - name: cache
+              mountPath: /var/cache/dclpose
       volumes:
         - name: tmp
           emptyDir: {}
+        # Feature entries rebuilt by this pod (POSE_CACHE_DIR); a few hundred KiB per object.
+        - name: cache
+          emptyDir:
+            sizeLimit: 256Mi
         # Onboarded objects (POST /v1/objects) live per pod here; use a ReadWriteMany PVC to
         # share them between replicas.
         - name: onboarded

@@ -93,17 +93,19 @@ async def onboard_object(request: Request, response: Response, engine: EngineDep
     if engine.onboarding is None:
         raise ProblemError("onboarding_unavailable", "this instance has no folder for onboarded objects "
                            "(set POSE_ONBOARD_DIR)")
-    form = await read_form(request, 8)
-    try:
-        unit, obj_id, sym = _parse_onboard_fields(form)
-        mesh = await file_bytes(form, "mesh", "the PLY or OBJ file")
-        part = form.get("mesh")
-        filename = getattr(part, "filename", None)
-    finally:
-        await form.close()
-    if obj_id is not None and obj_id in engine.catalog:
-        raise ProblemError("object_exists", f"object {obj_id} already exists; choose another object_id", "object_id")
-    entry, warnings = await run_in_threadpool(engine.onboarding.onboard, engine.catalog, mesh, filename, unit,
-                                              obj_id, sym)
+    with engine.onboarding_slot():  # bounded: the mesh check, sampling and encoding take a core each
+        form = await read_form(request, 8)
+        try:
+            unit, obj_id, sym = _parse_onboard_fields(form)
+            mesh = await file_bytes(form, "mesh", "the PLY or OBJ file")
+            part = form.get("mesh")
+            filename = getattr(part, "filename", None)
+        finally:
+            await form.close()
+        if obj_id is not None and obj_id in engine.catalog:
+            raise ProblemError("object_exists", f"object {obj_id} already exists; choose another object_id",
+                               "object_id")
+        entry, warnings = await run_in_threadpool(engine.onboarding.onboard, engine.catalog, mesh, filename,
+                                                  unit, obj_id, sym)
     response.headers["Location"] = f"/v1/objects/{entry.obj_id}"
     return {**entry.describe(), "warnings": warnings}

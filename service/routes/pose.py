@@ -99,9 +99,12 @@ async def estimate_pose(request: Request, engine: EngineDep) -> dict:
         raise ProblemError("unsupported_media_type", f"Content-Type {ctype or '(none)'!r}: send "
                            "multipart/form-data or application/json")
     engine.check_request(spec)
-    frame = await run_in_threadpool(engine.decode, spec, rgb, depth, masks)
-    timing = {"decode": (time.perf_counter() - t0) * 1e3}
-    body = await engine.estimate(frame, request.state.request_id, request.url.path, timing)
+    need = engine.frame_memory(spec, rgb, depth, masks)  # image headers only: refuses before decoding
+    async with engine.reserve_memory(need):
+        frame = await run_in_threadpool(engine.decode, spec, rgb, depth, masks)
+        timing = {"decode": (time.perf_counter() - t0) * 1e3}
+        body = await engine.estimate(frame, request.state.request_id, request.url.path, timing)
+        del frame
     timing["total"] = (time.perf_counter() - t0) * 1e3
     body["timing_ms"] = {k: round(v, 3) for k, v in timing.items()}
     return body
