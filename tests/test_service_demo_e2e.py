@@ -2,12 +2,13 @@
 posted over HTTP to a real uvicorn on 127.0.0.1 serving artifacts/demo; the answers are checked
 against the ground truth of the render.
 
-Measured with this render (seed 23, 18 targets; the test prints it): 7 of 18 within 1 cm and
-5 degrees, median 5.9 degrees and 3.9 mm, worst 13.5 mm. The demo model's
-translation meets 1 cm on every clean target, its rotation meets 5 degrees on only about half of
-them (rotation is its limit, docs/RESULTS.md). The bounds below guard that level with a margin:
-median translation < 1 cm, every translation < 3 cm, median rotation < 8 degrees, and at least
-a third of the targets within 1 cm and 5 degrees.
+Measured with this render (seed 23, 18 targets; the test prints it), demo model v2 with the
+service's default ICP (2026-12-15): 16 of 18 within 1 cm and 5 degrees, median 0.0 degrees and
+0.0 mm (noise-free depth: ICP lands on the surface), worst 31.3 degrees / 25.8 mm (a target the
+network put in the wrong basin, which ICP refuses to move). The first demo model without ICP
+gave 7 of 18, median 5.9 degrees and 3.9 mm. The bounds guard the new level with a margin:
+median translation < 5 mm, median rotation < 3 degrees, at least two thirds of the targets
+within 1 cm and 5 degrees, every translation < 3 cm.
 """
 
 import json
@@ -96,6 +97,6 @@ def test_demo_model_answers_rendered_frames_within_1cm_and_5deg(rendered, demo_u
                f"{np.median(trans_mm):.1f} mm; worst {rot_deg.max():.1f} deg, {trans_mm.max():.1f} mm")
     print(summary)
     assert ok.size >= 12, "the render should give at least a dozen targets"
-    assert np.median(trans_mm) < 10 and np.median(rot_deg) < 8, summary
-    assert ok.mean() >= 1 / 3, summary
+    assert np.median(trans_mm) < 5 and np.median(rot_deg) < 3, summary
+    assert ok.mean() >= 2 / 3, summary
     assert trans_mm.max() < 30, summary
