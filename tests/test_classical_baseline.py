@@ -57,7 +57,10 @@ def _boxes_mesh(o3d):
 
 @pytest.mark.parametrize("direction", ["obs-to-model", "model-to-obs"])
 def test_register_recovers_known_pose(direction):
-    o3d = pytest.importorskip("open3d")
+    # exc_type=ImportError: on a fresh Debian the wheel is installed but its import fails with an
+    # ImportError (libusb-1.0.so.0 missing: `apt-get install libusb-1.0-0`), not ModuleNotFoundError.
+    o3d = pytest.importorskip("open3d", exc_type=ImportError,
+                              reason="open3d (the baseline extra) does not import here; see bench/classical_baseline.py")
     cb = _load()
     o3d.utility.set_max_threads(1)
     o3d.utility.random.seed(0)
