@@ -56,7 +56,8 @@ import numpy as np
 from tqdm import tqdm
 
 from clients.balancer import STRATEGIES, EndpointPool
-from clients.client import PoseAnswer, PoseClient, PoseServiceError, PoseTarget, RetryPolicy, new_request_id
+from clients.client import (PoseAnswer, PoseClient, PoseConnectionError, PoseServiceError, PoseTarget, RetryPolicy,
+                            new_request_id)
 from clients.journal import JournalError, ResultJournal
 from clients.sources import MASK_NAMINGS, FrameJob, Plan, bop_plan, frames_plan, mask_dir_plan
 from posecore.bop.results import PoseResult, format_row
@@ -238,6 +239,7 @@ class BatchConfig:
     overlay_every: int = 0
     overlay_sample: int = 0
     models_dir: Path | None = None
+    max_consecutive_failures: int = 5  # images in a row that fail to connect after their retries; 0 = never stop
 
 
 def _check_resume(plan: Plan, journal: ResultJournal, stats: Stats) -> None:
@@ -288,6 +290,25 @@ def jobs_to_run(plan: Plan, cfg: BatchConfig, journal: ResultJournal, stats: Sta
     return todo if cfg.limit is None else todo[:cfg.limit]
 
 
+class ServiceUnreachable(RuntimeError):
+    """The circuit breaker opened: images in a row could not reach any service URL after their retries."""
+
+
+class CircuitBreaker:
+    """Counts images in a row whose request failed to connect (after the retry policy gave up)."""
+
+    def __init__(self, limit: int):
+        self.limit, self.run, self.last = limit, 0, None
+
+    def record(self, o: "Outcome") -> bool:
+        """Returns True when the limit is reached (limit 0: never)."""
+        if o.answer is None and isinstance(o.error, PoseConnectionError):
+            self.run, self.last = self.run + 1, o.error
+        else:
+            self.run = 0
+        return self.limit > 0 and self.run >= self.limit
+
+
 def run_batch(plan: Plan, cfg: BatchConfig, stop: threading.Event | None = None) -> Stats:
     """Runs the plan against the service and returns the statistics (outputs written as it goes)."""
     stop = stop or threading.Event()
@@ -308,6 +329,7 @@ def run_batch(plan: Plan, cfg: BatchConfig, stop: threading.Event | None = None)
         bar = tqdm(total=len(todo), unit="img", desc="pose", disable=not cfg.progress, dynamic_ncols=True,
                    smoothing=0.1)
         limiter = RateLimiter(cfg.max_rate, stop)
+        breaker, tripped = CircuitBreaker(cfg.max_consecutive_failures), False
         jobs = iter(todo)
         pending: set[Future] = set()
         with ThreadPoolExecutor(max_workers=max(1, cfg.concurrency), thread_name_prefix="pose") as ex:
@@ -325,7 +347,11 @@ def run_batch(plan: Plan, cfg: BatchConfig, stop: threading.Event | None = None)
                         break
                     done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
                     for fut in done:
-                        _record(fut.result(), journal, stats, cfg, overlay, wanted)
+                        outcome = fut.result()
+                        _record(outcome, journal, stats, cfg, overlay, wanted)
+                        if breaker.record(outcome) and not tripped:
+                            tripped = True
+                            stop.set()  # no new images; those in flight finish and are recorded
                         bar.update(1)
                         bar.set_postfix(targets=stats.targets_ok, failed=stats.images_transient + stats.images_error,
                                         refresh=False)
@@ -339,6 +365,11 @@ def run_batch(plan: Plan, cfg: BatchConfig, stop: threading.Event | None = None)
                 bar.close()
     pool.close()
     stats.wall_s = time.monotonic() - t_start
+    if tripped:
+        raise ServiceUnreachable(
+            f"stopped after {breaker.run} images in a row could not connect to {', '.join(cfg.urls)} "
+            f"(each after {cfg.retry.max_attempts} attempts; last: {breaker.last}); "
+            f"{stats.images_ok + stats.images_error} images are journaled, rerun the same command to resume")
     return stats
 
 
@@ -435,6 +466,8 @@ def build_parser() -> argparse.ArgumentParser:
     svc.add_argument("--max-rate", type=float, default=0.0, help="at most this many images per second (0 = no limit)")
     svc.add_argument("--timeout", type=float, default=60.0, help="seconds per HTTP attempt")
     svc.add_argument("--max-attempts", type=int, default=6, help="HTTP attempts per image (first included)")
+    svc.add_argument("--max-consecutive-failures", type=int, default=5, metavar="N",
+                     help="stop (exit 1, resumable) after N images in a row fail to connect; 0 = never stop")
     svc.add_argument("--backoff", type=float, default=0.5, help="base of the exponential backoff, s")
     svc.add_argument("--max-backoff", type=float, default=10.0, help="cap of one backoff wait, s")
     svc.add_argument("--max-retry-after", type=float, default=30.0, help="cap of a server's Retry-After, s")
@@ -548,7 +581,8 @@ def config_from_args(args) -> BatchConfig:
         timeout_s=args.timeout, max_rate=args.max_rate, seed=args.seed, score=args.score,
         time_source=args.time_source, fsync=args.fsync, rebuild_csv=args.rebuild_csv, limit=args.limit,
         progress=args.progress, overlays_dir=args.overlays, overlay_every=args.overlay_every,
-        overlay_sample=args.overlay_sample, models_dir=models)
+        overlay_sample=args.overlay_sample, models_dir=models,
+        max_consecutive_failures=args.max_consecutive_failures)
 
 
 def _install_stop_handlers(stop: threading.Event) -> dict:
@@ -595,6 +629,9 @@ def main(argv: list[str] | None = None) -> int:
     except (JournalError, ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except ServiceUnreachable as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     except PoseServiceError as err:
         print(f"error: the service did not answer the catalogue request: {err}", file=sys.stderr)
         return 1

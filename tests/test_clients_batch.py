@@ -223,6 +223,40 @@ def test_server_killed_mid_run_and_restarted(artefacts, tmp_path):
     check_outputs(out, artefacts)
 
 
+def test_service_gone_for_good_stops_early_with_one_line_and_resumes(artefacts, tmp_path):
+    """With the service down for good, the batch stops after N images in a row fail to connect (the
+    circuit breaker) with one clear line and exit 1, instead of spending the retry budget on every
+    image; what it journaled is kept and a rerun against a live service completes the run."""
+    out = tmp_path / "run"
+    jsonl = out / "results.jsonl"
+    with ServiceProcess(artefacts, log_path=tmp_path / "service.log") as srv:
+        retry = ["--max-attempts", "2", "--backoff", "0.05", "--max-backoff", "0.05", "--timeout", "5"]
+        proc, lines = run_until_lines(batch_cmd(artefacts, srv.url, out, "--max-rate", "5", "--concurrency", "1",
+                                                "--max-consecutive-failures", "2", *retry), jsonl, 2)
+        srv.kill()
+        assert lines < N_FRAMES and proc.poll() is None, "the server should have been killed mid-run"
+        t0 = time.monotonic()
+        try:
+            rc = proc.wait(60)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+        waited = time.monotonic() - t0
+        log = proc.stdout.read().decode()
+        assert rc == 1, log
+        error_lines = [ln for ln in log.splitlines() if ln.startswith("error:")]
+        assert len(error_lines) == 1 and "2 images in a row could not connect" in error_lines[0], log
+        assert "Traceback" not in log and waited < 30, (waited, log)
+        kept = read_journal(jsonl)
+        assert 0 < len(kept) < N_FRAMES and all(r["status"] == "ok" for r in kept)
+        srv.start()  # the same port
+        assert batch_main(["--dataset", str(artefacts), "--split", "test", "--url", srv.url, "--out", str(out),
+                           "--no-progress"]) == 0
+    final = read_journal(jsonl)
+    assert len(final) == N_FRAMES and final[:len(kept)] == kept
+    check_outputs(out, artefacts)
+
+
 def test_frames_folder_and_segmenter_masks_give_the_same_rows(service, artefacts, tmp_path):
     scene = BopScene(artefacts / "test" / "000000")
     frames, seg = tmp_path / "frames", tmp_path / "seg" / "000000"
