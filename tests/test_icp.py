@@ -45,8 +45,7 @@ def cylinder_mesh(r=0.03, h=0.05, n=64):
 
 
 def demo_mesh():
-    if not DEMO_MESH.is_file():
-        pytest.skip("the demo model's meshes are not in this checkout")
+    assert DEMO_MESH.is_file(), f"{DEMO_MESH} is committed with the demo artefacts"
     from posecore.feature_cache import load_mesh_m
 
     m = load_mesh_m(DEMO_MESH)
@@ -127,10 +126,7 @@ def perturb(R, t, rng, deg=3.0, mm=4.0):
 def models():
     out = {}
     for name, make in MESHES.items():
-        try:
-            v, f = make()
-        except pytest.skip.Exception:
-            continue
+        v, f = make()
         out[name] = (v, f, build_icp_model(v, f, diameter(v)))
     return out
 
@@ -138,8 +134,6 @@ def models():
 # ----------------------------------------------------------------------------- the lookup
 @pytest.mark.parametrize("name", sorted(MESHES))
 def test_nearest_lookup_agrees_with_brute_force_within_the_voxel(models, name):
-    if name not in models:
-        pytest.skip("mesh not available")
     _, _, m = models[name]
     rng = np.random.default_rng(1)
     near = m.points[rng.choice(len(m.points), 3000)] + rng.normal(0, 0.003, (3000, 3))
@@ -163,8 +157,6 @@ def test_nearest_lookup_agrees_with_brute_force_within_the_voxel(models, name):
 @pytest.mark.parametrize("outliers", [None, "plane_behind", "side_bleed"])
 @pytest.mark.parametrize("name", sorted(MESHES))
 def test_recovers_a_perturbed_pose_from_a_partial_view(models, name, outliers):
-    if name not in models:
-        pytest.skip("mesh not available")
     v, f, m = models[name]
     rng = np.random.default_rng(zlib.crc32(f"{name}-{outliers}".encode()))
     worst = []
