@@ -117,6 +117,16 @@ def side_bleed(mask: np.ndarray, length_px: int, angle_rad: float) -> np.ndarray
     return out
 
 
+def _ellipse_at(shape: tuple[int, int], xs: np.ndarray, ys: np.ndarray, radius_px: int,
+                rng: np.random.Generator) -> np.ndarray:
+    """A filled random ellipse (axes 1..radius_px, random angle) centred on one of the pixels (xs, ys)."""
+    i = int(rng.integers(len(xs)))
+    axes = (int(rng.integers(1, radius_px + 1)), int(rng.integers(1, radius_px + 1)))
+    blob = np.zeros(shape, np.uint8)
+    cv2.ellipse(blob, (int(xs[i]), int(ys[i])), axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+    return blob.astype(bool)
+
+
 def attach_blob(mask: np.ndarray, radius_px: int, rng: np.random.Generator) -> np.ndarray:
     """The mask with an ellipse of the surroundings attached at a random boundary pixel."""
     out = mask.copy()
@@ -124,11 +134,7 @@ def attach_blob(mask: np.ndarray, radius_px: int, rng: np.random.Generator) -> n
     ys, xs = np.nonzero(boundary)
     if len(xs) == 0 or radius_px <= 0:
         return out
-    i = int(rng.integers(len(xs)))
-    axes = (int(rng.integers(1, radius_px + 1)), int(rng.integers(1, radius_px + 1)))
-    blob = np.zeros(mask.shape, np.uint8)
-    cv2.ellipse(blob, (int(xs[i]), int(ys[i])), axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
-    return out | blob.astype(bool)
+    return out | _ellipse_at(mask.shape, xs, ys, radius_px, rng)
 
 
 def attach_neighbour_blob(mask: np.ndarray, neighbour: np.ndarray, radius_px: int,
@@ -144,11 +150,7 @@ def attach_neighbour_blob(mask: np.ndarray, neighbour: np.ndarray, radius_px: in
     ys, xs = np.nonzero(contact)
     if len(xs) == 0 or radius_px <= 0:
         return out
-    i = int(rng.integers(len(xs)))
-    axes = (int(rng.integers(1, radius_px + 1)), int(rng.integers(1, radius_px + 1)))
-    blob = np.zeros(mask.shape, np.uint8)
-    cv2.ellipse(blob, (int(xs[i]), int(ys[i])), axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
-    return out | (blob.astype(bool) & nb)
+    return out | (_ellipse_at(mask.shape, xs, ys, radius_px, rng) & nb)
 
 
 def punch_holes(mask: np.ndarray, n_holes: int, max_radius_px: int, rng: np.random.Generator) -> np.ndarray:
