@@ -8,7 +8,7 @@
 # Debian bookworm root instead (no image registry there).
 ARG BASE_IMAGE=python:3.11-slim-bookworm
 
-# ---- builder: a venv with the serving dependencies and the posecore + service packages --------
+# ---- builder: a venv with the serving dependencies and the torch-free dclpose packages ----------
 FROM ${BASE_IMAGE} AS builder
 # A CA bundle for pip where the package index is reached through a custom CA (mount it into the
 # build and pass its path); unset, pip uses its own bundle.
@@ -17,12 +17,13 @@ ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_NO_CACHE_DIR=1 \
     PYTHONDONTWRITEBYTECODE=1
 WORKDIR /src
-# Only what the serving path needs: `pip install .` then finds just posecore* and service*
-# (pyproject's include list), so the base dependencies are installed and no extra: no torch, and
+# Only what the serving path needs: `pip install .` then finds just the dclpose packages copied
+# here (core, runtime, api, service; pyproject's include list is dclpose*), so the base dependencies are installed and no extra: no torch, and
 # no OpenCV or scipy either (the `cv` extra; images are decoded with Pillow, geometry is numpy).
 COPY pyproject.toml README.md ./
-COPY posecore ./posecore
-COPY service ./service
+COPY dclpose/__init__.py ./dclpose/__init__.py
+COPY dclpose/core ./dclpose/core
+COPY dclpose/service ./dclpose/service
 COPY deploy/entrypoint.py /opt/dclpose/entrypoint.py
 RUN set -eu; \
     [ -n "${PIP_CERT:-}" ] || unset PIP_CERT; \
@@ -35,7 +36,7 @@ RUN set -eu; \
     for m in torch cv2 scipy; do \
         if /opt/venv/bin/python -c "import $m" 2>/dev/null; then echo "$m must not be in the image" >&2; exit 1; fi; \
     done; \
-    /opt/venv/bin/python -c "import sys, numpy, onnxruntime, PIL, service.main, posecore.imageio, posecore.mesh; \
+    /opt/venv/bin/python -c "import sys, numpy, onnxruntime, PIL, dclpose.service.main, dclpose.core.imageio, dclpose.core.mesh; \
 bad = sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'cv2', 'scipy'}); assert not bad, bad; \
 print('imports ok (no torch, cv2 or scipy): numpy', numpy.__version__, 'onnxruntime', onnxruntime.__version__, 'Pillow', PIL.__version__)"; \
     /opt/venv/bin/python -m compileall -q -j 0 /opt/venv/lib /opt/dclpose >/dev/null

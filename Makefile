@@ -23,25 +23,25 @@ test: $(STAMP)
 
 # The main job: serve the bundled demo model (artifacts/demo) and query it with rendered frames.
 demo: $(STAMP)
-	$(PY) -m clients.demo
+	$(PY) -m dclpose.clients.demo
 
 # The demo training and test splits (see README for the times measured here).
 data: $(STAMP)
-	$(PY) -m synth.cli --out $(DEMO_DATA) --split train --scenes 400 --frames-per-scene 10 --color-jitter 0.15
-	$(PY) -m synth.cli --out $(DEMO_DATA) --split val --scenes 20 --frames-per-scene 5
-	$(PY) -m synth.cli --out $(DEMO_DATA) --split test --scenes 40 --frames-per-scene 5 --seed 1
+	$(PY) -m dclpose.synth.cli --out $(DEMO_DATA) --split train --scenes 400 --frames-per-scene 10 --color-jitter 0.15
+	$(PY) -m dclpose.synth.cli --out $(DEMO_DATA) --split val --scenes 20 --frames-per-scene 5
+	$(PY) -m dclpose.synth.cli --out $(DEMO_DATA) --split test --scenes 40 --frames-per-scene 5 --seed 1
 
 # Realistic test splits, 40 scenes x 5 frames like test, each with its own seed (README, "Synthetic
 # data"): a depth sensor's noise, a segmenter's masks (exact ones in mask_visib_gt/), other cameras.
 # Not part of `make data`.
 data-test-realistic: $(STAMP)
-	$(PY) -m synth.cli --out $(DEMO_DATA) --split test_noisy --scenes 40 --frames-per-scene 5 --seed 11 --depth-noise sensor
-	$(PY) -m synth.cli --out $(DEMO_DATA) --split test_masks --scenes 40 --frames-per-scene 5 --seed 12 --mask-noise
-	$(PY) -m synth.cli --out $(DEMO_DATA) --split test_cam --scenes 40 --frames-per-scene 5 --seed 13 --camera-variety
+	$(PY) -m dclpose.synth.cli --out $(DEMO_DATA) --split test_noisy --scenes 40 --frames-per-scene 5 --seed 11 --depth-noise sensor
+	$(PY) -m dclpose.synth.cli --out $(DEMO_DATA) --split test_masks --scenes 40 --frames-per-scene 5 --seed 12 --mask-noise
+	$(PY) -m dclpose.synth.cli --out $(DEMO_DATA) --split test_cam --scenes 40 --frames-per-scene 5 --seed 13 --camera-variety
 
 # A training split with varied intrinsics, resolutions and distances (pairs with test_cam). Not part of `make data`.
 data-train-cam: $(STAMP)
-	$(PY) -m synth.cli --out $(DEMO_DATA) --split train_cam --scenes 100 --frames-per-scene 10 --seed 14 --camera-variety --color-jitter 0.15
+	$(PY) -m dclpose.synth.cli --out $(DEMO_DATA) --split train_cam --scenes 100 --frames-per-scene 10 --seed 14 --camera-variety --color-jitter 0.15
 
 # Builds the service image with buildah, runs it on 127.0.0.1 and checks its poses (deploy/README.md).
 container-check: $(STAMP)

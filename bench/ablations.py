@@ -5,8 +5,8 @@ Usage:
     python bench/ablations.py --data data/demo --out runs/ablation --steps 800 --table docs/ablations.md
 
 Every variant trains from scratch with the same preset, seed, batch, step count and schedule
-(``python -m model.train ... --max-steps STEPS``, no validation, the last checkpoint is used), then
-is evaluated on the same test split with ``python -m model.evaluate``. The least-squares row and the
+(``python -m dclpose.model.train ... --max-steps STEPS``, no validation, the last checkpoint is used), then
+is evaluated on the same test split with ``python -m dclpose.model.evaluate``. The least-squares row and the
 refinement rows reuse the "both" network: its FDA correspondences and confidences solved by
 weighted Kabsch (``--pose-head lsq``), and its refiner run for fewer iterations
 (``--refine-iters``), so they differ from the default in the pose solver alone.
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> None:
         run_dir = args.out / name
         if not finished(run_dir, args.steps):
             t0 = time.perf_counter()
-            run([py, "-m", "model.train", "--data", str(args.data), "--preset", args.preset,
+            run([py, "-m", "dclpose.model.train", "--data", str(args.data), "--preset", args.preset,
                  "--out", str(run_dir), "--max-steps", str(args.steps), "--batch-size", str(args.batch_size),
                  "--seed", str(args.seed), "--bf16", "--val-split", "", *threads,
                  *(["--resume"] if (run_dir / "last.pt").exists() else []),
@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> None:
                 continue
             ev = eval_dir(run_dir, extra)
             if not (ev / "metrics.json").exists():
-                run([py, "-m", "model.evaluate", "--checkpoint", str(run_dir / "last.pt"), "--data", str(args.data),
+                run([py, "-m", "dclpose.model.evaluate", "--checkpoint", str(run_dir / "last.pt"), "--data", str(args.data),
                      "--split", args.split, "--out", str(ev), *threads, *extra])
 
     lines = [f"Ablations, {args.preset} preset, {args.steps} steps x batch {args.batch_size} "

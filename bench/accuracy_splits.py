@@ -1,6 +1,6 @@
 """Accuracy on the realistic test splits, one row per (model, stage, split): the issue's headline figures.
 
-Runs ``python -m model.evaluate`` (the project's bop_toolkit-exact scoring over the model files'
+Runs ``python -m dclpose.model.evaluate`` (the project's bop_toolkit-exact scoring over the model files'
 vertices) for every split given, unless its metrics.json is already there, and prints one table:
 
     ADD(-S) < 0.1 d, mean over objects        every object (ADD-S for the symmetric ones)
@@ -10,7 +10,7 @@ vertices) for every split given, unless its metrics.json is already there, and p
     ADD-S AUC, MSSD and MSPD recall            mean over objects
 
 for the network alone (the pose graph with its DCL-Net refinement iterations) and, with --icp,
-network + ICP on the same targets (posecore.icp, what the service runs with POSE_ICP=on).
+network + ICP on the same targets (dclpose.core.icp, what the service runs with POSE_ICP=on).
 
 Usage:
     python bench/accuracy_splits.py --artifacts artifacts/demo --data data/demo --out runs/acc_demo \\
@@ -57,7 +57,7 @@ def run_split(args, split: str) -> Path:
     out = args.out / split
     if not (out / "metrics.json").is_file():
         src = ["--checkpoint", str(args.checkpoint)] if args.checkpoint else ["--artifacts", str(args.artifacts)]
-        cmd = [sys.executable, "-m", "model.evaluate", *src, "--data", str(args.data), "--split", split,
+        cmd = [sys.executable, "-m", "dclpose.model.evaluate", *src, "--data", str(args.data), "--split", split,
                "--out", str(out), "--threads", str(args.threads)]
         if args.icp:
             cmd.append("--icp")

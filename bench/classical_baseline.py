@@ -2,7 +2,7 @@
 
 What a user would try before a learned model: register each object's CAD model to the observed
 points of its masked depth crop, then score the poses with the metric code and table layout of
-``python -m model.evaluate`` (same split, same targets, same visibility filter, same ``summarize`` /
+``python -m dclpose.model.evaluate`` (same split, same targets, same visibility filter, same ``summarize`` /
 ``format_markdown``), so the two tables line up row by row.
 
 Usage:
@@ -17,11 +17,11 @@ its CUDA build, 105 MB instead of 401 MB). open3d's shared library links libusb,
 Ubuntu its import fails until ``apt-get update && apt-get install -y libusb-1.0-0``.
 
 Targets: ``model.crops.load_or_build_crops(data, split, min_visib_fract=0.1)``, the crops (and
-their order) that ``python -m model.evaluate`` scores (936 on data/demo test); ``--max-samples``
+their order) that ``python -m dclpose.model.evaluate`` scores (936 on data/demo test); ``--max-samples``
 takes the same evenly spaced subset as the model's evaluation. A cache on disk is only read when
 its key matches; otherwise the crops are cached under ``--out`` so no shared cache is rewritten.
 
-Observed points: ``posecore.preprocess.preprocess_crop`` (the network's back-projection and
+Observed points: ``dclpose.core.preprocess.preprocess_crop`` (the network's back-projection and
 depth-outlier filter) with the sample size set to the mask's pixel count, then de-duplicated by
 pixel: every valid masked pixel, not the network's 512-point subsample, because FPFH and ICP
 gain from the full density and the voxel grid below sets the working resolution anyway.
@@ -84,7 +84,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from posecore.preprocess import preprocess_crop  # noqa: E402
+from dclpose.core.preprocess import preprocess_crop  # noqa: E402
 
 DIRECTIONS = ("obs-to-model", "model-to-obs")
 
@@ -260,7 +260,7 @@ def observed_points(crop, diameter_m: float, index: int, n_obs: int = 0, eval_se
 
     n_obs = 0: every valid masked pixel that survives the outlier filter (the sample is as large
     as the mask, then de-duplicated by pixel). n_obs > 0: the network evaluation's own sample
-    (``model.dataset.PoseDataset`` with seed 123, epoch 0, no augmentation).
+    (``dclpose.model.dataset.PoseDataset`` with seed 123, epoch 0, no augmentation).
     """
     depth_m = crop.depth.astype(np.float64) * (crop.depth_scale_mm / 1000.0)
     if n_obs > 0:
@@ -276,12 +276,12 @@ def observed_points(crop, diameter_m: float, index: int, n_obs: int = 0, eval_se
 
 
 def load_crops(data: Path, split: str, min_visib_fract: float, out: Path) -> list:
-    """Returns the split's crops exactly as ``python -m model.evaluate`` loads them.
+    """Returns the split's crops exactly as ``python -m dclpose.model.evaluate`` loads them.
 
     Reads ``<data>/<split>/crops_cache.pkl`` when its key is the one the evaluation uses;
     otherwise builds them and caches under ``out`` rather than overwriting a shared cache.
     """
-    from model.crops import CACHE_VERSION, load_or_build_crops
+    from dclpose.model.crops import CACHE_VERSION, load_or_build_crops
 
     shared = data / split / "crops_cache.pkl"
     key = {"version": CACHE_VERSION, "min_visib_fract": min_visib_fract}
@@ -322,11 +322,11 @@ def run_baseline(data: Path, split: str, out: Path, p: BaselineParams, max_sampl
     """Returns (summary, records, predictions) of the baseline over a split's targets."""
     from tqdm import tqdm
 
-    from model.evaluate import visibility_breakdown
-    from posecore.bop.models import load_model
-    from posecore.evaluation import pose_error_record
-    from posecore.metrics import summarize
-    from posecore.objects import load_object_models
+    from dclpose.model.evaluate import visibility_breakdown
+    from dclpose.core.bop.models import load_model
+    from dclpose.core.evaluation import pose_error_record
+    from dclpose.core.metrics import summarize
+    from dclpose.core.objects import load_object_models
 
     o3d = _o3d()
     objects = load_object_models(data / "models", metric_points, seed=0)  # the evaluation's metric points
@@ -377,9 +377,9 @@ def run_baseline(data: Path, split: str, out: Path, p: BaselineParams, max_sampl
 
 
 def write_outputs(out: Path, summary: dict, records: list, preds: list, command: str) -> None:
-    from model.evaluate import bop_results
-    from posecore.bop.results import write_results_csv
-    from posecore.metrics import format_markdown, summarize
+    from dclpose.model.evaluate import bop_results
+    from dclpose.core.bop.results import write_results_csv
+    from dclpose.core.metrics import format_markdown, summarize
 
     out.mkdir(parents=True, exist_ok=True)
     table = summarize(records)

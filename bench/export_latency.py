@@ -9,7 +9,7 @@ Usage:
 Every row runs the pose graph alone on one object's cached features (what a request costs after
 onboarding), at each batch size, with ``--threads`` intra-op threads for torch and onnxruntime.
 FLOPs per sample are counted from the ONNX graph's MatMul / Gemm / Conv shapes
-(``export.flops``); "% peak" divides the achieved rate by an fp32 MatMul peak measured in the same
+(``dclpose.export.flops``); "% peak" divides the achieved rate by an fp32 MatMul peak measured in the same
 run (a 1024 x 1024 x 1024 onnxruntime MatMul at the same thread count). int8 graphs are quantised
 into a temporary folder (synthetic calibration on the cached objects) unless shipped.
 Run it on an otherwise idle machine: the numbers are only comparable within one run.
@@ -47,7 +47,7 @@ def matmul_peak_gflops(threads: int, n: int = 1024, reps: int = 10) -> float:
     import onnx
     from onnx import TensorProto, helper
 
-    from export.runtime import ort_session
+    from dclpose.export.runtime import ort_session
 
     graph = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["y"])], "peak",
                               [helper.make_tensor_value_info("a", TensorProto.FLOAT, [n, n]),
@@ -71,7 +71,7 @@ def _quick_artifacts(tmp: Path) -> tuple[Path, Path]:
     from test_export import tiny_checkpoint  # noqa: E402  (test helpers: boxes and a tiny checkpoint)
     from test_feature_cache import write_models  # noqa: E402
 
-    from export.pipeline import export_artifacts
+    from dclpose.export.pipeline import export_artifacts
 
     torch.set_num_threads(1)
     ckpt = tiny_checkpoint(tmp / "tiny.pt")
@@ -83,7 +83,7 @@ def _quick_artifacts(tmp: Path) -> tuple[Path, Path]:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python bench/export_latency.py", description=__doc__.split("\n\n")[0],
                                  epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--artifacts", type=Path, help="artefact folder written by python -m export.cli")
+    ap.add_argument("--artifacts", type=Path, help="artefact folder written by python -m dclpose.export.cli")
     ap.add_argument("--checkpoint", type=Path, default=None,
                     help="checkpoint for the torch eager row (default: the manifest's extra.checkpoint.path)")
     ap.add_argument("--threads", type=int, default=2, help="intra-op threads for torch and onnxruntime (default 2)")
@@ -103,12 +103,12 @@ def main(argv: list[str] | None = None) -> None:
 
     import torch
 
-    from export.flops import graph_flops
-    from export.quantize import quantize_pose, synthetic_calibration
-    from export.runtime import ort_session, run_pose
-    from model.train import load_model_checkpoint
-    from posecore.artifacts import read_manifest, verify_files
-    from posecore.feature_cache import read_features
+    from dclpose.export.flops import graph_flops
+    from dclpose.export.quantize import quantize_pose, synthetic_calibration
+    from dclpose.export.runtime import ort_session, run_pose
+    from dclpose.model.train import load_model_checkpoint
+    from dclpose.core.artifacts import read_manifest, verify_files
+    from dclpose.core.feature_cache import read_features
 
     tmp_ctx = tempfile.TemporaryDirectory()
     tmp = Path(tmp_ctx.name)

@@ -4,7 +4,7 @@ Usage:
     python bench/grid_sweep.py --data data/demo --init checkpoints/demo/model.pt --grids 16 24 32 \\
         --steps 200 --batch-size 8 --out runs/grid_sweep
 
-For each grid G: fine-tune the demo weights at G (``python -m model.train --init CKPT --set grid=G
+For each grid G: fine-tune the demo weights at G (``python -m dclpose.model.train --init CKPT --set grid=G
 --max-steps STEPS``; the voxel convolutions' weights do not depend on G, only the voxel size
 does, so each grid starts from the same weights and gets the same extra budget; G = 16 is the
 same fine-tune at the trained grid, the fair reference), evaluate it on the test split, export
@@ -44,9 +44,9 @@ def step_of(ckpt: Path) -> int:
 
 def time_pose_graph(art: Path, threads: int, batch: int, reps: int) -> float:
     """Median ms of one pose-graph call at `batch` on the artefacts' own cached features."""
-    from export.runtime import ort_session, run_pose
-    from posecore.artifacts import read_manifest
-    from posecore.feature_cache import feature_path, read_features
+    from dclpose.export.runtime import ort_session, run_pose
+    from dclpose.core.artifacts import read_manifest
+    from dclpose.core.feature_cache import feature_path, read_features
 
     m = read_manifest(art)
     sess = ort_session(m.path(m.pose_files["fp32"]), threads)
@@ -90,20 +90,20 @@ def main(argv: list[str] | None = None) -> None:
         run_dir = args.out / f"g{g}"
         ckpt = run_dir / "last.pt"
         if not args.skip_train and not (ckpt.exists() and step_of(ckpt) >= args.steps):
-            run([py, "-m", "model.train", "--data", str(args.data), "--preset", "demo", "--init", str(args.init),
+            run([py, "-m", "dclpose.model.train", "--data", str(args.data), "--preset", "demo", "--init", str(args.init),
                  "--set", f"grid={g}", "--out", str(run_dir), "--max-steps", str(args.steps),
                  "--batch-size", str(args.batch_size), "--lr", str(args.lr), "--bf16", "--val-split", "",
                  "--threads", str(args.train_threads), *(["--resume"] if ckpt.exists() else [])])
         if ckpt.exists() and not (run_dir / "eval" / "metrics.json").exists():
-            run([py, "-m", "model.evaluate", "--checkpoint", str(ckpt), "--data", str(args.data), "--split", "test",
+            run([py, "-m", "dclpose.model.evaluate", "--checkpoint", str(ckpt), "--data", str(args.data), "--split", "test",
                  "--out", str(run_dir / "eval"), "--threads", str(args.train_threads),
                  *(["--max-samples", str(args.eval_samples)] if args.eval_samples else [])])
         if ckpt.exists() and not (run_dir / "art" / "manifest.json").exists():
-            run([py, "-m", "export.cli", "--checkpoint", str(ckpt), "--models", str(args.data / "models"),
+            run([py, "-m", "dclpose.export.cli", "--checkpoint", str(ckpt), "--models", str(args.data / "models"),
                  "--out", str(run_dir / "art"), "--overwrite", "--parity-batches", "1", "--name", f"grid{g}", "-q"])
 
-    from export.flops import graph_flops
-    from posecore.artifacts import read_manifest
+    from dclpose.export.flops import graph_flops
+    from dclpose.core.artifacts import read_manifest
 
     rows = []
     for g in args.grids:

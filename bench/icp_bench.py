@@ -1,4 +1,4 @@
-"""Cost and accuracy of the ICP refinement (posecore.icp) per object, on one core.
+"""Cost and accuracy of the ICP refinement (dclpose.core.icp) per object, on one core.
 
 Usage:
     python bench/icp_bench.py                              # the demo objects (artifacts/demo/models)
@@ -46,11 +46,11 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from posecore.bop.models import model_path, read_models_info  # noqa: E402
-from posecore.feature_cache import load_mesh_m  # noqa: E402
-from posecore.icp import IcpParams, build_icp_model, refine_pose  # noqa: E402
-from posecore.mesh import triangle_areas  # noqa: E402
-from posecore.rotations import axis_angle_to_matrix, random_rotations  # noqa: E402
+from dclpose.core.bop.models import model_path, read_models_info  # noqa: E402
+from dclpose.core.feature_cache import load_mesh_m  # noqa: E402
+from dclpose.core.icp import IcpParams, build_icp_model, refine_pose  # noqa: E402
+from dclpose.core.mesh import triangle_areas  # noqa: E402
+from dclpose.core.rotations import axis_angle_to_matrix, random_rotations  # noqa: E402
 
 K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
 W, H = 640, 480

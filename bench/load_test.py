@@ -1,7 +1,7 @@
 """Closed-loop load test of a running pose service on this machine (127.0.0.1 only, bounded).
 
 Usage:
-    python -m service --model-dir artifacts/demo --max-batch 1 &          # the server under test
+    python -m dclpose.service --model-dir artifacts/demo --max-batch 1 &          # the server under test
     python bench/load_test.py --url http://127.0.0.1:8080 --clients 4 --duration 30
     python bench/load_test.py --clients 8 --duration 60 --targets 3 --out runs/load_b1.json
     python bench/load_test.py --bop data/demo/test/000000 --im 0 --clients 2 --duration 20
@@ -32,7 +32,7 @@ from urllib.parse import urlparse
 import httpx
 import numpy as np
 
-from posecore.imageio import encode_depth, encode_mask, encode_rgb
+from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
 
 MAX_DURATION_S = 600.0
 MAX_REQUESTS = 100_000
@@ -68,7 +68,7 @@ def synthetic_frame(object_id: int, diameter_mm: float, n_targets: int):
 
 def bop_frame(scene_dir: Path, im_id: int, min_px: int, known: set[int]):
     """Returns (request spec, files) of one BOP frame, one target per visible known object."""
-    from posecore.bop.scene import BopScene
+    from dclpose.core.bop.scene import BopScene
 
     scene = BopScene(scene_dir)
     cam = scene.camera(im_id)

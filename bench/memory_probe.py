@@ -1,11 +1,11 @@
 """Peak RSS of a real service process under large pose requests (docs/API.md, "Memory").
 
-Starts ``python -m service`` on 127.0.0.1 (the demo model), posts each scenario ``--concurrency``
+Starts ``python -m dclpose.service`` on 127.0.0.1 (the demo model), posts each scenario ``--concurrency``
 at once for ``--rounds`` rounds (a bounded loop, every request with a timeout) and prints the server's
 RSS before, its peak (VmHWM) and its RSS after each scenario, read from /proc/<pid>/status.
 
     .venv/bin/python bench/memory_probe.py --concurrency 4 --rounds 3
-    .venv/bin/python bench/memory_probe.py --code-root /tmp/head   # another checkout's service/posecore
+    .venv/bin/python bench/memory_probe.py --code-root /tmp/head   # another checkout's service/dclpose.core
 
 Scenarios (all images all-zero unless said):
   issue     4096 x 4096 rgb + 16-bit depth + 64 masks of 4096 x 4096 (1.1 MB of PNG, 1.1 GB decoded)
@@ -29,7 +29,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from posecore.imageio import encode_depth, encode_mask, encode_rgb  # noqa: E402
+from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb  # noqa: E402
 
 K = [600.0, 0, 2048.0, 0, 600.0, 1536.0, 0, 0, 1]
 
@@ -80,7 +80,7 @@ def scenario(name: str):
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model-dir", default=str(ROOT / "artifacts" / "demo"))
-    ap.add_argument("--code-root", default=str(ROOT), help="folder holding the service/ and posecore/ to run")
+    ap.add_argument("--code-root", default=str(ROOT), help="folder holding the service/ and dclpose/core/ to run")
     ap.add_argument("--port", type=int, default=18731)
     ap.add_argument("--concurrency", type=int, default=4)
     ap.add_argument("--rounds", type=int, default=3)
@@ -90,7 +90,7 @@ def main() -> int:
     args = ap.parse_args()
     env = dict(os.environ, PYTHONPATH=args.code_root, POSE_LOG_LEVEL="WARNING", POSE_ICP="off")
     env.update(kv.split("=", 1) for kv in args.env)
-    proc = subprocess.Popen([sys.executable, "-m", "service", "--model-dir", args.model_dir, "--host", "127.0.0.1",
+    proc = subprocess.Popen([sys.executable, "-m", "dclpose.service", "--model-dir", args.model_dir, "--host", "127.0.0.1",
                              "--port", str(args.port), "--threads", "1"], cwd=args.code_root, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{args.port}"

@@ -10,7 +10,7 @@ Everything stays on 127.0.0.1 and is bounded: each load point runs for a fixed n
 and at most --max-requests requests; every server this script starts is stopped at the end.
 The requests are real test frames: for each object the first target of the split with at least
 --min-px visible pixels, one target per request. Each server runs in its own process (as
-deployed: ``python -m service``); the load generator is one asyncio process on the same 2 cores,
+deployed: ``python -m dclpose.service``); the load generator is one asyncio process on the same 2 cores,
 so the figures include its cost, as any loopback benchmark does.
 
 Steps, in order: (1) raw onnxruntime pose graph and preprocessing on the same crops, in this
@@ -41,11 +41,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from load_test import check_local, multipart  # noqa: E402
 
-from posecore.artifacts import read_manifest  # noqa: E402
-from posecore.bop.scene import BopSplit  # noqa: E402
-from posecore.feature_cache import feature_path, read_features  # noqa: E402
-from posecore.imageio import encode_depth, encode_mask, encode_rgb  # noqa: E402
-from posecore.preprocess import preprocess_crop  # noqa: E402
+from dclpose.core.artifacts import read_manifest  # noqa: E402
+from dclpose.core.bop.scene import BopSplit  # noqa: E402
+from dclpose.core.feature_cache import feature_path, read_features  # noqa: E402
+from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb  # noqa: E402
+from dclpose.core.preprocess import preprocess_crop  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MAX_DURATION_S = 120.0
@@ -91,7 +91,7 @@ def object_frames(data: Path, split: str, obj_ids: list[int], min_px: int) -> di
 
 def raw_onnxruntime(artifacts: Path, frames: dict[int, dict], threads: int, repeats: int) -> dict:
     """Median ms of preprocess_crop and of one batch-1 pose graph call per object, in this process."""
-    from service.loader import load_network
+    from dclpose.service.loader import load_network
 
     manifest = read_manifest(artifacts)
     net = load_network(manifest, "fp32", threads)
@@ -119,7 +119,7 @@ class Server:
                  log: Path, spinning: bool = True):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.cmd = [sys.executable, "-m", "service", "--model-dir", str(artifacts), "--host", "127.0.0.1",
+        self.cmd = [sys.executable, "-m", "dclpose.service", "--model-dir", str(artifacts), "--host", "127.0.0.1",
                     "--port", str(self.port), "--threads", str(threads), "--max-batch", str(max_batch),
                     "--max-queue-delay-ms", str(delay_ms), "--queue-limit", str(queue_limit),
                     "--log-format", "text", "--log-level", "WARNING"]

@@ -18,10 +18,10 @@ from datetime import date
 import numpy as np
 import torch
 
-from model.config import DCLConfig
-from model.losses import dcl_loss
-from model.network import DCLNet
-from posecore.rotations import random_rotations
+from dclpose.model.config import DCLConfig
+from dclpose.model.losses import dcl_loss
+from dclpose.model.network import DCLNet
+from dclpose.core.rotations import random_rotations
 
 
 def make_batch(cfg: DCLConfig, B: int, seed: int = 0) -> dict:

@@ -10,7 +10,7 @@
 # it; (d) the image size, and du of the venv, its largest packages and the model; (e) buildah
 # inspect: non-root USER, HEALTHCHECK on /livez, ENTRYPOINT, port 8080; (f) the image's
 # ENTRYPOINT + CMD run in a container on 127.0.0.1:<free port> (host network), /readyz awaited,
-# the image's HEALTHCHECK command run, then `python -m clients.demo --url ...` on the host (.venv;
+# the image's HEALTHCHECK command run, then `python -m dclpose.clients.demo --url ...` on the host (.venv;
 # it renders the frames with pybullet if missing) posts the frames, and the check fails unless at
 # least $MIN_OK_FRACTION of the targets (and >= $MIN_TARGETS targets) are within ADD(-S) < 0.1 d;
 # (g) the server stopped by its pid, the container removed, the image removed (KEEP_IMAGE=1 keeps
@@ -54,7 +54,7 @@ descendants() {
 service_pids() {
     local p
     for p in $(descendants "$SERVER_PID"); do
-        tr "\0" " " <"/proc/$p/cmdline" 2>/dev/null | grep -q -- "-m service" && echo "$p"
+        tr "\0" " " <"/proc/$p/cmdline" 2>/dev/null | grep -q -- "-m dclpose.service" && echo "$p"
     done || true
 }
 
@@ -222,8 +222,8 @@ timeout 30 "${B[@]}" run --isolation chroot --network host --user "$RUN_USER" "$
     || fail "the image's HEALTHCHECK command failed"
 log "(f) HEALTHCHECK command ('${HEALTH_CMD[*]}') exits 0"
 
-log "(f) posting rendered frames: python -m clients.demo --url $URL"
-timeout "$QUERY_TIMEOUT" $NICE "$PY" -m clients.demo --url "$URL" | tee "$WORK/demo.txt" \
+log "(f) posting rendered frames: python -m dclpose.clients.demo --url $URL"
+timeout "$QUERY_TIMEOUT" $NICE "$PY" -m dclpose.clients.demo --url "$URL" | tee "$WORK/demo.txt" \
     || fail "clients.demo failed"
 read -r N_OK N_ALL < <(sed -nE 's/^([0-9]+) of ([0-9]+) targets within ADD\(-S\) < 0\.1 d.*/\1 \2/p' "$WORK/demo.txt") || true
 [ -n "${N_ALL:-}" ] || fail "no summary line in the clients.demo output"

@@ -1,11 +1,11 @@
 """Entry point of the container image (standard library only, so it runs before anything is imported).
 
 Usage (the image's ENTRYPOINT is ``python /opt/dclpose/entrypoint.py``):
-    entrypoint.py [serve] [python -m service flags...]   start the service (the default)
+    entrypoint.py [serve] [python -m dclpose.service flags...]   start the service (the default)
     entrypoint.py healthcheck                          exit 0 if GET /livez answers 200 (HEALTHCHECK)
     entrypoint.py threads                              print the onnxruntime threads serve would use
 
-serve runs ``python -m service --host $POSE_HOST --port $POSE_PORT`` (defaults 0.0.0.0 and 8080)
+serve runs ``python -m dclpose.service --host $POSE_HOST --port $POSE_PORT`` (defaults 0.0.0.0 and 8080)
 with the model folder from POSE_MODEL_DIR (the image sets /models/demo) and, unless POSE_THREADS
 is set, POSE_THREADS set to the CPUs this container may use: the cgroup CPU quota (cpu.max, or
 cpu.cfs_quota_us / cpu.cfs_period_us on cgroup v1) rounded up, capped by the CPUs in the affinity
@@ -95,7 +95,7 @@ def serve(args: list[str]) -> int:
     env = dict(os.environ, POSE_THREADS=str(threads))
     host = env.get("POSE_HOST", "0.0.0.0")
     port = env.get("POSE_PORT", "8080")
-    cmd = [sys.executable, "-m", "service", "--host", host, "--port", port, *args]
+    cmd = [sys.executable, "-m", "dclpose.service", "--host", host, "--port", port, *args]
     print(f"entrypoint: onnxruntime threads {threads} ({source}); exec {' '.join(cmd[1:])}",
           file=sys.stderr, flush=True)
     os.execve(sys.executable, cmd, env)

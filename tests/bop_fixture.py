@@ -1,4 +1,4 @@
-"""Tiny BOP datasets on disk, written WITHOUT posecore's writers (raw JSON, raw PLY bytes, cv2),
+"""Tiny BOP datasets on disk, written WITHOUT dclpose.core's writers (raw JSON, raw PLY bytes, cv2),
 so reader tests are not circular. Layouts follow real YCB-V / LM-O folders.
 
     info = write_ycbv_like(tmp_path / "ycbv")   # depth_scale 0.1, textured models

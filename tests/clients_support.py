@@ -1,7 +1,7 @@
 """Live services and fake servers for the client tests (no tests here).
 
 ``build_artefacts`` renders a tiny BOP split and exports a random-init tiny model (the recipe of
-tests/test_service_e2e.py, with more frames); ``ServiceProcess`` runs ``python -m service`` in a
+tests/test_service_e2e.py, with more frames); ``ServiceProcess`` runs ``python -m dclpose.service`` in a
 subprocess the test controls (so it can be killed mid-run); ``ThreadServer`` runs an ASGI app
 (the real service or a fake) with uvicorn in a daemon thread. Every server listens on 127.0.0.1
 and stops when its context ends; every wait is bounded.
@@ -44,11 +44,11 @@ def build_artefacts(root: Path, n_frames: int = N_FRAMES) -> Path:
     random-init tiny model into <root>/art; returns root."""
     import torch
 
-    from export.pipeline import export_artifacts
-    from model.config import DCLConfig
-    from model.network import DCLNet
-    from synth.cli import generate
-    from synth.scenes import SceneConfig
+    from dclpose.export.pipeline import export_artifacts
+    from dclpose.model.config import DCLConfig
+    from dclpose.model.network import DCLNet
+    from dclpose.synth.cli import generate
+    from dclpose.synth.scenes import SceneConfig
 
     torch.set_num_threads(1)
     scene = replace(SceneConfig(), width=160, height=120, frames_per_scene=n_frames, objects_per_scene=(3, 3),
@@ -80,7 +80,7 @@ def wait_ready(url: str, timeout_s: float = 60.0, proc: subprocess.Popen | None 
 
 
 class ServiceProcess:
-    """``python -m service`` on 127.0.0.1:port in a subprocess; ``kill()`` is SIGKILL, ``start()`` restarts it."""
+    """``python -m dclpose.service`` on 127.0.0.1:port in a subprocess; ``kill()`` is SIGKILL, ``start()`` restarts it."""
 
     def __init__(self, artefacts: Path, port: int | None = None, log_path: Path | None = None,
                  extra_env: dict | None = None):
@@ -95,7 +95,7 @@ class ServiceProcess:
         env = {**quiet_env(), **self.extra_env}
         log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(
-            ["nice", "-n", "10", sys.executable, "-m", "service", "--model-dir", str(self.artefacts / "art"),
+            ["nice", "-n", "10", sys.executable, "-m", "dclpose.service", "--model-dir", str(self.artefacts / "art"),
              "--models-dir", str(self.artefacts / "models"), "--onboard-dir", str(self.artefacts / "onboarded"),
              "--host", "127.0.0.1", "--port", str(self.port), "--threads", "1", "--log-format", "text"],
             cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
@@ -128,14 +128,14 @@ class ThreadServer:
     """An ASGI app served by uvicorn on 127.0.0.1 in a daemon thread, for a ``with`` block."""
 
     def __init__(self, app, port: int | None = None, lifespan: str = "on", settings=None):
-        """With ``settings``, the server is configured as ``python -m service`` configures it
-        (``service.server.uvicorn_config``: header timeout, keep-alive, concurrency limit)."""
+        """With ``settings``, the server is configured as ``python -m dclpose.service`` configures it
+        (``dclpose.service.server.uvicorn_config``: header timeout, keep-alive, concurrency limit)."""
         import uvicorn
 
         self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         if settings is not None:
-            from service.server import uvicorn_config
+            from dclpose.service.server import uvicorn_config
 
             config = uvicorn_config(app, settings, "127.0.0.1", self.port, lifespan=lifespan)
         else:
@@ -160,8 +160,8 @@ class ThreadServer:
 
 def real_service_app(artefacts: Path):
     """The service's ASGI app on the tiny model (one onnxruntime thread)."""
-    from service.main import create_app
-    from service.settings import Settings
+    from dclpose.service.main import create_app
+    from dclpose.service.settings import Settings
 
     return create_app(Settings(model_dir=artefacts / "art", models_dir=artefacts / "models",
                                onboard_dir=artefacts / "onboarded", threads=1, log_format="text"))

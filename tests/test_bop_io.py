@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 
 from bop_fixture import H, W, write_lmo_like, write_ycbv_like
-from posecore import imageio
-from posecore.bop import (BopScene, BopSplit, CameraInfo, GtInfo, GtPose, ModelInfo, PoseResult,
+from dclpose.core import imageio
+from dclpose.core.bop import (BopScene, BopSplit, CameraInfo, GtInfo, GtPose, ModelInfo, PoseResult,
                           ResultsWriter, load_model, model_path, read_models_info,
                           read_results_csv, read_scene_camera, read_scene_gt, read_scene_gt_info,
                           write_models_info, write_results_csv, write_scene_camera,
                           write_scene_gt, write_scene_gt_info)
-from posecore.bop.scene import TargetFilter
-from posecore.bop.results import HEADER
-from posecore.symmetry import symmetry_transformations
+from dclpose.core.bop.scene import TargetFilter
+from dclpose.core.bop.results import HEADER
+from dclpose.core.symmetry import symmetry_transformations
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from posecore.camera import backproject_depth, check_K, crop_K, project_points, transform_points
+from dclpose.core.camera import backproject_depth, check_K, crop_K, project_points, transform_points
 
 K = np.array([[600.0, 0.0, 319.5], [0.0, 610.0, 239.5], [0.0, 0.0, 1.0]])
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from posecore.rotations import axis_angle_to_matrix, geodesic_angle_deg
+from dclpose.core.rotations import axis_angle_to_matrix, geodesic_angle_deg
 
 ROOT = Path(__file__).resolve().parents[1]
 

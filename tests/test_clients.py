@@ -10,11 +10,11 @@ import time
 import numpy as np
 import pytest
 
-from clients.balancer import EndpointPool
-from clients.client import (AsyncPoseClient, PoseClient, PoseConnectionError, PoseServiceError, PoseTarget,
+from dclpose.clients.balancer import EndpointPool
+from dclpose.clients.client import (AsyncPoseClient, PoseClient, PoseConnectionError, PoseServiceError, PoseTarget,
                             RetryPolicy, build_pose_request, parse_retry_after)
-from clients.journal import JournalError, ResultJournal, read_journal
-from posecore.bop.results import HEADER, read_results_csv
+from dclpose.clients.journal import JournalError, ResultJournal, read_journal
+from dclpose.core.bop.results import HEADER, read_results_csv
 from clients_support import ScriptedApp, ThreadServer, free_port
 
 H, W = 24, 32

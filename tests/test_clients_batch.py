@@ -15,14 +15,14 @@ import httpx
 import numpy as np
 import pytest
 
-from clients.batch import main as batch_main
-from clients.client import AsyncPoseClient, PoseClient, PoseServiceError, PoseTarget, RetryPolicy
-from clients.evaluate import main as evaluate_main
-from clients.journal import read_journal
+from dclpose.clients.batch import main as batch_main
+from dclpose.clients.client import AsyncPoseClient, PoseClient, PoseServiceError, PoseTarget, RetryPolicy
+from dclpose.clients.evaluate import main as evaluate_main
+from dclpose.clients.journal import read_journal
 from clients_support import N_FRAMES, ROOT, ServiceProcess, build_artefacts, quiet_env
-from posecore.bop.results import HEADER, read_results_csv
-from posecore.bop.scene import BopScene
-from posecore.imageio import encode_depth, encode_mask, encode_rgb
+from dclpose.core.bop.results import HEADER, read_results_csv
+from dclpose.core.bop.scene import BopScene
+from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
 
 pytestmark = pytest.mark.slow
 
@@ -66,7 +66,7 @@ def check_outputs(out, root):
 
 
 def batch_cmd(root, url, out, *extra) -> list[str]:
-    return ["nice", "-n", "10", sys.executable, "-m", "clients.batch", "--dataset", str(root), "--split", "test",
+    return ["nice", "-n", "10", sys.executable, "-m", "dclpose.clients.batch", "--dataset", str(root), "--split", "test",
             "--url", url, "--out", str(out), "--no-progress", *extra]
 
 

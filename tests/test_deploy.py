@@ -119,8 +119,8 @@ def service_client():
     """The service app without its lifespan (no model loaded): a route answers anything but 404."""
     from fastapi.testclient import TestClient
 
-    from service.main import create_app
-    from service.settings import Settings
+    from dclpose.service.main import create_app
+    from dclpose.service.settings import Settings
 
     return TestClient(create_app(Settings()))
 
@@ -272,7 +272,7 @@ def test_image_gets_neither_opencv_nor_scipy_but_the_make_install_does():
     (run,) = [a for kw, a in stages[0] if kw == "RUN" and "pip install" in a]
     assert "for m in torch cv2 scipy" in run and "must not be in the image" in run
     check = re.search(r'python -c "(import sys, [^"]*)"', run).group(1)
-    assert "service.main" in check and not re.search(r"import [^;]*\b(cv2|scipy)\b", check)
+    assert "dclpose.service.main" in check and not re.search(r"import [^;]*\b(cv2|scipy)\b", check)
 
 
 def test_dockerignore_keeps_local_state_out():
@@ -280,7 +280,8 @@ def test_dockerignore_keeps_local_state_out():
     for name in (".git", ".venv", "data", "runs", "checkpoints", ".pytest_cache"):
         assert name in lines
     # what the Dockerfile copies is not ignored
-    assert "service" not in lines and "posecore" not in lines and "!artifacts/demo" in lines
+    assert not {"dclpose", "dclpose/core", "dclpose/service"} & lines and "!artifacts/demo" in lines
+    assert {"dclpose/model", "dclpose/export", "dclpose/synth"} <= lines  # the torch side stays out
 
 
 # ---- the entrypoint's thread count ------------------------------------------------------------
@@ -336,7 +337,7 @@ def test_k8s_reads_the_api_keys_from_a_required_secret():
     ref = key["valueFrom"]["secretKeyRef"]
     assert ref["name"] and ref["key"] and not ref.get("optional", False)
     assert "value" not in key
-    from service.settings import Settings
+    from dclpose.service.settings import Settings
     assert "api_keys" in Settings.model_fields  # the variable the service reads is POSE_API_KEYS
     text = (ROOT / "deploy" / "README.md").read_text()
     assert f"kubectl create secret generic {ref['name']}" in text and ref["key"] in text

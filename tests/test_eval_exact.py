@@ -7,13 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from posecore import metrics as M
-from posecore.bop.models import ModelInfo, write_models_info
-from posecore.evaluation import pose_error_record
-from posecore.mesh import subdivide_to_edge_length
-from posecore.objects import load_object_models
-from posecore.ply import write_ply
-from posecore.rotations import axis_angle_to_matrix, random_rotations
+from dclpose.core import metrics as M
+from dclpose.core.bop.models import ModelInfo, write_models_info
+from dclpose.core.evaluation import pose_error_record
+from dclpose.core.mesh import subdivide_to_edge_length
+from dclpose.core.objects import load_object_models
+from dclpose.core.ply import write_ply
+from dclpose.core.rotations import axis_angle_to_matrix, random_rotations
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 239.0], [0.0, 0.0, 1.0]])
 ASYM, BOX, CAN = 1, 2, 3  # object ids: no symmetry; 180 deg about x, y, z; continuous about z + flip

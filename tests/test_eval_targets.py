@@ -1,4 +1,4 @@
-"""The batch client and the evaluator count the same targets (posecore.bop.scene.TargetFilter),
+"""The batch client and the evaluator count the same targets (dclpose.core.bop.scene.TargetFilter),
 report what they skip, refuse or miss by reason, and turn bad BOP inputs into one error line."""
 
 import json
@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from bop_fixture import write_ycbv_like
-from clients.batch import build_parser, main as batch_main, make_plan
-from clients.evaluate import main as evaluate_main, run_evaluation
-from clients.sources import SKIPPED_NOTE
-from posecore.bop.results import PoseResult, write_results_csv
-from posecore.bop.scene import BopSplit
+from dclpose.clients.batch import build_parser, main as batch_main, make_plan
+from dclpose.clients.evaluate import main as evaluate_main, run_evaluation
+from dclpose.clients.sources import SKIPPED_NOTE
+from dclpose.core.bop.results import PoseResult, write_results_csv
+from dclpose.core.bop.scene import BopSplit
 
 
 @pytest.fixture()
@@ -104,8 +104,8 @@ def test_mspd_width_is_each_images_own(tmp_path):
 
     import cv2
 
-    from clients.evaluate import _image_width
-    from posecore.bop.scene import BopSplit
+    from dclpose.clients.evaluate import _image_width
+    from dclpose.core.bop.scene import BopSplit
     from bop_fixture import write_bop_dataset
 
     fx = write_bop_dataset(tmp_path, split="test", scene_id=0, im_ids=[0, 1], obj_ids=[1, 2],

@@ -12,21 +12,21 @@ import onnx
 import pytest
 import torch
 
-from export import cli
-from export.flops import graph_flops, node_flops
-from export.graphs import (ENCODER_INPUTS, ENCODER_OUTPUTS, POSE_INPUTS, POSE_OUTPUTS, check_exportable, check_onnx,
+from dclpose.export import cli
+from dclpose.export.flops import graph_flops, node_flops
+from dclpose.export.graphs import (ENCODER_INPUTS, ENCODER_OUTPUTS, POSE_INPUTS, POSE_OUTPUTS, check_exportable, check_onnx,
                            fold_batchnorm)
-from export.parity import ParityError, Tolerances, check_parity, rotation_error_deg
-from export.pipeline import export_artifacts
-from export.quantize import quantize_pose, select_largest_nodes, synthetic_calibration
-from export.runtime import OrtEncoder, ort_session, run_pose
-from model.config import DCLConfig
-from model.network import DCLNet
-from model.train import load_model_checkpoint
-from posecore.artifacts import ArtifactError, read_manifest, sha256_file, verify_files, write_manifest
-from posecore.bop.models import model_path, read_models_info
-from posecore.feature_cache import FeatureCache, mesh_sha256, read_features
-from posecore.rotations import random_rotations
+from dclpose.export.parity import ParityError, Tolerances, check_parity, rotation_error_deg
+from dclpose.export.pipeline import export_artifacts
+from dclpose.export.quantize import quantize_pose, select_largest_nodes, synthetic_calibration
+from dclpose.export.runtime import OrtEncoder, ort_session, run_pose
+from dclpose.model.config import DCLConfig
+from dclpose.model.network import DCLNet
+from dclpose.model.train import load_model_checkpoint
+from dclpose.core.artifacts import ArtifactError, read_manifest, sha256_file, verify_files, write_manifest
+from dclpose.core.bop.models import model_path, read_models_info
+from dclpose.core.feature_cache import FeatureCache, mesh_sha256, read_features
+from dclpose.core.rotations import random_rotations
 from test_feature_cache import write_models
 
 TOL = Tolerances()  # R 0.01 deg, t 0.01 mm, confidences 1e-4
@@ -261,7 +261,7 @@ def test_int8_quantisation_runs(exported, tmp_path, mode):
 
 
 def test_models_info_hash_and_manifests_without_it(exported, tmp_path):
-    from posecore.artifacts import check_models_info
+    from dclpose.core.artifacts import check_models_info
 
     art = tmp_path / "art"
     shutil.copytree(exported["art"], art)

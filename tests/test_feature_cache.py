@@ -1,4 +1,4 @@
-"""posecore.feature_cache: round trip, corruption, staleness (mesh / encoder / sampling), atomic writes.
+"""dclpose.core.feature_cache: round trip, corruption, staleness (mesh / encoder / sampling), atomic writes.
 
 The encoder here is a deterministic numpy function, so these tests need neither torch nor ONNX;
 tests/test_export.py checks the same cache against the exported onnxruntime encoder.
@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 
 from bop_fixture import box_mesh_mm, write_raw_ply
-from posecore import artifacts, fileio
-from posecore.bop.models import load_model, model_path, read_models_info
-from posecore.feature_cache import (CacheError, FeatureCache, MissingEntryError, ObjectFeatures, StaleCacheError,
+from dclpose.core import artifacts, fileio
+from dclpose.core.bop.models import load_model, model_path, read_models_info
+from dclpose.core.feature_cache import (CacheError, FeatureCache, MissingEntryError, ObjectFeatures, StaleCacheError,
                                     feature_path, mesh_sha256, read_features, write_features)
-from posecore.preprocess import normalise_model_points
+from dclpose.core.preprocess import normalise_model_points
 
 N = 64
 SIZES_MM = {1: (60.0, 60.0, 90.0), 5: (100.0, 50.0, 40.0)}

@@ -1,4 +1,4 @@
-"""posecore.icp: the robust point-to-plane ICP after the network (numpy only).
+"""dclpose.core.icp: the robust point-to-plane ICP after the network (numpy only).
 
 Synthetic partial views: a dense area-weighted surface sample of a mesh, posed in front of a
 camera, back faces culled and self-occlusion resolved per pixel (a point z-buffer), with depth
@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from posecore.icp import REASONS, IcpParams, build_icp_model, build_icp_model_from_points, refine_pose
-from posecore.mesh import triangle_areas
-from posecore.rotations import axis_angle_to_matrix, geodesic_angle_deg
-from posecore.spatial import nearest_distances
+from dclpose.core.icp import REASONS, IcpParams, build_icp_model, build_icp_model_from_points, refine_pose
+from dclpose.core.mesh import triangle_areas
+from dclpose.core.rotations import axis_angle_to_matrix, geodesic_angle_deg
+from dclpose.core.spatial import nearest_distances
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO_MESH = ROOT / "artifacts" / "demo" / "models" / "obj_000001.ply"  # the duck, committed
@@ -46,7 +46,7 @@ def cylinder_mesh(r=0.03, h=0.05, n=64):
 
 def demo_mesh():
     assert DEMO_MESH.is_file(), f"{DEMO_MESH} is committed with the demo artefacts"
-    from posecore.feature_cache import load_mesh_m
+    from dclpose.core.feature_cache import load_mesh_m
 
     m = load_mesh_m(DEMO_MESH)
     return m.vertices, m.faces
@@ -56,7 +56,7 @@ MESHES = {"box": box_mesh, "cylinder": cylinder_mesh, "duck": demo_mesh}
 
 
 def diameter(v):
-    from posecore.mesh import mesh_diameter
+    from dclpose.core.mesh import mesh_diameter
 
     return mesh_diameter(v)
 
@@ -104,7 +104,7 @@ def scene(rng, name=None, distance=0.6):
     """A random pose in front of the camera. A box must show three faces and a cylinder its side and
     a cap: with fewer, a translation is not determined by the geometry at all (the ICP then keeps
     the start's value there, rightly, and the test could not tell the truth from it)."""
-    from posecore.rotations import random_rotations
+    from dclpose.core.rotations import random_rotations
 
     while True:
         R = random_rotations(1, rng)[0]
@@ -291,7 +291,7 @@ def test_icp_is_numpy_only():
 
         sys.meta_path.insert(0, Block())
         import numpy as np
-        from posecore.icp import build_icp_model, refine_pose
+        from dclpose.core.icp import build_icp_model, refine_pose
         v = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * 0.03
         f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
                       [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])

@@ -1,4 +1,4 @@
-"""posecore.imageio's two codecs (Pillow, OpenCV) on the same bytes.
+"""dclpose.core.imageio's two codecs (Pillow, OpenCV) on the same bytes.
 
 PNGs of every kind are written here by hand (zlib + chunks, optionally Adam7-interlaced), so each
 one has a known array: Pillow must decode it to that array without OpenCV, and OpenCV (where it is
@@ -11,7 +11,7 @@ import zlib
 import numpy as np
 import pytest
 
-from posecore import imageio
+from dclpose.core import imageio
 
 HAS_CV2 = "cv2" in imageio.available_codecs()
 needs_cv2 = pytest.mark.skipif(not HAS_CV2, reason="OpenCV is not installed (the `cv` extra)")

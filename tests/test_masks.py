@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from synth.masks import (
+from dclpose.synth.masks import (
     MaskNoise,
     attach_blob,
     attach_neighbour_blob,

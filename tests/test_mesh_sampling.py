@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from posecore.mesh import (bbox_extents, farthest_point_sample, mesh_diameter, sample_surface,
+from dclpose.core.mesh import (bbox_extents, farthest_point_sample, mesh_diameter, sample_surface,
                            triangle_areas)
 
 

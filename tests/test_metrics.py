@@ -1,10 +1,10 @@
-"""Tests for posecore.metrics: ADD / ADD-S, AUC, errors, Chamfer, MSSD / MSPD, summary."""
+"""Tests for dclpose.core.metrics: ADD / ADD-S, AUC, errors, Chamfer, MSSD / MSPD, summary."""
 
 import numpy as np
 import pytest
 
-from posecore import metrics as M
-from posecore.rotations import axis_angle_to_matrix, random_rotations
+from dclpose.core import metrics as M
+from dclpose.core.rotations import axis_angle_to_matrix, random_rotations
 
 TOL = {"exact": 1e-12, "auc_bruteforce": 1e-3, "nn": 1e-9}
 

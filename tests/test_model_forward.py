@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from model.backbone import devoxelize_trilinear, voxel_index, voxelize_mean
-from model.config import DCLConfig
-from model.geometry import rotation_6d_to_matrix
-from model.losses import add_distance, dcl_loss
-from model.network import DCLNet
+from dclpose.model.backbone import devoxelize_trilinear, voxel_index, voxelize_mean
+from dclpose.model.config import DCLConfig
+from dclpose.model.geometry import rotation_6d_to_matrix
+from dclpose.model.losses import add_distance, dcl_loss
+from dclpose.model.network import DCLNet
 
 ABLATIONS = [
     dict(),

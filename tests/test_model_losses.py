@@ -6,13 +6,13 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from model.config import DCLConfig
-from model.geometry import (
+from dclpose.model.config import DCLConfig
+from dclpose.model.geometry import (
     geodesic_angle, inverse_transform_points, matrix_to_rotation_6d, rotation_6d_to_matrix, transform_points,
 )
-from model.losses import dcl_loss
-from posecore import rotations as np_rot
-from posecore.metrics import add_m, adds_m
+from dclpose.model.losses import dcl_loss
+from dclpose.core import rotations as np_rot
+from dclpose.core.metrics import add_m, adds_m
 
 CFG = DCLConfig.tiny()
 TOL = dict(atol=1e-9, rtol=0)  # float64 references
@@ -40,7 +40,7 @@ def ring_model(n_theta=16):
 
 
 def np_add(R, t, R_gt, t_gt, points, b=None):
-    """posecore's numpy ADD of sample b (or of unbatched tensors)."""
+    """dclpose.core's numpy ADD of sample b (or of unbatched tensors)."""
     pick = (lambda x: x[b].numpy()) if b is not None else (lambda x: x.numpy())
     return add_m(pick(R), pick(t), pick(R_gt), pick(t_gt), pick(points))
 

@@ -3,9 +3,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from model.config import DCLConfig
-from model.lsq import weighted_kabsch
-from model.network import DCLNet
+from dclpose.model.config import DCLConfig
+from dclpose.model.lsq import weighted_kabsch
+from dclpose.model.network import DCLNet
 
 
 def known_problem(dtype, B=3, N=40, seed=0):

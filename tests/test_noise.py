@@ -3,7 +3,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from synth.noise import DepthNoise, apply_depth_noise, axial_sigma_m, depth_edges, jitter_colors
+from dclpose.synth.noise import DepthNoise, apply_depth_noise, axial_sigma_m, depth_edges, jitter_colors
 
 
 def test_axial_noise_grows_with_distance_and_has_the_model_sigma():
@@ -39,7 +39,7 @@ QUIET = DepthNoise(sigma_base_m=0.0, sigma_quad_m=0.0, edge_dropout=0.0, random_
 
 
 def test_lateral_jitter_moves_edges_by_about_sigma_and_keeps_flat_regions():
-    from synth.noise import lateral_jitter
+    from dclpose.synth.noise import lateral_jitter
 
     rng = np.random.default_rng(3)
     sigma = 1.5
@@ -87,7 +87,7 @@ def test_dark_and_specular_holes_only_where_rgb_is_dark_or_bright():
 
 
 def test_dark_holes_come_in_patches_not_salt_and_pepper():
-    from synth.noise import patchy_subset
+    from dclpose.synth.noise import patchy_subset
 
     region = np.zeros((240, 320), bool)
     region[20:220, 40:300] = True

@@ -5,7 +5,7 @@ import struct
 import numpy as np
 import pytest
 
-from posecore.ply import read_ply, write_ply
+from dclpose.core.ply import read_ply, write_ply
 
 
 def _cube():

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from posecore.preprocess import (
+from dclpose.core.preprocess import (
     PreprocessError,
     denormalise_translation,
     normalise_translation,

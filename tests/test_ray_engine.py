@@ -14,10 +14,10 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from clients.batch import main as batch_main
-from clients.journal import read_journal
+from dclpose.clients.batch import main as batch_main
+from dclpose.clients.journal import read_journal
 from clients_support import N_FRAMES, ROOT, ServiceProcess, build_artefacts, quiet_env
-from posecore.bop.results import HEADER, read_results_csv
+from dclpose.core.bop.results import HEADER, read_results_csv
 
 pytestmark = pytest.mark.slow
 
@@ -52,7 +52,7 @@ def ray_address():
 
 def ray_batch(artefacts, address, out, *extra) -> dict:
     """Runs the Ray engine in a subprocess joined to the module's instance; returns its summary."""
-    cmd = ["nice", "-n", "10", sys.executable, "-m", "clients.batch", "--dataset", str(artefacts), "--split", "test",
+    cmd = ["nice", "-n", "10", sys.executable, "-m", "dclpose.clients.batch", "--dataset", str(artefacts), "--split", "test",
            "--engine", "ray", "--model-dir", str(artefacts / "art"), "--ray-address", address, "--ray-workers", "2",
            "--ray-batch-size", "2", "--out", str(out), "--no-progress", "--summary-json", str(out / "summary.json"),
            *extra]
@@ -127,8 +127,8 @@ NO_RAY = textwrap.dedent("""
                 raise ImportError("no ray here")
 
     sys.meta_path.insert(0, Block())
-    import clients.batch, clients.ray_engine  # importable without ray
-    from clients.batch import main
+    import dclpose.clients.batch, clients.ray_engine  # importable without ray
+    from dclpose.clients.batch import main
     rc = main(sys.argv[1:])
     assert "ray" not in sys.modules
     sys.exit(rc)

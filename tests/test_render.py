@@ -5,7 +5,7 @@ import pybullet as p
 import pybullet_data
 import pytest
 
-from synth.render import Light, PinholeCamera, look_at, render
+from dclpose.synth.render import Light, PinholeCamera, look_at, render
 
 
 @pytest.fixture(scope="module")

@@ -1,9 +1,9 @@
-"""Tests for posecore.rotations: known values, 180-degree turns, round trips, errors."""
+"""Tests for dclpose.core.rotations: known values, 180-degree turns, round trips, errors."""
 
 import numpy as np
 import pytest
 
-from posecore import rotations as rot
+from dclpose.core import rotations as rot
 
 # One tolerance table for the whole file.
 TOL = {

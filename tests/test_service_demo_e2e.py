@@ -19,12 +19,12 @@ import httpx
 import numpy as np
 import pytest
 
-from posecore.bop.scene import BopScene
-from posecore.imageio import encode_depth, encode_mask, encode_rgb
-from service.main import create_app
-from service.settings import Settings
-from synth.cli import generate
-from synth.scenes import SceneConfig
+from dclpose.core.bop.scene import BopScene
+from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
+from dclpose.service.main import create_app
+from dclpose.service.settings import Settings
+from dclpose.synth.cli import generate
+from dclpose.synth.scenes import SceneConfig
 from clients_support import ThreadServer, wait_ready
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -12,19 +12,19 @@ import numpy as np
 import pytest
 import torch
 
-from export.parity import rotation_error_deg  # chord-based: exact far below 0.01 deg
-from export.pipeline import export_artifacts
-from model.config import DCLConfig
-from model.network import DCLNet
-from model.train import load_model_checkpoint
-from posecore.bop.scene import BopScene
-from posecore.feature_cache import feature_path, read_features
-from posecore.imageio import encode_depth, encode_mask, encode_rgb
-from posecore.preprocess import preprocess_crop
-from service.main import create_app
-from service.settings import Settings
-from synth.cli import generate
-from synth.scenes import SceneConfig
+from dclpose.export.parity import rotation_error_deg  # chord-based: exact far below 0.01 deg
+from dclpose.export.pipeline import export_artifacts
+from dclpose.model.config import DCLConfig
+from dclpose.model.network import DCLNet
+from dclpose.model.train import load_model_checkpoint
+from dclpose.core.bop.scene import BopScene
+from dclpose.core.feature_cache import feature_path, read_features
+from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
+from dclpose.core.preprocess import preprocess_crop
+from dclpose.service.main import create_app
+from dclpose.service.settings import Settings
+from dclpose.synth.cli import generate
+from dclpose.synth.scenes import SceneConfig
 from clients_support import ThreadServer, wait_ready
 
 SCENE = replace(SceneConfig(), width=160, height=120, frames_per_scene=1, objects_per_scene=(3, 3),
@@ -118,7 +118,7 @@ def test_service_rebuilds_a_stale_cache_entry_at_start(artefacts, tmp_path, capl
     import shutil
 
     from fastapi.testclient import TestClient
-    from posecore.feature_cache import write_features
+    from dclpose.core.feature_cache import write_features
 
     art = tmp_path / "art"
     shutil.copytree(artefacts / "art", art)
@@ -204,7 +204,7 @@ def test_a_feature_file_rewritten_for_another_object_is_not_served(artefacts, tm
     import shutil
 
     from fastapi.testclient import TestClient
-    from posecore.feature_cache import write_features
+    from dclpose.core.feature_cache import write_features
 
     art = _copy_art(artefacts, tmp_path)
     five = read_features(feature_path(art / "features", 5))
@@ -246,7 +246,7 @@ def test_models_info_is_covered_by_the_manifest(artefacts, tmp_path, caplog):
     """A models_info.json edited after the export is not used (logged); a manifest from before the
     hash existed still loads, with a warning."""
     from fastapi.testclient import TestClient
-    from posecore.artifacts import sha256_file
+    from dclpose.core.artifacts import sha256_file
 
     art = _copy_art(artefacts, tmp_path)
     raw = json.loads((art / "manifest.json").read_text())

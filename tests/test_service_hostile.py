@@ -14,10 +14,10 @@ import pytest
 from fastapi.testclient import TestClient
 
 from clients_support import ThreadServer, wait_ready
-from posecore.imageio import encode_depth, encode_mask, encode_rgb
-from service.deps import get_engine
-from service.main import create_app
-from service.settings import Settings
+from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
+from dclpose.service.deps import get_engine
+from dclpose.service.main import create_app
+from dclpose.service.settings import Settings
 from test_service_routes import assert_problem, make_client
 from test_service_support import box_ply_bytes, fake_engine, frame_arrays, json_body, multipart, spec
 

@@ -12,18 +12,18 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-import service.inputs
-from posecore.imageio import encode_depth, encode_mask, encode_rgb
-from posecore.preprocess import preprocess_crop
-from service.catalog import CatalogEntry
-from service.deps import get_engine
-from service.inputs import decode_frame, decoded_bytes
-from service.loader import engine_config
-from service.main import create_app
-from service.pipeline import PREPROCESS_BYTES_PX, WarningLimits, prepare_target
-from service.problems import MEDIA_TYPE, ProblemError
-from service.schemas import FrameSpec
-from service.settings import Settings
+import dclpose.service.inputs
+from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
+from dclpose.core.preprocess import preprocess_crop
+from dclpose.service.catalog import CatalogEntry
+from dclpose.service.deps import get_engine
+from dclpose.service.inputs import decode_frame, decoded_bytes
+from dclpose.service.loader import engine_config
+from dclpose.service.main import create_app
+from dclpose.service.pipeline import PREPROCESS_BYTES_PX, WarningLimits, prepare_target
+from dclpose.service.problems import MEDIA_TYPE, ProblemError
+from dclpose.service.schemas import FrameSpec
+from dclpose.service.settings import Settings
 from test_service_support import (H, K, N_OBS, W, box_ply_bytes, fake_engine, frame_arrays, multipart, npy_bytes,
                                   patch_features, spec)
 
@@ -58,7 +58,7 @@ def no_decoding(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("an image was decoded")
     for name in ("decode_rgb", "decode_depth", "decode_mask"):
-        monkeypatch.setattr(service.inputs, name, boom)
+        monkeypatch.setattr(dclpose.service.inputs, name, boom)
 
 
 def test_defaults_fit_the_shipped_memory_limit():
@@ -251,14 +251,14 @@ def test_onboarding_beyond_the_concurrency_limit_is_503(tmp_path):
 
 
 def test_openapi_and_problem_kinds_know_the_new_codes(tmp_path):
-    from service.problems import PROBLEMS
+    from dclpose.service.problems import PROBLEMS
     assert PROBLEMS["memory_busy"].status == 503 and PROBLEMS["onboarding_busy"].status == 503
     assert json.loads(json.dumps(Settings().model_dump(mode="json")))["max_decoded_mb"] == 128
 
 
 def test_a_mesh_whose_diameter_is_too_expensive_is_bad_mesh(tmp_path, monkeypatch):
-    import service.onboarding
-    monkeypatch.setattr(service.onboarding, "DIAMETER_CPU_S", -1.0)  # any search is over budget
+    import dclpose.service.onboarding
+    monkeypatch.setattr(dclpose.service.onboarding, "DIAMETER_CPU_S", -1.0)  # any search is over budget
     app, engine = make_client(tmp_path)
     files = {"mesh": ("box.ply", box_ply_bytes(), "application/octet-stream"), "mesh_unit": (None, "mm")}
     with TestClient(app) as c:

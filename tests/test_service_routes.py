@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from posecore.imageio import encode_depth, encode_mask, encode_rgb
-from service.deps import get_engine
-from service.main import create_app
-from service.problems import MEDIA_TYPE, PROBLEMS
-from service.settings import Settings
+from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
+from dclpose.service.deps import get_engine
+from dclpose.service.main import create_app
+from dclpose.service.problems import MEDIA_TYPE, PROBLEMS
+from dclpose.service.settings import Settings
 from test_service_support import (PATCH, FakeNetwork, H, W, box_obj_text, box_ply_bytes, expected_t_m, fake_engine,
                                   frame_arrays, json_body, multipart, npy_bytes, spec)
 
@@ -69,7 +69,7 @@ def test_readyz_turns_200_once_the_background_load_is_done(tmp_path, monkeypatch
     import threading
     import time
 
-    import service.main
+    import dclpose.service.main
 
     gate, engines = threading.Event(), []
 
@@ -78,7 +78,7 @@ def test_readyz_turns_200_once_the_background_load_is_done(tmp_path, monkeypatch
         engines.append(fake_engine(tmp_path, metrics=metrics))
         return engines[0]
 
-    monkeypatch.setattr(service.main, "load_engine", slow_load)
+    monkeypatch.setattr(dclpose.service.main, "load_engine", slow_load)
     app = create_app(Settings(model_dir=tmp_path))
     with TestClient(app) as c:
         assert c.get("/livez").status_code == 200
@@ -133,7 +133,7 @@ class OffsetNetwork(FakeNetwork):
 
 @pytest.mark.parametrize("mode", ["on", "off", "auto"])
 def test_icp_refines_the_network_pose_unless_it_is_off(tmp_path, mode):
-    from service.pipeline import IcpConfig
+    from dclpose.service.pipeline import IcpConfig
 
     app, engine = make_client(tmp_path, network=OffsetNetwork(), icp=IcpConfig(mode))
     with TestClient(app) as c:

@@ -19,9 +19,9 @@ from hypothesis import HealthCheck, settings
 schemathesis = pytest.importorskip("schemathesis")
 from schemathesis.checks import not_a_server_error  # noqa: E402
 
-from service.deps import get_engine  # noqa: E402
-from service.main import create_app  # noqa: E402
-from service.settings import Settings  # noqa: E402
+from dclpose.service.deps import get_engine  # noqa: E402
+from dclpose.service.main import create_app  # noqa: E402
+from dclpose.service.settings import Settings  # noqa: E402
 from test_service_support import fake_engine  # noqa: E402
 
 EXAMPLES = int(os.environ.get("SCHEMATHESIS_EXAMPLES", "25"))

@@ -17,12 +17,12 @@ import time
 
 import numpy as np
 
-from posecore.feature_cache import FeatureCache, ObjectFeatures
-from posecore.imageio import encode_depth, encode_mask, encode_rgb
-from posecore.preprocess import preprocess_crop
-from service.catalog import CatalogEntry, ObjectCatalog
-from service.engine import Engine, EngineConfig
-from service.onboarding import OnboardStore
+from dclpose.core.feature_cache import FeatureCache, ObjectFeatures
+from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
+from dclpose.core.preprocess import preprocess_crop
+from dclpose.service.catalog import CatalogEntry, ObjectCatalog
+from dclpose.service.engine import Engine, EngineConfig
+from dclpose.service.onboarding import OnboardStore
 
 N_OBS = N_MODEL = 64
 FEATURE_DIM = 4
@@ -146,7 +146,7 @@ def box_ply_bytes(size_mm: float = 80.0) -> bytes:
     import tempfile
     from pathlib import Path
 
-    from posecore.ply import write_ply
+    from dclpose.core.ply import write_ply
 
     h = size_mm / 2
     v = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)], np.float64)

@@ -9,16 +9,16 @@ import time
 import numpy as np
 import pytest
 
-from posecore.imageio import encode_depth, encode_rgb
-from posecore.obj import parse_obj
-from service.__main__ import build_settings, parse_args
-from service.batcher import BatcherStopped, MicroBatcher, QueueFull
-from service.inputs import sniff
-from service.logs import JsonFormatter, RequestIdFilter, request_id_var
-from service.metrics import Counter, Histogram, Metrics
-from service.pipeline import fit_score
-from service.problems import ProblemError
-from service.settings import Settings, available_cpus
+from dclpose.core.imageio import encode_depth, encode_rgb
+from dclpose.core.obj import parse_obj
+from dclpose.service.__main__ import build_settings, parse_args
+from dclpose.service.batcher import BatcherStopped, MicroBatcher, QueueFull
+from dclpose.service.inputs import sniff
+from dclpose.service.logs import JsonFormatter, RequestIdFilter, request_id_var
+from dclpose.service.metrics import Counter, Histogram, Metrics
+from dclpose.service.pipeline import fit_score
+from dclpose.service.problems import ProblemError
+from dclpose.service.settings import Settings, available_cpus
 
 
 # ----------------------------------------------------------------------------- batcher
@@ -143,7 +143,7 @@ def test_settings_come_from_the_environment(monkeypatch):
     assert Settings(threads=0).intra_op_threads == available_cpus() and Settings(threads=3).intra_op_threads == 3
     assert s.icp == "on"  # the lead picks the default after measuring (docs/API.md)
     monkeypatch.setenv("POSE_ICP", "off")
-    from service.loader import engine_config
+    from dclpose.service.loader import engine_config
 
     assert Settings().icp == "off" and engine_config(Settings()).icp.mode == "off"
     monkeypatch.setenv("POSE_ICP", "sometimes")
@@ -158,7 +158,7 @@ def test_settings_come_from_the_environment(monkeypatch):
 def test_cli_flags_override_the_environment(monkeypatch, tmp_path):
     monkeypatch.setenv("POSE_THREADS", "2")
     monkeypatch.setenv("POSE_LOG_FORMAT", "text")
-    from service.settings import get_settings
+    from dclpose.service.settings import get_settings
 
     get_settings.cache_clear()
     try:
@@ -210,7 +210,7 @@ def test_fit_score_counts_points_within_the_threshold():
 def test_the_user_doc_lists_every_problem_code():
     from pathlib import Path
 
-    from service.problems import PROBLEMS
+    from dclpose.service.problems import PROBLEMS
 
     doc = (Path(__file__).resolve().parents[1] / "docs" / "API.md").read_text()
     missing = [k for k in PROBLEMS if f"| `{k}` |" not in doc]
@@ -218,8 +218,8 @@ def test_the_user_doc_lists_every_problem_code():
 
 
 def test_session_options_spinning_follows_the_setting():
-    from service.network import session_options
-    from service.settings import Settings
+    from dclpose.service.network import session_options
+    from dclpose.service.settings import Settings
 
     assert Settings().ort_spinning is False  # the default measured best on 2 cores (docs/BENCHMARKS.md)
     for spin, value in ((True, "1"), (False, "0")):

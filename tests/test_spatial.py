@@ -1,13 +1,13 @@
-"""posecore.spatial (numpy only) against scipy's cKDTree / cdist, and the metrics without scipy."""
+"""dclpose.core.spatial (numpy only) against scipy's cKDTree / cdist, and the metrics without scipy."""
 
 import builtins
 
 import numpy as np
 import pytest
 
-from posecore import metrics as M
-from posecore.mesh import mesh_diameter
-from posecore.spatial import max_pairwise_distance, nearest_distances
+from dclpose.core import metrics as M
+from dclpose.core.mesh import mesh_diameter
+from dclpose.core.spatial import max_pairwise_distance, nearest_distances
 
 scipy_spatial = pytest.importorskip("scipy.spatial", reason="scipy is not installed (the `cv` extra)")
 from scipy.spatial.distance import cdist  # noqa: E402
@@ -152,7 +152,7 @@ def test_the_diameter_of_a_large_ring_is_fast():
 
 
 def test_the_diameter_search_stops_at_its_cpu_budget():
-    from posecore.spatial import DiameterBudgetExceeded
+    from dclpose.core.spatial import DiameterBudgetExceeded
     i = np.arange(20_000) + 0.5  # a Fibonacci sphere: every point on the hull, nothing pruned
     phi, th = np.arccos(1 - 2 * i / len(i)), np.pi * (1 + 5 ** 0.5) * i
     p = np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], 1)

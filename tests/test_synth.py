@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from posecore.bop.models import load_model, read_models_info
-from posecore.bop.scene import BopScene, BopSplit
-from posecore.camera import backproject_depth
-from posecore.mesh import sample_surface
-from synth.cli import generate, main as synth_main
-from synth.objects import DEMO_OBJECTS
-from synth.scenes import SceneConfig
+from dclpose.core.bop.models import load_model, read_models_info
+from dclpose.core.bop.scene import BopScene, BopSplit
+from dclpose.core.camera import backproject_depth
+from dclpose.core.mesh import sample_surface
+from dclpose.synth.cli import generate, main as synth_main
+from dclpose.synth.objects import DEMO_OBJECTS
+from dclpose.synth.scenes import SceneConfig
 
 CFG = replace(SceneConfig(), width=320, height=240, frames_per_scene=2,
               objects_per_scene=(8, 8), distractors_per_scene=(2, 2))

@@ -1,16 +1,16 @@
 """The generator's BOP models: dense, near-uniform vertices on exactly the original surface
-(posecore.mesh.subdivide_to_edge_length), the same diameter and box, the simulation meshes kept,
+(dclpose.core.mesh.subdivide_to_edge_length), the same diameter and box, the simulation meshes kept,
 and the network's surface sampling statistically unchanged. No rendering."""
 
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from posecore.bop.models import load_model, read_models_info
-from posecore.mesh import edge_lengths, mesh_diameter, subdivide_to_edge_length, triangle_areas
-from posecore.objects import sample_object_model
-from synth.cli import main as synth_main
-from synth.objects import DEMO_OBJECTS, MODEL_MAX_EDGE_M, prepare_mesh
+from dclpose.core.bop.models import load_model, read_models_info
+from dclpose.core.mesh import edge_lengths, mesh_diameter, subdivide_to_edge_length, triangle_areas
+from dclpose.core.objects import sample_object_model
+from dclpose.synth.cli import main as synth_main
+from dclpose.synth.objects import DEMO_OBJECTS, MODEL_MAX_EDGE_M, prepare_mesh
 
 MAX_EDGE_MM = MODEL_MAX_EDGE_M * 1000.0
 FLOAT32_MM = 1e-4  # the PLY stores float32 millimetres: ~1e-5 mm at 0.1 m

@@ -9,16 +9,16 @@ import pybullet_data
 import pytest
 from scipy.spatial import cKDTree
 
-from posecore.bop.models import load_model
-from posecore.bop.scene import BopScene, BopSplit
-from posecore.camera import backproject_depth
-from posecore.imageio import read_mask
-from posecore.mesh import sample_surface
-from synth.cli import generate, main as synth_main
-from synth.masks import MaskNoise, bleed_fraction
-from synth.noise import DepthNoise
-from synth.render import Light, PinholeCamera, look_at, render
-from synth.scenes import CameraVariety, SceneConfig
+from dclpose.core.bop.models import load_model
+from dclpose.core.bop.scene import BopScene, BopSplit
+from dclpose.core.camera import backproject_depth
+from dclpose.core.imageio import read_mask
+from dclpose.core.mesh import sample_surface
+from dclpose.synth.cli import generate, main as synth_main
+from dclpose.synth.masks import MaskNoise, bleed_fraction
+from dclpose.synth.noise import DepthNoise
+from dclpose.synth.render import Light, PinholeCamera, look_at, render
+from dclpose.synth.scenes import CameraVariety, SceneConfig
 
 SMALL = replace(SceneConfig(), width=160, height=120, frames_per_scene=2, objects_per_scene=(6, 6),
                 distractors_per_scene=(2, 2), distance_m=(0.4, 0.6))

@@ -1,4 +1,4 @@
-"""The serving path (posecore, service, clients) must import with torch made unimportable, and the
+"""The serving path (dclpose.core, .runtime, .api, .service, .clients) must import with torch made unimportable, and the
 service must serve with OpenCV and scipy unimportable too (the image has neither)."""
 
 import json
@@ -8,7 +8,7 @@ import textwrap
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SERVING_PACKAGES = ("posecore", "service", "clients")
+SERVING_PACKAGES = ("dclpose.core", "dclpose.runtime", "dclpose.api", "dclpose.service", "dclpose.clients")
 FORBIDDEN = ("torch", "pybullet", "trimesh", "onnx")  # onnx (not onnxruntime) is export-only
 
 SCRIPT = textwrap.dedent(
@@ -49,14 +49,14 @@ def test_serving_path_imports_without_torch():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     imported = out.stdout.split()
-    for module in ("posecore.camera", "posecore.preprocess", "posecore.rotations", "posecore.metrics",
-                   "posecore.bop.scene", "posecore.bop.models", "posecore.bop.results", "posecore.icp"):
+    for module in ("dclpose.core.camera", "dclpose.core.preprocess", "dclpose.core.rotations", "dclpose.core.metrics",
+                   "dclpose.core.bop.scene", "dclpose.core.bop.models", "dclpose.core.bop.results", "dclpose.core.icp"):
         assert module in imported
 
 
 def test_the_blocker_really_blocks():
     # the same script with a serving module that imports torch must fail
-    code = SCRIPT.format(forbidden=FORBIDDEN, packages=("synth",))
+    code = SCRIPT.format(forbidden=FORBIDDEN, packages=("dclpose.synth",))
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode != 0 and "not allowed on the serving path" in out.stderr
 
@@ -66,7 +66,7 @@ def test_the_blocker_really_blocks():
 # must load (onnxruntime), answer a pose request and onboard a mesh (its diameter without scipy),
 # and the typed errors must stay the same. Only the modules listed here may need the extra.
 NOT_SERVED = FORBIDDEN + ("cv2", "scipy")
-NEEDS_CV_EXTRA = {"posecore.draw", "clients.overlays"}  # pose overlays drawn with OpenCV
+NEEDS_CV_EXTRA = {"dclpose.core.draw", "dclpose.clients.overlays"}  # pose overlays drawn with OpenCV
 
 SERVE_SCRIPT = textwrap.dedent(
     """
@@ -86,7 +86,7 @@ SERVE_SCRIPT = textwrap.dedent(
     root = Path({root!r})
     sys.path.insert(0, str(root / "tests"))
     failed = {{}}
-    for pkg_name in ("posecore", "service", "clients"):
+    for pkg_name in {packages!r}:
         pkg = importlib.import_module(pkg_name)
         for mod in pkgutil.walk_packages(pkg.__path__, pkg_name + "."):
             try:
@@ -96,9 +96,9 @@ SERVE_SCRIPT = textwrap.dedent(
 
     from fastapi.testclient import TestClient
 
-    from posecore import imageio
-    from service.main import create_app
-    from service.settings import Settings
+    from dclpose.core import imageio
+    from dclpose.service.main import create_app
+    from dclpose.service.settings import Settings
     from test_service_support import box_ply_bytes, frame_arrays, json_body, multipart, spec
 
     out = {{"failed": failed, "codecs": imageio.available_codecs()}}
@@ -133,7 +133,7 @@ SERVE_SCRIPT = textwrap.dedent(
 
 
 def test_service_serves_without_opencv_and_scipy():
-    code = SERVE_SCRIPT.format(blocked=NOT_SERVED, root=str(ROOT))
+    code = SERVE_SCRIPT.format(blocked=NOT_SERVED, root=str(ROOT), packages=SERVING_PACKAGES)
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-4000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])

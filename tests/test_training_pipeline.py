@@ -8,14 +8,14 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from model.crops import load_or_build_crops
-from model.dataset import Augment, PoseDataset
-from model.evaluate import main as evaluate_main
-from model.train import load_model_checkpoint, main as train_main
-from posecore.bop.results import HEADER, read_results_csv
-from posecore.objects import load_object_models
-from synth.cli import generate
-from synth.scenes import SceneConfig
+from dclpose.model.crops import load_or_build_crops
+from dclpose.model.dataset import Augment, PoseDataset
+from dclpose.model.evaluate import main as evaluate_main
+from dclpose.model.train import load_model_checkpoint, main as train_main
+from dclpose.core.bop.results import HEADER, read_results_csv
+from dclpose.core.objects import load_object_models
+from dclpose.synth.cli import generate
+from dclpose.synth.scenes import SceneConfig
 
 torch.set_num_threads(1)
 CFG = replace(SceneConfig(), width=160, height=120, frames_per_scene=3, objects_per_scene=(3, 4),
@@ -117,7 +117,7 @@ def test_train_resume_and_evaluate_cli(data, tmp_path):
 
 
 def test_schedule_warms_up_decays_and_follows_a_time_budget():
-    from model.train import lr_at
+    from dclpose.model.train import lr_at
 
     assert lr_at(0, 1000, 1e-3, warmup=100) == pytest.approx(1e-5)
     assert lr_at(100, 1000, 1e-3, warmup=100) == pytest.approx(1e-3)
@@ -128,17 +128,17 @@ def test_schedule_warms_up_decays_and_follows_a_time_budget():
 
 
 def test_fp16_release_loads_back_and_keeps_the_poses(tmp_path):
-    from model.config import DCLConfig
-    from model.network import DCLNet
-    from model.release import release
-    from model.train import save_checkpoint
+    from dclpose.model.config import DCLConfig
+    from dclpose.model.network import DCLNet
+    from dclpose.model.release import release
+    from dclpose.model.train import save_checkpoint
 
     torch.manual_seed(0)
     cfg = DCLConfig.tiny()
     net = DCLNet(cfg).eval()
     opt = torch.optim.Adam(net.parameters())
     save_checkpoint(tmp_path / "full.pt", net, opt, {"step": 1}, cfg, {"args": {}})
-    path = release(tmp_path / "full.pt", tmp_path / "rel", command="python -m model.train ...")
+    path = release(tmp_path / "full.pt", tmp_path / "rel", command="python -m dclpose.model.train ...")
     assert path.stat().st_size < (tmp_path / "full.pt").stat().st_size
     stored = torch.load(path, weights_only=False)["model"]
     assert all(v.dtype == torch.float16 for v in stored.values() if v.is_floating_point())
@@ -148,7 +148,7 @@ def test_fp16_release_loads_back_and_keeps_the_poses(tmp_path):
     x = [torch.rand(2, 64, 3, generator=g) - 0.5, torch.rand(2, 64, 3, generator=g)] * 2
     with torch.no_grad():
         a, b = net(*x), back(*x)
-    from model.geometry import geodesic_angle
+    from dclpose.model.geometry import geodesic_angle
 
     assert torch.rad2deg(geodesic_angle(a["R"], b["R"])).max() < 0.5  # fp16 weights of a random net
     assert (a["t_norm"] - b["t_norm"]).abs().max() < 5e-3
@@ -158,10 +158,10 @@ def test_evaluation_through_onnxruntime_equals_torch(data, tmp_path):
     """The exported artefacts, evaluated by the same code, give the torch figures (issue: 0.2 AUC)."""
     import json
 
-    from export.pipeline import export_artifacts
-    from model.config import DCLConfig
-    from model.network import DCLNet
-    from model.train import save_checkpoint
+    from dclpose.export.pipeline import export_artifacts
+    from dclpose.model.config import DCLConfig
+    from dclpose.model.network import DCLNet
+    from dclpose.model.train import save_checkpoint
 
     torch.manual_seed(0)
     cfg = DCLConfig.tiny()

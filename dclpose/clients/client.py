@@ -1,0 +1,682 @@
+"""Typed Python client of the pose service (docs/API.md): ``PoseClient`` (sync) and ``AsyncPoseClient``.
+
+Usage::
+
+    from dclpose.clients import PoseClient, PoseTarget
+
+    with PoseClient("http://127.0.0.1:8080", api_key="...") as client:
+        answer = client.pose(rgb, depth_u16, K, [PoseTarget(1, mask)], depth_scale_mm=1.0)
+        for r in answer.results:
+            print(r.object_id, r.R, r.t_m, r.confidence, r.fit_score, [w.code for w in r.warnings])
+
+Conventions: poses map object -> camera (``X_cam = R @ X_obj + t_m``); every length the client
+returns is in metres (``t_m``, ``diameter_m``), whatever ``t_unit`` the request asked the service
+for. Depth is sent as the service wants it, with the unit named: a uint16 array (or PNG bytes)
+with ``depth_scale_mm`` (millimetres per unit), or a float32 / float64 array in metres (sent as
+a float32 ``.npy``). Nothing is guessed: a uint16 depth without ``depth_scale_mm``, or a float
+depth with one, is a ``ValueError`` before anything is sent.
+
+Retries: connection failures, timeouts, 429 and 503 (except the permanent 503s
+``object_unavailable`` and ``onboarding_unavailable``) are retried up to
+``RetryPolicy.max_attempts`` times in all, with exponential backoff and full jitter; a server's
+``Retry-After`` is honoured (up to ``max_retry_after_s``). Only requests that cannot have been
+processed are retried for the non-idempotent ``onboard`` (connection refused / connect timeout,
+429, 503); ``pose`` is a pure function of its inputs and seed, so any of the above is retried.
+Every attempt of one call carries the same ``X-Request-ID`` (given, or generated), so the
+service's logs tie the attempts together. Failures raise ``PoseServiceError`` (problem+json
+fields: ``status``, ``code``, ``detail``, ``request_id``); transport failures after the last
+attempt raise its subclass ``PoseConnectionError`` (``status`` None, ``code`` ``connection_error``
+or ``timeout``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import random
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import httpx
+import numpy as np
+
+from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
+
+__all__ = [
+    "RetryPolicy", "PoseTarget", "PoseWarning", "Problem", "TargetPose", "PoseAnswer", "ObjectInfo",
+    "PoseServiceError", "PoseConnectionError", "PoseClient", "AsyncPoseClient", "new_request_id",
+]
+
+MM_PER_M = 1000.0
+DEFAULT_TIMEOUT = httpx.Timeout(30.0, connect=5.0)
+NPY_MAGIC = b"\x93NUMPY"
+
+
+# ----------------------------------------------------------------------------- retries
+@dataclass(frozen=True)
+class RetryPolicy:
+    """How often and how long to retry a call.
+
+    Attributes:
+        max_attempts: attempts in all, the first included (1 = never retry).
+        backoff_s: base of the exponential backoff: the k-th retry waits uniform(0, min(max_backoff_s,
+            backoff_s * 2**(k-1))) seconds ("full jitter"), when the server gave no Retry-After.
+        max_backoff_s: cap of one backoff wait.
+        max_retry_after_s: a server's Retry-After is waited (plus up to 10 % jitter) but at most this.
+        deadline_s: no retry starts later than this many seconds after the call began (None: no limit).
+        retry_statuses: HTTP statuses that are retried.
+        permanent_codes: problem codes never retried even with a retried status.
+    """
+
+    max_attempts: int = 5
+    backoff_s: float = 0.25
+    max_backoff_s: float = 8.0
+    max_retry_after_s: float = 60.0
+    deadline_s: float | None = None
+    retry_statuses: frozenset = frozenset({429, 503})
+    permanent_codes: frozenset = frozenset({"object_unavailable", "onboarding_unavailable"})
+
+    def __post_init__(self):
+        if self.max_attempts < 1:
+            raise ValueError(f"max_attempts must be >= 1, got {self.max_attempts}")
+        if self.backoff_s < 0 or self.max_backoff_s < 0 or self.max_retry_after_s < 0:
+            raise ValueError("backoff_s, max_backoff_s and max_retry_after_s must be >= 0")
+
+    def is_retryable(self, err: "PoseServiceError", idempotent: bool = True) -> bool:
+        """Returns whether err may be retried (for a non-idempotent call: only if it was not processed)."""
+        if isinstance(err, PoseConnectionError):
+            return idempotent or err.not_sent
+        return err.status in self.retry_statuses and err.code not in self.permanent_codes
+
+    def delay_s(self, retry: int, retry_after_s: float | None, rng: random.Random) -> float:
+        """Returns the wait before retry number ``retry`` (1 = the first retry), seconds."""
+        if retry_after_s is not None:
+            wait = min(max(retry_after_s, 0.0), self.max_retry_after_s)
+            return wait * (1.0 + 0.1 * rng.random())
+        return rng.uniform(0.0, min(self.max_backoff_s, self.backoff_s * 2 ** (retry - 1)))
+
+    def next_delay_s(self, attempt: int, err: "PoseServiceError", started: float, rng: random.Random,
+                     idempotent: bool = True) -> float | None:
+        """Returns the wait before the next attempt after ``attempt`` failed with err, or None to give up."""
+        if attempt >= self.max_attempts or not self.is_retryable(err, idempotent):
+            return None
+        delay = self.delay_s(attempt, err.retry_after_s, rng)
+        if self.deadline_s is not None and time.monotonic() - started + delay > self.deadline_s:
+            return None
+        return delay
+
+
+# ----------------------------------------------------------------------------- errors
+@dataclass(frozen=True)
+class Problem:
+    """An RFC 9457 problem document of the service (a failed call, or one failed target)."""
+
+    status: int | None
+    code: str
+    title: str = ""
+    detail: str = ""
+    field: str | None = None
+    request_id: str | None = None
+    instance: str | None = None
+
+    @classmethod
+    def from_json(cls, d: Mapping) -> "Problem":
+        code = d.get("code") or str(d.get("type", "")).rsplit("/", 1)[-1] or "unknown"
+        return cls(status=d.get("status"), code=code, title=d.get("title") or "", detail=d.get("detail") or "",
+                   field=d.get("field"), request_id=d.get("request_id"), instance=d.get("instance"))
+
+    def to_json(self) -> dict:
+        return {"status": self.status, "code": self.code, "title": self.title, "detail": self.detail,
+                "field": self.field, "request_id": self.request_id, "instance": self.instance}
+
+
+class PoseServiceError(Exception):
+    """A call the service refused or failed (problem+json), after any retries.
+
+    Attributes: status (HTTP status; None for transport failures), code (the problem's stable
+    code, e.g. ``too_few_points``; ``http_<status>`` for a non-problem answer), detail, request_id,
+    field, retry_after_s (from the Retry-After header), attempts (how many were made), problem.
+    """
+
+    def __init__(self, status: int | None, code: str, detail: str, request_id: str | None = None,
+                 field: str | None = None, retry_after_s: float | None = None, title: str = "",
+                 attempts: int = 1):
+        where = f" [request {request_id}]" if request_id else ""
+        super().__init__(f"{status or 'no answer'} {code}: {detail}{where}")
+        self.status, self.code, self.detail, self.request_id = status, code, detail, request_id
+        self.field, self.retry_after_s, self.title, self.attempts = field, retry_after_s, title, attempts
+
+    @property
+    def problem(self) -> Problem:
+        return Problem(self.status, self.code, self.title, self.detail, self.field, self.request_id)
+
+    @classmethod
+    def from_response(cls, resp: httpx.Response, request_id: str | None) -> "PoseServiceError":
+        retry_after = parse_retry_after(resp.headers.get("retry-after"))
+        rid = resp.headers.get("x-request-id") or request_id
+        body = None
+        if "json" in resp.headers.get("content-type", ""):
+            try:
+                body = resp.json()
+            except ValueError:
+                body = None
+        if isinstance(body, dict) and ("code" in body or "type" in body):
+            p = Problem.from_json(body)
+            return cls(resp.status_code, p.code, p.detail or p.title, p.request_id or rid, p.field, retry_after,
+                       p.title)
+        text = resp.text[:300].strip() if resp.content else ""
+        return cls(resp.status_code, f"http_{resp.status_code}", text or resp.reason_phrase, rid, None, retry_after)
+
+
+class PoseConnectionError(PoseServiceError):
+    """No HTTP answer: the connection failed or timed out. ``not_sent``: the request surely never
+    reached the service (connection refused, connect or pool timeout)."""
+
+    def __init__(self, code: str, detail: str, request_id: str | None, not_sent: bool, attempts: int = 1):
+        super().__init__(None, code, detail, request_id, attempts=attempts)
+        self.not_sent = not_sent
+
+    @classmethod
+    def from_exception(cls, exc: httpx.TransportError, request_id: str | None) -> "PoseConnectionError":
+        not_sent = isinstance(exc, (httpx.ConnectError, httpx.ConnectTimeout, httpx.PoolTimeout))
+        code = "timeout" if isinstance(exc, httpx.TimeoutException) else "connection_error"
+        return cls(code, f"{type(exc).__name__}: {exc}", request_id, not_sent)
+
+
+def parse_retry_after(value: str | None) -> float | None:
+    """Returns Retry-After in seconds (delta-seconds or an HTTP date), None if absent or unreadable."""
+    if value is None or not value.strip():
+        return None
+    try:
+        return max(0.0, float(value))
+    except ValueError:
+        pass
+    from email.utils import parsedate_to_datetime
+
+    try:
+        when = parsedate_to_datetime(value)
+    except (TypeError, ValueError):
+        return None
+    return max(0.0, when.timestamp() - time.time())
+
+
+# ----------------------------------------------------------------------------- answers
+@dataclass(frozen=True)
+class PoseWarning:
+    code: str
+    message: str
+
+
+def _warnings(d: Mapping) -> tuple[PoseWarning, ...]:
+    return tuple(PoseWarning(w.get("code", ""), w.get("message", "")) for w in d.get("warnings") or ())
+
+
+@dataclass(frozen=True, eq=False)
+class TargetPose:
+    """One target's answer: ``X_cam = R @ X_obj + t_m``; R, t_m, quat_wxyz are None if ``error``."""
+
+    object_id: int
+    mask: str
+    R: np.ndarray | None            # (3, 3)
+    t_m: np.ndarray | None          # (3,) metres, whatever t_unit was asked
+    quat_wxyz: np.ndarray | None    # (4,), w >= 0
+    confidence: float | None
+    fit_score: float | None
+    fit_threshold_m: float | None
+    n_points: int | None
+    warnings: tuple[PoseWarning, ...] = ()
+    error: Problem | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None and self.R is not None
+
+    @classmethod
+    def from_json(cls, d: Mapping) -> "TargetPose":
+        unit = d.get("t_unit", "m")
+        if unit not in ("m", "mm"):
+            raise ValueError(f"unknown t_unit {unit!r} in the answer")
+        scale = 1.0 / MM_PER_M if unit == "mm" else 1.0
+        R = None if d.get("R") is None else np.asarray(d["R"], np.float64).reshape(3, 3)
+        t = None if d.get("t") is None else np.asarray(d["t"], np.float64).reshape(3) * scale
+        q = None if d.get("quat_wxyz") is None else np.asarray(d["quat_wxyz"], np.float64).reshape(4)
+        thr = d.get("fit_threshold_mm")
+        return cls(object_id=int(d["object_id"]), mask=str(d.get("mask", "")), R=R, t_m=t, quat_wxyz=q,
+                   confidence=d.get("confidence"), fit_score=d.get("fit_score"),
+                   fit_threshold_m=None if thr is None else thr / MM_PER_M, n_points=d.get("n_points"),
+                   warnings=_warnings(d),
+                   error=None if d.get("error") is None else Problem.from_json(d["error"]))
+
+
+@dataclass(frozen=True, eq=False)
+class PoseAnswer:
+    """The service's answer to one frame; ``raw`` is the JSON body as received, ``attempts`` the
+    HTTP attempts made, ``elapsed_s`` the client-side time of the successful attempt."""
+
+    request_id: str
+    model_version: str
+    results: list[TargetPose]
+    timing_ms: dict[str, float]
+    raw: dict = field(default_factory=dict, repr=False)
+    attempts: int = 1
+    elapsed_s: float = 0.0
+
+    @classmethod
+    def from_json(cls, d: Mapping, attempts: int = 1, elapsed_s: float = 0.0) -> "PoseAnswer":
+        return cls(request_id=str(d.get("request_id", "")), model_version=str(d.get("model_version", "")),
+                   results=[TargetPose.from_json(r) for r in d.get("results", [])],
+                   timing_ms={k: float(v) for k, v in (d.get("timing_ms") or {}).items()},
+                   raw=dict(d), attempts=attempts, elapsed_s=elapsed_s)
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectInfo:
+    """One catalogue entry (``GET /v1/objects/{id}``), lengths in metres; ``warnings`` only from onboarding."""
+
+    object_id: int
+    diameter_m: float
+    symmetric: bool
+    continuous_symmetry: bool
+    symmetries: dict | None  # as the service declares them (translations in mm), None if unknown
+    n_symmetry_transforms: int
+    n_points: int
+    source: str
+    cache_status: str
+    available: bool
+    mesh_sha256: str | None = None
+    warnings: tuple[PoseWarning, ...] = ()
+    raw: dict = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def from_json(cls, d: Mapping) -> "ObjectInfo":
+        return cls(object_id=int(d["object_id"]), diameter_m=float(d["diameter_mm"]) / MM_PER_M,
+                   symmetric=bool(d["symmetric"]), continuous_symmetry=bool(d["continuous_symmetry"]),
+                   symmetries=d.get("symmetries"), n_symmetry_transforms=int(d["n_symmetry_transforms"]),
+                   n_points=int(d["n_points"]), source=str(d["source"]), cache_status=str(d["cache_status"]),
+                   available=bool(d["available"]), mesh_sha256=d.get("mesh_sha256"),
+                   warnings=_warnings(d),
+                   raw=dict(d))
+
+
+# ----------------------------------------------------------------------------- requests
+@dataclass(frozen=True, eq=False)
+class PoseTarget:
+    """One object to estimate: its catalogue id and its mask.
+
+    ``mask``: an (H, W) array (non-zero = object), PNG bytes, or the name of an entry of the
+    ``masks`` argument of ``pose``. ``bbox_xywh``: optional box in full-image pixels.
+    """
+
+    object_id: int
+    mask: Any
+    bbox_xywh: Sequence[float] | None = None
+
+
+def new_request_id() -> str:
+    return uuid.uuid4().hex
+
+
+def _as_target(t) -> PoseTarget:
+    if isinstance(t, PoseTarget):
+        return t
+    if isinstance(t, Mapping):
+        return PoseTarget(int(t["object_id"]), t["mask"], t.get("bbox_xywh"))
+    if isinstance(t, (tuple, list)) and len(t) in (2, 3):
+        return PoseTarget(int(t[0]), t[1], t[2] if len(t) == 3 else None)
+    raise TypeError(f"a target must be a PoseTarget, a mapping or (object_id, mask[, bbox]), got {type(t).__name__}")
+
+
+def _png_mask(m, what: str) -> bytes:
+    if isinstance(m, (bytes, bytearray, memoryview)):
+        return bytes(m)
+    a = np.asarray(m)
+    if a.ndim != 2:
+        raise ValueError(f"{what}: a mask must be (H, W), got shape {a.shape}")
+    return encode_mask(a)
+
+
+def _check_K(K) -> list[float]:
+    k = np.asarray(K, np.float64)
+    if k.shape not in ((3, 3), (9,)):
+        raise ValueError(f"K must have shape (3, 3) or (9,), got shape {k.shape}")
+    if not np.all(np.isfinite(k)):
+        raise ValueError("K has non-finite values")
+    return k.reshape(-1).tolist()
+
+
+def _depth_part(depth, depth_scale_mm: float | None) -> tuple[str, float | None, tuple]:
+    """Returns (depth_unit, depth_scale_mm, httpx file tuple) of a depth array or encoded bytes."""
+    if isinstance(depth, (bytes, bytearray, memoryview)):
+        data = bytes(depth)
+        if data.startswith(NPY_MAGIC):
+            if depth_scale_mm is not None:
+                raise ValueError("depth .npy bytes are metres: do not pass depth_scale_mm")
+            return "m", None, ("depth.npy", data, "application/octet-stream")
+        if depth_scale_mm is None:
+            raise ValueError("depth PNG bytes need depth_scale_mm (millimetres per depth unit)")
+        return "scaled", float(depth_scale_mm), ("depth.png", data, "image/png")
+    d = np.asarray(depth)
+    if d.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got shape {d.shape}")
+    if d.dtype == np.uint16:
+        if depth_scale_mm is None:
+            raise ValueError("uint16 depth needs depth_scale_mm (millimetres per depth unit: 1.0 for mm, "
+                             "0.1 for YCB-V)")
+        if not depth_scale_mm > 0:
+            raise ValueError(f"depth_scale_mm must be > 0, got {depth_scale_mm}")
+        return "scaled", float(depth_scale_mm), ("depth.png", encode_depth(d), "image/png")
+    if d.dtype in (np.float32, np.float64):
+        if depth_scale_mm is not None:
+            raise ValueError("float depth is in metres; depth_scale_mm applies to uint16 depth only")
+        buf = io.BytesIO()
+        np.save(buf, d.astype(np.float32, copy=False))
+        return "m", None, ("depth.npy", buf.getvalue(), "application/octet-stream")
+    raise ValueError(f"depth must be uint16 (with depth_scale_mm) or float32/float64 metres, got dtype {d.dtype}")
+
+
+def _rgb_part(rgb, rgb_format: str) -> tuple:
+    if isinstance(rgb, (bytes, bytearray, memoryview)):
+        data = bytes(rgb)
+        kind = "image/jpeg" if data[:3] == b"\xff\xd8\xff" else "image/png"
+        return ("rgb.jpg" if kind == "image/jpeg" else "rgb.png", data, kind)
+    ext = rgb_format if rgb_format.startswith(".") else "." + rgb_format
+    a = np.asarray(rgb)
+    if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"rgb must be (H, W, 3) uint8 in RGB order, got {a.dtype} {a.shape}")
+    kind = "image/jpeg" if ext.lower() in (".jpg", ".jpeg") else "image/png"
+    return ("rgb" + ext, encode_rgb(a, ext), kind)
+
+
+def build_pose_request(rgb, depth, K, targets: Iterable, *, depth_scale_mm: float | None = None,
+                       masks: Mapping[str, Any] | None = None, crop_offset_xy: Sequence[float] | None = None,
+                       seed: int = 0, partial: bool = False, t_unit: str = "m", rgb_format: str = ".png") -> dict:
+    """Returns the httpx ``files`` of one multipart POST /v1/pose (checks shapes and units first)."""
+    if t_unit not in ("m", "mm"):
+        raise ValueError(f"t_unit must be 'm' or 'mm', got {t_unit!r}")
+    unit, scale, depth_file = _depth_part(depth, depth_scale_mm)
+    spec_targets, mask_files = [], {}
+    for i, t in enumerate(_as_target(x) for x in targets):
+        if isinstance(t.mask, str):
+            name = t.mask
+            if masks is None or name not in masks:
+                raise ValueError(f"target {i} names mask {name!r}, which is not in masks")
+            data = masks[name]
+        else:
+            name, data = f"mask_{i}", t.mask
+        if name in ("rgb", "depth", "request"):
+            raise ValueError(f"a mask cannot be called {name!r}")
+        if name not in mask_files:
+            mask_files[name] = _png_mask(data, f"target {i}")
+        entry = {"object_id": int(t.object_id), "mask": name}
+        if t.bbox_xywh is not None:
+            entry["bbox_xywh"] = [float(x) for x in t.bbox_xywh]
+        spec_targets.append(entry)
+    if not spec_targets:
+        raise ValueError("pose needs at least one target")
+    spec = {"K": _check_K(K), "depth_unit": unit, "targets": spec_targets,
+            "options": {"t_unit": t_unit, "seed": int(seed), "partial": bool(partial)}}
+    if scale is not None:
+        spec["depth_scale_mm"] = scale
+    if crop_offset_xy is not None:
+        spec["crop_offset_xy"] = [float(crop_offset_xy[0]), float(crop_offset_xy[1])]
+    files = {"request": (None, json.dumps(spec), "application/json"), "rgb": _rgb_part(rgb, rgb_format),
+             "depth": depth_file}
+    for name, data in mask_files.items():
+        files[name] = (f"{name}.png", data, "image/png")
+    return files
+
+
+def _onboard_parts(mesh, mesh_unit: str, object_id: int | None, symmetries: Mapping | None,
+                   filename: str | None) -> tuple[dict, dict]:
+    if mesh_unit not in ("mm", "m"):
+        raise ValueError(f"mesh_unit must be 'mm' or 'm', got {mesh_unit!r}")
+    if isinstance(mesh, (str, Path)):
+        path = Path(mesh)
+        data, filename = path.read_bytes(), filename or path.name
+    else:
+        data = bytes(mesh)
+    if filename is None:
+        raise ValueError("pass filename (e.g. 'part.ply' or 'part.obj') with mesh bytes: the format follows it")
+    form = {"mesh_unit": mesh_unit}
+    if object_id is not None:
+        form["object_id"] = str(int(object_id))
+    if symmetries is not None:
+        form["symmetries"] = json.dumps(symmetries)
+    return form, {"mesh": (filename, data, "application/octet-stream")}
+
+
+def _auth_headers(api_key: str | None, headers: Mapping[str, str] | None) -> dict:
+    out = {"Accept": "application/json"}
+    if api_key:
+        out["Authorization"] = f"Bearer {api_key}"
+    out.update(headers or {})
+    return out
+
+
+def _timeout(timeout) -> httpx.Timeout:
+    if isinstance(timeout, httpx.Timeout):
+        return timeout
+    return httpx.Timeout(float(timeout), connect=min(5.0, float(timeout)))
+
+
+# ----------------------------------------------------------------------------- clients
+class _Base:
+    def __init__(self, base_url: str, api_key: str | None, timeout, retry: RetryPolicy | None,
+                 headers: Mapping[str, str] | None, rng: random.Random | None):
+        self.base_url = str(base_url).rstrip("/")
+        self.retry = retry or RetryPolicy()
+        self._headers = _auth_headers(api_key, headers)
+        self._timeout = _timeout(timeout)
+        self._rng = rng or random.Random()
+
+    def _prepare(self, request_id: str | None) -> tuple[str, dict]:
+        rid = request_id or new_request_id()
+        return rid, {**self._headers, "X-Request-ID": rid}
+
+
+class PoseClient(_Base):
+    """Synchronous client of one service URL; thread-safe (one pooled ``httpx.Client``).
+
+    Args:
+        base_url: e.g. ``http://127.0.0.1:8080``.
+        api_key: sent as ``Authorization: Bearer <key>`` (None: no key).
+        timeout: seconds per attempt (connect at most 5 s), or an ``httpx.Timeout``.
+        retry: a ``RetryPolicy`` (default: 5 attempts, backoff 0.25 s doubling up to 8 s).
+        transport: an httpx transport (tests), headers: extra headers for every call.
+    """
+
+    def __init__(self, base_url: str, api_key: str | None = None, timeout=DEFAULT_TIMEOUT,
+                 retry: RetryPolicy | None = None, headers: Mapping[str, str] | None = None,
+                 transport: httpx.BaseTransport | None = None, rng: random.Random | None = None,
+                 sleep=time.sleep):
+        super().__init__(base_url, api_key, timeout, retry, headers, rng)
+        self._sleep = sleep
+        self._http = httpx.Client(base_url=self.base_url, timeout=self._timeout, transport=transport)
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> "PoseClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _call(self, method: str, path: str, *, ok=(200,), idempotent: bool = True, request_id: str | None = None,
+              **kw) -> tuple[httpx.Response, int, float]:
+        """Returns (response, attempts, seconds of the last attempt); raises PoseServiceError."""
+        rid, headers = self._prepare(request_id)
+        started, attempt = time.monotonic(), 0
+        while True:
+            attempt += 1
+            t0 = time.perf_counter()
+            try:
+                resp = self._http.request(method, path, headers=headers, **kw)
+            except httpx.TransportError as exc:
+                err: PoseServiceError = PoseConnectionError.from_exception(exc, rid)
+            else:
+                if resp.status_code in ok:
+                    return resp, attempt, time.perf_counter() - t0
+                err = PoseServiceError.from_response(resp, rid)
+            err.attempts = attempt
+            delay = self.retry.next_delay_s(attempt, err, started, self._rng, idempotent)
+            if delay is None:
+                raise err
+            self._sleep(delay)
+
+    def pose(self, rgb, depth, K, targets: Iterable, *, depth_scale_mm: float | None = None,
+             masks: Mapping[str, Any] | None = None, crop_offset_xy: Sequence[float] | None = None,
+             seed: int = 0, partial: bool = False, t_unit: str = "m", request_id: str | None = None,
+             rgb_format: str = ".png") -> PoseAnswer:
+        """Returns the poses of the targets in one RGB-D frame (``POST /v1/pose``, multipart).
+
+        Args:
+            rgb: (H, W, 3) uint8 RGB, or PNG / JPEG bytes.
+            depth: (H, W) uint16 with ``depth_scale_mm``, (H, W) float32/64 metres, or PNG / .npy bytes.
+            K: (3, 3) or (9,) intrinsics of the full image, pixels.
+            targets: PoseTarget (or {"object_id", "mask"} / (object_id, mask)) per object.
+            masks: name -> mask for targets that name their mask.
+            crop_offset_xy: (x0, y0) of the images in the full image, when sending crops.
+            seed: point-sampling seed (same inputs + seed = same answer).
+            partial: report a failed target in its ``error`` instead of failing the call.
+            t_unit: the unit the service answers in (the client converts to metres either way).
+        """
+        files = build_pose_request(rgb, depth, K, targets, depth_scale_mm=depth_scale_mm, masks=masks,
+                                   crop_offset_xy=crop_offset_xy, seed=seed, partial=partial, t_unit=t_unit,
+                                   rgb_format=rgb_format)
+        resp, attempts, elapsed = self._call("POST", "/v1/pose", files=files, request_id=request_id)
+        return PoseAnswer.from_json(resp.json(), attempts, elapsed)
+
+    def objects(self) -> list[ObjectInfo]:
+        """Returns the catalogue (``GET /v1/objects``)."""
+        resp, _, _ = self._call("GET", "/v1/objects")
+        return [ObjectInfo.from_json(o) for o in resp.json()["objects"]]
+
+    def object(self, object_id: int) -> ObjectInfo:
+        """Returns one object (``GET /v1/objects/{id}``); PoseServiceError 404 unknown_object if absent."""
+        resp, _, _ = self._call("GET", f"/v1/objects/{int(object_id)}")
+        return ObjectInfo.from_json(resp.json())
+
+    def onboard(self, mesh, mesh_unit: str, object_id: int | None = None, symmetries: Mapping | None = None,
+                filename: str | None = None) -> ObjectInfo:
+        """Onboards a CAD model (``POST /v1/objects``) and returns its entry, with warnings.
+
+        Args:
+            mesh: a path to a PLY / OBJ file, or its bytes (then ``filename`` names the format).
+            mesh_unit: ``mm`` or ``m``, the unit of the mesh's coordinates (required: never guessed).
+            symmetries: ``{"symmetries_discrete": [[16 numbers]], "symmetries_continuous":
+                [{"axis": [...], "offset": [...]}]}``, translations in mesh_unit.
+        """
+        form, files = _onboard_parts(mesh, mesh_unit, object_id, symmetries, filename)
+        resp, _, _ = self._call("POST", "/v1/objects", ok=(201,), idempotent=False, data=form, files=files)
+        return ObjectInfo.from_json(resp.json())
+
+    def live(self) -> bool:
+        """Returns True if ``/livez`` answers 200 (False on any failure; never retried)."""
+        try:
+            return self._http.get("/livez", headers=self._headers).status_code == 200
+        except httpx.TransportError:
+            return False
+
+    def ready(self) -> bool:
+        """Returns True if ``/readyz`` answers 200: model loaded, caches verified, warmed up (never retried)."""
+        try:
+            return self._http.get("/readyz", headers=self._headers).status_code == 200
+        except httpx.TransportError:
+            return False
+
+    def wait_ready(self, timeout_s: float = 60.0, poll_s: float = 0.25) -> None:
+        """Blocks until ``ready()``; TimeoutError after timeout_s."""
+        deadline = time.monotonic() + timeout_s
+        while not self.ready():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{self.base_url} not ready after {timeout_s} s")
+            self._sleep(poll_s)
+
+
+class AsyncPoseClient(_Base):
+    """The asyncio twin of ``PoseClient``: the same arguments, the same answers, ``await`` each call."""
+
+    def __init__(self, base_url: str, api_key: str | None = None, timeout=DEFAULT_TIMEOUT,
+                 retry: RetryPolicy | None = None, headers: Mapping[str, str] | None = None,
+                 transport: httpx.AsyncBaseTransport | None = None, rng: random.Random | None = None):
+        super().__init__(base_url, api_key, timeout, retry, headers, rng)
+        self._http = httpx.AsyncClient(base_url=self.base_url, timeout=self._timeout, transport=transport)
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def __aenter__(self) -> "AsyncPoseClient":
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.aclose()
+
+    async def _call(self, method: str, path: str, *, ok=(200,), idempotent: bool = True,
+                    request_id: str | None = None, **kw) -> tuple[httpx.Response, int, float]:
+        rid, headers = self._prepare(request_id)
+        started, attempt = time.monotonic(), 0
+        while True:
+            attempt += 1
+            t0 = time.perf_counter()
+            try:
+                resp = await self._http.request(method, path, headers=headers, **kw)
+            except httpx.TransportError as exc:
+                err: PoseServiceError = PoseConnectionError.from_exception(exc, rid)
+            else:
+                if resp.status_code in ok:
+                    return resp, attempt, time.perf_counter() - t0
+                err = PoseServiceError.from_response(resp, rid)
+            err.attempts = attempt
+            delay = self.retry.next_delay_s(attempt, err, started, self._rng, idempotent)
+            if delay is None:
+                raise err
+            await asyncio.sleep(delay)
+
+    async def pose(self, rgb, depth, K, targets: Iterable, *, depth_scale_mm: float | None = None,
+                   masks: Mapping[str, Any] | None = None, crop_offset_xy: Sequence[float] | None = None,
+                   seed: int = 0, partial: bool = False, t_unit: str = "m", request_id: str | None = None,
+                   rgb_format: str = ".png") -> PoseAnswer:
+        """See ``PoseClient.pose``."""
+        files = build_pose_request(rgb, depth, K, targets, depth_scale_mm=depth_scale_mm, masks=masks,
+                                   crop_offset_xy=crop_offset_xy, seed=seed, partial=partial, t_unit=t_unit,
+                                   rgb_format=rgb_format)
+        resp, attempts, elapsed = await self._call("POST", "/v1/pose", files=files, request_id=request_id)
+        return PoseAnswer.from_json(resp.json(), attempts, elapsed)
+
+    async def objects(self) -> list[ObjectInfo]:
+        resp, _, _ = await self._call("GET", "/v1/objects")
+        return [ObjectInfo.from_json(o) for o in resp.json()["objects"]]
+
+    async def object(self, object_id: int) -> ObjectInfo:
+        resp, _, _ = await self._call("GET", f"/v1/objects/{int(object_id)}")
+        return ObjectInfo.from_json(resp.json())
+
+    async def onboard(self, mesh, mesh_unit: str, object_id: int | None = None, symmetries: Mapping | None = None,
+                      filename: str | None = None) -> ObjectInfo:
+        form, files = _onboard_parts(mesh, mesh_unit, object_id, symmetries, filename)
+        resp, _, _ = await self._call("POST", "/v1/objects", ok=(201,), idempotent=False, data=form, files=files)
+        return ObjectInfo.from_json(resp.json())
+
+    async def live(self) -> bool:
+        try:
+            return (await self._http.get("/livez", headers=self._headers)).status_code == 200
+        except httpx.TransportError:
+            return False
+
+    async def ready(self) -> bool:
+        try:
+            return (await self._http.get("/readyz", headers=self._headers)).status_code == 200
+        except httpx.TransportError:
+            return False
+
+    async def wait_ready(self, timeout_s: float = 60.0, poll_s: float = 0.25) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not await self.ready():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{self.base_url} not ready after {timeout_s} s")
+            await asyncio.sleep(poll_s)

@@ -1,0 +1,386 @@
+"""The batch CLI's Ray engine: the service's preprocessing and onnxruntime inference inside Ray Data
+``map_batches`` workers, no HTTP (``python -m dclpose.clients.batch --engine ray --model-dir DIR ...``).
+
+Same inputs, same math, same outputs as ``--engine http``:
+
+- the plan comes from ``dclpose.clients.sources`` and the resume logic from ``dclpose.clients.batch`` /
+  ``dclpose.clients.journal`` (images already in the journal are skipped, a half-written journal line
+  is dropped, missing CSV rows are restored, nothing is duplicated);
+- each worker builds the request exactly as the HTTP client does
+  (``dclpose.clients.client.build_pose_request`` on the files' bytes), parses and decodes it with the
+  service's own functions (``dclpose.service.inputs.parse_spec`` / ``decode_frame``), and runs the
+  service's pipeline: ``dclpose.service.pipeline.prepare_target`` (which calls
+  ``dclpose.core.preprocess.preprocess_crop``), ``run_network`` on ``dclpose.service.network.OrtNetwork``
+  (the pose graph with the cached object features, loaded by ``dclpose.service.loader``) and
+  ``finish_target`` (de-normalisation, the ICP refinement, fit score, warnings). The answer body has
+  the service's ``PoseResponse`` shape, so ``dclpose.clients.batch`` turns it into the same CSV rows and
+  journal records. The ICP follows ``POSE_ICP`` in the driver's environment (the service's default,
+  ``on``, without it), with each object's ICP model built once per worker from the mesh in
+  ``<model-dir>/models`` (the copy the export writes and the service reads by default), else from
+  its cached points, as the service does.
+
+What differs from the HTTP path, in the journal (``results.jsonl``): ``url`` is null and
+``engine`` is ``"ray"`` (HTTP records have no ``engine`` key); ``worker`` names the worker
+(``node_ip:pid``); ``attempts`` is 1; ``latency_ms`` and ``wall_ms`` are the image's time in its
+worker (reading the files included) instead of an HTTP round trip; ``request_id`` is made by the
+worker (``ray-<scene>-<im>-<hex>``); ``response.timing_ms`` has the service's keys
+``decode, preprocess, inference, postprocess, total`` plus ``read`` (the file reads, outside
+``total``) and no ``queue``. The CSV's ``time`` (``--time-source server``) is that ``total``.
+Only the artefact folder's exported objects are known (no onboarded ones); an object whose cached
+features do not verify against the folder's encoder, sampling and (with ``--models-dir``) mesh
+is dropped with a note, where the service would rebuild its features.
+
+On a cluster (``--ray-address auto``) every node needs dclpose installed (same version) and the
+dataset, the masks and ``--model-dir`` at the same paths (a shared filesystem): the workers read
+the files themselves, the driver only sends paths and writes the outputs. Results are journaled
+as they stream back; a kill loses only the images in flight (a rerun does them).
+
+Ray is imported only inside functions: ``clients`` stays importable without it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import re
+import signal
+import threading
+import time
+import traceback
+import uuid
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+from tqdm import tqdm
+
+from dclpose.clients.batch import BatchConfig, Outcome, Stats, _record, _without, jobs_to_run, overlay_writer
+from dclpose.clients.client import PoseAnswer, PoseServiceError, PoseTarget, build_pose_request
+from dclpose.clients.journal import ResultJournal
+from dclpose.clients.sources import FrameJob, Plan
+from dclpose.core.artifacts import read_manifest, verify_files
+from dclpose.core.bop.models import model_path
+from dclpose.core.feature_cache import FeatureCache
+
+log = logging.getLogger("dclpose.clients.ray_engine")
+
+INSTANCE = "dclpose.clients.ray_engine"  # the `instance` of per-target problem documents
+MAX_BLOCKS = 10_000
+
+
+class RayUnavailable(ValueError):
+    """Ray is not installed (the CLI answers exit code 2)."""
+
+
+def import_ray():
+    """Returns the ray module (with ray.data); RayUnavailable with the install line if missing."""
+    try:
+        import ray
+        import ray.data  # noqa: F401
+    except ImportError as err:
+        raise RayUnavailable(f"--engine ray needs Ray ({err}): pip install 'dclpose[ray]'") from None
+    return ray
+
+
+@dataclass
+class RayConfig:
+    model_dir: Path
+    address: str | None = None    # None: start a local instance; "auto": join the running cluster
+    workers: int | None = None    # actors; None: the cluster's CPUs // threads
+    batch_size: int = 4           # frames per map_batches call
+    threads: int = 1              # onnxruntime intra-op threads (and CPUs reserved) per worker
+    pose_variant: str = "fp32"
+
+
+def ray_config_from_args(args) -> RayConfig:
+    """Returns the Ray settings of the parsed CLI arguments (ValueError for bad ones)."""
+    if args.model_dir is None:
+        raise ValueError("--engine ray needs --model-dir (the exported artefact folder)")
+    if args.url:
+        raise ValueError("--url is for --engine http; the ray engine runs the model itself (--model-dir)")
+    if args.ray_workers is not None and args.ray_workers < 1:
+        raise ValueError("--ray-workers must be >= 1")
+    if args.ray_batch_size < 1 or args.ray_threads < 1:
+        raise ValueError("--ray-batch-size and --ray-threads must be >= 1")
+    read_manifest(args.model_dir)  # ArtifactError (a ValueError) now, not in every worker
+    icp_mode()  # a bad POSE_ICP now, too
+    import_ray()  # RayUnavailable now, before any output is opened
+    return RayConfig(Path(args.model_dir), args.ray_address, args.ray_workers, args.ray_batch_size,
+                     args.ray_threads)
+
+
+# ----------------------------------------------------------------------------- one frame, in a worker
+def job_row(job: FrameJob) -> dict:
+    """Returns what a worker needs of one frame: absolute paths (a worker's working directory is not
+    the driver's), K, depth scale and targets (JSON-able)."""
+    return {"scene_id": job.scene_id, "im_id": job.im_id, "frame": job.frame, "rgb": os.path.abspath(job.rgb_path),
+            "depth": os.path.abspath(job.depth_path), "K": np.asarray(job.K, np.float64).reshape(-1).tolist(),
+            "depth_scale_mm": job.depth_scale_mm,
+            "targets": [[int(t.obj_id), os.path.abspath(t.mask_path)] for t in job.targets]}
+
+
+def _error(status: int | None, code: str, detail: str, request_id: str | None = None, field: str | None = None,
+           transient: bool = False) -> dict:
+    return {"error": {"status": status, "code": code, "detail": detail, "request_id": request_id, "field": field},
+            "transient": transient}
+
+
+class PoseWorkerState:
+    """One worker's network and object catalogue, loaded as the service loads them."""
+
+    def __init__(self, model_dir, threads: int = 1, pose_variant: str = "fp32", seed: int = 0,
+                 icp: str | None = None):
+        from dclpose.service.catalog import ObjectCatalog
+        from dclpose.service.engine import EngineConfig
+        from dclpose.service.loader import load_export_objects, load_network
+        from dclpose.service.pipeline import IcpConfig
+
+        manifest = read_manifest(model_dir)
+        verify_files(manifest)
+        self.network = load_network(manifest, pose_variant, threads)
+        cache = FeatureCache(manifest.path(manifest.features_dir), manifest.encoder_sha256, self.network.encode,
+                             manifest.n_model, manifest.sampling_seed)
+        # No models folder: features are verified (encoder, sampling, checksum), never rebuilt on a worker;
+        # the folder's copy of the meshes is read for the ICP models only.
+        self.catalog = ObjectCatalog(load_export_objects(manifest, cache, None,
+                                                         icp_models_dir=Path(manifest.root) / "models"))
+        # the service's defaults: warning limits, image and target limits, ICP
+        self.config = EngineConfig(icp=IcpConfig(icp_mode(icp)))
+        if self.config.icp.mode != "off":
+            for e in self.catalog.entries():
+                e.icp_model()  # once per object and worker, as the service does at load
+        self.seed = int(seed)
+        self.network.warm_up((1,))
+
+    def estimate(self, row: dict) -> dict:
+        """Returns {"body": PoseResponse-shaped dict} or {"error": ..., "transient": bool}, plus wall_s."""
+        from dclpose.service.inputs import decode_frame, parse_spec
+        from dclpose.service.pipeline import Prepared, finish_target, prepare_target, run_network
+        from dclpose.service.problems import PROBLEMS, ProblemError, problem_body
+
+        t_start = time.perf_counter()
+        rid = f"ray-{row['scene_id']}-{row['im_id']}-{uuid.uuid4().hex[:8]}"
+        try:  # the files' bytes, as the HTTP path sends them
+            rgb, depth = Path(row["rgb"]).read_bytes(), Path(row["depth"]).read_bytes()
+            targets = [PoseTarget(o, Path(m).read_bytes()) for o, m in row["targets"]]
+        except OSError as err:  # may appear later: not journaled, a rerun retries it
+            return {**_error(None, "input_error", str(err), rid, transient=True),
+                    "wall_s": time.perf_counter() - t_start}
+        t_read = time.perf_counter()
+        try:  # the request the HTTP client would send ...
+            files = build_pose_request(rgb, depth, row["K"], targets, depth_scale_mm=row["depth_scale_mm"],
+                                       seed=self.seed, partial=True, t_unit="mm")
+        except ValueError as err:
+            return {**_error(None, "bad_input", str(err), rid), "wall_s": time.perf_counter() - t_start}
+        try:  # ... handled as the service handles it (service.routes.pose + Engine.estimate)
+            spec = parse_spec(files["request"][1])
+            masks = {name: part[1] for name, part in files.items() if name not in ("request", "rgb", "depth")}
+            if len(spec.targets) > self.config.max_targets:
+                raise ProblemError("validation_error", f"{len(spec.targets)} targets is over the limit of "
+                                   f"{self.config.max_targets}", "targets")
+            for i, t in enumerate(spec.targets):
+                self.catalog.usable(t.object_id, f"targets[{i}].object_id")
+            t0 = time.perf_counter()
+            frame = decode_frame(spec, files["rgb"][1], files["depth"][1], masks, self.config.max_image_pixels)
+            t1 = time.perf_counter()
+            prepared = []
+            for i, t in enumerate(spec.targets):
+                entry = self.catalog.usable(t.object_id, f"targets[{i}].object_id")
+                try:
+                    prepared.append(prepare_target(frame, i, entry, self.network.n_obs, spec.options.seed,
+                                                   self.config.limits))
+                except ProblemError as err:  # partial=True: the target fails, not the frame
+                    prepared.append(err)
+            t2 = time.perf_counter()
+            jobs = [p for p in prepared if isinstance(p, Prepared)]
+            outputs = run_network(self.network, jobs) if jobs else []
+            t3 = time.perf_counter()
+            by_index = {p.index: o for p, o in zip(jobs, outputs)}
+            results = []
+            for i, p in enumerate(prepared):
+                t = spec.targets[i]
+                if isinstance(p, ProblemError):
+                    results.append({"object_id": t.object_id, "mask": t.mask, "t_unit": spec.options.t_unit,
+                                    "error": problem_body(p.kind, p.detail, INSTANCE, rid, p.field)})
+                else:
+                    results.append(finish_target(p, by_index[i], spec.options.t_unit, t.mask, self.config.limits,
+                                                 self.config.icp))
+            t4 = time.perf_counter()
+        except ProblemError as err:  # what the service answers with a problem+json for the whole frame
+            return {**_error(PROBLEMS[err.kind].status, err.kind, err.detail, rid, err.field),
+                    "wall_s": time.perf_counter() - t_start}
+        timing = {"read": (t_read - t_start) * 1e3, "decode": (t1 - t0) * 1e3, "preprocess": (t2 - t1) * 1e3,
+                  "inference": (t3 - t2) * 1e3, "postprocess": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
+        body = {"request_id": rid, "model_version": self.network.model_version, "results": results,
+                "timing_ms": {k: round(v, 3) for k, v in timing.items()}}
+        return {"body": body, "wall_s": time.perf_counter() - t_start}
+
+
+def icp_mode(mode: str | None = None) -> str:
+    """Returns the ICP mode: the given one, else POSE_ICP from the environment, else the service's default."""
+    from dclpose.service.pipeline import ICP_MODES
+    from dclpose.service.settings import Settings
+
+    mode = mode or os.environ.get("POSE_ICP") or Settings.model_fields["icp"].default
+    if mode not in ICP_MODES:
+        raise ValueError(f"POSE_ICP must be one of {', '.join(ICP_MODES)}, got {mode!r}")
+    return mode
+
+
+class PoseWorker:
+    """The map_batches callable: one PoseWorkerState per actor, one JSON answer per frame."""
+
+    def __init__(self, model_dir: str, threads: int, pose_variant: str, seed: int, icp: str | None = None):
+        import ray
+
+        self.state = PoseWorkerState(model_dir, threads, pose_variant, seed, icp)
+        self.name = f"{ray.util.get_node_ip_address()}:{os.getpid()}"
+
+    def __call__(self, batch: dict) -> dict:
+        out = []
+        for row in batch["job"]:
+            row = json.loads(str(row))
+            try:
+                res = self.state.estimate(row)
+            except Exception as err:  # a bug or a resource problem: not journaled, a rerun retries it
+                log.error("%s: %s", row.get("frame"), traceback.format_exc())
+                res = {**_error(None, "worker_error", f"{type(err).__name__}: {err}", transient=True), "wall_s": 0.0}
+            res["worker"] = self.name
+            out.append(json.dumps(res, separators=(",", ":")))
+        return {"index": np.asarray(batch["index"], np.int64), "result": np.asarray(out, dtype=object)}
+
+
+# ----------------------------------------------------------------------------- the driver
+def outcome_of(job: FrameJob, res: dict) -> Outcome:
+    """Returns the batch Outcome of one worker answer (journal extras: engine, worker)."""
+    extra = {"engine": "ray", "worker": res.get("worker")}
+    if "body" in res:
+        wall = float(res.get("wall_s", 0.0))
+        answer = PoseAnswer.from_json(res["body"], attempts=1, elapsed_s=wall)
+        return Outcome(job, answer=answer, url=None, wall_s=wall, extra=extra)
+    e = res["error"]
+    err = PoseServiceError(e.get("status"), e["code"], e.get("detail") or "", e.get("request_id"), e.get("field"))
+    return Outcome(job, error=err, transient=bool(res.get("transient")), wall_s=float(res.get("wall_s", 0.0)),
+                   extra=extra)
+
+
+def export_catalogue(model_dir, models_dir=None) -> dict[int, SimpleNamespace]:
+    """Returns obj_id -> (available, status) of the artefact folder's objects, checked read-only
+    (against their meshes when models_dir has them)."""
+    manifest = read_manifest(model_dir)
+    cache = FeatureCache(manifest.path(manifest.features_dir), manifest.encoder_sha256, None, manifest.n_model,
+                         manifest.sampling_seed)
+    out = {}
+    for obj_id in sorted(manifest.objects):
+        mesh = None
+        if models_dir is not None and model_path(models_dir, obj_id).is_file():
+            mesh = model_path(models_dir, obj_id)
+        status = cache.status(obj_id, mesh)
+        out[obj_id] = SimpleNamespace(available=status == "ok", status=status)
+    return out
+
+
+def _start_ray(ray, rcfg: RayConfig) -> bool:
+    """Connects to (or starts) Ray; returns whether this call started it (and must shut it down)."""
+    if ray.is_initialized():
+        return False
+    kw = dict(include_dashboard=False, logging_level=logging.WARNING, configure_logging=True)
+    if rcfg.address is None and rcfg.workers is not None:
+        kw["num_cpus"] = rcfg.workers * rcfg.threads
+    keep = {}
+    if threading.current_thread() is threading.main_thread():  # ray.init may install its own handlers
+        keep = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    ray.init(address=rcfg.address, **kw)
+    for s, h in keep.items():
+        signal.signal(s, h)
+    return True
+
+
+def _n_workers(ray, rcfg: RayConfig) -> int:
+    if rcfg.workers is not None:
+        return rcfg.workers
+    cpus = int(ray.cluster_resources().get("CPU", 1))
+    return max(1, cpus // rcfg.threads)
+
+
+def run_ray_batch(plan: Plan, cfg: BatchConfig, rcfg: RayConfig, stop: threading.Event | None = None) -> Stats:
+    """Runs the plan on Ray workers and returns the statistics (outputs written as results stream back)."""
+    ray = import_ray()
+    stop = stop or threading.Event()
+    stats = Stats(planned=len(plan.jobs), notes=dict((k, v) for k, v in plan.notes.items() if v))
+    stats.notes["engine"] = "ray (latency = each image's time in its worker, file reads included; no HTTP)"
+    manifest = read_manifest(rcfg.model_dir)
+    verify_files(manifest)
+    overlay, wanted = overlay_writer(cfg, len(plan.jobs))
+    t_start = time.monotonic()
+    with ResultJournal(cfg.jsonl_path, cfg.csv_path, fsync=cfg.fsync, rebuild_csv=cfg.rebuild_csv) as journal:
+        todo = jobs_to_run(plan, cfg, journal, stats)
+        if todo:
+            catalogue = export_catalogue(rcfg.model_dir, cfg.models_dir)
+            unknown = Counter(t.obj_id for j in todo for t in j.targets
+                              if t.obj_id not in catalogue or not catalogue[t.obj_id].available)
+            if unknown:
+                stats.notes["targets dropped: object not in the model folder or its features do not verify"] = \
+                    dict(unknown)
+                todo = [_without(j, catalogue) for j in todo]
+                todo = [j for j in todo if j.targets]
+        if todo and not stop.is_set():
+            _stream(ray, todo, cfg, rcfg, journal, stats, overlay, wanted, stop)
+    stats.wall_s = time.monotonic() - t_start
+    return stats
+
+
+def _stream(ray, todo: list[FrameJob], cfg: BatchConfig, rcfg: RayConfig, journal, stats: Stats, overlay,
+            wanted: set, stop: threading.Event) -> None:
+    owned = _start_ray(ray, rcfg)
+    try:
+        ctx = ray.data.DataContext.get_current()
+        ctx.enable_progress_bars = False  # the CLI's own bar ...
+        from ray.util.debug import log_once
+
+        log_once("ray_data_progress_manager_disabled")  # ... without Ray Data's warning that they are off
+        logging.getLogger("ray.data").setLevel(max(logging.WARNING, logging.getLogger().level))
+        workers = _n_workers(ray, rcfg)
+        stats.notes["ray workers"] = workers
+        by_index = {j.index: j for j in todo}
+        items = [{"index": j.index, "job": json.dumps(job_row(j))} for j in todo]
+        blocks = max(1, min(MAX_BLOCKS, math.ceil(len(items) / rcfg.batch_size)))
+        ds = ray.data.from_items(items, override_num_blocks=blocks).map_batches(
+            PoseWorker, fn_constructor_kwargs={"model_dir": os.path.abspath(rcfg.model_dir),
+                                               "threads": rcfg.threads, "pose_variant": rcfg.pose_variant,
+                                               "seed": cfg.seed, "icp": icp_mode()},
+            compute=ray.data.ActorPoolStrategy(size=workers), batch_size=rcfg.batch_size, num_cpus=rcfg.threads,
+            batch_format="numpy")
+        bar = tqdm(total=len(todo), unit="img", desc="pose (ray)", disable=not cfg.progress, dynamic_ncols=True,
+                   smoothing=0.1)
+        rows = iter(ds.iter_rows())
+        done = 0
+        try:
+            for r in rows:
+                job = by_index[int(r["index"])]
+                _record(outcome_of(job, json.loads(str(r["result"]))), journal, stats, cfg, overlay, wanted)
+                done += 1
+                bar.update(1)
+                bar.set_postfix(targets=stats.targets_ok, failed=stats.images_transient + stats.images_error,
+                                refresh=False)
+                if stop.is_set():  # SIGINT/SIGTERM: what is journaled stays; the images in flight are redone
+                    break
+        except ray.exceptions.RayError as err:  # e.g. a worker that cannot load the model, a lost node
+            lines = [ln.strip() for ln in re.sub(r"\x1b\[[0-9;]*m", "", str(err)).splitlines() if ln.strip()]
+            log.error("the Ray run stopped after %d of %d images: %s", done, len(todo), err)
+            stats.images_transient += len(todo) - done  # not journaled: a rerun does them
+            stats.failures["ray_error"] += len(todo) - done
+            # the last line of a remote traceback names the root cause
+            stats.notes["ray error"] = f"{type(err).__name__}: {(lines[-1] if lines else '')[:300]}"
+        finally:
+            close = getattr(rows, "close", None)
+            if close is not None:
+                close()
+            bar.close()
+    finally:
+        if owned:
+            ray.shutdown()

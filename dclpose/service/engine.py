@@ -1,0 +1,253 @@
+"""The loaded service: network, object catalogue, batcher and the request-level pose pipeline.
+
+Routes hold no logic beyond parsing: they call ``Engine.estimate`` and ``Engine.onboard``. Route
+tests build an Engine around a fake ``PoseNetwork`` and hand it over ``dependency_overrides``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ctypes
+import logging
+import time
+from dataclasses import dataclass
+
+from starlette.concurrency import run_in_threadpool
+
+from dclpose.service.batcher import BatcherStopped, MicroBatcher, QueueFull
+from dclpose.service.catalog import ObjectCatalog
+from dclpose.service.inputs import Frame, check_frame, decode_frame
+from dclpose.service.metrics import Metrics
+from dclpose.service.network import PoseNetwork
+from dclpose.service.pipeline import (PREPROCESS_BYTES_PX, IcpConfig, Prepared, WarningLimits, finish_target,
+                              prepare_target, run_network)
+from dclpose.service.problems import ProblemError, problem_body
+from dclpose.service.schemas import FrameSpec
+
+log = logging.getLogger(__name__)
+
+#: requests reserving at least this much give freed memory back to the OS when they end (malloc_trim)
+TRIM_BYTES = 16 * 2**20
+
+
+def _load_malloc_trim():
+    try:
+        return ctypes.CDLL("libc.so.6").malloc_trim  # glibc only
+    except (OSError, AttributeError):
+        return None
+
+
+_MALLOC_TRIM = _load_malloc_trim()
+
+
+def release_memory() -> bool:
+    """Returns freed heap memory to the OS (glibc ``malloc_trim(0)``); False where unavailable."""
+    if _MALLOC_TRIM is None:
+        return False
+    _MALLOC_TRIM(0)
+    return True
+
+
+@dataclass
+class EngineConfig:
+    max_batch: int = 1
+    max_queue_delay_ms: float = 0.0
+    queue_limit: int = 64
+    max_image_pixels: int = 4096 * 3072
+    max_targets: int = 64
+    max_decoded_bytes: int = 128 * 2**20  # per request (POSE_MAX_DECODED_MB)
+    memory_pool_bytes: int = 384 * 2**20  # all requests in flight (POSE_MEMORY_POOL_MB)
+    memory_wait_s: float = 10.0
+    max_concurrent_onboarding: int = 1  # POSE_MAX_CONCURRENT_ONBOARDING
+    limits: WarningLimits = WarningLimits()
+    icp: IcpConfig = IcpConfig()
+
+
+class Engine:
+    """Everything a request needs once the model is loaded."""
+
+    def __init__(self, network: PoseNetwork, catalog: ObjectCatalog, config: EngineConfig,
+                 metrics: Metrics | None = None, onboarding=None, info: dict | None = None):
+        self.network = network
+        self.catalog = catalog
+        self.config = config
+        self.metrics = metrics or Metrics()
+        self.onboarding = onboarding  # service.onboarding.OnboardStore or None
+        self.info = info or {}
+        self.batcher = MicroBatcher(self._run_batch, config.max_batch, config.max_queue_delay_ms / 1e3,
+                                    config.queue_limit, on_batch=self._observe_batch)
+        if onboarding is not None:
+            onboarding.on_entry = self.prepare_entry  # onboarded objects get their ICP model at once
+        self.icp_build_s = self.warm_icp()
+        self.memory_in_use = 0  # bytes reserved by the pose requests in flight (event loop only)
+        self.onboarding_in_progress = 0  # POST /v1/objects in progress (event loop only)
+        self._memory_freed: asyncio.Condition | None = None
+
+    def prepare_entry(self, entry) -> None:
+        """Builds what a catalogue entry needs beyond its features (its ICP model), once."""
+        if self.config.icp.mode != "off" and entry.available:
+            entry.icp_model()
+
+    def warm_icp(self) -> float:
+        """Builds every available entry's ICP model (once per entry); returns the seconds it took."""
+        t0 = time.perf_counter()
+        for e in self.catalog.entries():
+            self.prepare_entry(e)
+        return time.perf_counter() - t0
+
+    @property
+    def model_version(self) -> str:
+        return self.network.model_version
+
+    def close(self) -> None:
+        self.batcher.stop()
+
+    # ------------------------------------------------------------------ batching
+    def _run_batch(self, batch: list[Prepared]) -> list[dict]:
+        return run_network(self.network, batch)
+
+    def _observe_batch(self, size: int, seconds: float, waits: list[float]) -> None:
+        m = self.metrics
+        m.batch_size.observe(size)
+        m.inference.observe(seconds)
+        for w in waits:
+            m.queue_wait.observe(w)
+        m.queue_depth.set(self.batcher.waiting)
+
+    # ------------------------------------------------------------------ pose
+    def check_request(self, spec: FrameSpec) -> None:
+        """Checks what needs no image: target count and object ids (before decoding anything)."""
+        if len(spec.targets) > self.config.max_targets:
+            raise ProblemError("validation_error", f"{len(spec.targets)} targets is over the limit of "
+                               f"{self.config.max_targets}", "targets")
+        for i, t in enumerate(spec.targets):
+            self.catalog.usable(t.object_id, f"targets[{i}].object_id")
+
+    def frame_memory(self, spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes]) -> int:
+        """Returns the bytes a request may hold at its peak, from the image headers (nothing decoded):
+        its decoded images + the largest preprocessing working set its size allows (both capped by
+        ``max_decoded_bytes``); ProblemError image_too_large (and the other header checks) first."""
+        c = self.config
+        decoded, px = check_frame(spec, rgb, depth, masks, c.max_image_pixels, c.max_decoded_bytes)
+        return decoded + min(px * PREPROCESS_BYTES_PX, c.max_decoded_bytes)
+
+    @contextlib.asynccontextmanager
+    async def reserve_memory(self, nbytes: int):
+        """Holds ``nbytes`` of the memory pool while the block runs; waits up to ``memory_wait_s`` for
+        room, then ProblemError memory_busy (503, Retry-After). A request larger than the whole pool
+        runs alone."""
+        c = self.config
+        nbytes = min(int(nbytes), c.memory_pool_bytes)
+        if self._memory_freed is None:
+            self._memory_freed = asyncio.Condition()
+        cond = self._memory_freed
+
+        def fits() -> bool:
+            return self.memory_in_use + nbytes <= c.memory_pool_bytes
+
+        async with cond:
+            if not fits():
+                try:
+                    await asyncio.wait_for(cond.wait_for(fits), c.memory_wait_s)
+                except asyncio.TimeoutError:
+                    raise ProblemError(
+                        "memory_busy", f"this request needs {nbytes / 2**20:.0f} MiB and "
+                        f"{self.memory_in_use / 2**20:.0f} of {c.memory_pool_bytes / 2**20:.0f} MiB are held by "
+                        f"requests in progress (POSE_MEMORY_POOL_MB); retry shortly",
+                        headers={"Retry-After": "1"}) from None
+            self.memory_in_use += nbytes
+        try:
+            yield
+        finally:
+            async with cond:
+                self.memory_in_use -= nbytes
+                cond.notify_all()
+            if nbytes >= TRIM_BYTES:
+                await run_in_threadpool(release_memory)
+
+    @contextlib.contextmanager
+    def onboarding_slot(self):
+        """Holds one of ``max_concurrent_onboarding`` slots (event loop only: no await between the
+        check and the increment); ProblemError onboarding_busy (503, Retry-After) when all are taken."""
+        limit = self.config.max_concurrent_onboarding
+        if self.onboarding_in_progress >= limit:
+            raise ProblemError("onboarding_busy", f"{self.onboarding_in_progress} onboarding(s) in progress "
+                               f"(POSE_MAX_CONCURRENT_ONBOARDING={limit}); retry shortly",
+                               headers={"Retry-After": "5"})
+        self.onboarding_in_progress += 1
+        try:
+            yield
+        finally:
+            self.onboarding_in_progress -= 1
+
+    def decode(self, spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes]) -> Frame:
+        return decode_frame(spec, rgb, depth, masks, self.config.max_image_pixels, self.config.max_decoded_bytes)
+
+    def _prepare_all(self, frame: Frame) -> list[Prepared | ProblemError]:
+        spec = frame.spec
+        out: list[Prepared | ProblemError] = []
+        for i, t in enumerate(spec.targets):
+            entry = self.catalog.usable(t.object_id, f"targets[{i}].object_id")
+            try:
+                out.append(prepare_target(frame, i, entry, self.network.n_obs, spec.options.seed,
+                                          self.config.limits, self.config.max_decoded_bytes))
+            except ProblemError as err:
+                if not spec.options.partial:
+                    raise
+                out.append(err)
+        return out
+
+    async def estimate(self, frame: Frame, request_id: str, instance: str, timing: dict) -> dict:
+        """Returns the PoseResponse body for a decoded frame; fills timing (ms) as it goes."""
+        spec = frame.spec
+        t0 = time.perf_counter()
+        prepared = await run_in_threadpool(self._prepare_all, frame)
+        t1 = time.perf_counter()
+        jobs = [p for p in prepared if isinstance(p, Prepared)]
+        try:
+            outcomes = await self.batcher.submit(jobs)
+        except QueueFull as err:
+            raise ProblemError("queue_full", f"{err.waiting} targets are waiting (limit "
+                               f"{self.config.queue_limit}); retry in {err.retry_after_s} s",
+                               headers={"Retry-After": str(err.retry_after_s)}) from None
+        except BatcherStopped as err:
+            raise ProblemError("not_ready", str(err), headers={"Retry-After": "5"}) from None
+        finally:
+            self.metrics.queue_depth.set(self.batcher.waiting)
+        t2 = time.perf_counter()
+        by_index = {p.index: o for p, o in zip(jobs, outcomes)}
+        limits, icp = self.config.limits, self.config.icp
+
+        def finish() -> list[dict]:
+            results = []
+            for i, p in enumerate(prepared):
+                t = spec.targets[i]
+                if isinstance(p, ProblemError):
+                    self.metrics.targets.inc(outcome=p.kind)
+                    results.append({"object_id": t.object_id, "mask": t.mask, "t_unit": spec.options.t_unit,
+                                    "error": problem_body(p.kind, p.detail, instance, request_id, p.field)})
+                    continue
+                results.append(finish_target(p, by_index[i].result, spec.options.t_unit, t.mask, limits, icp))
+                self.metrics.targets.inc(outcome="ok")
+            return results
+
+        results = await run_in_threadpool(finish)
+        t3 = time.perf_counter()
+        timing.update(
+            preprocess=(t1 - t0) * 1e3,
+            queue=max((o.queue_s for o in outcomes), default=0.0) * 1e3,
+            inference=_distinct_batch_time(outcomes) * 1e3,
+            postprocess=(t3 - t2) * 1e3,
+        )
+        return {"request_id": request_id, "model_version": self.model_version, "results": results}
+
+
+def _distinct_batch_time(outcomes) -> float:
+    """Returns the summed time of the distinct batches that ran these outcomes."""
+    seen, total = set(), 0.0
+    for o in outcomes:
+        if o.batch_id not in seen:
+            seen.add(o.batch_id)
+            total += o.inference_s
+    return total
