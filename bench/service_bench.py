@@ -91,10 +91,11 @@ def object_frames(data: Path, split: str, obj_ids: list[int], min_px: int) -> di
 
 def raw_onnxruntime(artifacts: Path, frames: dict[int, dict], threads: int, repeats: int) -> dict:
     """Median ms of preprocess_crop and of one batch-1 pose graph call per object, in this process."""
-    from dclpose.service.loader import load_network
+    from dclpose.runtime.loading import load_network
+    from dclpose.runtime.sessions import SessionConfig
 
     manifest = read_manifest(artifacts)
-    net = load_network(manifest, "fp32", threads)
+    net = load_network(manifest, "fp32", SessionConfig(threads))  # the service's session settings
     out = {}
     for oid, fr in frames.items():
         feats = read_features(feature_path(manifest.path(manifest.features_dir), oid))
@@ -116,7 +117,7 @@ def raw_onnxruntime(artifacts: Path, frames: dict[int, dict], threads: int, repe
 
 class Server:
     def __init__(self, artifacts: Path, threads: int, max_batch: int, delay_ms: float, queue_limit: int,
-                 log: Path, spinning: bool = True):
+                 log: Path, spinning: bool = False):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.cmd = [sys.executable, "-m", "dclpose.service", "--model-dir", str(artifacts), "--host", "127.0.0.1",
@@ -230,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--configs", default="1:0,4:2,8:4",
                     help="batching settings to compare, MAX_BATCH:MAX_QUEUE_DELAY_MS comma-separated; "
                          "the first one also gives the per-object table")
-    ap.add_argument("--spin-modes", nargs="+", choices=("on", "off"), default=["on"],
+    ap.add_argument("--spin-modes", nargs="+", choices=("on", "off"), default=["off"],
                     help="onnxruntime intra-op spinning of the servers (POSE_ORT_SPINNING); each --configs entry "
                          "runs once per mode")
     ap.add_argument("--duration", type=float, default=30.0, help="seconds of the concurrency-16 point (max 120)")

@@ -127,7 +127,7 @@ NO_RAY = textwrap.dedent("""
                 raise ImportError("no ray here")
 
     sys.meta_path.insert(0, Block())
-    import dclpose.clients.batch, clients.ray_engine  # importable without ray
+    import dclpose.clients.batch, dclpose.clients.ray_engine  # importable without ray
     from dclpose.clients.batch import main
     rc = main(sys.argv[1:])
     assert "ray" not in sys.modules

@@ -110,7 +110,8 @@ def test_service_answers_a_rendered_frame_like_the_torch_model(server, artefacts
 
         objs = c.get("/v1/objects").json()["objects"]
         assert [o["object_id"] for o in objs] == OBJ_IDS and all(o["cache_status"] == "ok" for o in objs)
-        assert c.get("/metrics").text.count('route="/v1/pose",method="POST",status="200"') == 1
+        lines = [line for line in c.get("/metrics").text.splitlines() if line.startswith("pose_http_requests_total{")]
+        assert sum(all(p in line for p in ('route="/v1/pose"', 'method="POST"', 'status="200"')) for line in lines) == 1
 
 
 def test_service_rebuilds_a_stale_cache_entry_at_start(artefacts, tmp_path, caplog):

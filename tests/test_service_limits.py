@@ -12,17 +12,17 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-import dclpose.service.inputs
+import dclpose.runtime.frames
 from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
 from dclpose.core.preprocess import preprocess_crop
-from dclpose.service.catalog import CatalogEntry
+from dclpose.runtime.catalog import CatalogEntry
 from dclpose.service.deps import get_engine
-from dclpose.service.inputs import decode_frame, decoded_bytes
+from dclpose.runtime.frames import decode_frame, decoded_bytes
 from dclpose.service.loader import engine_config
 from dclpose.service.main import create_app
-from dclpose.service.pipeline import PREPROCESS_BYTES_PX, WarningLimits, prepare_target
-from dclpose.service.problems import MEDIA_TYPE, ProblemError
-from dclpose.service.schemas import FrameSpec
+from dclpose.runtime.pipeline import PREPROCESS_BYTES_PX, WarningLimits, prepare_target
+from dclpose.service.problems import MEDIA_TYPE, PoseError, ProblemError
+from dclpose.api.models import FrameSpec
 from dclpose.service.settings import Settings
 from test_service_support import (H, K, N_OBS, W, box_ply_bytes, fake_engine, frame_arrays, multipart, npy_bytes,
                                   patch_features, spec)
@@ -58,7 +58,7 @@ def no_decoding(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("an image was decoded")
     for name in ("decode_rgb", "decode_depth", "decode_mask"):
-        monkeypatch.setattr(dclpose.service.inputs, name, boom)
+        monkeypatch.setattr(dclpose.runtime.frames, name, boom)
 
 
 def test_defaults_fit_the_shipped_memory_limit():
@@ -126,10 +126,10 @@ def test_the_issue_request_is_refused_from_its_headers(tmp_path, no_decoding):
     req = spec(targets=[{"object_id": 1, "mask": f"mask_{i}"} for i in range(64)])
     masks = {f"mask_{i}": m for i in range(64)}
     fs = FrameSpec.model_validate(req)
-    with pytest.raises(ProblemError) as e:
+    with pytest.raises(PoseError) as e:
         decode_frame(fs, zeros_rgb, zeros_depth, masks, Settings().max_image_pixels, 128 * 2**20)
     assert e.value.kind == "image_too_large" and e.value.field == "rgb"
-    with pytest.raises(ProblemError) as e:
+    with pytest.raises(PoseError) as e:
         decode_frame(fs, zeros_rgb, zeros_depth, masks, n * n, 128 * 2**20)
     assert e.value.kind == "image_too_large" and e.value.field == "body" and "64 masks" in e.value.detail
 
@@ -185,7 +185,7 @@ def test_the_memory_pool_waits_then_answers_memory_busy(tmp_path):
         order = []
         async with engine.reserve_memory(80):
             assert engine.memory_in_use == 80
-            with pytest.raises(ProblemError) as e:  # 80 + 30 > 100: waits 0.2 s, then 503
+            with pytest.raises(PoseError) as e:  # 80 + 30 > 100: waits 0.2 s, then 503
                 async with engine.reserve_memory(30):
                     pass
             assert e.value.kind == "memory_busy" and e.value.headers["Retry-After"] == "1"
@@ -257,8 +257,8 @@ def test_openapi_and_problem_kinds_know_the_new_codes(tmp_path):
 
 
 def test_a_mesh_whose_diameter_is_too_expensive_is_bad_mesh(tmp_path, monkeypatch):
-    import dclpose.service.onboarding
-    monkeypatch.setattr(dclpose.service.onboarding, "DIAMETER_CPU_S", -1.0)  # any search is over budget
+    import dclpose.runtime.onboarding
+    monkeypatch.setattr(dclpose.runtime.onboarding, "DIAMETER_CPU_S", -1.0)  # any search is over budget
     app, engine = make_client(tmp_path)
     files = {"mesh": ("box.ply", box_ply_bytes(), "application/octet-stream"), "mesh_unit": (None, "mm")}
     with TestClient(app) as c:

@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from prometheus_client.parser import text_string_to_metric_families
 
 from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
 from dclpose.service.deps import get_engine
@@ -133,7 +134,7 @@ class OffsetNetwork(FakeNetwork):
 
 @pytest.mark.parametrize("mode", ["on", "off", "auto"])
 def test_icp_refines_the_network_pose_unless_it_is_off(tmp_path, mode):
-    from dclpose.service.pipeline import IcpConfig
+    from dclpose.runtime.pipeline import IcpConfig
 
     app, engine = make_client(tmp_path, network=OffsetNetwork(), icp=IcpConfig(mode))
     with TestClient(app) as c:
@@ -539,13 +540,20 @@ def test_metrics_expose_requests_batches_and_errors(client):
     client.get("/v1/objects/42")
     r = client.get("/metrics")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain; version=0.0.4")
-    text = r.text
-    assert 'pose_http_requests_total{route="/v1/pose",method="POST",status="200"} 1' in text
-    assert 'pose_http_requests_total{route="/v1/objects/{object_id}",method="GET",status="404"} 1' in text
-    assert 'pose_errors_total{type="unknown_object"} 1' in text
-    assert 'pose_batch_size_bucket{le="1"} 1' in text and "pose_queue_wait_seconds_count 1" in text
-    assert 'pose_http_request_duration_seconds_bucket{route="/v1/pose",le="+Inf"} 1' in text
-    assert 'pose_targets_total{outcome="ok"} 1' in text
+    # parsed: prometheus_client writes labels sorted by name (0.26) and numbers as floats (1.0, le="1.0")
+    samples = {(s.name, tuple(sorted(s.labels.items()))): s.value
+               for family in text_string_to_metric_families(r.text) for s in family.samples}
+
+    def value(name, **labels):
+        return samples.get((name, tuple(sorted(labels.items()))))
+
+    assert value("pose_http_requests_total", route="/v1/pose", method="POST", status="200") == 1
+    assert value("pose_http_requests_total", route="/v1/objects/{object_id}", method="GET", status="404") == 1
+    assert value("pose_errors_total", type="unknown_object") == 1
+    assert value("pose_batch_size_bucket", le="1.0") == 1 and value("pose_queue_wait_seconds_count") == 1
+    assert value("pose_http_request_duration_seconds_bucket", route="/v1/pose", le="+Inf") == 1
+    assert value("pose_targets_total", outcome="ok") == 1
+    assert not any(name.endswith("_created") for name, _ in samples)
 
 
 def test_openapi_documents_both_body_forms_and_problems(client):

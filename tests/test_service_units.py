@@ -13,11 +13,11 @@ from dclpose.core.imageio import encode_depth, encode_rgb
 from dclpose.core.obj import parse_obj
 from dclpose.service.__main__ import build_settings, parse_args
 from dclpose.service.batcher import BatcherStopped, MicroBatcher, QueueFull
-from dclpose.service.inputs import sniff
+from dclpose.runtime.frames import sniff
 from dclpose.service.logs import JsonFormatter, RequestIdFilter, request_id_var
 from dclpose.service.metrics import Counter, Histogram, Metrics
-from dclpose.service.pipeline import fit_score
-from dclpose.service.problems import ProblemError
+from dclpose.runtime.pipeline import fit_score
+from dclpose.service.problems import PoseError, ProblemError
 from dclpose.service.settings import Settings, available_cpus
 
 
@@ -113,14 +113,15 @@ def test_counter_and_histogram_render_the_text_format():
     c = Counter("x_total", "things", ("kind",))
     c.inc(kind='a"b')
     c.inc(2, kind='a"b')
-    assert c.render() == ["# HELP x_total things", "# TYPE x_total counter", 'x_total{kind="a\\"b"} 3']
+    assert c.render() == ["# HELP x_total things", "# TYPE x_total counter", 'x_total{kind="a\\"b"} 3.0']
+    assert c.value(kind='a"b') == 3
     h = Histogram("lat_seconds", "latency", (0.1, 1.0))
     for v in (0.05, 0.5, 5.0):
         h.observe(v)
     lines = h.render()
-    assert 'lat_seconds_bucket{le="0.1"} 1' in lines and 'lat_seconds_bucket{le="1"} 2' in lines
-    assert 'lat_seconds_bucket{le="+Inf"} 3' in lines and "lat_seconds_count 3" in lines
-    assert "lat_seconds_sum 5.55" in lines
+    assert 'lat_seconds_bucket{le="0.1"} 1.0' in lines and 'lat_seconds_bucket{le="1.0"} 2.0' in lines
+    assert 'lat_seconds_bucket{le="+Inf"} 3.0' in lines and "lat_seconds_count 3.0" in lines
+    assert "lat_seconds_sum 5.55" in lines and h.count() == 3
     with pytest.raises(ValueError):
         c.inc(other="x")
 
@@ -129,6 +130,15 @@ def test_metrics_render_every_family_once():
     text = Metrics().render()
     for name in ("pose_http_requests_total", "pose_batch_size", "pose_queue_wait_seconds", "pose_errors_total"):
         assert text.count(f"# TYPE {name} ") == 1
+
+
+def test_each_app_counts_in_its_own_registry():
+    a, b = Metrics(), Metrics()  # a second app in the same process registers the same names again
+    a.targets.inc(outcome="ok")
+    a.queue_depth.set(4)
+    assert a.targets.value(outcome="ok") == 1 and b.targets.value(outcome="ok") == 0
+    assert "pose_queue_depth 4.0" in a.render() and "pose_queue_depth 0.0" in b.render()
+    assert "_created" not in a.render()
 
 
 # ----------------------------------------------------------------------------- settings, CLI, logs
@@ -188,7 +198,7 @@ def test_sniff_reads_png_and_jpeg_headers_without_decoding():
     jpg = sniff(encode_rgb(np.zeros((9, 11, 3), np.uint8), ".jpg"), "rgb")
     assert (jpg.format, jpg.width, jpg.height, jpg.bit_depth) == ("jpeg", 11, 9, 8)
     for bad in (b"", b"GIF89a....", b"\x89PNG\r\n\x1a\n\0\0"):
-        with pytest.raises(ProblemError) as err:
+        with pytest.raises(PoseError) as err:
             sniff(bad, "rgb")
         assert err.value.kind == "corrupt_image"
 
@@ -218,7 +228,7 @@ def test_the_user_doc_lists_every_problem_code():
 
 
 def test_session_options_spinning_follows_the_setting():
-    from dclpose.service.network import session_options
+    from dclpose.runtime.network import session_options
     from dclpose.service.settings import Settings
 
     assert Settings().ort_spinning is False  # the default measured best on 2 cores (docs/BENCHMARKS.md)

@@ -160,3 +160,14 @@ def test_the_diameter_search_stops_at_its_cpu_budget():
         max_pairwise_distance(p, max_cpu_s=-1.0)
     small = p[::100]
     assert max_pairwise_distance(small, max_cpu_s=60.0) == cdist_max(small)
+
+
+def test_nearest_other_distances_equals_the_brute_force_loop():
+    from dclpose.core.spatial import nearest_other_distances
+
+    rng = np.random.default_rng(5)
+    p = rng.normal(size=(300, 3)) * 0.05 + 10.0  # far from the origin: where the expanded form cancels
+    expect = np.array([min(np.linalg.norm(p[i] - p[j]) for j in range(len(p)) if j != i) for i in range(len(p))])
+    got = nearest_other_distances(p, chunk_elements=1000)
+    assert np.allclose(got, expect, rtol=0, atol=1e-12)
+    assert nearest_other_distances(np.array([[0.0, 0, 0], [0, 0, 0], [1, 0, 0]]))[0] == 0.0  # duplicates

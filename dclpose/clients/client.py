@@ -27,13 +27,20 @@ service's logs tie the attempts together. Failures raise ``PoseServiceError`` (p
 fields: ``status``, ``code``, ``detail``, ``request_id``); transport failures after the last
 attempt raise its subclass ``PoseConnectionError`` (``status`` None, ``code`` ``connection_error``
 or ``timeout``).
+
+The wire format is ``dclpose.api.models``, the same pydantic models the service validates with and
+documents (OpenAPI, docs/API.md): the JSON ``request`` part is built as an ``api.FrameSpec`` (so an
+argument the contract refuses is a ``ValueError`` here, before anything is sent), and every answer is
+validated as its ``api`` model (``PoseResponse``, ``ObjectInfo``, ``ObjectList``, ``ObjectOnboarded``,
+``Problem``) before the client's own classes below are built from it: they add metres, numpy arrays and
+the retry bookkeeping, and hold no field list of their own. A 200 answer that does not match its model
+raises ``PoseServiceError`` with code ``invalid_answer`` (not retried).
 """
 
 from __future__ import annotations
 
 import asyncio
 import io
-import json
 import random
 import time
 import uuid
@@ -43,15 +50,17 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import httpx
 import numpy as np
+from pydantic import ValidationError
 
+from dclpose.api import models as api
 from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
+from dclpose.core.units import MM_PER_M  # noqa: F401 (also re-exported here)
 
 __all__ = [
     "RetryPolicy", "PoseTarget", "PoseWarning", "Problem", "TargetPose", "PoseAnswer", "ObjectInfo",
     "PoseServiceError", "PoseConnectionError", "PoseClient", "AsyncPoseClient", "new_request_id",
 ]
 
-MM_PER_M = 1000.0
 DEFAULT_TIMEOUT = httpx.Timeout(30.0, connect=5.0)
 NPY_MAGIC = b"\x93NUMPY"
 
@@ -124,10 +133,14 @@ class Problem:
     instance: str | None = None
 
     @classmethod
+    def from_model(cls, p: api.Problem) -> "Problem":
+        return cls(status=p.status, code=p.code, title=p.title, detail=p.detail, field=p.field,
+                   request_id=p.request_id, instance=p.instance)
+
+    @classmethod
     def from_json(cls, d: Mapping) -> "Problem":
-        code = d.get("code") or str(d.get("type", "")).rsplit("/", 1)[-1] or "unknown"
-        return cls(status=d.get("status"), code=code, title=d.get("title") or "", detail=d.get("detail") or "",
-                   field=d.get("field"), request_id=d.get("request_id"), instance=d.get("instance"))
+        """Returns the problem of a problem+json document (pydantic ValidationError if it is not one)."""
+        return cls.from_model(api.Problem.model_validate(d))
 
     def to_json(self) -> dict:
         return {"status": self.status, "code": self.code, "title": self.title, "detail": self.detail,
@@ -164,8 +177,11 @@ class PoseServiceError(Exception):
                 body = resp.json()
             except ValueError:
                 body = None
-        if isinstance(body, dict) and ("code" in body or "type" in body):
-            p = Problem.from_json(body)
+        try:  # an answer that is not an api.Problem document is reported as a plain HTTP error
+            p = Problem.from_json(body) if isinstance(body, dict) else None
+        except ValidationError:
+            p = None
+        if p is not None:
             return cls(resp.status_code, p.code, p.detail or p.title, p.request_id or rid, p.field, retry_after,
                        p.title)
         text = resp.text[:300].strip() if resp.content else ""
@@ -205,14 +221,23 @@ def parse_retry_after(value: str | None) -> float | None:
 
 
 # ----------------------------------------------------------------------------- answers
+# Built from validated dclpose.api models: the field names, types and literals are the api's.
 @dataclass(frozen=True)
 class PoseWarning:
     code: str
     message: str
 
+    @classmethod
+    def from_model(cls, w: api.Warning_) -> "PoseWarning":
+        return cls(w.code, w.message)
 
-def _warnings(d: Mapping) -> tuple[PoseWarning, ...]:
-    return tuple(PoseWarning(w.get("code", ""), w.get("message", "")) for w in d.get("warnings") or ())
+
+def _warnings(ws: Iterable[api.Warning_]) -> tuple[PoseWarning, ...]:
+    return tuple(PoseWarning.from_model(w) for w in ws)
+
+
+def _array(values, shape: tuple[int, ...], scale: float = 1.0) -> np.ndarray | None:
+    return None if values is None else np.asarray(values, np.float64).reshape(shape) * scale
 
 
 @dataclass(frozen=True, eq=False)
@@ -236,20 +261,25 @@ class TargetPose:
         return self.error is None and self.R is not None
 
     @classmethod
+    def from_model(cls, m: api.TargetPose) -> "TargetPose":
+        to_m = 1.0 / MM_PER_M if m.t_unit == "mm" else 1.0
+        thr = m.fit_threshold_mm
+        return cls(object_id=m.object_id, mask=m.mask, R=_array(m.R, (3, 3)), t_m=_array(m.t, (3,), to_m),
+                   quat_wxyz=_array(m.quat_wxyz, (4,)), confidence=m.confidence, fit_score=m.fit_score,
+                   fit_threshold_m=None if thr is None else thr / MM_PER_M, n_points=m.n_points,
+                   warnings=_warnings(m.warnings), error=None if m.error is None else Problem.from_model(m.error))
+
+    @classmethod
     def from_json(cls, d: Mapping) -> "TargetPose":
-        unit = d.get("t_unit", "m")
-        if unit not in ("m", "mm"):
-            raise ValueError(f"unknown t_unit {unit!r} in the answer")
-        scale = 1.0 / MM_PER_M if unit == "mm" else 1.0
-        R = None if d.get("R") is None else np.asarray(d["R"], np.float64).reshape(3, 3)
-        t = None if d.get("t") is None else np.asarray(d["t"], np.float64).reshape(3) * scale
-        q = None if d.get("quat_wxyz") is None else np.asarray(d["quat_wxyz"], np.float64).reshape(4)
-        thr = d.get("fit_threshold_mm")
-        return cls(object_id=int(d["object_id"]), mask=str(d.get("mask", "")), R=R, t_m=t, quat_wxyz=q,
-                   confidence=d.get("confidence"), fit_score=d.get("fit_score"),
-                   fit_threshold_m=None if thr is None else thr / MM_PER_M, n_points=d.get("n_points"),
-                   warnings=_warnings(d),
-                   error=None if d.get("error") is None else Problem.from_json(d["error"]))
+        """Returns one result of a pose answer (pydantic ValidationError if it is not an api.TargetPose)."""
+        return cls.from_model(api.TargetPose.model_validate(d))
+
+
+class _PoseBody(api.PoseResponse):
+    """``api.PoseResponse`` as the client reads it: ``timing_ms`` keeps whichever stages its producer
+    timed (the service's ``api.Timing``; the Ray engine's answers have ``read`` and no ``queue``)."""
+
+    timing_ms: dict[str, float]
 
 
 @dataclass(frozen=True, eq=False)
@@ -267,9 +297,10 @@ class PoseAnswer:
 
     @classmethod
     def from_json(cls, d: Mapping, attempts: int = 1, elapsed_s: float = 0.0) -> "PoseAnswer":
-        return cls(request_id=str(d.get("request_id", "")), model_version=str(d.get("model_version", "")),
-                   results=[TargetPose.from_json(r) for r in d.get("results", [])],
-                   timing_ms={k: float(v) for k, v in (d.get("timing_ms") or {}).items()},
+        """Returns the answer of a pose body (pydantic ValidationError if it is not an api.PoseResponse)."""
+        m = _PoseBody.model_validate(d)
+        return cls(request_id=m.request_id, model_version=m.model_version,
+                   results=[TargetPose.from_model(r) for r in m.results], timing_ms=dict(m.timing_ms),
                    raw=dict(d), attempts=attempts, elapsed_s=elapsed_s)
 
 
@@ -292,14 +323,41 @@ class ObjectInfo:
     raw: dict = field(default_factory=dict, repr=False)
 
     @classmethod
+    def from_model(cls, m: api.ObjectInfo, raw: Mapping | None = None) -> "ObjectInfo":
+        return cls(object_id=m.object_id, diameter_m=m.diameter_mm / MM_PER_M, symmetric=m.symmetric,
+                   continuous_symmetry=m.continuous_symmetry,
+                   symmetries=None if m.symmetries is None else m.symmetries.model_dump(mode="json"),
+                   n_symmetry_transforms=m.n_symmetry_transforms, n_points=m.n_points, source=m.source,
+                   cache_status=m.cache_status, available=m.available, mesh_sha256=m.mesh_sha256,
+                   warnings=_warnings(getattr(m, "warnings", ())),
+                   raw=dict(raw) if raw is not None else m.model_dump(mode="json"))
+
+    @classmethod
     def from_json(cls, d: Mapping) -> "ObjectInfo":
-        return cls(object_id=int(d["object_id"]), diameter_m=float(d["diameter_mm"]) / MM_PER_M,
-                   symmetric=bool(d["symmetric"]), continuous_symmetry=bool(d["continuous_symmetry"]),
-                   symmetries=d.get("symmetries"), n_symmetry_transforms=int(d["n_symmetry_transforms"]),
-                   n_points=int(d["n_points"]), source=str(d["source"]), cache_status=str(d["cache_status"]),
-                   available=bool(d["available"]), mesh_sha256=d.get("mesh_sha256"),
-                   warnings=_warnings(d),
-                   raw=dict(d))
+        """Returns a catalogue entry (``api.ObjectOnboarded``: an ``api.ObjectInfo``, with its onboarding
+        warnings where it has them); pydantic ValidationError if it is not one."""
+        return cls.from_model(api.ObjectOnboarded.model_validate(d), d)
+
+
+def _object_list(d: Mapping) -> list[ObjectInfo]:
+    m = api.ObjectList.model_validate(d)
+    return [ObjectInfo.from_model(o, raw) for o, raw in zip(m.objects, d["objects"])]
+
+
+def _read(build, resp: httpx.Response, attempts: int = 1):
+    """Returns build(JSON body) of a successful answer, build validating it as its api model;
+    PoseServiceError ``invalid_answer`` if the body is not one (a service speaking another version of
+    the contract, or something else answering at its URL)."""
+    try:
+        return build(resp.json())
+    except ValidationError as err:
+        first = err.errors()[0] if err.errors() else {}
+        where = ".".join(str(x) for x in first.get("loc", ())) or "the body"
+        detail = f"the answer is not a valid {err.title}: {where}: {first.get('msg', err)}"
+    except ValueError as err:  # not JSON
+        detail = f"the answer is not JSON: {err}"
+    rid = resp.headers.get("x-request-id") or resp.request.headers.get("x-request-id")
+    raise PoseServiceError(resp.status_code, "invalid_answer", detail, rid, attempts=attempts)
 
 
 # ----------------------------------------------------------------------------- requests
@@ -391,12 +449,26 @@ def _rgb_part(rgb, rgb_format: str) -> tuple:
     return ("rgb" + ext, encode_rgb(a, ext), kind)
 
 
+def build_frame_spec(K, depth_unit: str, targets: Sequence[api.Target], *, depth_scale_mm: float | None = None,
+                     crop_offset_xy: Sequence[float] | None = None, seed: int = 0, partial: bool = False,
+                     t_unit: str = "m") -> api.FrameSpec:
+    """Returns the ``request`` part of POST /v1/pose as the api model (pydantic ValidationError, a
+    ValueError, for anything the contract refuses: an unknown t_unit, a negative seed, ...)."""
+    spec = {"K": _check_K(K), "depth_unit": depth_unit, "targets": list(targets),
+            "options": api.Options(t_unit=t_unit, seed=seed, partial=partial)}
+    if depth_scale_mm is not None:
+        spec["depth_scale_mm"] = depth_scale_mm
+    if crop_offset_xy is not None:
+        spec["crop_offset_xy"] = tuple(float(x) for x in crop_offset_xy)
+    return api.FrameSpec(**spec)
+
+
 def build_pose_request(rgb, depth, K, targets: Iterable, *, depth_scale_mm: float | None = None,
                        masks: Mapping[str, Any] | None = None, crop_offset_xy: Sequence[float] | None = None,
                        seed: int = 0, partial: bool = False, t_unit: str = "m", rgb_format: str = ".png") -> dict:
-    """Returns the httpx ``files`` of one multipart POST /v1/pose (checks shapes and units first)."""
-    if t_unit not in ("m", "mm"):
-        raise ValueError(f"t_unit must be 'm' or 'mm', got {t_unit!r}")
+    """Returns the httpx ``files`` of one multipart POST /v1/pose (checks shapes and units first; the
+    ``request`` part is ``build_frame_spec``'s ``api.FrameSpec``, as JSON)."""
+    options = api.Options(t_unit=t_unit, seed=seed, partial=partial)  # refuses a bad option before any encoding
     unit, scale, depth_file = _depth_part(depth, depth_scale_mm)
     spec_targets, mask_files = [], {}
     for i, t in enumerate(_as_target(x) for x in targets):
@@ -414,17 +486,14 @@ def build_pose_request(rgb, depth, K, targets: Iterable, *, depth_scale_mm: floa
         entry = {"object_id": int(t.object_id), "mask": name}
         if t.bbox_xywh is not None:
             entry["bbox_xywh"] = [float(x) for x in t.bbox_xywh]
-        spec_targets.append(entry)
+        spec_targets.append(api.Target(**entry))
     if not spec_targets:
         raise ValueError("pose needs at least one target")
-    spec = {"K": _check_K(K), "depth_unit": unit, "targets": spec_targets,
-            "options": {"t_unit": t_unit, "seed": int(seed), "partial": bool(partial)}}
-    if scale is not None:
-        spec["depth_scale_mm"] = scale
-    if crop_offset_xy is not None:
-        spec["crop_offset_xy"] = [float(crop_offset_xy[0]), float(crop_offset_xy[1])]
-    files = {"request": (None, json.dumps(spec), "application/json"), "rgb": _rgb_part(rgb, rgb_format),
-             "depth": depth_file}
+    spec = build_frame_spec(K, unit, spec_targets, depth_scale_mm=scale, crop_offset_xy=crop_offset_xy,
+                            seed=options.seed, partial=options.partial, t_unit=options.t_unit)
+    # exclude_unset: only what was given goes on the wire (the service applies its own defaults)
+    files = {"request": (None, spec.model_dump_json(exclude_unset=True), "application/json"),
+             "rgb": _rgb_part(rgb, rgb_format), "depth": depth_file}
     for name, data in mask_files.items():
         files[name] = (f"{name}.png", data, "image/png")
     return files
@@ -444,8 +513,8 @@ def _onboard_parts(mesh, mesh_unit: str, object_id: int | None, symmetries: Mapp
     form = {"mesh_unit": mesh_unit}
     if object_id is not None:
         form["object_id"] = str(int(object_id))
-    if symmetries is not None:
-        form["symmetries"] = json.dumps(symmetries)
+    if symmetries is not None:  # api.SymmetrySpec: a misspelt key is a ValueError here, not a 422 later
+        form["symmetries"] = api.SymmetrySpec.model_validate(symmetries).model_dump_json(exclude_unset=True)
     return form, {"mesh": (filename, data, "application/octet-stream")}
 
 
@@ -549,17 +618,17 @@ class PoseClient(_Base):
                                    crop_offset_xy=crop_offset_xy, seed=seed, partial=partial, t_unit=t_unit,
                                    rgb_format=rgb_format)
         resp, attempts, elapsed = self._call("POST", "/v1/pose", files=files, request_id=request_id)
-        return PoseAnswer.from_json(resp.json(), attempts, elapsed)
+        return _read(lambda d: PoseAnswer.from_json(d, attempts, elapsed), resp, attempts)
 
     def objects(self) -> list[ObjectInfo]:
         """Returns the catalogue (``GET /v1/objects``)."""
         resp, _, _ = self._call("GET", "/v1/objects")
-        return [ObjectInfo.from_json(o) for o in resp.json()["objects"]]
+        return _read(_object_list, resp)
 
     def object(self, object_id: int) -> ObjectInfo:
         """Returns one object (``GET /v1/objects/{id}``); PoseServiceError 404 unknown_object if absent."""
         resp, _, _ = self._call("GET", f"/v1/objects/{int(object_id)}")
-        return ObjectInfo.from_json(resp.json())
+        return _read(ObjectInfo.from_json, resp)
 
     def onboard(self, mesh, mesh_unit: str, object_id: int | None = None, symmetries: Mapping | None = None,
                 filename: str | None = None) -> ObjectInfo:
@@ -573,7 +642,7 @@ class PoseClient(_Base):
         """
         form, files = _onboard_parts(mesh, mesh_unit, object_id, symmetries, filename)
         resp, _, _ = self._call("POST", "/v1/objects", ok=(201,), idempotent=False, data=form, files=files)
-        return ObjectInfo.from_json(resp.json())
+        return _read(ObjectInfo.from_json, resp)
 
     def live(self) -> bool:
         """Returns True if ``/livez`` answers 200 (False on any failure; never retried)."""
@@ -646,21 +715,21 @@ class AsyncPoseClient(_Base):
                                    crop_offset_xy=crop_offset_xy, seed=seed, partial=partial, t_unit=t_unit,
                                    rgb_format=rgb_format)
         resp, attempts, elapsed = await self._call("POST", "/v1/pose", files=files, request_id=request_id)
-        return PoseAnswer.from_json(resp.json(), attempts, elapsed)
+        return _read(lambda d: PoseAnswer.from_json(d, attempts, elapsed), resp, attempts)
 
     async def objects(self) -> list[ObjectInfo]:
         resp, _, _ = await self._call("GET", "/v1/objects")
-        return [ObjectInfo.from_json(o) for o in resp.json()["objects"]]
+        return _read(_object_list, resp)
 
     async def object(self, object_id: int) -> ObjectInfo:
         resp, _, _ = await self._call("GET", f"/v1/objects/{int(object_id)}")
-        return ObjectInfo.from_json(resp.json())
+        return _read(ObjectInfo.from_json, resp)
 
     async def onboard(self, mesh, mesh_unit: str, object_id: int | None = None, symmetries: Mapping | None = None,
                       filename: str | None = None) -> ObjectInfo:
         form, files = _onboard_parts(mesh, mesh_unit, object_id, symmetries, filename)
         resp, _, _ = await self._call("POST", "/v1/objects", ok=(201,), idempotent=False, data=form, files=files)
-        return ObjectInfo.from_json(resp.json())
+        return _read(ObjectInfo.from_json, resp)
 
     async def live(self) -> bool:
         try:

@@ -6,18 +6,17 @@ Same inputs, same math, same outputs as ``--engine http``:
 - the plan comes from ``dclpose.clients.sources`` and the resume logic from ``dclpose.clients.batch`` /
   ``dclpose.clients.journal`` (images already in the journal are skipped, a half-written journal line
   is dropped, missing CSV rows are restored, nothing is duplicated);
-- each worker builds the request exactly as the HTTP client does
-  (``dclpose.clients.client.build_pose_request`` on the files' bytes), parses and decodes it with the
-  service's own functions (``dclpose.service.inputs.parse_spec`` / ``decode_frame``), and runs the
-  service's pipeline: ``dclpose.service.pipeline.prepare_target`` (which calls
-  ``dclpose.core.preprocess.preprocess_crop``), ``run_network`` on ``dclpose.service.network.OrtNetwork``
-  (the pose graph with the cached object features, loaded by ``dclpose.service.loader``) and
-  ``finish_target`` (de-normalisation, the ICP refinement, fit score, warnings). The answer body has
-  the service's ``PoseResponse`` shape, so ``dclpose.clients.batch`` turns it into the same CSV rows and
-  journal records. The ICP follows ``POSE_ICP`` in the driver's environment (the service's default,
-  ``on``, without it), with each object's ICP model built once per worker from the mesh in
-  ``<model-dir>/models`` (the copy the export writes and the service reads by default), else from
-  its cached points, as the service does.
+- each worker reads the files' bytes (what the HTTP client sends), checks the frame spec with the
+  API's own model (``dclpose.api.models.FrameSpec``) and runs the runtime the service runs
+  (``dclpose.runtime``): the same checks and decoding (``PoseRuntime.decode``), then
+  ``PoseRuntime.estimate_frame`` (preprocessing, the pose graph with the cached object features,
+  de-normalisation, the ICP refinement, fit score, warnings), opened by
+  ``dclpose.runtime.loading.open_model`` under the same defaults (``RuntimeConfig``, the driver's
+  ``POSE_*`` variables). The answer body has the service's ``PoseResponse`` shape, so
+  ``dclpose.clients.batch`` turns it into the same CSV rows and journal records. The ICP follows
+  ``POSE_ICP`` in the driver's environment (the runtime's default, ``on``, without it), with each
+  object's ICP model built once per worker from the mesh in ``<model-dir>/models`` (the copy the
+  export writes and the service reads by default), else from its cached points, as the service does.
 
 What differs from the HTTP path, in the journal (``results.jsonl``): ``url`` is null and
 ``engine`` is ``"ray"`` (HTTP records have no ``engine`` key); ``worker`` names the worker
@@ -51,7 +50,7 @@ import time
 import traceback
 import uuid
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -59,7 +58,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dclpose.clients.batch import BatchConfig, Outcome, Stats, _record, _without, jobs_to_run, overlay_writer
-from dclpose.clients.client import PoseAnswer, PoseServiceError, PoseTarget, build_pose_request
+from dclpose.clients.client import PoseAnswer, PoseServiceError
 from dclpose.clients.journal import ResultJournal
 from dclpose.clients.sources import FrameJob, Plan
 from dclpose.core.artifacts import read_manifest, verify_files
@@ -130,102 +129,85 @@ def _error(status: int | None, code: str, detail: str, request_id: str | None = 
 
 
 class PoseWorkerState:
-    """One worker's network and object catalogue, loaded as the service loads them."""
+    """One worker's runtime (``dclpose.runtime``: the network and object catalogue, opened as the
+    service opens them, under the service's defaults)."""
 
     def __init__(self, model_dir, threads: int = 1, pose_variant: str = "fp32", seed: int = 0,
                  icp: str | None = None):
-        from dclpose.service.catalog import ObjectCatalog
-        from dclpose.service.engine import EngineConfig
-        from dclpose.service.loader import load_export_objects, load_network
-        from dclpose.service.pipeline import IcpConfig
+        from dclpose.runtime.config import IcpConfig, RuntimeSettings
+        from dclpose.runtime.estimator import PoseRuntime
+        from dclpose.runtime.loading import open_model
+        from dclpose.runtime.sessions import SessionConfig
 
-        manifest = read_manifest(model_dir)
-        verify_files(manifest)
-        self.network = load_network(manifest, pose_variant, threads)
-        cache = FeatureCache(manifest.path(manifest.features_dir), manifest.encoder_sha256, self.network.encode,
-                             manifest.n_model, manifest.sampling_seed)
+        base = RuntimeSettings(_env_file=None).runtime_config()  # the driver's POSE_* and the defaults
+        config = replace(base, session=SessionConfig(threads, base.session.spinning), pose_variant=pose_variant,
+                         icp=IcpConfig(icp_mode(icp)))
         # No models folder: features are verified (encoder, sampling, checksum), never rebuilt on a worker;
         # the folder's copy of the meshes is read for the ICP models only.
-        self.catalog = ObjectCatalog(load_export_objects(manifest, cache, None,
-                                                         icp_models_dir=Path(manifest.root) / "models"))
-        # the service's defaults: warning limits, image and target limits, ICP
-        self.config = EngineConfig(icp=IcpConfig(icp_mode(icp)))
-        if self.config.icp.mode != "off":
-            for e in self.catalog.entries():
-                e.icp_model()  # once per object and worker, as the service does at load
+        opened = open_model(Path(model_dir), config, icp_models_dir=Path(model_dir) / "models")
+        self.runtime = PoseRuntime(opened.network, opened.catalog, config)
+        self.runtime.warm_icp()  # once per object and worker, as the service does at load
         self.seed = int(seed)
-        self.network.warm_up((1,))
+        opened.network.warm_up((1,))
 
     def estimate(self, row: dict) -> dict:
         """Returns {"body": PoseResponse-shaped dict} or {"error": ..., "transient": bool}, plus wall_s."""
-        from dclpose.service.inputs import decode_frame, parse_spec
-        from dclpose.service.pipeline import Prepared, finish_target, prepare_target, run_network
-        from dclpose.service.problems import PROBLEMS, ProblemError, problem_body
+        from pydantic import ValidationError
+
+        from dclpose.api.models import FrameSpec
+        from dclpose.runtime.errors import PoseError
+        from dclpose.runtime.estimator import TargetFailure
+        from dclpose.runtime.frames import NPY_MAGIC, validation_problem
 
         t_start = time.perf_counter()
         rid = f"ray-{row['scene_id']}-{row['im_id']}-{uuid.uuid4().hex[:8]}"
-        try:  # the files' bytes, as the HTTP path sends them
+        try:  # the files' bytes, as the HTTP client sends them
             rgb, depth = Path(row["rgb"]).read_bytes(), Path(row["depth"]).read_bytes()
-            targets = [PoseTarget(o, Path(m).read_bytes()) for o, m in row["targets"]]
+            masks = {f"mask_{i}": Path(m).read_bytes() for i, (_, m) in enumerate(row["targets"])}
         except OSError as err:  # may appear later: not journaled, a rerun retries it
             return {**_error(None, "input_error", str(err), rid, transient=True),
                     "wall_s": time.perf_counter() - t_start}
         t_read = time.perf_counter()
-        try:  # the request the HTTP client would send ...
-            files = build_pose_request(rgb, depth, row["K"], targets, depth_scale_mm=row["depth_scale_mm"],
-                                       seed=self.seed, partial=True, t_unit="mm")
-        except ValueError as err:
-            return {**_error(None, "bad_input", str(err), rid), "wall_s": time.perf_counter() - t_start}
-        try:  # ... handled as the service handles it (service.routes.pose + Engine.estimate)
-            spec = parse_spec(files["request"][1])
-            masks = {name: part[1] for name, part in files.items() if name not in ("request", "rgb", "depth")}
-            if len(spec.targets) > self.config.max_targets:
-                raise ProblemError("validation_error", f"{len(spec.targets)} targets is over the limit of "
-                                   f"{self.config.max_targets}", "targets")
-            for i, t in enumerate(spec.targets):
-                self.catalog.usable(t.object_id, f"targets[{i}].object_id")
+        npy = depth.startswith(NPY_MAGIC)
+        spec_json = {"K": [float(x) for x in row["K"]], "depth_unit": "m" if npy else "scaled",
+                     "targets": [{"object_id": int(o), "mask": f"mask_{i}"} for i, (o, _) in enumerate(row["targets"])],
+                     "options": {"t_unit": "mm", "seed": self.seed, "partial": True}}
+        if not npy:
+            spec_json["depth_scale_mm"] = float(row["depth_scale_mm"])
+        try:  # the frame spec the HTTP client sends, checked by the same model
+            spec = FrameSpec.model_validate(spec_json)
+        except ValidationError as err:
+            e = validation_problem(err)
+            return {**_error(None, e.kind, e.detail, rid, e.field), "wall_s": time.perf_counter() - t_start}
+        try:  # ... run as the service runs it (the runtime's checks, decoding and estimate_frame)
+            self.runtime.check_targets(spec)
             t0 = time.perf_counter()
-            frame = decode_frame(spec, files["rgb"][1], files["depth"][1], masks, self.config.max_image_pixels)
+            frame = self.runtime.decode(spec, rgb, depth, masks)
             t1 = time.perf_counter()
-            prepared = []
-            for i, t in enumerate(spec.targets):
-                entry = self.catalog.usable(t.object_id, f"targets[{i}].object_id")
-                try:
-                    prepared.append(prepare_target(frame, i, entry, self.network.n_obs, spec.options.seed,
-                                                   self.config.limits))
-                except ProblemError as err:  # partial=True: the target fails, not the frame
-                    prepared.append(err)
-            t2 = time.perf_counter()
-            jobs = [p for p in prepared if isinstance(p, Prepared)]
-            outputs = run_network(self.network, jobs) if jobs else []
-            t3 = time.perf_counter()
-            by_index = {p.index: o for p, o in zip(jobs, outputs)}
-            results = []
-            for i, p in enumerate(prepared):
-                t = spec.targets[i]
-                if isinstance(p, ProblemError):
-                    results.append({"object_id": t.object_id, "mask": t.mask, "t_unit": spec.options.t_unit,
-                                    "error": problem_body(p.kind, p.detail, INSTANCE, rid, p.field)})
-                else:
-                    results.append(finish_target(p, by_index[i], spec.options.t_unit, t.mask, self.config.limits,
-                                                 self.config.icp))
+            res = self.runtime.estimate_frame(frame)
             t4 = time.perf_counter()
-        except ProblemError as err:  # what the service answers with a problem+json for the whole frame
-            return {**_error(PROBLEMS[err.kind].status, err.kind, err.detail, rid, err.field),
-                    "wall_s": time.perf_counter() - t_start}
-        timing = {"read": (t_read - t_start) * 1e3, "decode": (t1 - t0) * 1e3, "preprocess": (t2 - t1) * 1e3,
-                  "inference": (t3 - t2) * 1e3, "postprocess": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
-        body = {"request_id": rid, "model_version": self.network.model_version, "results": results,
+        except PoseError as err:  # what the service answers with an error for the whole frame
+            return {**_error(None, err.kind, err.detail, rid, err.field), "wall_s": time.perf_counter() - t_start}
+        results = []
+        for i, r in enumerate(res.results):
+            if isinstance(r, TargetFailure):
+                t = spec.targets[i]
+                results.append({"object_id": t.object_id, "mask": t.mask, "t_unit": spec.options.t_unit,
+                                "error": {**r.error.to_dict(), "instance": INSTANCE, "request_id": rid}})
+            else:
+                results.append(r)
+        timing = {"read": (t_read - t_start) * 1e3, "decode": (t1 - t0) * 1e3, **res.timing_ms,
+                  "total": (t4 - t0) * 1e3}
+        body = {"request_id": rid, "model_version": self.runtime.model_version, "results": results,
                 "timing_ms": {k: round(v, 3) for k, v in timing.items()}}
         return {"body": body, "wall_s": time.perf_counter() - t_start}
 
 
 def icp_mode(mode: str | None = None) -> str:
-    """Returns the ICP mode: the given one, else POSE_ICP from the environment, else the service's default."""
-    from dclpose.service.pipeline import ICP_MODES
-    from dclpose.service.settings import Settings
+    """Returns the ICP mode: the given one, else POSE_ICP from the environment, else the runtime's default."""
+    from dclpose.runtime.config import ICP_MODES, RuntimeConfig
 
-    mode = mode or os.environ.get("POSE_ICP") or Settings.model_fields["icp"].default
+    mode = mode or os.environ.get("POSE_ICP") or RuntimeConfig().icp.mode
     if mode not in ICP_MODES:
         raise ValueError(f"POSE_ICP must be one of {', '.join(ICP_MODES)}, got {mode!r}")
     return mode

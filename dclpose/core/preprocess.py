@@ -30,6 +30,19 @@ class PreprocessError(ValueError):
         self.kind = kind
 
 
+class PreprocessWarning(str):
+    """A note of ``preprocess_crop``: the message for people (the str itself) and a stable ``code``
+    (``few_points``: fewer valid points than the network samples, some resampled; ``depth_outliers``:
+    over 10 % of the masked points dropped as far from the median). Drivers key on the code."""
+
+    code: str
+
+    def __new__(cls, code: str, message: str):
+        obj = super().__new__(cls, message)
+        obj.code = code
+        return obj
+
+
 @dataclass(frozen=True)
 class ObservedCloud:
     """Network inputs for one target plus what is needed to undo the normalisation.
@@ -41,7 +54,7 @@ class ObservedCloud:
         scale_m: the object's diameter in metres.
         n_valid: masked pixels with valid depth that survived the outlier filter.
         pixels_vu: (N, 2) int (row, column) in the crop of each sampled point.
-        warnings: human-readable notes (few points, points dropped as outliers).
+        warnings: PreprocessWarning notes (str messages with a ``code``: few points, depth outliers).
     """
 
     points_norm: np.ndarray
@@ -50,7 +63,7 @@ class ObservedCloud:
     scale_m: float
     n_valid: int
     pixels_vu: np.ndarray
-    warnings: tuple[str, ...] = field(default=())
+    warnings: tuple[PreprocessWarning, ...] = field(default=())
 
     @property
     def points_cam_m(self) -> np.ndarray:
@@ -154,13 +167,13 @@ def preprocess_crop(
 
     depth_m = depth_to_metres(depth, depth_scale_mm)
     points, pixels_vu = backproject_depth(depth_m, K, mask, crop_offset_xy)
-    warnings: list[str] = []
+    warnings: list[PreprocessWarning] = []
     if len(points) >= min_valid_points:
         dist = np.linalg.norm(points - np.median(points, axis=0), axis=1)
         keep = dist <= outlier_radius_factor * diameter_m
         n_dropped = int((~keep).sum())
         if n_dropped > 0.1 * len(points):
-            warnings.append(f"{n_dropped} of {len(points)} points dropped as depth outliers")
+            warnings.append(PreprocessWarning("depth_outliers", f"{n_dropped} of {len(points)} points dropped as depth outliers"))
         points, pixels_vu = points[keep], pixels_vu[keep]
     n_valid = len(points)
     if n_valid < min_valid_points:
@@ -174,7 +187,7 @@ def preprocess_crop(
     if n_valid >= n_points:
         idx = rng.choice(n_valid, size=n_points, replace=False)
     else:
-        warnings.append(f"only {n_valid} valid points; {n_points - n_valid} resampled")
+        warnings.append(PreprocessWarning("few_points", f"only {n_valid} valid points; {n_points - n_valid} resampled"))
         idx = np.concatenate([np.arange(n_valid), rng.choice(n_valid, n_points - n_valid)])
         rng.shuffle(idx)
     points, pixels_vu = points[idx], pixels_vu[idx]

@@ -67,6 +67,21 @@ def nearest_distances(query, points, chunk_elements: int = CHUNK_ELEMENTS) -> np
     return np.sqrt(out)
 
 
+def nearest_other_distances(points, chunk_elements: int = CHUNK_ELEMENTS) -> np.ndarray:
+    """(N,) float64: for each point the distance to its nearest *other* point (a point cloud's
+    sampling spacing; duplicates give 0). Exact, in chunks of rows, differences summed per coordinate."""
+    p = _as_points(points, "points")
+    if len(p) < 2:
+        raise ValueError(f"need at least 2 points, got {len(p)}")
+    out = np.empty(len(p), np.float64)
+    rows = max(1, int(chunk_elements) // len(p))
+    for s in range(0, len(p), rows):
+        d2 = _sq_dists(p[s:s + rows], p)
+        d2[np.arange(len(d2)), np.arange(s, s + len(d2))] = np.inf
+        out[s:s + rows] = d2.min(axis=1)
+    return np.sqrt(out)
+
+
 def _box_gap_sq(lo_a, hi_a, lo_b, hi_b) -> float:
     """Squared largest distance between a point of box a and a point of box b."""
     d = np.maximum(hi_a - lo_b, hi_b - lo_a)  # both >= 0 for the boxes of point sets

@@ -1,10 +1,11 @@
 """Runs the pose service with uvicorn.
 
 Usage:
-    python -m dclpose.service --model-dir DIR [--host 127.0.0.1] [--port 8080] [--threads N]
+    dclpose serve --model-dir DIR   (or python -m dclpose.service)
+                      [--host 127.0.0.1] [--port 8080] [--threads N]
                       [--max-batch 1] [--max-queue-delay-ms 0] [--log-format json|text]
 
-Every flag overrides the matching POSE_* environment variable (see service/settings.py); one
+Every flag overrides the matching POSE_* environment variable (dclpose/service/settings.py); one
 process holds one onnxruntime session per graph. Scale out with more processes (each loads its
 own sessions after the fork), not with uvicorn --workers inside one container of 2 cores.
 """
@@ -27,8 +28,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--model-dir", help="artefact folder (POSE_MODEL_DIR)")
     p.add_argument("--models-dir", help="BOP models folder of the exported objects (POSE_MODELS_DIR)")
     p.add_argument("--onboard-dir", help="folder for onboarded objects (POSE_ONBOARD_DIR)")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--host", help="address to listen on (POSE_HOST; default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="TCP port (POSE_PORT; default 8080)")
     p.add_argument("--threads", type=int, help="onnxruntime intra-op threads (POSE_THREADS; 0 = all usable CPUs)")
     p.add_argument("--pose-variant", choices=("fp32", "int8"))
     p.add_argument("--max-batch", type=int)
@@ -42,7 +43,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def build_settings(args: argparse.Namespace) -> Settings:
     """Returns the environment's settings with the given flags applied on top."""
-    overrides = {k: v for k, v in vars(args).items() if v is not None and k not in ("host", "port")}
+    overrides = {k: v for k, v in vars(args).items() if v is not None}
     base = get_settings()
     return Settings(**{**base.model_dump(), **overrides})
 
@@ -55,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     configure_logging(settings.log_format, settings.log_level)
     app = create_app(settings)
-    uvicorn.Server(uvicorn_config(app, settings, args.host, args.port)).run()
+    uvicorn.Server(uvicorn_config(app, settings, settings.host, settings.port)).run()
     return 0
 
 

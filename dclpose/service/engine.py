@@ -1,7 +1,10 @@
-"""The loaded service: network, object catalogue, batcher and the request-level pose pipeline.
+"""The loaded service: the runtime (``dclpose.runtime.PoseRuntime``) with the service's micro-batcher,
+memory pool and onboarding slots around it.
 
-Routes hold no logic beyond parsing: they call ``Engine.estimate`` and ``Engine.onboard``. Route
-tests build an Engine around a fake ``PoseNetwork`` and hand it over ``dependency_overrides``.
+All inference logic is the runtime's; the Engine only schedules it: ``prepare_all`` off the event
+loop, the batched ``run`` in the batcher's thread, ``finish_all`` off the event loop. Routes hold no
+logic beyond parsing. Route tests build an Engine around a fake ``PoseNetwork`` and hand it over
+``dependency_overrides``.
 """
 
 from __future__ import annotations
@@ -15,15 +18,17 @@ from dataclasses import dataclass
 
 from starlette.concurrency import run_in_threadpool
 
+from dclpose.api.models import FrameSpec
+from dclpose.runtime.catalog import ObjectCatalog
+from dclpose.runtime.config import IcpConfig, RuntimeConfig, WarningLimits
+from dclpose.runtime.estimator import PoseRuntime, TargetFailure
+from dclpose.runtime.frames import Frame
+from dclpose.runtime.network import PoseNetwork
+from dclpose.runtime.pipeline import Prepared
+from dclpose.runtime.sessions import SessionConfig
 from dclpose.service.batcher import BatcherStopped, MicroBatcher, QueueFull
-from dclpose.service.catalog import ObjectCatalog
-from dclpose.service.inputs import Frame, check_frame, decode_frame
 from dclpose.service.metrics import Metrics
-from dclpose.service.network import PoseNetwork
-from dclpose.service.pipeline import (PREPROCESS_BYTES_PX, IcpConfig, Prepared, WarningLimits, finish_target,
-                              prepare_target, run_network)
 from dclpose.service.problems import ProblemError, problem_body
-from dclpose.service.schemas import FrameSpec
 
 log = logging.getLogger(__name__)
 
@@ -49,19 +54,32 @@ def release_memory() -> bool:
     return True
 
 
+_R = RuntimeConfig()
+
+
 @dataclass
 class EngineConfig:
-    max_batch: int = 1
-    max_queue_delay_ms: float = 0.0
-    queue_limit: int = 64
-    max_image_pixels: int = 4096 * 3072
-    max_targets: int = 64
-    max_decoded_bytes: int = 128 * 2**20  # per request (POSE_MAX_DECODED_MB)
+    """The service's scheduling knobs, and the runtime's (defaults: RuntimeConfig's)."""
+
+    max_batch: int = 1  # targets per graph call (POSE_MAX_BATCH)
+    max_queue_delay_ms: float = 0.0  # longest wait for a batch to fill
+    queue_limit: int = 64  # targets waiting beyond this answer 503 queue_full
     memory_pool_bytes: int = 384 * 2**20  # all requests in flight (POSE_MEMORY_POOL_MB)
     memory_wait_s: float = 10.0
     max_concurrent_onboarding: int = 1  # POSE_MAX_CONCURRENT_ONBOARDING
-    limits: WarningLimits = WarningLimits()
-    icp: IcpConfig = IcpConfig()
+    # the runtime's
+    max_image_pixels: int = _R.max_image_pixels
+    max_targets: int = _R.max_targets
+    max_decoded_bytes: int = _R.max_decoded_bytes  # per request (POSE_MAX_DECODED_MB)
+    limits: WarningLimits = _R.limits
+    icp: IcpConfig = _R.icp
+    session: SessionConfig = _R.session
+    pose_variant: str = _R.pose_variant
+
+    def runtime_config(self) -> RuntimeConfig:
+        return RuntimeConfig(session=self.session, pose_variant=self.pose_variant,
+                             max_image_pixels=self.max_image_pixels, max_decoded_bytes=self.max_decoded_bytes,
+                             max_targets=self.max_targets, limits=self.limits, icp=self.icp)
 
 
 class Engine:
@@ -69,8 +87,7 @@ class Engine:
 
     def __init__(self, network: PoseNetwork, catalog: ObjectCatalog, config: EngineConfig,
                  metrics: Metrics | None = None, onboarding=None, info: dict | None = None):
-        self.network = network
-        self.catalog = catalog
+        self.runtime = PoseRuntime(network, catalog, config.runtime_config())
         self.config = config
         self.metrics = metrics or Metrics()
         self.onboarding = onboarding  # service.onboarding.OnboardStore or None
@@ -78,23 +95,19 @@ class Engine:
         self.batcher = MicroBatcher(self._run_batch, config.max_batch, config.max_queue_delay_ms / 1e3,
                                     config.queue_limit, on_batch=self._observe_batch)
         if onboarding is not None:
-            onboarding.on_entry = self.prepare_entry  # onboarded objects get their ICP model at once
-        self.icp_build_s = self.warm_icp()
+            onboarding.on_entry = self.runtime.prepare_entry  # onboarded objects get their ICP model at once
+        self.icp_build_s = self.runtime.warm_icp()
         self.memory_in_use = 0  # bytes reserved by the pose requests in flight (event loop only)
         self.onboarding_in_progress = 0  # POST /v1/objects in progress (event loop only)
         self._memory_freed: asyncio.Condition | None = None
 
-    def prepare_entry(self, entry) -> None:
-        """Builds what a catalogue entry needs beyond its features (its ICP model), once."""
-        if self.config.icp.mode != "off" and entry.available:
-            entry.icp_model()
+    @property
+    def network(self) -> PoseNetwork:
+        return self.runtime.network
 
-    def warm_icp(self) -> float:
-        """Builds every available entry's ICP model (once per entry); returns the seconds it took."""
-        t0 = time.perf_counter()
-        for e in self.catalog.entries():
-            self.prepare_entry(e)
-        return time.perf_counter() - t0
+    @property
+    def catalog(self) -> ObjectCatalog:
+        return self.runtime.catalog
 
     @property
     def model_version(self) -> str:
@@ -105,7 +118,7 @@ class Engine:
 
     # ------------------------------------------------------------------ batching
     def _run_batch(self, batch: list[Prepared]) -> list[dict]:
-        return run_network(self.network, batch)
+        return self.runtime.run(batch)
 
     def _observe_batch(self, size: int, seconds: float, waits: list[float]) -> None:
         m = self.metrics
@@ -118,19 +131,12 @@ class Engine:
     # ------------------------------------------------------------------ pose
     def check_request(self, spec: FrameSpec) -> None:
         """Checks what needs no image: target count and object ids (before decoding anything)."""
-        if len(spec.targets) > self.config.max_targets:
-            raise ProblemError("validation_error", f"{len(spec.targets)} targets is over the limit of "
-                               f"{self.config.max_targets}", "targets")
-        for i, t in enumerate(spec.targets):
-            self.catalog.usable(t.object_id, f"targets[{i}].object_id")
+        self.runtime.check_targets(spec)
 
     def frame_memory(self, spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes]) -> int:
-        """Returns the bytes a request may hold at its peak, from the image headers (nothing decoded):
-        its decoded images + the largest preprocessing working set its size allows (both capped by
-        ``max_decoded_bytes``); ProblemError image_too_large (and the other header checks) first."""
-        c = self.config
-        decoded, px = check_frame(spec, rgb, depth, masks, c.max_image_pixels, c.max_decoded_bytes)
-        return decoded + min(px * PREPROCESS_BYTES_PX, c.max_decoded_bytes)
+        """Returns the bytes a request may hold at its peak, from the image headers (the runtime's
+        ``frame_memory``)."""
+        return self.runtime.frame_memory(spec, rgb, depth, masks)
 
     @contextlib.asynccontextmanager
     async def reserve_memory(self, nbytes: int):
@@ -182,27 +188,13 @@ class Engine:
             self.onboarding_in_progress -= 1
 
     def decode(self, spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes]) -> Frame:
-        return decode_frame(spec, rgb, depth, masks, self.config.max_image_pixels, self.config.max_decoded_bytes)
-
-    def _prepare_all(self, frame: Frame) -> list[Prepared | ProblemError]:
-        spec = frame.spec
-        out: list[Prepared | ProblemError] = []
-        for i, t in enumerate(spec.targets):
-            entry = self.catalog.usable(t.object_id, f"targets[{i}].object_id")
-            try:
-                out.append(prepare_target(frame, i, entry, self.network.n_obs, spec.options.seed,
-                                          self.config.limits, self.config.max_decoded_bytes))
-            except ProblemError as err:
-                if not spec.options.partial:
-                    raise
-                out.append(err)
-        return out
+        return self.runtime.decode(spec, rgb, depth, masks)
 
     async def estimate(self, frame: Frame, request_id: str, instance: str, timing: dict) -> dict:
         """Returns the PoseResponse body for a decoded frame; fills timing (ms) as it goes."""
         spec = frame.spec
         t0 = time.perf_counter()
-        prepared = await run_in_threadpool(self._prepare_all, frame)
+        prepared = await run_in_threadpool(self.runtime.prepare_all, frame)
         t1 = time.perf_counter()
         jobs = [p for p in prepared if isinstance(p, Prepared)]
         try:
@@ -216,20 +208,19 @@ class Engine:
         finally:
             self.metrics.queue_depth.set(self.batcher.waiting)
         t2 = time.perf_counter()
-        by_index = {p.index: o for p, o in zip(jobs, outcomes)}
-        limits, icp = self.config.limits, self.config.icp
+        by_index = {p.index: o.result for p, o in zip(jobs, outcomes)}
 
         def finish() -> list[dict]:
             results = []
-            for i, p in enumerate(prepared):
-                t = spec.targets[i]
-                if isinstance(p, ProblemError):
-                    self.metrics.targets.inc(outcome=p.kind)
+            for i, r in enumerate(self.runtime.finish_all(frame, prepared, by_index)):
+                if isinstance(r, TargetFailure):
+                    t, e = spec.targets[i], r.error
+                    self.metrics.targets.inc(outcome=e.kind)
                     results.append({"object_id": t.object_id, "mask": t.mask, "t_unit": spec.options.t_unit,
-                                    "error": problem_body(p.kind, p.detail, instance, request_id, p.field)})
-                    continue
-                results.append(finish_target(p, by_index[i].result, spec.options.t_unit, t.mask, limits, icp))
-                self.metrics.targets.inc(outcome="ok")
+                                    "error": problem_body(e.kind, e.detail, instance, request_id, e.field)})
+                else:
+                    self.metrics.targets.inc(outcome="ok")
+                    results.append(r)
             return results
 
         results = await run_in_threadpool(finish)

@@ -19,12 +19,13 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from dclpose.service.deps import require_api_key
+from dclpose.service.docs_ui import add_offline_docs
 from dclpose.service.loader import load_engine
 from dclpose.service.metrics import Metrics
 from dclpose.service.middleware import ServiceMiddleware
-from dclpose.service.problems import MEDIA_TYPE, ProblemError, field_path, problem_body
+from dclpose.service.problems import MEDIA_TYPE, PoseError, field_path, problem_body
 from dclpose.service.routes import health, metrics, objects, pose
-from dclpose.service.schemas import FrameSpec, JsonPoseRequest, Problem, SymmetrySpec
+from dclpose.api.models import FrameSpec, JsonPoseRequest, Problem, SymmetrySpec
 from dclpose.service.settings import Settings, get_settings
 
 log = logging.getLogger("service")
@@ -41,7 +42,7 @@ def _problem_response(request: Request, kind: str, detail: str, field: str | Non
     return JSONResponse(body, status_code=body["status"], headers=headers, media_type=MEDIA_TYPE)
 
 
-async def _on_problem(request: Request, exc: ProblemError) -> JSONResponse:
+async def _on_problem(request: Request, exc: PoseError) -> JSONResponse:
     if exc.kind == "internal_error":
         log.error("internal error: %s", exc.detail)
     return _problem_response(request, exc.kind, exc.detail, exc.field, exc.headers)
@@ -166,6 +167,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     app = FastAPI(
         title="DCL-Net 6D pose service", version="1.0.0", lifespan=lifespan,
+        docs_url=None, redoc_url=None,  # add_offline_docs: /docs and /redoc without a CDN
         description="6D object pose from RGB-D with DCL-Net on onnxruntime. Poses map object -> camera "
                     "(X_cam = R X_obj + t); every unit is named in the request and echoed in the answer. "
                     "Errors are RFC 9457 application/problem+json with a stable `code`.",
@@ -174,12 +176,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.metrics = Metrics()
     app.state.engine = None
     app.state.load_error = None
-    app.add_exception_handler(ProblemError, _on_problem)
+    app.add_exception_handler(PoseError, _on_problem)
     app.add_exception_handler(RequestValidationError, _on_validation)
     app.add_exception_handler(StarletteHTTPException, _on_http)
     app.add_middleware(ServiceMiddleware, metrics=app.state.metrics, max_body_bytes=settings.max_upload_bytes,
                        request_timeout_s=settings.request_timeout_s)
     for router in ROUTERS:  # pose and objects (/v1/...) are behind the API key
         app.include_router(router)
+    add_offline_docs(app)  # like FastAPI's /docs and /redoc (no API key), assets served here
     app.openapi = _openapi(app)
     return app

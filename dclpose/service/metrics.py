@@ -1,134 +1,127 @@
-"""A small Prometheus registry (counters, gauges, histograms) and its text exposition (0.0.4).
+"""The service's Prometheus metrics, kept by ``prometheus_client`` in one registry per app.
 
-Hand-written because prometheus_client is not in the serving image; thread-safe (the batcher's
-worker thread observes batch sizes while the event loop counts requests).
+Each app gets its own ``CollectorRegistry`` (not the library's global default one), so several
+apps in one process, as in the tests, count apart. The classes here are thin adapters that keep
+the service's call shape, labels as keyword arguments (``m.targets.inc(outcome="ok")``,
+``m.latency.observe(dt, route=...)``, ``m.queue_depth.set(n)``), over ``prometheus_client``'s
+``labels(...)`` children. prometheus_client is thread-safe: the batcher's worker thread observes
+batch sizes while the event loop counts requests.
+
+/metrics serves ``generate_latest(registry)``, the text format 0.0.4 (``CONTENT_TYPE``). Counters
+and histograms export no ``*_created`` series: the families are exactly the ones listed in
+docs/API.md.
 """
 
 from __future__ import annotations
 
-import math
-import threading
 from collections.abc import Sequence
 
-CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+import prometheus_client
+from prometheus_client import CollectorRegistry, generate_latest
+
+try:  # the type of what generate_latest writes (prometheus_client's own ASGI/WSGI apps send it with it)
+    from prometheus_client.exposition import CONTENT_TYPE_PLAIN_0_0_4 as CONTENT_TYPE
+except ImportError:  # older releases: CONTENT_TYPE_LATEST was that same text format 0.0.4
+    from prometheus_client import CONTENT_TYPE_LATEST as CONTENT_TYPE
 
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 
-
-def _escape(value: str) -> str:
-    return str(value).replace("\\", r"\\").replace("\n", r"\n").replace('"', r"\"")
-
-
-def _labels(names: Sequence[str], values: Sequence[str], extra: str = "") -> str:
-    parts = [f'{n}="{_escape(v)}"' for n, v in zip(names, values)]
-    if extra:
-        parts.append(extra)
-    return "{" + ",".join(parts) + "}" if parts else ""
+# No pose_*_created series beside each counter and histogram (a process-wide switch of the library).
+prometheus_client.disable_created_metrics()
 
 
-def _num(x: float) -> str:
-    if math.isinf(x):
-        return "+Inf" if x > 0 else "-Inf"
-    x = float(x)
-    return str(int(x)) if x.is_integer() and abs(x) < 1e15 else repr(x)
+class _Family:
+    """One prometheus_client metric, in ``registry`` (a registry of its own when None)."""
 
+    _kind: type = prometheus_client.metrics.MetricWrapperBase
 
-class _Metric:
-    kind = ""
-
-    def __init__(self, name: str, help_text: str, labelnames: Sequence[str] = ()):
+    def __init__(self, name: str, help_text: str, labelnames: Sequence[str] = (), *,
+                 registry: CollectorRegistry | None = None, **options) -> None:
         self.name, self.help, self.labelnames = name, help_text, tuple(labelnames)
-        self._lock = threading.Lock()
-        self._values: dict[tuple[str, ...], object] = {}
+        self.registry = CollectorRegistry() if registry is None else registry
+        self._metric = self._kind(name, help_text, labelnames=self.labelnames, registry=self.registry, **options)
 
-    def _key(self, labels: dict[str, str]) -> tuple[str, ...]:
+    def _child(self, labels: dict[str, str]):
+        """The labelled child; ValueError unless ``labels`` names exactly this family's labels."""
+        if not self.labelnames:
+            if labels:
+                raise ValueError(f"{self.name} takes no labels, got {sorted(labels)}")
+            return self._metric
         if set(labels) != set(self.labelnames):
             raise ValueError(f"{self.name} takes labels {self.labelnames}, got {sorted(labels)}")
-        return tuple(str(labels[n]) for n in self.labelnames)
+        return self._metric.labels(**{k: str(v) for k, v in labels.items()})
 
-    def header(self) -> list[str]:
-        return [f"# HELP {self.name} {self.help}", f"# TYPE {self.name} {self.kind}"]
-
-
-class Counter(_Metric):
-    kind = "counter"
-
-    def inc(self, amount: float = 1.0, **labels: str) -> None:
-        key = self._key(labels)
-        with self._lock:
-            self._values[key] = self._values.get(key, 0.0) + amount
-
-    def value(self, **labels: str) -> float:
-        return float(self._values.get(self._key(labels), 0.0))
+    def _sample(self, suffix: str, labels: dict[str, str]) -> float:
+        self._child(labels)  # checks the label names
+        value = self.registry.get_sample_value(self.name + suffix, {k: str(v) for k, v in labels.items()})
+        return 0.0 if value is None else value
 
     def render(self) -> list[str]:
-        with self._lock:
-            items = sorted(self._values.items())
-        return self.header() + [f"{self.name}{_labels(self.labelnames, k)} {_num(v)}" for k, v in items]
+        """This family's lines of the text exposition."""
+        return generate_latest(self._metric).decode("utf-8").splitlines()
 
 
-class Gauge(Counter):
-    kind = "gauge"
+class Counter(_Family):
+    _kind = prometheus_client.Counter
+
+    def inc(self, amount: float = 1.0, **labels: str) -> None:
+        self._child(labels).inc(amount)
+
+    def value(self, **labels: str) -> float:
+        return self._sample("" if self.name.endswith("_total") else "_total", labels)
+
+
+class Gauge(_Family):
+    _kind = prometheus_client.Gauge
 
     def set(self, value: float, **labels: str) -> None:
-        key = self._key(labels)
-        with self._lock:
-            self._values[key] = float(value)
+        self._child(labels).set(value)
+
+    def inc(self, amount: float = 1.0, **labels: str) -> None:
+        self._child(labels).inc(amount)
+
+    def value(self, **labels: str) -> float:
+        return self._sample("", labels)
 
 
-class Histogram(_Metric):
-    kind = "histogram"
+class Histogram(_Family):
+    _kind = prometheus_client.Histogram
 
-    def __init__(self, name: str, help_text: str, buckets: Sequence[float], labelnames: Sequence[str] = ()):
-        super().__init__(name, help_text, labelnames)
+    def __init__(self, name: str, help_text: str, buckets: Sequence[float], labelnames: Sequence[str] = (), *,
+                 registry: CollectorRegistry | None = None) -> None:
+        super().__init__(name, help_text, labelnames, registry=registry, buckets=tuple(buckets))
         self.buckets = tuple(sorted(float(b) for b in buckets))
 
     def observe(self, value: float, **labels: str) -> None:
-        key = self._key(labels)
-        with self._lock:
-            counts, total = self._values.get(key, ([0] * (len(self.buckets) + 1), 0.0))
-            i = next((i for i, b in enumerate(self.buckets) if value <= b), len(self.buckets))
-            counts[i] += 1
-            self._values[key] = (counts, total + float(value))
+        self._child(labels).observe(value)
 
     def count(self, **labels: str) -> int:
-        v = self._values.get(self._key(labels))
-        return 0 if v is None else sum(v[0])
-
-    def render(self) -> list[str]:
-        with self._lock:
-            items = sorted((k, (list(c), s)) for k, (c, s) in self._values.items())
-        lines = self.header()
-        for key, (counts, total) in items:
-            cum = 0
-            for b, c in zip(self.buckets + (math.inf,), counts):
-                cum += c
-                le = 'le="' + _num(b) + '"'
-                lines.append(f"{self.name}_bucket{_labels(self.labelnames, key, le)} {cum}")
-            lines.append(f"{self.name}_sum{_labels(self.labelnames, key)} {_num(total)}")
-            lines.append(f"{self.name}_count{_labels(self.labelnames, key)} {cum}")
-        return lines
+        return int(self._sample("_count", labels))
 
 
 class Metrics:
-    """The service's metrics; one instance per app."""
+    """The service's metrics; one instance, and one CollectorRegistry, per app."""
 
     def __init__(self) -> None:
+        self.registry = r = CollectorRegistry()
         self.requests = Counter("pose_http_requests_total", "HTTP requests by route, method and status",
-                                ("route", "method", "status"))
+                                ("route", "method", "status"), registry=r)
         self.latency = Histogram("pose_http_request_duration_seconds", "HTTP request latency",
-                                 LATENCY_BUCKETS_S, ("route",))
-        self.errors = Counter("pose_errors_total", "Problem responses by type", ("type",))
-        self.batch_size = Histogram("pose_batch_size", "Targets per onnxruntime call", BATCH_BUCKETS)
+                                 LATENCY_BUCKETS_S, ("route",), registry=r)
+        self.errors = Counter("pose_errors_total", "Problem responses by type", ("type",), registry=r)
+        self.batch_size = Histogram("pose_batch_size", "Targets per onnxruntime call", BATCH_BUCKETS, registry=r)
         self.queue_wait = Histogram("pose_queue_wait_seconds", "Time a target waited for its batch",
-                                    LATENCY_BUCKETS_S)
-        self.inference = Histogram("pose_inference_seconds", "onnxruntime time per batch", LATENCY_BUCKETS_S)
-        self.queue_depth = Gauge("pose_queue_depth", "Targets waiting for inference")
-        self.targets = Counter("pose_targets_total", "Pose targets answered by outcome", ("outcome",))
-        self.ready = Gauge("pose_ready", "1 when the model is loaded and warmed")
-        self._all = (self.requests, self.latency, self.errors, self.batch_size, self.queue_wait,
-                     self.inference, self.queue_depth, self.targets, self.ready)
+                                    LATENCY_BUCKETS_S, registry=r)
+        self.inference = Histogram("pose_inference_seconds", "onnxruntime time per batch", LATENCY_BUCKETS_S,
+                                   registry=r)
+        self.queue_depth = Gauge("pose_queue_depth", "Targets waiting for inference", registry=r)
+        self.targets = Counter("pose_targets_total", "Pose targets answered by outcome", ("outcome",), registry=r)
+        self.ready = Gauge("pose_ready", "1 when the model is loaded and warmed", registry=r)
+
+    def exposition(self) -> bytes:
+        """``generate_latest`` of this app's registry: what GET /metrics sends, as ``CONTENT_TYPE``."""
+        return generate_latest(self.registry)
 
     def render(self) -> str:
-        return "\n".join(line for m in self._all for line in m.render()) + "\n"
+        return self.exposition().decode("utf-8")

@@ -21,7 +21,7 @@ import uuid
 
 from dclpose.service.logs import request_id_var
 from dclpose.service.metrics import Metrics
-from dclpose.service.problems import MEDIA_TYPE, ProblemError, problem_body
+from dclpose.service.problems import MEDIA_TYPE, PoseError, ProblemError, problem_body, status_of
 
 log = logging.getLogger("dclpose.service.access")
 _VALID_ID = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
@@ -103,7 +103,7 @@ class ServiceMiddleware:
             else:
                 await self.app(scope, receive_wrapper, send_wrapper)
         except Exception as exc:  # noqa: BLE001 - the last resort: no input may escape as a bare 500
-            if isinstance(exc, ProblemError):
+            if isinstance(exc, PoseError):
                 err = exc
             else:
                 log.exception("unhandled error on %s %s", scope["method"], scope["path"])
@@ -121,12 +121,12 @@ class ServiceMiddleware:
                             "duration_ms": round(dt * 1e3, 2), "request_id": rid})
             request_id_var.reset(token)
 
-    async def _problem(self, send, scope, rid: str, err: ProblemError) -> None:
+    async def _problem(self, send, scope, rid: str, err: PoseError) -> None:
         self.metrics.errors.inc(type=err.kind)
         body = json.dumps(problem_body(err.kind, err.detail, scope["path"], rid, err.field)).encode()
         headers = [(b"content-type", MEDIA_TYPE.encode()), (b"content-length", str(len(body)).encode())]
         headers += [(k.lower().encode(), v.encode()) for k, v in err.headers.items()]
         if err.kind == "payload_too_large":
             headers.append((b"connection", b"close"))
-        await send({"type": "http.response.start", "status": err.status, "headers": headers})
+        await send({"type": "http.response.start", "status": status_of(err), "headers": headers})
         await send({"type": "http.response.body", "body": body})

@@ -5,14 +5,17 @@ Every error the service answers is ``application/problem+json``::
     {"type": "/problems/too_few_points", "code": "too_few_points", "title": "...", "status": 422,
      "detail": "...", "instance": "/v1/pose", "request_id": "...", "field": "targets[0].mask"}
 
-``code`` repeats the slug so clients need not parse the URI. Routes raise ``ProblemError``; the
-handlers in ``dclpose.service.main`` render it. Kinds are listed once, here (``PROBLEMS``); a test checks
-that docs/API.md lists every one.
+``code`` repeats the slug so clients need not parse the URI. The runtime raises ``PoseError`` with
+a code of ``dclpose.runtime.errors.CODES``; routes raise ``ProblemError`` (the service's own kinds as
+well); the handlers in ``dclpose.service.main`` render both. ``PROBLEMS`` maps every code to a status;
+a test checks that docs/API.md lists every one.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+from dclpose.runtime.errors import CODES, PoseError, field_path, from_preprocess  # noqa: F401 (re-exported)
 
 TYPE_PREFIX = "/problems/"
 MEDIA_TYPE = "application/problem+json"
@@ -24,36 +27,24 @@ class ProblemKind:
     title: str
 
 
-PROBLEMS: dict[str, ProblemKind] = {
-    # request shape
-    "validation_error": ProblemKind(422, "The request does not match the schema"),
+#: HTTP status of every runtime error code (dclpose.runtime.errors.CODES, titles from there)
+RUNTIME_STATUS: dict[str, int] = {
+    "validation_error": 422, "missing_units": 422, "missing_part": 422,
+    "corrupt_image": 422, "bad_depth_dtype": 422, "bad_dtype": 422, "image_too_large": 422,
+    "shape_mismatch": 422, "empty_crop": 422,
+    "bad_intrinsics": 422, "bad_depth_scale": 422, "invalid_depth": 422, "empty_mask": 422,
+    "too_few_points": 422, "bad_argument": 422,
+    "unknown_object": 404, "object_exists": 409, "object_unavailable": 503, "bad_mesh": 422,
+    "onboarding_unavailable": 503,
+    "internal_error": 500,
+}
+
+#: the service's own kinds: request framing, access and capacity
+SERVICE_PROBLEMS: dict[str, ProblemKind] = {
     "bad_request": ProblemKind(400, "The request body is malformed"),
-    "missing_units": ProblemKind(422, "A unit must be named explicitly"),
-    "missing_part": ProblemKind(422, "A referenced multipart part or image is missing"),
     "unsupported_media_type": ProblemKind(415, "Send multipart/form-data or application/json"),
     "payload_too_large": ProblemKind(413, "The request body is over the size limit"),
     "request_timeout": ProblemKind(408, "The request body did not arrive in time"),
-    # images
-    "corrupt_image": ProblemKind(422, "An image could not be decoded"),
-    "bad_depth_dtype": ProblemKind(422, "Depth must be a 16-bit PNG or a float32 .npy in metres"),
-    "bad_dtype": ProblemKind(422, "An image has the wrong data type"),
-    "image_too_large": ProblemKind(422, "An image has more pixels than allowed"),
-    "shape_mismatch": ProblemKind(422, "Images and masks must have the same size"),
-    "empty_crop": ProblemKind(422, "The crop has zero size"),
-    # geometry (dclpose.core.preprocess.PreprocessError kinds, bad_intrinsics renamed)
-    "bad_intrinsics": ProblemKind(422, "K is not a valid pinhole matrix"),
-    "bad_depth_scale": ProblemKind(422, "depth_scale_mm must be a positive number"),
-    "invalid_depth": ProblemKind(422, "Depth has NaN, infinite or negative values"),
-    "empty_mask": ProblemKind(422, "A target's mask selects no pixel"),
-    "too_few_points": ProblemKind(422, "Too few masked pixels have valid depth"),
-    "bad_argument": ProblemKind(422, "An argument is out of range"),
-    # objects
-    "unknown_object": ProblemKind(404, "No such object"),
-    "object_exists": ProblemKind(409, "An object with this id already exists"),
-    "object_unavailable": ProblemKind(503, "The object's feature cache could not be loaded"),
-    "bad_mesh": ProblemKind(422, "The mesh could not be read or is degenerate"),
-    "onboarding_unavailable": ProblemKind(503, "Objects cannot be onboarded on this instance"),
-    # access and capacity
     "unauthorized": ProblemKind(401, "A valid API key is required"),
     "not_found": ProblemKind(404, "No such resource"),
     "method_not_allowed": ProblemKind(405, "Method not allowed on this resource"),
@@ -61,34 +52,29 @@ PROBLEMS: dict[str, ProblemKind] = {
     "memory_busy": ProblemKind(503, "Too many large frames are in progress; retry later"),
     "onboarding_busy": ProblemKind(503, "Another object is being onboarded; retry later"),
     "not_ready": ProblemKind(503, "The model is not loaded yet"),
-    "internal_error": ProblemKind(500, "Internal error (a bug; it has been logged)"),
 }
 
-# dclpose.core.preprocess.PreprocessError.kind -> problem slug
-PREPROCESS_KINDS = {
-    "shape_mismatch": "shape_mismatch", "empty_crop": "empty_crop", "bad_dtype": "bad_dtype",
-    "bad_depth_scale": "bad_depth_scale", "invalid_depth": "invalid_depth",
-    "invalid_intrinsics": "bad_intrinsics", "empty_mask": "empty_mask",
-    "too_few_points": "too_few_points", "bad_argument": "bad_argument",
+PROBLEMS: dict[str, ProblemKind] = {
+    **{code: ProblemKind(RUNTIME_STATUS[code], title) for code, title in CODES.items()},
+    **SERVICE_PROBLEMS,
 }
 
 
-class ProblemError(Exception):
-    """An expected failure answered as problem+json; ``kind`` is a key of ``PROBLEMS``."""
+class ProblemError(PoseError):
+    """An expected failure answered as problem+json; ``kind`` is a key of ``PROBLEMS`` (the runtime's
+    codes and the service's own). The handlers catch ``PoseError``, so runtime errors are answered
+    the same way."""
 
-    def __init__(self, kind: str, detail: str, field: str | None = None,
-                 headers: dict[str, str] | None = None):
-        if kind not in PROBLEMS:
-            raise KeyError(f"unknown problem kind {kind!r}")
-        super().__init__(detail)
-        self.kind = kind
-        self.detail = detail
-        self.field = field
-        self.headers = headers or {}
+    codes = {k: p.title for k, p in PROBLEMS.items()}
 
     @property
     def status(self) -> int:
         return PROBLEMS[self.kind].status
+
+
+def status_of(err: PoseError) -> int:
+    """Returns the HTTP status of any PoseError (the runtime's or the service's)."""
+    return PROBLEMS[err.kind].status
 
 
 def problem_body(kind: str, detail: str, instance: str, request_id: str | None,
@@ -100,21 +86,3 @@ def problem_body(kind: str, detail: str, instance: str, request_id: str | None,
     if field is not None:
         body["field"] = field
     return body
-
-
-def field_path(*parts) -> str | None:
-    """Returns a field path in the API's spelling: ("request", "targets", 0, "mask") -> request.targets[0].mask."""
-    out = ""
-    for p in parts:
-        if p is None or p == "":
-            continue
-        if isinstance(p, int):
-            out += f"[{p}]"
-        else:
-            out += ("." if out else "") + str(p)
-    return out or None
-
-
-def from_preprocess(err, field: str | None = None) -> ProblemError:
-    """Returns the ProblemError of a dclpose.core PreprocessError."""
-    return ProblemError(PREPROCESS_KINDS.get(err.kind, "bad_argument"), str(err), field)

@@ -14,10 +14,10 @@ from dclpose.core.bop._io import bop_json_text, load_json
 from dclpose.core.fileio import atomic_write_text
 from dclpose.core.ply import Mesh, read_ply
 from dclpose.core.symmetry import symmetry_transformations
+from dclpose.core.units import MM_PER_M  # noqa: F401 (also re-exported here)
 
 __all__ = ["ModelInfo", "read_models_info", "write_models_info", "model_path", "load_model"]
 
-MM_PER_M = 1000.0
 
 
 @dataclass(frozen=True, eq=False)

@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 
 from dclpose.core.fileio import atomic_write_text
+from dclpose.core.units import MM_PER_M  # noqa: F401 (also re-exported here)
 
 __all__ = ["HEADER", "PoseResult", "format_row", "write_results_csv", "read_results_csv",
            "ResultsWriter"]
 
 HEADER = "scene_id,im_id,obj_id,score,R,t,time"
-MM_PER_M = 1000.0
 
 
 @dataclass(frozen=True, eq=False)

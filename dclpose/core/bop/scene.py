@@ -27,13 +27,13 @@ import numpy as np
 from dclpose.core.bop._io import bop_json_text, load_json
 from dclpose.core.fileio import atomic_write_text
 from dclpose.core.imageio import read_depth, read_mask, read_rgb
+from dclpose.core.units import MM_PER_M  # noqa: F401 (also re-exported here)
 
 __all__ = ["CameraInfo", "GtPose", "GtInfo", "Target", "TestTarget", "BopScene", "BopSplit",
            "TargetFilter", "read_scene_camera", "read_scene_gt", "read_scene_gt_info",
            "read_test_targets", "write_scene_camera", "write_scene_gt", "write_scene_gt_info",
            "GT_INFO_FIELDS", "MIN_VISIB_FRACT", "MIN_PX_VISIB"]
 
-MM_PER_M = 1000.0
 #: the fields of a scene_gt_info.json entry
 GT_INFO_FIELDS = ("bbox_obj", "bbox_visib", "px_count_all", "px_count_valid", "px_count_visib", "visib_fract")
 #: the instances that count by default: model.crops.extract_crops' selection (BOP also uses 0.1)

@@ -7,7 +7,7 @@ from fastapi import APIRouter
 
 from dclpose.service.deps import EngineDep
 from dclpose.service.routes.common import problems
-from dclpose.service.schemas import Health
+from dclpose.api.models import Health
 
 router = APIRouter(tags=["health"])
 

@@ -1,4 +1,4 @@
-"""GET /metrics: Prometheus text exposition."""
+"""GET /metrics: Prometheus text exposition (``prometheus_client.generate_latest`` of the app's registry)."""
 
 from __future__ import annotations
 
@@ -13,4 +13,4 @@ router = APIRouter(tags=["metrics"])
 
 @router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics")
 async def metrics(metrics: MetricsDep) -> PlainTextResponse:
-    return PlainTextResponse(metrics.render(), media_type=CONTENT_TYPE)
+    return PlainTextResponse(metrics.exposition(), media_type=CONTENT_TYPE)

@@ -7,10 +7,10 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from dclpose.service.deps import EngineDep, require_api_key
-from dclpose.service.inputs import load_json, validation_problem
+from dclpose.runtime.frames import load_json, validation_problem
 from dclpose.service.problems import ProblemError
 from dclpose.service.routes.common import file_bytes, problems, read_form, text_field
-from dclpose.service.schemas import ObjectInfo, ObjectList, ObjectOnboarded, SymmetrySpec
+from dclpose.api.models import ObjectInfo, ObjectList, ObjectOnboarded, SymmetrySpec
 
 router = APIRouter(tags=["objects"], dependencies=[Depends(require_api_key)])
 

@@ -8,10 +8,10 @@ from fastapi import APIRouter, Depends, Request
 from starlette.concurrency import run_in_threadpool
 
 from dclpose.service.deps import EngineDep, require_api_key
-from dclpose.service.inputs import parse_json_request, parse_spec
+from dclpose.runtime.frames import parse_json_request, parse_spec
 from dclpose.service.problems import ProblemError
 from dclpose.service.routes.common import file_bytes, problems, read_form
-from dclpose.service.schemas import PoseResponse
+from dclpose.api.models import PoseResponse
 
 router = APIRouter(tags=["pose"], dependencies=[Depends(require_api_key)])
 

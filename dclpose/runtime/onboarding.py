@@ -30,9 +30,9 @@ from dclpose.core.mesh import bbox_extents, mesh_diameter, triangle_areas
 from dclpose.core.spatial import DiameterBudgetExceeded
 from dclpose.core.obj import parse_obj
 from dclpose.core.ply import Mesh, read_ply, write_ply
-from dclpose.service.catalog import CatalogEntry, ObjectCatalog
-from dclpose.service.problems import ProblemError
-from dclpose.service.schemas import SymmetrySpec
+from dclpose.runtime.catalog import CatalogEntry, ObjectCatalog
+from dclpose.runtime.errors import PoseError
+from dclpose.api.models import SymmetrySpec
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +46,7 @@ UNSEEN_WARNING = {"code": "unseen_object", "message": "the network was not train
 
 
 def parse_mesh(data: bytes, filename: str | None) -> Mesh:
-    """Returns the mesh of PLY or OBJ bytes (in the file's unit); ProblemError bad_mesh otherwise."""
+    """Returns the mesh of PLY or OBJ bytes (in the file's unit); PoseError bad_mesh otherwise."""
     name = (filename or "").lower()
     is_ply = data.startswith(b"ply") or name.endswith(".ply")
     try:
@@ -59,9 +59,9 @@ def parse_mesh(data: bytes, filename: str | None) -> Mesh:
             raise ValueError(f"unsupported mesh file {filename!r}: send .ply or .obj")
         return parse_obj(data.decode("utf-8", errors="strict"))
     except UnicodeDecodeError:
-        raise ProblemError("bad_mesh", "the mesh is neither a PLY nor a UTF-8 OBJ file", "mesh") from None
+        raise PoseError("bad_mesh", "the mesh is neither a PLY nor a UTF-8 OBJ file", "mesh") from None
     except ValueError as e:
-        raise ProblemError("bad_mesh", str(e).replace(tempfile.gettempdir(), "<upload>"), "mesh") from None
+        raise PoseError("bad_mesh", str(e).replace(tempfile.gettempdir(), "<upload>"), "mesh") from None
 
 
 def _symmetry_info(obj_id: int, diameter_m: float, lo_m, size_m, spec: SymmetrySpec, to_m: float) -> ModelInfo:
@@ -70,12 +70,12 @@ def _symmetry_info(obj_id: int, diameter_m: float, lo_m, size_m, spec: SymmetryS
         field = f"symmetries.symmetries_discrete[{k}]"
         T = np.asarray(s, np.float64)
         if T.shape != (16,) or not np.isfinite(T).all():
-            raise ProblemError("validation_error", "a discrete symmetry is 16 finite numbers (4x4 row-major)", field)
+            raise PoseError("validation_error", "a discrete symmetry is 16 finite numbers (4x4 row-major)", field)
         T = T.reshape(4, 4)
         R = T[:3, :3]
         if not (np.allclose(R @ R.T, np.eye(3), atol=1e-4) and np.isclose(np.linalg.det(R), 1.0, atol=1e-4)
                 and np.allclose(T[3], (0, 0, 0, 1))):
-            raise ProblemError("validation_error", "a discrete symmetry must be a rigid transform "
+            raise PoseError("validation_error", "a discrete symmetry must be a rigid transform "
                                "(orthonormal R, det +1, last row 0 0 0 1)", field)
         T = T.copy()
         T[:3, 3] *= to_m
@@ -87,10 +87,10 @@ def _symmetry_info(obj_id: int, diameter_m: float, lo_m, size_m, spec: SymmetryS
             axis = np.asarray(c["axis"], np.float64).reshape(3)
             offset = np.asarray(c.get("offset", (0, 0, 0)), np.float64).reshape(3) * to_m
         except (KeyError, TypeError, ValueError):
-            raise ProblemError("validation_error", "a continuous symmetry is {axis: [x, y, z], offset: [x, y, z]}",
+            raise PoseError("validation_error", "a continuous symmetry is {axis: [x, y, z], offset: [x, y, z]}",
                                field) from None
         if not (np.isfinite(axis).all() and np.isfinite(offset).all() and np.linalg.norm(axis) > 0):
-            raise ProblemError("validation_error", "the axis must be finite and non-zero", field)
+            raise PoseError("validation_error", "the axis must be finite and non-zero", field)
         cont.append((axis / np.linalg.norm(axis), offset))
     return ModelInfo(obj_id=obj_id, diameter_m=diameter_m, min_m=np.asarray(lo_m), size_m=np.asarray(size_m),
                      symmetries_discrete=np.asarray(disc).reshape(-1, 4, 4), symmetries_continuous=cont)
@@ -100,22 +100,22 @@ def check_mesh_m(mesh_m: Mesh, unit: str) -> tuple[float, list[dict]]:
     """Returns (diameter_m, warnings) after checking the mesh (metres) is usable."""
     v, f = mesh_m.vertices, mesh_m.faces
     if len(v) > MAX_VERTICES:
-        raise ProblemError("bad_mesh", f"the mesh has {len(v)} vertices, over {MAX_VERTICES}", "mesh")
+        raise PoseError("bad_mesh", f"the mesh has {len(v)} vertices, over {MAX_VERTICES}", "mesh")
     if len(f) == 0 or not triangle_areas(v, f).sum() > 0:
-        raise ProblemError("bad_mesh", "the mesh has no faces with positive area (a point cloud?)", "mesh")
+        raise PoseError("bad_mesh", "the mesh has no faces with positive area (a point cloud?)", "mesh")
     if not np.isfinite(v).all():
-        raise ProblemError("bad_mesh", "the mesh has NaN or infinite vertices", "mesh")
+        raise PoseError("bad_mesh", "the mesh has NaN or infinite vertices", "mesh")
     try:
         d = mesh_diameter(v, DIAMETER_CPU_S)
     except DiameterBudgetExceeded:
-        raise ProblemError("bad_mesh", f"the mesh's exact diameter needs more than {DIAMETER_CPU_S:g} CPU seconds "
+        raise PoseError("bad_mesh", f"the mesh's exact diameter needs more than {DIAMETER_CPU_S:g} CPU seconds "
                            f"({len(v)} vertices, nearly all on its convex hull, e.g. a finely tessellated "
                            "sphere): decimate it", "mesh") from None
     lo, hi = DIAMETER_RANGE_M
     if not lo <= d <= hi:
         hint = " (is mesh_unit 'm' for a mesh in millimetres?)" if d > hi else \
             " (is mesh_unit 'mm' for a mesh in metres?)"
-        raise ProblemError("bad_mesh", f"the mesh's diameter is {d:.6g} m with mesh_unit {unit!r}, outside "
+        raise PoseError("bad_mesh", f"the mesh's diameter is {d:.6g} m with mesh_unit {unit!r}, outside "
                            f"{lo * 1e3:g} mm - {hi:g} m{hint}", "mesh_unit")
     warnings = [dict(UNSEEN_WARNING)]
     lo_m, size_m = bbox_extents(v)
@@ -177,7 +177,7 @@ class OnboardStore:
             if obj_id is None:
                 obj_id = max(catalog.next_id(), max(self._infos(), default=0) + 1)
             if obj_id in catalog:
-                raise ProblemError("object_exists", f"object {obj_id} already exists; choose another object_id",
+                raise PoseError("object_exists", f"object {obj_id} already exists; choose another object_id",
                                    "object_id")
             lo_m, size_m = bbox_extents(mesh_m.vertices)
             info = _symmetry_info(obj_id, diameter_m, lo_m, size_m, symmetries, to_m)
@@ -191,10 +191,10 @@ class OnboardStore:
                 infos[obj_id] = info
                 write_models_info(self.info_path, infos)
             except ValueError as e:  # sampling or encoding refused the mesh
-                raise ProblemError("bad_mesh", str(e), "mesh") from None
+                raise PoseError("bad_mesh", str(e), "mesh") from None
             except OSError as e:
                 log.exception("onboarding object %d failed", obj_id)
-                raise ProblemError("onboarding_unavailable", f"could not store the object: {e.strerror or e}") from None
+                raise PoseError("onboarding_unavailable", f"could not store the object: {e.strerror or e}") from None
             entry = CatalogEntry(obj_id, "onboarded", "ok", feats, feats.diameter_m, info, mesh_path=path)
             if self.on_entry is not None:
                 self.on_entry(entry)

@@ -13,13 +13,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dclpose.core.bop.models import MM_PER_M
 from dclpose.core.icp import IcpParams, refine_pose
 from dclpose.core.preprocess import ObservedCloud, PreprocessError, denormalise_translation, preprocess_crop
 from dclpose.core.rotations import matrix_to_quat_wxyz
-from dclpose.service.catalog import CatalogEntry
-from dclpose.service.inputs import MAX_COORD_PX, Frame
-from dclpose.service.network import PoseNetwork
-from dclpose.service.problems import ProblemError, from_preprocess
+from dclpose.core.spatial import nearest_distances
+from dclpose.runtime.catalog import CatalogEntry
+from dclpose.runtime.config import ICP_MODES, IcpConfig, WarningLimits  # noqa: F401 (ICP_MODES re-exported)
+from dclpose.runtime.frames import MAX_COORD_PX, Frame
+from dclpose.runtime.network import PoseNetwork
+from dclpose.runtime.errors import PoseError, from_preprocess
 
 MISSING_DEPTH_FRACTION = 0.5
 #: peak bytes preprocess_crop allocates per pixel of its crop when every pixel is masked with depth
@@ -37,36 +40,13 @@ class Prepared:
     warnings: list[dict] = field(default_factory=list)
 
 
-@dataclass(frozen=True)
-class IcpConfig:
-    """``mode`` (``POSE_ICP``): "on" refines every target (with the object's mesh where the service
-    knows it, else its cached points); "auto" only objects with a mesh, and keeps the refined pose
-    only if the fit score does not drop; "off" answers the network's pose."""
-
-    mode: str = "on"
-    params: IcpParams = IcpParams()
-
-
-ICP_MODES = ("auto", "on", "off")
-
-
-@dataclass(frozen=True)
-class WarningLimits:
-    min_fit_score: float = 0.5
-    depth_range_m: tuple[float, float] = (0.1, 3.0)
-    border_px: int = 2
-
-
 def _warn(code: str, message: str) -> dict:
     return {"code": code, "message": message}
 
 
 def _preprocess_warnings(cloud: ObservedCloud) -> list[dict]:
-    out = []
-    for w in cloud.warnings:  # dclpose.core's messages; classified by what they report
-        code = "few_points" if "valid points" in w else "depth_outliers" if "outlier" in w else "preprocess"
-        out.append(_warn(code, w))
-    return out
+    """Returns preprocess_crop's notes as answer warnings (their codes are dclpose.core's)."""
+    return [_warn(getattr(w, "code", "preprocess"), str(w)) for w in cloud.warnings]
 
 
 def _border_warning(mask: np.ndarray, border_px: int) -> dict | None:
@@ -83,9 +63,9 @@ def _border_warning(mask: np.ndarray, border_px: int) -> dict | None:
 def _bbox_mask(mask: np.ndarray, bbox_xywh, crop_offset_xy, field: str) -> np.ndarray:
     x, y, w, h = (float(v) for v in bbox_xywh)
     if not (np.isfinite([x, y, w, h]).all() and w > 0 and h > 0):
-        raise ProblemError("validation_error", f"bbox_xywh must have w, h > 0, got {list(bbox_xywh)}", field)
+        raise PoseError("validation_error", f"bbox_xywh must have w, h > 0, got {list(bbox_xywh)}", field)
     if max(abs(x), abs(y), w, h) > MAX_COORD_PX:
-        raise ProblemError("bad_argument", f"bbox_xywh values must be within +-{MAX_COORD_PX:g} px, got "
+        raise PoseError("bad_argument", f"bbox_xywh values must be within +-{MAX_COORD_PX:g} px, got "
                            f"{list(bbox_xywh)}", field)
     x0, y0 = crop_offset_xy
     c0, r0 = int(np.floor(x - x0)), int(np.floor(y - y0))
@@ -97,13 +77,13 @@ def _bbox_mask(mask: np.ndarray, bbox_xywh, crop_offset_xy, field: str) -> np.nd
 
 def prepare_target(frame: Frame, index: int, entry: CatalogEntry, n_obs: int, seed: int,
                    limits: WarningLimits, max_work_bytes: int | None = None) -> Prepared:
-    """Returns the target's network inputs and pre-network warnings; ProblemError if unusable."""
+    """Returns the target's network inputs and pre-network warnings; PoseError if unusable."""
     t = frame.spec.targets[index]
     mask = frame.masks[t.mask]
     if t.bbox_xywh is not None:
         mask = _bbox_mask(mask, t.bbox_xywh, frame.spec.crop_offset_xy, f"targets[{index}].bbox_xywh")
     if frame.depth_problem is not None:
-        raise ProblemError("invalid_depth", frame.depth_problem, f"targets[{index}]")
+        raise PoseError("invalid_depth", frame.depth_problem, f"targets[{index}]")
     # preprocess the mask's bounding box only (views, no copy): the same points in the same order as
     # the full image (back-projection adds the crop offset), without full-image float64 depth per target
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
@@ -113,7 +93,7 @@ def prepare_target(frame: Frame, index: int, entry: CatalogEntry, n_obs: int, se
         r0, c0, (r1, c1) = 0, 0, mask.shape
     area = (r1 - r0) * (c1 - c0)
     if len(rows) and max_work_bytes is not None and area * PREPROCESS_BYTES_PX > max_work_bytes:
-        raise ProblemError("image_too_large", f"the mask's bounding box is {c1 - c0}x{r1 - r0} px; preprocessing "
+        raise PoseError("image_too_large", f"the mask's bounding box is {c1 - c0}x{r1 - r0} px; preprocessing "
                            f"it may need {area * PREPROCESS_BYTES_PX / 2**20:.0f} MiB, over the per-request limit of "
                            f"{max_work_bytes / 2**20:g} MiB (POSE_MAX_DECODED_MB): send the images at a lower "
                            "resolution (and scale K)", f"targets[{index}].mask")
@@ -125,7 +105,7 @@ def prepare_target(frame: Frame, index: int, entry: CatalogEntry, n_obs: int, se
     except PreprocessError as err:
         raise from_preprocess(err, f"targets[{index}]") from None
     if not (np.isfinite(cloud.points_norm).all() and np.isfinite(cloud.centre_m).all()):
-        raise ProblemError("bad_argument", "the back-projected points are not finite: check K, "
+        raise PoseError("bad_argument", "the back-projected points are not finite: check K, "
                            "depth_scale_mm and crop_offset_xy", f"targets[{index}]")
     warnings = _preprocess_warnings(cloud)
     n_mask = int(mask.sum())
@@ -167,9 +147,7 @@ def fit_score(points_cam_m: np.ndarray, model_points_m: np.ndarray, R: np.ndarra
     posed = np.asarray(model_points_m, np.float64) @ R.T + t_m  # (N_Y, 3) camera frame
     obs = np.asarray(points_cam_m, np.float64)
     with np.errstate(over="ignore", invalid="ignore"):  # absurd (finite) inputs: no fit, not a warning
-        d2 = (obs * obs).sum(1)[:, None] + (posed * posed).sum(1)[None, :] - 2.0 * obs @ posed.T
-        nearest = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
-        return float(np.mean(nearest <= threshold_m))
+        return float(np.mean(nearest_distances(obs, posed) <= threshold_m))
 
 
 def _icp_block(reason: str | None = None, res=None, source: str | None = None) -> dict:
@@ -210,7 +188,7 @@ def finish_target(prep: Prepared, result: dict, t_unit: str, mask_name: str, lim
     entry = prep.entry
     warnings = list(prep.warnings)
     if not (np.isfinite(R).all() and np.isfinite(t_m).all()):
-        raise ProblemError("internal_error", f"the network returned a non-finite pose for target {prep.index}")
+        raise PoseError("internal_error", f"the network returned a non-finite pose for target {prep.index}")
     tau = entry.fit_threshold_m()
     R_icp, t_icp, icp_info, res = refine_target(prep, R, t_m, icp)
     fit = fit_score(prep.cloud.points_cam_m, entry.features.points_m, R_icp, t_icp, tau)
@@ -224,6 +202,9 @@ def finish_target(prep: Prepared, result: dict, t_unit: str, mask_name: str, lim
     if fit < limits.min_fit_score:
         warnings.append(_warn("low_fit", f"only {100 * fit:.0f} % of the observed points lie within "
                               f"{tau * 1e3:.1f} mm of the posed model: the pose is likely wrong"))
+    if entry.source == "onboarded":
+        warnings.append(_warn("unseen_object", "the object was onboarded, not trained on: the network never saw "
+                              "it, and such poses are far less accurate (docs/API.md, POST /v1/objects)"))
     f = entry.features
     if f.continuous:
         warnings.append(_warn("symmetric_object", "the object has a continuous symmetry: the rotation about "
@@ -231,7 +212,7 @@ def finish_target(prep: Prepared, result: dict, t_unit: str, mask_name: str, lim
     elif f.symmetric:
         warnings.append(_warn("symmetric_object", f"the object is symmetric: the pose is one of "
                               f"{len(f.syms_R)} equivalent poses"))
-    scale = 1000.0 if t_unit == "mm" else 1.0
+    scale = MM_PER_M if t_unit == "mm" else 1.0
     return {
         "object_id": entry.obj_id, "mask": mask_name,
         "R": R.tolist(), "t": (t_m * scale).tolist(), "t_unit": t_unit,

@@ -2,7 +2,7 @@
 
 Images are identified by their magic bytes, and a PNG's header is read before decoding so an
 8-bit depth image, a 16-bit colour image or a decompression bomb is refused by name without
-allocating it. Every failure is a ProblemError naming the offending field.
+allocating it. Every failure is a PoseError naming the offending field.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from pydantic import ValidationError
 
 from dclpose.core.camera import check_K
 from dclpose.core.imageio import decode_depth, decode_mask, decode_rgb
-from dclpose.service.problems import ProblemError, field_path
-from dclpose.service.schemas import FrameSpec, JsonPoseRequest
+from dclpose.runtime.errors import PoseError, field_path
+from dclpose.api.models import FrameSpec, JsonPoseRequest
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC = b"\xff\xd8\xff"
@@ -65,20 +65,20 @@ def json_depth(raw: bytes) -> int:
 
 
 def load_json(raw: str | bytes, field: str | None, what: str):
-    """Returns the parsed JSON; ProblemError validation_error if malformed, nested deeper than
+    """Returns the parsed JSON; PoseError validation_error if malformed, nested deeper than
     MAX_JSON_DEPTH or holding a duplicated key (never last-wins)."""
     data = raw.encode("utf-8", errors="surrogatepass") if isinstance(raw, str) else bytes(raw)
     if json_depth(data) > MAX_JSON_DEPTH:
-        raise ProblemError("validation_error", f"{what} nests JSON deeper than {MAX_JSON_DEPTH} levels", field)
+        raise PoseError("validation_error", f"{what} nests JSON deeper than {MAX_JSON_DEPTH} levels", field)
     try:
         return json.loads(data, object_pairs_hook=_no_duplicates)
     except _DuplicateKey as e:
-        raise ProblemError("validation_error", f"{what} has the key {e.args[0]!r} more than once in one "
+        raise PoseError("validation_error", f"{what} has the key {e.args[0]!r} more than once in one "
                            "object; each key must appear once", field) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ProblemError("validation_error", f"{what} is not valid JSON: {e}", field) from None
+        raise PoseError("validation_error", f"{what} is not valid JSON: {e}", field) from None
     except RecursionError:  # the depth scan should have caught it
-        raise ProblemError("validation_error", f"{what} nests JSON too deeply", field) from None
+        raise PoseError("validation_error", f"{what} nests JSON too deeply", field) from None
 
 
 @dataclass(frozen=True)
@@ -103,13 +103,13 @@ class Frame:
     depth_problem: str | None = None  # float depth with NaN / inf / negative values (float_depth_problem)
 
 
-def validation_problem(err: ValidationError, prefix: str = "") -> ProblemError:
-    """Returns a validation_error ProblemError naming the first failing field."""
+def validation_problem(err: ValidationError, prefix: str = "") -> PoseError:
+    """Returns a validation_error PoseError naming the first failing field."""
     first = err.errors()[0]
     field = field_path(prefix, *first.get("loc", ()))
     n = len(err.errors())
     more = f" (and {n - 1} more)" if n > 1 else ""
-    return ProblemError("validation_error", f"{field or 'body'}: {first.get('msg')}{more}", field)
+    return PoseError("validation_error", f"{field or 'body'}: {first.get('msg')}{more}", field)
 
 
 def _jpeg_size(data: bytes) -> tuple[int, int, int]:
@@ -134,9 +134,9 @@ def _jpeg_size(data: bytes) -> tuple[int, int, int]:
 
 
 def sniff(data: bytes, field: str) -> ImageHeader:
-    """Returns the header of PNG, JPEG or .npy bytes; ProblemError corrupt_image otherwise."""
+    """Returns the header of PNG, JPEG or .npy bytes; PoseError corrupt_image otherwise."""
     if not data:
-        raise ProblemError("corrupt_image", f"{field}: no bytes", field)
+        raise PoseError("corrupt_image", f"{field}: no bytes", field)
     try:
         if data.startswith(PNG_MAGIC):
             if data[12:16] != b"IHDR":
@@ -149,43 +149,43 @@ def sniff(data: bytes, field: str) -> ImageHeader:
         if data.startswith(NPY_MAGIC):
             return ImageHeader("npy", 0, 0, 0, -1)
     except (ValueError, struct.error) as e:
-        raise ProblemError("corrupt_image", f"{field}: truncated or corrupt header ({e})", field) from None
-    raise ProblemError("corrupt_image", f"{field}: not a PNG, JPEG or .npy file", field)
+        raise PoseError("corrupt_image", f"{field}: truncated or corrupt header ({e})", field) from None
+    raise PoseError("corrupt_image", f"{field}: not a PNG, JPEG or .npy file", field)
 
 
 def _check_pixels(h: ImageHeader, field: str, max_pixels: int) -> None:
     if h.width * h.height > max_pixels:
-        raise ProblemError("image_too_large", f"{field} is {h.width}x{h.height}, over the limit of "
+        raise PoseError("image_too_large", f"{field} is {h.width}x{h.height}, over the limit of "
                            f"{max_pixels} pixels", field)
     if h.format != "npy" and (h.width == 0 or h.height == 0):
-        raise ProblemError("corrupt_image", f"{field} has zero size {h.width}x{h.height}", field)
+        raise PoseError("corrupt_image", f"{field} has zero size {h.width}x{h.height}", field)
 
 
 def decode_rgb_part(data: bytes, max_pixels: int, field: str = "rgb") -> np.ndarray:
     """Returns (H, W, 3) uint8 RGB from PNG or JPEG bytes."""
     h = sniff(data, field)
     if h.format == "npy":
-        raise ProblemError("bad_dtype", f"{field} must be a PNG or JPEG image, got a .npy", field)
+        raise PoseError("bad_dtype", f"{field} must be a PNG or JPEG image, got a .npy", field)
     if h.bit_depth != 8:
-        raise ProblemError("bad_dtype", f"{field} must be 8-bit, got {h.bit_depth}-bit", field)
+        raise PoseError("bad_dtype", f"{field} must be 8-bit, got {h.bit_depth}-bit", field)
     _check_pixels(h, field, max_pixels)
     try:
         return decode_rgb(data)
     except ValueError as e:
-        raise ProblemError("corrupt_image", f"{field}: {e}", field) from None
+        raise PoseError("corrupt_image", f"{field}: {e}", field) from None
 
 
 def decode_mask_part(data: bytes, max_pixels: int, field: str) -> np.ndarray:
     """Returns an (H, W) bool mask from PNG bytes (non-zero = object)."""
     h = sniff(data, field)
     if h.format != "png":
-        raise ProblemError("bad_dtype", f"{field} must be a PNG (lossless); JPEG edges would leak into "
+        raise PoseError("bad_dtype", f"{field} must be a PNG (lossless); JPEG edges would leak into "
                            f"the mask, got {h.format}", field)
     _check_pixels(h, field, max_pixels)
     try:
         return decode_mask(data)
     except ValueError as e:
-        raise ProblemError("corrupt_image", f"{field}: {e}", field) from None
+        raise PoseError("corrupt_image", f"{field}: {e}", field) from None
 
 
 def decode_depth_part(data: bytes, depth_unit: str, max_pixels: int, field: str = "depth") -> np.ndarray:
@@ -195,32 +195,32 @@ def decode_depth_part(data: bytes, depth_unit: str, max_pixels: int, field: str 
         if h.format != "png" or h.bit_depth != 16 or h.colour_type != PNG_GREY:
             got = (f"a {h.bit_depth}-bit {h.format.upper()} (colour type {h.colour_type})"
                    if h.format == "png" else f"a {h.format} file")
-            raise ProblemError("bad_depth_dtype", f"depth_unit 'scaled' needs a single-channel 16-bit PNG, got "
+            raise PoseError("bad_depth_dtype", f"depth_unit 'scaled' needs a single-channel 16-bit PNG, got "
                                f"{got}; 8-bit depth is refused (almost always an image read by mistake)", field)
         _check_pixels(h, field, max_pixels)
         try:
             return decode_depth(data)
         except ValueError:
-            raise ProblemError("corrupt_image", f"{field}: could not decode the 16-bit PNG", field) from None
+            raise PoseError("corrupt_image", f"{field}: could not decode the 16-bit PNG", field) from None
     if h.format != "npy":
-        raise ProblemError("bad_depth_dtype", f"depth_unit 'm' needs a float32 .npy in metres, got a "
+        raise PoseError("bad_depth_dtype", f"depth_unit 'm' needs a float32 .npy in metres, got a "
                            f"{h.format.upper()} (send 16-bit PNGs with depth_unit 'scaled')", field)
     shape, dtype, offset = _npy_header(data, field)  # checked before anything is allocated
     if dtype not in (np.float32, np.float64):
-        raise ProblemError("bad_depth_dtype", f"{field}: the .npy must hold float32 metres, got {dtype}", field)
+        raise PoseError("bad_depth_dtype", f"{field}: the .npy must hold float32 metres, got {dtype}", field)
     if len(shape) != 2:
-        raise ProblemError("shape_mismatch", f"{field}: the .npy must be (H, W), got {shape}", field)
+        raise PoseError("shape_mismatch", f"{field}: the .npy must be (H, W), got {shape}", field)
     size = shape[0] * shape[1]
     if size > max_pixels:
-        raise ProblemError("image_too_large", f"{field} is {shape[1]}x{shape[0]} ({size} pixels), over the "
+        raise PoseError("image_too_large", f"{field} is {shape[1]}x{shape[0]} ({size} pixels), over the "
                            f"limit of {max_pixels} pixels", field)
     if len(data) - offset < size * dtype.itemsize:
-        raise ProblemError("corrupt_image", f"{field}: the .npy is truncated ({len(data) - offset} data bytes "
+        raise PoseError("corrupt_image", f"{field}: the .npy is truncated ({len(data) - offset} data bytes "
                            f"for shape {shape})", field)
     try:
         arr = np.load(io.BytesIO(data), allow_pickle=False)
     except (ValueError, OSError, EOFError) as e:
-        raise ProblemError("corrupt_image", f"{field}: corrupt .npy ({e})", field) from None
+        raise PoseError("corrupt_image", f"{field}: corrupt .npy ({e})", field) from None
     return np.ascontiguousarray(arr, np.float32)
 
 
@@ -250,9 +250,9 @@ def _npy_header(data: bytes, field: str) -> tuple[tuple[int, ...], np.dtype, int
         else:
             raise ValueError(f"unsupported .npy version {version}")
     except (ValueError, OSError, EOFError, SyntaxError, TypeError) as e:
-        raise ProblemError("corrupt_image", f"{field}: corrupt .npy header ({e})", field) from None
+        raise PoseError("corrupt_image", f"{field}: corrupt .npy header ({e})", field) from None
     if dtype.hasobject:
-        raise ProblemError("bad_depth_dtype", f"{field}: the .npy must hold float32 metres, got {dtype}", field)
+        raise PoseError("bad_depth_dtype", f"{field}: the .npy must hold float32 metres, got {dtype}", field)
     return tuple(int(n) for n in shape), dtype, f.tell()
 
 
@@ -277,7 +277,7 @@ def parse_json_request(body: bytes) -> tuple[FrameSpec, bytes, bytes, dict[str, 
         try:
             return base64.b64decode(s, validate=True)
         except (binascii.Error, ValueError):
-            raise ProblemError("corrupt_image", f"{field} is not valid base64", field) from None
+            raise PoseError("corrupt_image", f"{field} is not valid base64", field) from None
 
     spec = FrameSpec.model_validate(req.model_dump(exclude={"rgb", "depth", "masks"}))
     masks = {name: b64(v, f"masks.{name}") for name, v in req.masks.items()}
@@ -285,24 +285,24 @@ def parse_json_request(body: bytes) -> tuple[FrameSpec, bytes, bytes, dict[str, 
 
 
 def check_units(spec: FrameSpec) -> float:
-    """Returns the depth scale in mm per unit; ProblemError missing_units / validation_error."""
+    """Returns the depth scale in mm per unit; PoseError missing_units / validation_error."""
     if spec.depth_unit is None:
-        raise ProblemError("missing_units", "depth_unit is required: 'scaled' (uint16 PNG with depth_scale_mm) "
+        raise PoseError("missing_units", "depth_unit is required: 'scaled' (uint16 PNG with depth_scale_mm) "
                            "or 'm' (float32 .npy in metres); it is never guessed", "depth_unit")
     if spec.depth_unit == "scaled":
         if spec.depth_scale_mm is None:
-            raise ProblemError("missing_units", "depth_unit 'scaled' needs depth_scale_mm (millimetres per "
+            raise PoseError("missing_units", "depth_unit 'scaled' needs depth_scale_mm (millimetres per "
                                "depth unit: 1.0 for mm PNGs, 0.1 for YCB-V)", "depth_scale_mm")
         lo, hi = DEPTH_SCALE_RANGE_MM
         if not (np.isfinite(spec.depth_scale_mm) and spec.depth_scale_mm > 0):
-            raise ProblemError("bad_depth_scale", f"depth_scale_mm must be > 0, got {spec.depth_scale_mm}",
+            raise PoseError("bad_depth_scale", f"depth_scale_mm must be > 0, got {spec.depth_scale_mm}",
                                "depth_scale_mm")
         if not lo <= spec.depth_scale_mm <= hi:
-            raise ProblemError("bad_depth_scale", f"depth_scale_mm must be in [{lo:g}, {hi:g}] mm per depth unit, "
+            raise PoseError("bad_depth_scale", f"depth_scale_mm must be in [{lo:g}, {hi:g}] mm per depth unit, "
                                f"got {spec.depth_scale_mm:g}", "depth_scale_mm")
         return float(spec.depth_scale_mm)
     if spec.depth_scale_mm is not None and spec.depth_scale_mm != 1000.0:
-        raise ProblemError("validation_error", "depth_scale_mm applies to depth_unit 'scaled' only; "
+        raise PoseError("validation_error", "depth_scale_mm applies to depth_unit 'scaled' only; "
                            "'m' depth is in metres", "depth_scale_mm")
     return 1000.0
 
@@ -311,13 +311,13 @@ def check_intrinsics(spec: FrameSpec) -> np.ndarray:
     try:
         K = check_K(np.asarray(spec.K, np.float64))
     except ValueError as e:
-        raise ProblemError("bad_intrinsics", str(e), "K") from None
+        raise PoseError("bad_intrinsics", str(e), "K") from None
     lo, hi = FOCAL_RANGE_PX
     if not (lo <= K[0, 0] <= hi and lo <= K[1, 1] <= hi):
-        raise ProblemError("bad_intrinsics", f"K focal lengths must be in [{lo:g}, {hi:g}] px, got "
+        raise PoseError("bad_intrinsics", f"K focal lengths must be in [{lo:g}, {hi:g}] px, got "
                            f"fx={K[0, 0]:g}, fy={K[1, 1]:g}", "K")
     if not (abs(K[0, 2]) <= hi and abs(K[1, 2]) <= hi):
-        raise ProblemError("bad_intrinsics", f"K's principal point must be within {hi:g} px, got "
+        raise PoseError("bad_intrinsics", f"K's principal point must be within {hi:g} px, got "
                            f"cx={K[0, 2]:g}, cy={K[1, 2]:g}", "K")
     return K
 
@@ -326,14 +326,14 @@ def check_crop_offset(spec: FrameSpec, width: int | None = None, height: int | N
     """Refuses a non-finite crop offset, one over MAX_COORD_PX, or a crop outside any plausible image."""
     off = spec.crop_offset_xy
     if not np.isfinite(off).all():
-        raise ProblemError("validation_error", f"crop_offset_xy must be finite, got {list(off)}",
+        raise PoseError("validation_error", f"crop_offset_xy must be finite, got {list(off)}",
                            "crop_offset_xy")
     if max(abs(off[0]), abs(off[1])) > MAX_COORD_PX:
-        raise ProblemError("bad_argument", f"crop_offset_xy must be within +-{MAX_COORD_PX:g} px, got "
+        raise PoseError("bad_argument", f"crop_offset_xy must be within +-{MAX_COORD_PX:g} px, got "
                            f"{list(off)}", "crop_offset_xy")
     if width is not None and height is not None and not (
             off[0] + width > 0 and off[0] < MAX_COORD_PX and off[1] + height > 0 and off[1] < MAX_COORD_PX):
-        raise ProblemError("bad_argument", f"a {width}x{height} crop at {list(off)} lies outside the "
+        raise PoseError("bad_argument", f"a {width}x{height} crop at {list(off)} lies outside the "
                            f"full image (0..{MAX_COORD_PX:g} px)", "crop_offset_xy")
 
 
@@ -349,7 +349,7 @@ def _header_size(data: bytes, field: str) -> tuple[int, int]:
         return h.width, h.height
     shape, _, _ = _npy_header(data, field)
     if len(shape) != 2:
-        raise ProblemError("shape_mismatch", f"{field}: the .npy must be (H, W), got {shape}", field)
+        raise PoseError("shape_mismatch", f"{field}: the .npy must be (H, W), got {shape}", field)
     return shape[1], shape[0]
 
 
@@ -358,7 +358,7 @@ def decoded_bytes(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, by
     """Returns (bytes the decoded frame will hold: rgb + depth + every mask a target uses, pixels per
     image), read from the image headers alone, before anything is decoded.
 
-    ProblemError ``image_too_large`` when one image has over ``max_pixels`` pixels or the total is over
+    PoseError ``image_too_large`` when one image has over ``max_pixels`` pixels or the total is over
     ``max_decoded_bytes``, ``shape_mismatch`` when the headers disagree on the size."""
     sizes = {"rgb": _header_size(rgb, "rgb"), "depth": _header_size(depth, "depth")}
     used = sorted({t.mask for t in spec.targets if t.mask in masks})
@@ -367,18 +367,18 @@ def decoded_bytes(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, by
         sizes[field] = _header_size(masks[name], field)
     for field, (w, h) in sizes.items():
         if w * h > max_pixels:
-            raise ProblemError("image_too_large", f"{field} is {w}x{h} ({w * h} pixels), over the limit of "
+            raise PoseError("image_too_large", f"{field} is {w}x{h} ({w * h} pixels), over the limit of "
                                f"{max_pixels} pixels (POSE_MAX_IMAGE_PIXELS)", field)
     w, h = sizes["rgb"]
     for field, size in sizes.items():
         if size != (w, h):
-            raise ProblemError("shape_mismatch", f"{field} is {size[0]}x{size[1]}, rgb is {w}x{h}; every "
+            raise PoseError("shape_mismatch", f"{field} is {size[0]}x{size[1]}, rgb is {w}x{h}; every "
                                "image and mask must have the same size", field)
     px = w * h
     depth_px = DEPTH_NPY_BYTES_PX if depth.startswith(NPY_MAGIC) else DEPTH_PNG_BYTES_PX
     total = px * (RGB_BYTES_PX + depth_px + MASK_BYTES_PX * len(used))
     if max_decoded_bytes is not None and total > max_decoded_bytes:
-        raise ProblemError(
+        raise PoseError(
             "image_too_large", f"the decoded frame would hold {total / MIB:.1f} MiB ({w}x{h}: rgb "
             f"{px * RGB_BYTES_PX / MIB:.1f} + depth {px * depth_px / MIB:.1f} + {len(used)} masks x "
             f"{px * MASK_BYTES_PX / MIB:.1f} MiB), over the per-request limit of {max_decoded_bytes / MIB:g} MiB "
@@ -395,7 +395,7 @@ def check_frame(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, byte
     check_crop_offset(spec)
     for i, t in enumerate(spec.targets):
         if t.mask not in masks:
-            raise ProblemError("missing_part", f"targets[{i}].mask names {t.mask!r}, but no such mask was "
+            raise PoseError("missing_part", f"targets[{i}].mask names {t.mask!r}, but no such mask was "
                                f"sent (have {sorted(masks)})", f"targets[{i}].mask")
     return decoded_bytes(spec, rgb, depth, masks, max_pixels, max_decoded_bytes)
 
@@ -410,7 +410,7 @@ def decode_frame(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, byt
     rgb_img = decode_rgb_part(rgb, max_pixels)
     depth_img = decode_depth_part(depth, spec.depth_unit, max_pixels)
     if depth_img.shape != rgb_img.shape[:2]:
-        raise ProblemError("shape_mismatch", f"depth is {depth_img.shape[1]}x{depth_img.shape[0]}, rgb is "
+        raise PoseError("shape_mismatch", f"depth is {depth_img.shape[1]}x{depth_img.shape[0]}, rgb is "
                            f"{rgb_img.shape[1]}x{rgb_img.shape[0]}; they must match", "depth")
     check_crop_offset(spec, depth_img.shape[1], depth_img.shape[0])
     decoded = {}
@@ -419,7 +419,7 @@ def decode_frame(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, byt
         field = next(f"targets[{i}].mask" for i, t in enumerate(spec.targets) if t.mask == name)
         m = decode_mask_part(masks[name], max_pixels, field)
         if m.shape != depth_img.shape:
-            raise ProblemError("shape_mismatch", f"mask {name!r} is {m.shape[1]}x{m.shape[0]}, the images are "
+            raise PoseError("shape_mismatch", f"mask {name!r} is {m.shape[1]}x{m.shape[0]}, the images are "
                                f"{depth_img.shape[1]}x{depth_img.shape[0]}", field)
         decoded[name] = m
     return Frame(rgb_img, depth_img, scale, decoded, K, spec, float_depth_problem(depth_img))

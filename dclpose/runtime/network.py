@@ -1,7 +1,7 @@
 """The two ONNX graphs behind one small interface, ``PoseNetwork`` (route tests use a fake).
 
-One onnxruntime session per graph per process, with explicit thread counts: the default counts
-the host's cores, not the container's. Inputs are fed by the names each session declares, so a
+One onnxruntime session per graph per process (``dclpose.runtime.sessions.build_session``), with
+explicit thread counts: onnxruntime's default counts the host's cores, not the container's. Inputs are fed by the names each session declares, so a
 pose graph that does not read ``points_model`` (the direct head) is not given it.
 """
 
@@ -14,6 +14,8 @@ from typing import Protocol
 
 import numpy as np
 import onnxruntime as ort
+
+from dclpose.runtime.sessions import SessionConfig, build_session, session_options  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -35,22 +37,6 @@ class PoseNetwork(Protocol):
              points_model: np.ndarray) -> dict[str, np.ndarray]: ...
 
 
-def session_options(threads: int, spinning: bool = True) -> ort.SessionOptions:
-    """Returns CPU session options with `threads` intra-op threads and one inter-op thread.
-
-    spinning=False stops the intra-op threads from busy-waiting after each call: a lone graph call
-    can be slightly slower, but the threads no longer take the cores that decoding, preprocessing
-    and the event loop need between calls (bench/service_bench.py --spin-modes measures both).
-    """
-    opts = ort.SessionOptions()
-    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
-    opts.intra_op_num_threads = int(threads)
-    opts.inter_op_num_threads = 1
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    return opts
-
-
 def _static_batch(session: ort.InferenceSession) -> int | None:
     dims = [i.shape[0] for i in session.get_inputs() if i.shape]
     fixed = [d for d in dims if isinstance(d, int)]
@@ -61,14 +47,13 @@ class OrtNetwork:
     """The object encoder and the pose graph of one artefact folder."""
 
     def __init__(self, encoder_path: Path, pose_path: Path, model_version: str, n_obs: int,
-                 n_model: int, feature_dim: int, threads: int, spinning: bool = True):
-        opts = session_options(threads, spinning)
-        providers = ["CPUExecutionProvider"]
-        self.encoder = ort.InferenceSession(str(encoder_path), opts, providers=providers)
-        self.pose_session = ort.InferenceSession(str(pose_path), opts, providers=providers)
+                 n_model: int, feature_dim: int, session: SessionConfig = SessionConfig()):
+        self.encoder = build_session(encoder_path, session)
+        self.pose_session = build_session(pose_path, session)
         self.model_version = model_version
         self.n_obs, self.n_model, self.feature_dim = n_obs, n_model, feature_dim
-        self.threads = threads
+        self.session_config = session
+        self.threads = session.intra_op_threads
         self.pose_inputs = [i.name for i in self.pose_session.get_inputs()]
         self.encoder_inputs = [i.name for i in self.encoder.get_inputs()]
         outputs = [o.name for o in self.pose_session.get_outputs()]

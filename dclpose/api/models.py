@@ -90,9 +90,12 @@ class JsonPoseRequest(FrameSpec):
 
 
 class Warning_(BaseModel):
-    code: str = Field(..., description="few_points | depth_outliers | low_fit | near_border | "
-                                        "depth_out_of_range | missing_depth | symmetric_object")
-    message: str
+    """A note that does not fail the target (docs/API.md, "Warnings")."""
+
+    code: str = Field(..., description="few_points | depth_outliers | missing_depth | near_border | "
+                                        "depth_out_of_range | low_fit | symmetric_object | unseen_object | "
+                                        "mesh_off_centre | preprocess")
+    message: str = Field(..., description="for people; the code is the stable part")
 
 
 class Problem(BaseModel):
@@ -218,9 +221,12 @@ class SymmetrySpec(Strict):
 
 
 class Health(BaseModel):
-    status: Literal["ok", "loading", "failed"]
-    detail: str | None = None
-    model_version: str | None = None
+    """The 200 answer of /livez and /readyz; a service that is not ready answers 503 not_ready (a Problem)."""
+
+    status: Literal["ok"]
+    detail: str | None = Field(None, description="always null in a 200: the 503 not_ready problem's detail says "
+                                                 "whether the model is still loading or why loading failed")
+    model_version: str | None = Field(None, description="the loaded model (/readyz only)")
 
 
 class ObjectOnboarded(ObjectInfo):

@@ -22,7 +22,8 @@ import numpy as np
 from dclpose.core.bop.models import MM_PER_M, ModelInfo
 from dclpose.core.feature_cache import ObjectFeatures, load_mesh_m, mesh_sha256
 from dclpose.core.icp import IcpModel, build_icp_model, build_icp_model_from_points
-from dclpose.service.problems import ProblemError
+from dclpose.core.spatial import nearest_other_distances
+from dclpose.runtime.errors import PoseError
 
 log = logging.getLogger(__name__)
 _ICP_LOCK = threading.Lock()
@@ -31,12 +32,7 @@ _ICP_LOCK = threading.Lock()
 def median_spacing_m(points_m: np.ndarray) -> float:
     """Returns the median nearest-neighbour distance between the points (their sampling spacing)."""
     p = np.asarray(points_m, np.float64)
-    if len(p) < 2:
-        return 0.0
-    sq = np.sum(p * p, axis=1)
-    d2 = sq[:, None] + sq[None, :] - 2.0 * (p @ p.T)
-    np.fill_diagonal(d2, np.inf)
-    return float(np.sqrt(max(0.0, float(np.median(d2.min(axis=1))))))
+    return 0.0 if len(p) < 2 else float(np.median(nearest_other_distances(p)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,25 +148,25 @@ class ObjectCatalog:
             return [self._entries[i] for i in sorted(self._entries)]
 
     def get(self, obj_id: int, field_name: str | None = None) -> CatalogEntry:
-        """Returns the entry; ProblemError unknown_object if there is none."""
+        """Returns the entry; PoseError unknown_object if there is none."""
         e = self._entries.get(int(obj_id))
         if e is None:
-            raise ProblemError("unknown_object", f"object {obj_id} is not in the catalogue "
+            raise PoseError("unknown_object", f"object {obj_id} is not in the catalogue "
                                f"(known: {self.ids()}); onboard it with POST /v1/objects", field_name)
         return e
 
     def usable(self, obj_id: int, field_name: str | None = None) -> CatalogEntry:
-        """Returns an available entry; ProblemError unknown_object / object_unavailable otherwise."""
+        """Returns an available entry; PoseError unknown_object / object_unavailable otherwise."""
         e = self.get(obj_id, field_name)
         if not e.available:
-            raise ProblemError("object_unavailable", f"object {obj_id} has no usable feature cache "
+            raise PoseError("object_unavailable", f"object {obj_id} has no usable feature cache "
                                f"({e.cache_status}): {e.detail}", field_name)
         return e
 
     def add(self, entry: CatalogEntry, replace: bool = False) -> None:
         with self._lock:
             if entry.obj_id in self._entries and not replace:
-                raise ProblemError("object_exists", f"object {entry.obj_id} already exists")
+                raise PoseError("object_exists", f"object {entry.obj_id} already exists")
             self._entries[entry.obj_id] = entry
 
     def next_id(self) -> int:
