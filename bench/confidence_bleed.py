@@ -24,7 +24,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dclpose.model.crops import load_or_build_crops  # noqa: E402
-from dclpose.model.train import load_model_checkpoint  # noqa: E402
+from dclpose.model.checkpoint import load_model_checkpoint  # noqa: E402
 from dclpose.core.imageio import read_mask  # noqa: E402
 from dclpose.core.objects import load_object_models  # noqa: E402
 from dclpose.core.preprocess import PreprocessError, normalise_model_points, preprocess_crop  # noqa: E402

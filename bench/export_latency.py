@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> None:
     from dclpose.export.flops import graph_flops
     from dclpose.export.quantize import quantize_pose, synthetic_calibration
     from dclpose.export.runtime import ort_session, run_pose
-    from dclpose.model.train import load_model_checkpoint
+    from dclpose.model.checkpoint import load_model_checkpoint
     from dclpose.core.artifacts import read_manifest, verify_files
     from dclpose.core.feature_cache import read_features
 

@@ -19,14 +19,16 @@ from dclpose.export.graphs import (ENCODER_INPUTS, ENCODER_OUTPUTS, POSE_INPUTS,
 from dclpose.export.parity import ParityError, Tolerances, check_parity, rotation_error_deg
 from dclpose.export.pipeline import export_artifacts
 from dclpose.export.quantize import quantize_pose, select_largest_nodes, synthetic_calibration
-from dclpose.export.runtime import OrtEncoder, ort_session, run_pose
+from dclpose.export.runtime import export_network
+from dclpose.model.checkpoint import load_model_checkpoint, save_checkpoint
 from dclpose.model.config import DCLConfig
 from dclpose.model.network import DCLNet
-from dclpose.model.train import load_model_checkpoint
 from dclpose.core.artifacts import ArtifactError, read_manifest, sha256_file, verify_files, write_manifest
 from dclpose.core.bop.models import model_path, read_models_info
 from dclpose.core.feature_cache import FeatureCache, mesh_sha256, read_features
 from dclpose.core.rotations import random_rotations
+from dclpose.runtime.network import OrtNetwork
+from dclpose.runtime.sessions import SessionConfig
 from test_feature_cache import write_models
 
 TOL = Tolerances()  # R 0.01 deg, t 0.01 mm, confidences 1e-4
@@ -43,9 +45,7 @@ def tiny_checkpoint(path, seed=0):
             m.running_var.uniform_(0.5, 2.0)
             m.weight.data.uniform_(0.5, 1.5)
             m.bias.data.normal_(0, 0.1)
-    torch.save({"config": cfg.to_dict(), "model": net.state_dict(), "args": {"preset": "tiny"},
-                "schedule": {"step": 0}}, path)
-    return path
+    return save_checkpoint(path, net, cfg, schedule={"step": 0})
 
 
 @pytest.fixture(scope="module")
@@ -117,9 +117,9 @@ def test_served_chain_matches_torch_on_cached_features(exported):
     obs = np.stack([(e.points_norm @ r.T)[rng.choice(m.n_model, m.n_obs)] for r in R]).astype(np.float32)
     obs -= obs.mean(1, keepdims=True)
     cols = np.repeat(e.colors[None, : m.n_obs], 3, 0)
-    sess = ort_session(m.path(m.pose_files["fp32"]))
-    got = run_pose(sess, {"points_obs": obs, "colors_obs": cols, "model_features": np.repeat(e.features[None], 3, 0),
-                          "points_model": np.repeat(e.points_norm[None], 3, 0)})
+    network = OrtNetwork(m.path(m.encoder_file), m.path(m.pose_files["fp32"]), m.model_version, m.n_obs, m.n_model,
+                         m.model_feature_dim, SessionConfig(threads=1))
+    got = network.pose(obs, cols, np.repeat(e.features[None], 3, 0), np.repeat(e.points_norm[None], 3, 0))
     with torch.no_grad():
         pm = torch.from_numpy(np.repeat(e.points_norm[None], 3, 0))
         ref = net(torch.from_numpy(obs), torch.from_numpy(cols), pm, torch.from_numpy(np.repeat(e.colors[None], 3, 0)))
@@ -195,7 +195,9 @@ def test_export_time_features_equal_ensure(exported, tmp_path):
     m, models = exported["manifest"], exported["models"]
     feats = tmp_path / "features"
     shutil.copytree(m.path(m.features_dir), feats)
-    cache = FeatureCache(feats, m.encoder_sha256, OrtEncoder(m.path(m.encoder_file)), m.n_model, m.sampling_seed)
+    network = export_network(m.path(m.encoder_file), m.path(m.pose_files["fp32"]), m.n_obs, m.n_model,
+                             m.model_feature_dim)
+    cache = FeatureCache(feats, m.encoder_sha256, network.encode, m.n_model, m.sampling_seed)
     infos = read_models_info(models / "models_info.json")
     for oid in m.objects:
         exported_entry = read_features(m.path(m.objects[oid]["file"]))

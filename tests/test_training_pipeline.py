@@ -11,7 +11,8 @@ from scipy.spatial import cKDTree
 from dclpose.model.crops import load_or_build_crops
 from dclpose.model.dataset import Augment, PoseDataset
 from dclpose.model.evaluate import main as evaluate_main
-from dclpose.model.train import load_model_checkpoint, main as train_main
+from dclpose.model.checkpoint import load_model_checkpoint
+from dclpose.model.train import main as train_main
 from dclpose.core.bop.results import HEADER, read_results_csv
 from dclpose.core.objects import load_object_models
 from dclpose.synth.cli import generate
@@ -93,6 +94,12 @@ def test_train_resume_and_evaluate_cli(data, tmp_path):
     assert steps == [2, 4, 6]  # resumed at step 4, no step logged twice
     net, cfg, ckpt = load_model_checkpoint(run / "last.pt")
     assert ckpt["schedule"]["step"] == 6 and cfg.n_obs == 64
+    # the run's TrainConfig, read back on resume (the schedule extended), in the checkpoint and config.json
+    assert ckpt["train"]["batch_size"] == 4 and ckpt["train"]["max_steps"] == 6 and ckpt["train"]["val_every"] == 4
+    assert ckpt["train"]["preset"] == "tiny" and ckpt["train"]["data"] == str(data)
+    assert json.loads((run / "config.json").read_text())["train"] == ckpt["train"]
+    with pytest.raises(SystemExit, match="lr=0.1"):  # a resumed run keeps what shaped it
+        train_main(["--out", str(run), "--resume", "--lr", "0.1"])
 
     out = tmp_path / "eval"
     evaluate_main(["--checkpoint", str(run / "last.pt"), "--data", str(data), "--split", "val",
@@ -128,20 +135,23 @@ def test_schedule_warms_up_decays_and_follows_a_time_budget():
 
 
 def test_fp16_release_loads_back_and_keeps_the_poses(tmp_path):
-    from dclpose.model.config import DCLConfig
+    from dclpose.model.checkpoint import load_checkpoint, save_checkpoint
+    from dclpose.model.config import DCLConfig, TrainConfig
     from dclpose.model.network import DCLNet
     from dclpose.model.release import release
-    from dclpose.model.train import save_checkpoint
 
     torch.manual_seed(0)
     cfg = DCLConfig.tiny()
     net = DCLNet(cfg).eval()
     opt = torch.optim.Adam(net.parameters())
-    save_checkpoint(tmp_path / "full.pt", net, opt, {"step": 1}, cfg, {"args": {}})
+    train = TrainConfig(data="data/x", preset="tiny", lr=5e-4)
+    save_checkpoint(tmp_path / "full.pt", net, cfg, train=train, schedule={"step": 1}, optimizer=opt)
     path = release(tmp_path / "full.pt", tmp_path / "rel", command="python -m dclpose.model.train ...")
     assert path.stat().st_size < (tmp_path / "full.pt").stat().st_size
-    stored = torch.load(path, weights_only=False)["model"]
-    assert all(v.dtype == torch.float16 for v in stored.values() if v.is_floating_point())
+    stored = load_checkpoint(path)
+    assert all(v.dtype == torch.float16 for v in stored["model"].values() if v.is_floating_point())
+    assert "optimizer" not in stored and stored["schedule"] == {"step": 1} and stored["train"] == train.to_dict()
+    assert json.loads((tmp_path / "rel" / "model_card.json").read_text())["train"]["lr"] == 5e-4
     back, cfg_back, _ = load_model_checkpoint(path)
     assert cfg_back == cfg
     g = torch.Generator().manual_seed(1)
@@ -159,14 +169,14 @@ def test_evaluation_through_onnxruntime_equals_torch(data, tmp_path):
     import json
 
     from dclpose.export.pipeline import export_artifacts
+    from dclpose.model.checkpoint import save_checkpoint
     from dclpose.model.config import DCLConfig
     from dclpose.model.network import DCLNet
-    from dclpose.model.train import save_checkpoint
 
     torch.manual_seed(0)
     cfg = DCLConfig.tiny()
     net = DCLNet(cfg).eval()
-    save_checkpoint(tmp_path / "tiny.pt", net, torch.optim.Adam(net.parameters()), {"step": 0}, cfg, {"args": {}})
+    save_checkpoint(tmp_path / "tiny.pt", net, cfg, schedule={"step": 0})
     export_artifacts(tmp_path / "tiny.pt", data / "models", tmp_path / "art", parity_batches=(1,))
     means = []
     for src in (["--checkpoint", str(tmp_path / "tiny.pt")], ["--artifacts", str(tmp_path / "art")]):
@@ -176,3 +186,30 @@ def test_evaluation_through_onnxruntime_equals_torch(data, tmp_path):
     assert means[0]["n"] == means[1]["n"] > 0
     assert abs(means[0]["adds_auc"] - means[1]["adds_auc"]) < 0.2
     assert abs(means[0]["re_mean_deg"] - means[1]["re_mean_deg"]) < 0.1
+
+
+def test_a_run_from_before_the_checkpoint_format_resumes(data, tmp_path):
+    """A format-1 last.pt (the argparse namespace as ``args``, no --augment / --val-masks yet) resumes
+    with the options it recorded and is written back in the current format."""
+    from dclpose.model.checkpoint import FORMAT_VERSION, load_checkpoint
+    from dclpose.model.config import DCLConfig
+    from dclpose.model.network import DCLNet
+
+    torch.manual_seed(0)
+    cfg = DCLConfig.tiny()
+    net = DCLNet(cfg)
+    run = tmp_path / "old_run"
+    run.mkdir()
+    args = {"data": str(data), "train_split": "train", "val_split": "", "val_samples": 8, "preset": "tiny", "set": [],
+            "out": str(run), "resume": False, "batch_size": 4, "lr": 0.002, "epochs": 50.0, "max_minutes": None,
+            "max_steps": 2, "bf16": False, "threads": 1, "log_every": 1, "val_every": 1000, "seed": 3,
+            "no_augment": False, "init": None}
+    torch.save({"config": cfg.to_dict(), "model": net.state_dict(), "optimizer": torch.optim.Adam(net.parameters()).state_dict(),
+                "schedule": {"step": 2, "samples": 8, "best": -1.0, "elapsed_s": 1.0}, "args": args}, run / "last.pt")
+    train_main(["--out", str(run), "--resume", "--max-steps", "4", "--threads", "1", "--log-every", "1"])
+    ckpt = load_checkpoint(run / "last.pt")
+    assert ckpt["format"] == FORMAT_VERSION and "args" not in ckpt
+    assert ckpt["schedule"]["step"] == 4 and ckpt["schedule"]["samples"] == 8 + 2 * 4
+    t = ckpt["train"]
+    assert (t["lr"], t["batch_size"], t["seed"], t["val_split"], t["max_steps"]) == (0.002, 4, 3, "", 4)
+    assert t["augment"] == "classic" and t["val_masks"] == "exact"  # what those runs trained with

@@ -1,6 +1,7 @@
 """onnxruntime against torch, per output and in physical units.
 
-Both graphs are chained as the service chains them (ORT encoder -> ORT pose graph) and compared
+Both graphs are chained as the service chains them, through the service's own runner
+(``dclpose.runtime.network.OrtNetwork``: encode -> pose), and compared
 with the unfolded torch network (``encode_model`` -> ``forward_with_model_features``) on
 
 - ``fixed``: deterministic, realistic inputs: a model cloud (an exported object's sampled points,
@@ -20,7 +21,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from dclpose.export.runtime import OrtEncoder, ort_session, run_pose
+from dclpose.export.runtime import export_network
 from dclpose.model.network import DCLNet
 from dclpose.core.rotations import random_rotations
 
@@ -152,15 +153,15 @@ def check_parity(net: DCLNet, encoder_path, pose_path, *, diameter_m: float = 0.
     """
     net = net.eval()
     cfg = net.cfg
-    encoder, pose = OrtEncoder(encoder_path, threads), ort_session(pose_path, threads)
+    network = export_network(encoder_path, pose_path, cfg.n_obs, cfg.n_model, net.model_feature_dim, threads)
     rows, failures = [], []
     tol = asdict(tolerances)
     for case in cases:
         for batch in batches:
             x = make_inputs(case, batch, cfg.n_obs, cfg.n_model, seed, model_clouds)
             ref = _torch_outputs(net, x)
-            feats = encoder(x["points_model"], x["colors_model"])
-            got = run_pose(pose, {**x, "model_features": feats})
+            feats = network.encode(x["points_model"], x["colors_model"])
+            got = network.pose(x["points_obs"], x["colors_obs"], feats, x["points_model"])
             row = {
                 "case": case, "batch": batch,
                 "R_deg": float(rotation_error_deg(got["R"], ref["R"]).max()),

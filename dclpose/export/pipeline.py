@@ -23,9 +23,9 @@ from typing import Sequence
 
 from dclpose.export.graphs import DEFAULT_OPSET, check_exportable, check_onnx, export_encoder, export_pose
 from dclpose.export.parity import ParityError, Tolerances, check_parity
-from dclpose.export.runtime import OrtEncoder
+from dclpose.export.runtime import export_network
+from dclpose.model.checkpoint import load_model_checkpoint
 from dclpose.model.config import DCLConfig
-from dclpose.model.train import load_model_checkpoint
 from dclpose.core.artifacts import FORMAT_VERSION, Manifest, read_manifest, sha256_file, write_manifest, verify_files
 from dclpose.core.bop.models import load_model, model_path, read_models_info, write_models_info
 from dclpose.core.feature_cache import FeatureCache, feature_path, mesh_sha256
@@ -64,7 +64,7 @@ def preset_name(cfg: DCLConfig, ckpt: dict) -> str:
     for name in ("tiny", "demo", "paper"):
         if cfg == getattr(DCLConfig, name)():
             return name
-    preset = (ckpt.get("args") or {}).get("preset")
+    preset = (ckpt.get("train") or {}).get("preset")
     return f"{preset}-custom" if preset else "custom"
 
 
@@ -102,7 +102,7 @@ def export_artifacts(
     """Exports a DCLNet checkpoint to an artefact folder and returns its (verified) Manifest.
 
     Args:
-        checkpoint: a ``dclpose.model.train`` checkpoint (holds its DCLConfig).
+        checkpoint: a ``dclpose.model.checkpoint`` file (holds its DCLConfig).
         models_dir: BOP models folder (models_info.json, obj_XXXXXX.ply in mm).
         out_dir: the artefact folder to create (FileExistsError if it exists, unless overwrite).
         opset: ONNX opset (18: see ``dclpose.export.graphs``).
@@ -149,8 +149,9 @@ def export_artifacts(
             log.info("onnx full check passed: %s (%d nodes)", rel, graphs[rel]["nodes"])
 
         encoder_sha = sha256_file(staging / ENCODER_FILE)
-        cache = FeatureCache(staging / FEATURES_DIR, encoder_sha, OrtEncoder(staging / ENCODER_FILE, threads),
-                             cfg.n_model, sampling_seed)
+        network = export_network(staging / ENCODER_FILE, staging / POSE_FILE, cfg.n_obs, cfg.n_model,
+                                 net.model_feature_dim, threads)  # the features: what the service would build
+        cache = FeatureCache(staging / FEATURES_DIR, encoder_sha, network.encode, cfg.n_model, sampling_seed)
         objects, entries = {}, []
         for k, oid in enumerate(ids):
             mesh_file = model_path(models_dir, oid)

@@ -1,7 +1,10 @@
-"""onnxruntime helpers shared by export, parity, quantisation and the latency bench.
+"""onnxruntime on the export side: the exported graphs through the service's own runner.
 
-Always set the thread counts explicitly: onnxruntime's default spins one thread per core, which on
-two shared cores slows everyone down (DESIGN.md).
+Export parity, the export-time feature cache and ``dclpose.model.predict`` run the graphs through
+``dclpose.runtime.network.OrtNetwork`` (the class the service serves with) on sessions from
+``dclpose.runtime.sessions.build_session``, so what export checks is what is served.
+``ort_session`` / ``run_pose`` are the benchmarks' bare-session helpers (bench/export_latency.py times
+single graphs, int8 variants included). numpy and onnxruntime only: no torch.
 """
 
 from __future__ import annotations
@@ -11,24 +14,28 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from dclpose.runtime.network import OrtNetwork
+from dclpose.runtime.sessions import SessionConfig, build_session
 
-def ort_session(path, threads: int = 1, optimization: str = "all") -> ort.InferenceSession:
-    """Returns a CPU InferenceSession with intra_op_num_threads=threads and one inter-op thread."""
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = int(threads)
-    so.inter_op_num_threads = 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.graph_optimization_level = {
-        "none": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
-        "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
-        "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
-    }[optimization]
-    so.log_severity_level = 3
-    return ort.InferenceSession(str(Path(path)), so, providers=["CPUExecutionProvider"])
+
+def export_network(encoder_path, pose_path, n_obs: int, n_model: int, feature_dim: int, threads: int = 1,
+                   model_version: str = "export") -> OrtNetwork:
+    """Returns an OrtNetwork of an encoder and a pose graph that are not (yet) an artefact folder:
+    `threads` intra-op threads (explicit: onnxruntime's default counts the host's cores)."""
+    return OrtNetwork(Path(encoder_path), Path(pose_path), model_version, n_obs, n_model, feature_dim,
+                      SessionConfig(threads=int(threads)))
+
+
+def ort_session(path, threads: int = 1) -> ort.InferenceSession:
+    """Returns ``build_session(path)`` with `threads` intra-op threads (the benchmarks' shorthand)."""
+    return build_session(path, SessionConfig(threads=int(threads)))
 
 
 def run_pose(session: ort.InferenceSession, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Runs a pose graph on the inputs it declares (by name) and returns {output name: array}."""
+    """Runs a bare session on the inputs it declares (by name); returns {output name: array}.
+
+    For timing single graphs; a pose graph of an artefact folder runs through OrtNetwork.pose.
+    """
     declared = [i.name for i in session.get_inputs()]
     missing = [n for n in declared if n not in inputs]
     if missing:
@@ -36,18 +43,3 @@ def run_pose(session: ort.InferenceSession, inputs: dict[str, np.ndarray]) -> di
     feed = {n: np.ascontiguousarray(inputs[n], np.float32) for n in declared}
     names = [o.name for o in session.get_outputs()]
     return dict(zip(names, session.run(names, feed)))
-
-
-class OrtEncoder:
-    """The object encoder graph as a ``dclpose.core.feature_cache.Encoder``.
-
-    Call: (points_norm (B, N_Y, 3), colors (B, N_Y, 3)) float32 -> model_features (B, N_Y, C).
-    """
-
-    def __init__(self, path, threads: int = 1) -> None:
-        self.session = ort_session(path, threads)
-
-    def __call__(self, points_norm: np.ndarray, colors: np.ndarray) -> np.ndarray:
-        feed = {"points_model": np.ascontiguousarray(points_norm, np.float32),
-                "colors_model": np.ascontiguousarray(colors, np.float32)}
-        return self.session.run(["model_features"], feed)[0]

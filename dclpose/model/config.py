@@ -1,7 +1,9 @@
-"""DCLConfig: every size, switch and loss weight of DCL-Net in one frozen dataclass.
+"""DCLConfig: every size, switch and loss weight of DCL-Net in one frozen dataclass (and TrainConfig,
+every option that shapes a training run).
 
-The config is saved inside every checkpoint (``to_dict`` / ``from_dict``) so a checkpoint rebuilds
-its own network. Presets:
+The config is saved inside every checkpoint (``to_dict`` / ``from_dict``, format in
+``dclpose.model.checkpoint``) so a checkpoint rebuilds its own network. ``TrainConfig`` (below) is its
+training counterpart: every option that shapes a run, saved in the checkpoint too. Presets:
 
 - ``DCLConfig.tiny()``  tests: 64 points, an 8^3 grid, a few thousand parameters.
 - ``DCLConfig.demo()``  trainable on 2 CPU cores: 512 points, 16^3 grid, about 3 M parameters.
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 FDA_MODES = ("none", "p2p", "c2c", "both")
@@ -154,3 +157,140 @@ class DCLConfig:
         for k, v in d.items():
             kwargs[k] = tuple(v) if isinstance(getattr(cls, k), tuple) and isinstance(v, list) else v
         return cls(**kwargs)
+
+
+# ===================================================================== training
+AUGMENTS = ("realistic", "classic", "none")
+VAL_MASKS = ("exact", "segmenter")
+_INT_FIELDS = ("val_samples", "val_every", "batch_size", "warmup_steps", "seed")
+_FLOAT_FIELDS = ("lr", "epochs")
+_OPTIONAL_FIELDS = ("data", "init", "max_steps")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that shapes a training run: what ``python -m dclpose.model.train`` was asked for,
+    less the options of one session (run folder, threads, log cadence, --max-minutes, --resume).
+
+    Saved whole in every checkpoint (``train``) and in the run folder's config.json; a resumed run
+    reads it back (``resume_with``) instead of its command line's defaults.
+    """
+
+    # --- data
+    data: str | None = None  # BOP dataset root (with models/)
+    train_split: str = "train"  # split folder(s), comma-separated
+    val_split: str = "val"  # "" = no validation
+    val_samples: int = 400  # validation targets per evaluation
+    val_masks: str = "segmenter"  # "exact" | "segmenter" (what best.pt is chosen on)
+    val_every: int = 1000  # steps between validations (and last.pt writes)
+    # --- model
+    preset: str = "demo"  # the DCLConfig preset ...
+    overrides: tuple[str, ...] = ()  # ... and its --set KEY=VALUE items (the config itself is saved whole)
+    init: str | None = None  # weights the run started from (not their schedule)
+    # --- optimisation
+    batch_size: int = 16  # per process
+    lr: float = 1e-3  # Adam
+    warmup_steps: int = 200  # linear warm-up, then cosine decay to 5 %
+    epochs: float = 50.0  # schedule length ...
+    max_steps: int | None = None  # ... in steps (overrides epochs)
+    seed: int = 0
+    augment: str = "realistic"  # "realistic" | "classic" | "none"
+    bf16: bool = False  # bfloat16 autocast
+
+    # A resumed run may change these (extend its schedule, add training data, validate differently);
+    # any other option given with --resume must equal the run's.
+    RESUMABLE = ("epochs", "max_steps", "train_split", "val_every", "val_samples")
+
+    def __post_init__(self) -> None:
+        if self.augment not in AUGMENTS:
+            raise ValueError(f"augment must be one of {AUGMENTS}, got {self.augment!r}")
+        if self.val_masks not in VAL_MASKS:
+            raise ValueError(f"val_masks must be one of {VAL_MASKS}, got {self.val_masks!r}")
+        if self.preset not in ("tiny", "demo", "paper"):
+            raise ValueError(f"preset must be tiny, demo or paper, got {self.preset!r}")
+        if self.batch_size < 1 or self.val_every < 1 or self.val_samples < 1:
+            raise ValueError("batch_size, val_every and val_samples must be >= 1")
+        if not self.lr > 0 or not self.epochs > 0 or self.warmup_steps < 0:
+            raise ValueError("lr and epochs must be > 0 and warmup_steps >= 0")
+        if self.max_steps is not None and self.max_steps < 0:
+            raise ValueError(f"max_steps must be >= 0, got {self.max_steps}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict (tuples become lists)."""
+        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
+                for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        """Inverse of ``to_dict``; unknown keys raise ``ValueError``, missing ones take the defaults."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown TrainConfig keys: {sorted(unknown)}")
+        return cls(**{k: _coerce(k, v) for k, v in d.items()})
+
+    @classmethod
+    def from_legacy_args(cls, args: dict[str, Any]) -> "TrainConfig":
+        """Returns the TrainConfig of a checkpoint written before it existed, from its ``args`` (the
+        argparse namespace of the run's last invocation). Options older runs lacked take the values
+        those runs used: ``augment`` "classic", ``val_masks`` "exact"."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        d = {k: v for k, v in args.items() if k in names}
+        d.setdefault("augment", "classic")
+        d.setdefault("val_masks", "exact")
+        if _bool(args.get("no_augment", False)):
+            d["augment"] = "none"
+        if "set" in args:
+            d["overrides"] = args["set"] or ()
+        return cls.from_dict(d)
+
+    def resume_with(self, given: dict[str, Any]) -> "TrainConfig":
+        """Returns the config a resumed run trains with: this one, changed where ``given`` (the
+        options given on the resuming command line, as TrainConfig fields) may change it.
+
+        A new schedule length takes both ``epochs`` and ``max_steps`` from the command line (an
+        ``--epochs`` alone then ends a run that had ``--max-steps``). Raises ``ValueError`` naming
+        every other option given with a value that differs from the run's.
+        """
+        given = {k: _coerce(k, v) for k, v in given.items()}
+        conflicts = [f"{k}={v!r} (the run has {getattr(self, k)!r})" for k, v in given.items()
+                     if k not in self.RESUMABLE and not _same(k, getattr(self, k), v)]
+        if conflicts:
+            raise ValueError("a resumed run keeps its training config; these differ: " + ", ".join(conflicts))
+        changes = {k: v for k, v in given.items() if k in self.RESUMABLE}
+        if "epochs" in changes or "max_steps" in changes:
+            changes.setdefault("epochs", TrainConfig.epochs)
+            changes.setdefault("max_steps", None)
+        return dataclasses.replace(self, **changes)
+
+
+def _coerce(name: str, v: Any) -> Any:
+    """Types a TrainConfig value (config.json of older runs held every option as a string)."""
+    if v is None or (v == "None" and name in _OPTIONAL_FIELDS):
+        return None
+    if name in _INT_FIELDS or name == "max_steps":
+        return int(v)
+    if name in _FLOAT_FIELDS:
+        return float(v)
+    if name == "bf16":
+        return _bool(v)
+    if name == "overrides":
+        return tuple(str(x) for x in v)
+    if name in ("data", "init"):
+        return str(v)
+    return v
+
+
+def _bool(v: Any) -> bool:
+    if isinstance(v, str):
+        if v.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(f"not a boolean: {v!r}")
+        return v.lower() in ("true", "1")
+    return bool(v)
+
+
+def _same(name: str, a: Any, b: Any) -> bool:
+    """Whether two values of a TrainConfig field are the same option (paths compared resolved)."""
+    if name in ("data", "init") and a is not None and b is not None:
+        return Path(a).resolve() == Path(b).resolve()
+    return a == b

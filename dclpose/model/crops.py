@@ -8,6 +8,7 @@ offset, so `dclpose.core.preprocess.preprocess_crop` sees exactly what it would 
 
 from __future__ import annotations
 
+import os
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
@@ -81,8 +82,11 @@ def load_or_build_crops(root: Path, split: str, cache_dir: Path | None = None, *
         if stored.get("key") == key:
             return stored["crops"]
     crops = extract_crops(root, split, **kw)
-    tmp = cache.with_suffix(".tmp")
-    with open(tmp, "wb") as f:
-        pickle.dump({"key": key, "crops": crops}, f, protocol=pickle.HIGHEST_PROTOCOL)
-    tmp.replace(cache)
+    tmp = cache.with_name(f".{cache.name}.{os.getpid()}.tmp")  # per process: builders may race (DDP ranks)
+    try:
+        with open(tmp, "wb") as f:
+            pickle.dump({"key": key, "crops": crops}, f, protocol=pickle.HIGHEST_PROTOCOL)
+        tmp.replace(cache)
+    finally:
+        tmp.unlink(missing_ok=True)
     return crops

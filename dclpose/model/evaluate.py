@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dclpose.model.checkpoint import load_model_checkpoint
 from dclpose.model.crops import load_or_build_crops
 from dclpose.model.dataset import PoseDataset
 from dclpose.model.predict import IcpEval, build_icp_models, evaluate_dataset
-from dclpose.model.train import load_model_checkpoint
 from dclpose.core.bop.results import PoseResult, write_results_csv
 from dclpose.core.metrics import format_markdown, summarize
 from dclpose.core.objects import load_object_models

@@ -67,33 +67,36 @@ def build_icp_models(models_dir, objects: dict[int, ObjectModel], **kw) -> dict[
 class OnnxPosePredictor:
     """The exported pose graph as a drop-in for the torch network in `evaluate_dataset`.
 
-    Uses the artefact folder's cached per-object features (as the service does), so evaluating
-    with it measures exactly what is served: encoder features, graph and refinement included.
+    Runs the artefact folder's graphs through the service's runner
+    (``dclpose.runtime.network.OrtNetwork``, sessions from ``dclpose.runtime.sessions``) on its cached
+    per-object features, as the service does, so evaluating with it measures exactly what is served:
+    encoder features, graph and refinement included.
     """
 
     def __init__(self, artifacts_dir, variant: str = "fp32", threads: int = 1):
-        from dclpose.export.runtime import ort_session
-        from dclpose.core.artifacts import read_manifest, verify_files
+        from dclpose.core.artifacts import ArtifactError, read_manifest, verify_files
         from dclpose.core.feature_cache import feature_path, read_features
+        from dclpose.runtime.network import OrtNetwork
+        from dclpose.runtime.sessions import SessionConfig
 
-        self.manifest = read_manifest(artifacts_dir)
-        verify_files(self.manifest)
-        self.session = ort_session(self.manifest.path(self.manifest.pose_files[variant]), threads)
-        feats_dir = self.manifest.path(self.manifest.features_dir)
-        self.features = {oid: read_features(feature_path(feats_dir, oid)) for oid in self.manifest.objects}
+        self.manifest = m = read_manifest(artifacts_dir)
+        verify_files(m)
+        if variant not in m.pose_files:
+            raise ArtifactError(f"pose variant {variant!r} is not in {m.root} (has {sorted(m.pose_files)})")
+        self.network = OrtNetwork(m.path(m.encoder_file), m.path(m.pose_files[variant]),
+                                  m.model_version + ("" if variant == "fp32" else f"-{variant}"), m.n_obs,
+                                  m.n_model, m.model_feature_dim, SessionConfig(threads=int(threads)))
+        feats_dir = m.path(m.features_dir)
+        self.features = {oid: read_features(feature_path(feats_dir, oid)) for oid in m.objects}
 
     def __call__(self, batch: dict) -> dict[str, np.ndarray]:
-        from dclpose.export.runtime import run_pose
-
         ids = batch["obj_id"].tolist()
         missing = sorted(set(ids) - set(self.features))
         if missing:
             raise KeyError(f"objects {missing} are not in the artefacts")
-        out = run_pose(self.session, {
-            "points_obs": batch["points_obs"].numpy(), "colors_obs": batch["colors_obs"].numpy(),
-            "model_features": np.stack([self.features[i].features for i in ids]),
-            "points_model": np.stack([self.features[i].points_norm for i in ids])})
-        return out
+        return self.network.pose(batch["points_obs"].numpy(), batch["colors_obs"].numpy(),
+                                 np.stack([self.features[i].features for i in ids]),
+                                 np.stack([self.features[i].points_norm for i in ids]))
 
 
 def predict_batch(net, batch: dict, autocast_bf16: bool = False) -> dict[str, np.ndarray]:

@@ -5,9 +5,18 @@ Usage:
     python -m dclpose.model.train --out runs/demo --resume            # continue from runs/demo/last.pt
     torchrun --nproc-per-node 2 -m dclpose.model.train --data ... --out ...   # DDP (gloo on the CPU)
 
-Writes into --out: config.json, log.csv (one row per logged step and per validation),
-curve.png (learning curve), last.pt (resumable: model, optimiser, schedule, step) and best.pt
-(best validation ADD(-S) < 0.1 d). Every checkpoint holds the frozen model config.
+Writes into --out: config.json (the model config, the run's TrainConfig and this session's options),
+log.csv (one row per logged step and per validation), curve.png (learning curve), last.pt
+(resumable: model, optimiser, schedule, step) and best.pt (best validation ADD(-S) < 0.1 d). Every
+checkpoint (``dclpose.model.checkpoint``) holds the frozen model config and the TrainConfig
+(``dclpose.model.config``); ``--resume`` trains on with the stored TrainConfig, changed only where
+the command line may change it (``TrainConfig.RESUMABLE``: schedule length, training splits,
+validation cadence and size); any other option given with ``--resume`` must equal the run's.
+
+Under DDP every rank trains on its share of each epoch with the gradients averaged, so the ranks
+hold the same parameters; rank 0 alone validates, logs and writes checkpoints. A time budget
+(--max-minutes) is agreed between the ranks each step (the same learning rate everywhere, and all
+stop at the same step).
 """
 
 from __future__ import annotations
@@ -17,7 +26,6 @@ import csv
 import json
 import math
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -26,7 +34,9 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 from tqdm import tqdm
 
-from dclpose.model.config import DCLConfig
+from dclpose.model.checkpoint import FORMAT_VERSION, load_checkpoint, save_checkpoint, train_config
+from dclpose.model.checkpoint import load_model_checkpoint  # noqa: F401  (re-exported: older importers)
+from dclpose.model.config import DCLConfig, TrainConfig
 from dclpose.model.crops import load_or_build_crops
 from dclpose.model.dataset import Augment, PoseDataset
 from dclpose.model.losses import dcl_loss
@@ -34,6 +44,9 @@ from dclpose.model.network import DCLNet
 from dclpose.model.predict import evaluate_dataset
 from dclpose.core.metrics import summarize
 from dclpose.core.objects import load_object_models
+
+# Set by tests/test_train_ddp.py only: each rank writes its final weights there as rank<r>.pt.
+RANK_STATE_ENV = "DCLPOSE_TRAIN_RANK_STATE_DIR"
 
 LOSS_KEYS = ("loss", "p2p", "c2c", "pose", "conf", "refine", "pose_m", "final_pose_m")
 
@@ -55,38 +68,6 @@ def parse_overrides(items: list[str]) -> dict:
 def build_config(preset: str, overrides: dict) -> DCLConfig:
     factory = {"tiny": DCLConfig.tiny, "demo": DCLConfig.demo, "paper": DCLConfig.paper}[preset]
     return DCLConfig.from_dict({**factory().to_dict(), **overrides})
-
-
-def save_checkpoint(path: Path, net, opt, sched_state: dict, cfg: DCLConfig, extra: dict) -> None:
-    """Writes a checkpoint atomically (a crash mid-write leaves the previous one)."""
-    module = net.module if hasattr(net, "module") else net
-    tmp = path.with_suffix(".tmp")
-    torch.save({"config": cfg.to_dict(), "model": module.state_dict(), "optimizer": opt.state_dict(),
-                "schedule": sched_state, **extra}, tmp)
-    tmp.replace(path)
-
-
-def load_model_checkpoint(path: Path, map_location="cpu", pose_head: str | None = None
-                          ) -> tuple[DCLNet, DCLConfig, dict]:
-    """Returns (network in eval mode, its config, the raw checkpoint).
-
-    ``pose_head="lsq"`` rebuilds a direct-regression network with the weighted least-squares fit
-    on its own FDA correspondences and confidences (the ablation at equal weights): the direct
-    head's weights are dropped, every other weight must load.
-    """
-    ckpt = torch.load(path, map_location=map_location, weights_only=False)
-    cfg = DCLConfig.from_dict(ckpt["config"])
-    state = {k: v.float() for k, v in ckpt["model"].items()}
-    if pose_head is None or pose_head == cfg.pose_head:
-        net = DCLNet(cfg)
-        net.load_state_dict(state)
-        return net.eval(), cfg, ckpt
-    cfg = DCLConfig.from_dict({**cfg.to_dict(), "pose_head": pose_head})
-    net = DCLNet(cfg)
-    missing, _unused = net.load_state_dict(state, strict=False)
-    if missing:
-        raise ValueError(f"pose_head={pose_head!r} needs weights the checkpoint lacks: {missing[:5]}")
-    return net.eval(), cfg, ckpt
 
 
 def lr_at(step: int, total: int, base_lr: float, warmup: int = 200, time_fraction: float = 0.0) -> float:
@@ -130,96 +111,143 @@ def plot_curve(log_path: Path, png_path: Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser(defaults: bool = True) -> argparse.ArgumentParser:
+    """The CLI; ``defaults=False`` leaves out every option not given (what a resume was asked to change)."""
+    d = TrainConfig()
     ap = argparse.ArgumentParser(prog="python -m dclpose.model.train", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--data", type=Path, help="BOP dataset root (with models/)")
-    ap.add_argument("--train-split", default="train", help="split folder(s), comma-separated, e.g. train,train_cam")
-    ap.add_argument("--val-split", default="val", help="split for validation during training ('' = none)")
-    ap.add_argument("--val-samples", type=int, default=400, help="validation targets per evaluation")
-    ap.add_argument("--preset", choices=("tiny", "demo", "paper"), default="demo")
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, e.g. grid=24 fda=p2p")
-    ap.add_argument("--out", type=Path, required=True, help="run folder")
-    ap.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
-    ap.add_argument("--batch-size", type=int, default=16)
-    ap.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (the official code's)")
-    ap.add_argument("--epochs", type=float, default=50.0, help="schedule length in epochs")
-    ap.add_argument("--max-minutes", type=float, default=None, help="stop after this wall time (the schedule still spans --epochs)")
-    ap.add_argument("--max-steps", type=int, default=None, help="schedule length in steps (overrides --epochs)")
-    ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast (AMX on these CPUs)")
-    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: all usable CPUs)")
-    ap.add_argument("--log-every", type=int, default=20, help="steps between log rows")
-    ap.add_argument("--val-every", type=int, default=1000, help="steps between validations")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--no-augment", action="store_true")
-    ap.add_argument("--augment", choices=("realistic", "classic"), default="realistic",
-                    help="realistic: segmenter-like masks + sensor depth noise (the demo model's); "
-                         "classic: erosion and occlusion only (the first demo model's)")
-    ap.add_argument("--val-masks", choices=("exact", "segmenter"), default="segmenter",
-                    help="validation masks: exact, or corrupted like a segmenter's (what best.pt is chosen on)")
-    ap.add_argument("--init", type=Path, default=None, help="start from this checkpoint's weights (not its schedule)")
-    args = ap.parse_args(argv)
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                                 argument_default=None if defaults else argparse.SUPPRESS)
+
+    def opt(*flags, default=None, **kw):
+        ap.add_argument(*flags, **kw, **({"default": default} if defaults else {}))
+
+    opt("--data", type=Path, help="BOP dataset root (with models/)")
+    opt("--train-split", default=d.train_split, help="split folder(s), comma-separated, e.g. train,train_cam")
+    opt("--val-split", default=d.val_split, help="split for validation during training ('' = none)")
+    opt("--val-samples", type=int, default=d.val_samples, help="validation targets per evaluation")
+    opt("--preset", choices=("tiny", "demo", "paper"), default=d.preset)
+    opt("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, e.g. grid=24 fda=p2p")
+    opt("--out", type=Path, required=True, help="run folder")
+    opt("--resume", action="store_true", default=False, help="continue from <out>/last.pt")
+    opt("--batch-size", type=int, default=d.batch_size, help="per process")
+    opt("--lr", type=float, default=d.lr, help="Adam learning rate (the official code's)")
+    opt("--warmup-steps", type=int, default=d.warmup_steps, help="linear warm-up before the cosine decay")
+    opt("--epochs", type=float, default=d.epochs, help="schedule length in epochs")
+    opt("--max-minutes", type=float, default=None,
+        help="stop this session after this wall time (the schedule still spans --epochs)")
+    opt("--max-steps", type=int, default=d.max_steps, help="schedule length in steps (overrides --epochs)")
+    opt("--bf16", action="store_true", default=False, help="bfloat16 autocast (AMX on these CPUs)")
+    opt("--threads", type=int, default=None, help="torch intra-op threads (default: usable CPUs / processes)")
+    opt("--log-every", type=int, default=20, help="steps between log rows")
+    opt("--val-every", type=int, default=d.val_every, help="steps between validations (and last.pt writes)")
+    opt("--seed", type=int, default=d.seed)
+    opt("--no-augment", action="store_true", default=False, help="the same as --augment none")
+    opt("--augment", choices=("realistic", "classic", "none"), default=d.augment,
+        help="realistic: segmenter-like masks + sensor depth noise (the demo model's); "
+             "classic: erosion and occlusion only (the first demo model's)")
+    opt("--val-masks", choices=("exact", "segmenter"), default=d.val_masks,
+        help="validation masks: exact, or corrupted like a segmenter's (what best.pt is chosen on)")
+    opt("--init", type=Path, default=None, help="start from this checkpoint's weights (not its schedule)")
+    return ap
+
+
+SESSION_OPTIONS = ("out", "resume", "threads", "log_every", "max_minutes")  # not part of a run's TrainConfig
+
+
+def train_fields(options: dict) -> dict:
+    """Returns the TrainConfig fields of parsed CLI options (``vars`` of a namespace, or part of one)."""
+    out = {k: v for k, v in options.items() if k not in SESSION_OPTIONS + ("set", "no_augment")}
+    if "set" in options:
+        out["overrides"] = tuple(options["set"] or ())
+    if options.get("no_augment"):
+        out["augment"] = "none"
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in out.items()}
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     if world > 1:
         dist.init_process_group("gloo")
+    is_main = rank == 0
     torch.set_num_threads(args.threads or max(1, len(os.sched_getaffinity(0)) // world))
-    torch.manual_seed(args.seed + rank)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     ckpt = None
     if args.resume:
-        ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
-        run_args = ckpt["args"]
+        if not (out / "last.pt").is_file():
+            raise SystemExit(f"--resume: no {out / 'last.pt'}")
+        ckpt = load_checkpoint(out / "last.pt")
+        if "optimizer" not in ckpt:
+            raise SystemExit(f"--resume: {out / 'last.pt'} has no optimiser state (a release?)")
+        stored = train_config(ckpt)
+        try:
+            if stored is None:  # a checkpoint not written by a training run: the command line's options
+                train = TrainConfig.from_dict(train_fields(vars(args)))
+            else:
+                train = stored.resume_with(train_fields(vars(_parser(defaults=False).parse_args(argv))))
+        except ValueError as err:
+            raise SystemExit(f"--resume: {err}") from None
         cfg = DCLConfig.from_dict(ckpt["config"])
-        given = set(sys.argv[1:] if argv is None else argv)
-        keep = ("data", "train_split", "val_split", "batch_size", "lr", "seed", "no_augment", "augment",
-                "val_masks", "bf16")
-        if not given & {"--epochs", "--max-steps"}:  # a resumed run may extend its schedule
-            keep += ("epochs", "max_steps")
-        if "--train-split" in given:  # ... or add training data (e.g. a new train_cam split)
-            keep = tuple(k for k in keep if k != "train_split")
-        for k in keep:
-            if k in run_args:  # runs started before an option existed keep its old default
-                setattr(args, k, Path(run_args[k]) if k == "data" else run_args[k])
-            elif k == "augment":
-                args.augment = "classic"
-            elif k == "val_masks":
-                args.val_masks = "exact"
     else:
         if args.data is None:
             raise SystemExit("--data is required unless --resume")
-        cfg = build_config(args.preset, parse_overrides(args.set))
-    is_main = rank == 0
+        try:
+            train = TrainConfig.from_dict(train_fields(vars(args)))
+        except ValueError as err:
+            raise SystemExit(str(err)) from None
+        cfg = build_config(train.preset, parse_overrides(list(train.overrides)))
+    if train.data is None:
+        raise SystemExit(f"the run records no dataset: pass --data (resuming {out / 'last.pt'})")
+    data = Path(train.data)
+    torch.manual_seed(train.seed + rank)
 
-    objects = load_object_models(args.data / "models", cfg.n_model, seed=0)
-    train_crops = [c for split in str(args.train_split).split(",") if split
-                   for c in load_or_build_crops(args.data, split.strip(), progress=is_main)]
-    augment = None if args.no_augment else (Augment.realistic() if args.augment == "realistic" else Augment())
-    train_set = PoseDataset(train_crops, objects, cfg.n_obs, augment, seed=args.seed)
+    objects = load_object_models(data / "models", cfg.n_model, seed=0)
+    if world > 1 and not is_main:
+        dist.barrier()  # rank 0 builds missing crop caches first, the others read them
+    train_crops = [c for split in train.train_split.split(",") if split.strip()
+                   for c in load_or_build_crops(data, split.strip(), progress=is_main)]
+    augment = {"none": None, "classic": Augment(), "realistic": Augment.realistic()}[train.augment]
+    train_set = PoseDataset(train_crops, objects, cfg.n_obs, augment, seed=train.seed)
     val_set = None
-    if args.val_split and (args.data / args.val_split).is_dir():
-        val_set = PoseDataset(load_or_build_crops(args.data, args.val_split, progress=is_main), objects, cfg.n_obs,
-                              Augment.masks_only() if args.val_masks == "segmenter" else None, seed=123)
+    if train.val_split and (data / train.val_split).is_dir():
+        val_set = PoseDataset(load_or_build_crops(data, train.val_split, progress=is_main), objects, cfg.n_obs,
+                              Augment.masks_only() if train.val_masks == "segmenter" else None, seed=123)
+    if world > 1 and is_main:
+        dist.barrier()
 
     net = DCLNet(cfg)
-    if args.init is not None and ckpt is None:
-        net.load_state_dict(torch.load(args.init, map_location="cpu", weights_only=False)["model"])
-    model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
-    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
-    steps_per_epoch = max(1, len(train_set) // (args.batch_size * world))
-    total_steps = args.max_steps or int(args.epochs * steps_per_epoch)
-    step, samples, best, elapsed_before = 0, 0, -1.0, 0.0
+    if train.init is not None and ckpt is None:
+        net.load_state_dict({k: (v.float() if v.is_floating_point() else v)
+                             for k, v in load_checkpoint(train.init)["model"].items()})
     if ckpt is not None:
         net.load_state_dict(ckpt["model"])
+    # DDP broadcasts rank 0's parameters and buffers here, so every rank starts from the same weights.
+    model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
+    opt = torch.optim.Adam(model.parameters(), lr=train.lr)
+    # Batches per rank and epoch: DistributedSampler pads the epoch to a multiple of the world size.
+    per_rank = math.ceil(len(train_set) / world)
+    steps_per_epoch = per_rank // train.batch_size
+    if steps_per_epoch < 1:
+        raise SystemExit(f"{len(train_set)} training targets over {world} process(es) fill no batch of "
+                         f"{train.batch_size}")
+    total_steps = train.max_steps if train.max_steps is not None else int(train.epochs * steps_per_epoch)
+    step, samples, best, elapsed_before = 0, 0, -1.0, 0.0
+    if ckpt is not None:
         opt.load_state_dict(ckpt["optimizer"])
-        step, samples, best = ckpt["schedule"]["step"], ckpt["schedule"]["samples"], ckpt["schedule"]["best"]
-        elapsed_before = ckpt["schedule"]["elapsed_s"]
+        sched = ckpt["schedule"]
+        step, samples, best = sched["step"], sched["samples"], sched["best"]
+        elapsed_before = sched["elapsed_s"]
     if is_main:
-        (out / "config.json").write_text(json.dumps({"model": cfg.to_dict(), "args": {k: str(v) for k, v in vars(args).items()}}, indent=2))
+        session = {"out": str(out), "resume": args.resume, "threads": args.threads, "log_every": args.log_every,
+                   "max_minutes": args.max_minutes, "world_size": world, "started_at_step": step}
+        (out / "config.json").write_text(json.dumps({"format": FORMAT_VERSION, "model": cfg.to_dict(),
+                                                     "train": train.to_dict(), "session": session}, indent=2))
         print(f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters, {len(train_set)} training targets, "
-              f"{steps_per_epoch} steps/epoch, {total_steps} steps scheduled, starting at step {step}")
+              f"{world} process(es), {steps_per_epoch} steps/epoch, {total_steps} steps scheduled, "
+              f"starting at step {step}")
 
     log_path = out / "log.csv"
     fields = ["kind", "step", "epoch", "samples", "elapsed_s", "lr", "samples_per_s", *LOSS_KEYS,
@@ -230,14 +258,16 @@ def main(argv: list[str] | None = None) -> None:
     if is_main and new_log:
         writer.writeheader()
 
+    def schedule_state() -> dict:
+        return {"step": step, "samples": samples, "best": best, "world_size": world,
+                "elapsed_s": elapsed_before + time.perf_counter() - t_start}
+
     def checkpoint(name: str) -> None:
-        save_checkpoint(out / name, model, opt, {"step": step, "samples": samples, "best": best,
-                                                  "elapsed_s": elapsed_before + time.perf_counter() - t_start},
-                        cfg, {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}})
+        save_checkpoint(out / name, model, cfg, train=train, schedule=schedule_state(), optimizer=opt)
 
     def validate() -> None:
         nonlocal best
-        records, _ = evaluate_dataset(net, val_set, objects, max_samples=args.val_samples, autocast_bf16=args.bf16)
+        records, _ = evaluate_dataset(net, val_set, objects, max_samples=train.val_samples, autocast_bf16=train.bf16)
         net.train()
         mean = summarize(records).mean
         row = {"kind": "val", "step": step, "epoch": round(step / steps_per_epoch, 3), "samples": samples,
@@ -256,26 +286,39 @@ def main(argv: list[str] | None = None) -> None:
 
     t_start = time.perf_counter()
     deadline = None if args.max_minutes is None else t_start + 60 * args.max_minutes
+
+    def time_fraction() -> float:
+        """The share of the time budget used; under DDP the ranks' largest, so that every rank sets
+        the same learning rate and stops at the same step (a rank left alone in a collective hangs)."""
+        if deadline is None:
+            return 0.0
+        f = (time.perf_counter() - t_start) / (deadline - t_start)
+        if world > 1:
+            agreed = torch.tensor([f], dtype=torch.float64)
+            dist.all_reduce(agreed, op=dist.ReduceOp.MAX)
+            f = float(agreed)
+        return f
+
     model.train()
     bar = tqdm(total=total_steps, initial=step, unit="step", disable=not is_main, smoothing=0.05)
     acc = {k: 0.0 for k in LOSS_KEYS}
     n_acc, t_log = 0, time.perf_counter()
-    stop = False
+    used = time_fraction()
+    stop = used > 1.0
     while step < total_steps and not stop:
         epoch = step // steps_per_epoch
         train_set.set_epoch(epoch)
         if world > 1:
-            sampler = DistributedSampler(train_set, world, rank, shuffle=True, seed=args.seed)
+            sampler = DistributedSampler(train_set, world, rank, shuffle=True, seed=train.seed)
             sampler.set_epoch(epoch)
         else:
-            sampler = RandomSampler(train_set, generator=torch.Generator().manual_seed(args.seed + epoch))
-        loader = DataLoader(train_set, batch_size=args.batch_size, sampler=sampler, drop_last=True)
+            sampler = RandomSampler(train_set, generator=torch.Generator().manual_seed(train.seed + epoch))
+        loader = DataLoader(train_set, batch_size=train.batch_size, sampler=sampler, drop_last=True)
         for batch in loader:
-            time_fraction = 0.0 if deadline is None else (time.perf_counter() - t_start) / (deadline - t_start)
-            lr = lr_at(step, total_steps, args.lr, time_fraction=time_fraction)
+            lr = lr_at(step, total_steps, train.lr, warmup=train.warmup_steps, time_fraction=used)
             for group in opt.param_groups:
                 group["lr"] = lr
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=train.bf16):
                 out_net = model(batch["points_obs"], batch["colors_obs"], batch["points_model"], batch["colors_model"])
             out_net = {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in out_net.items()}
             terms = dcl_loss(out_net, batch["points_obs"], batch["points_model"], batch["R_gt"], batch["t_gt_norm"], cfg,
@@ -288,7 +331,7 @@ def main(argv: list[str] | None = None) -> None:
             torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
             opt.step()
             step += 1
-            samples += args.batch_size * world
+            samples += train.batch_size * world
             for k in LOSS_KEYS:
                 acc[k] += float(terms[k].detach())
             n_acc += 1
@@ -297,7 +340,7 @@ def main(argv: list[str] | None = None) -> None:
                 now = time.perf_counter()
                 row = {"kind": "train", "step": step, "epoch": round(step / steps_per_epoch, 3), "samples": samples,
                        "elapsed_s": round(elapsed_before + now - t_start, 1), "lr": f"{lr:.2e}",
-                       "samples_per_s": round(n_acc * args.batch_size * world / (now - t_log), 2),
+                       "samples_per_s": round(n_acc * train.batch_size * world / (now - t_log), 2),
                        **{k: f"{acc[k] / n_acc:.5f}" for k in LOSS_KEYS}}
                 writer.writerow(row)
                 log_file.flush()
@@ -305,16 +348,21 @@ def main(argv: list[str] | None = None) -> None:
                                 sps=row["samples_per_s"])
                 acc = {k: 0.0 for k in LOSS_KEYS}
                 n_acc, t_log = 0, now
-            if is_main and step % args.val_every == 0:
+            if is_main and step % train.val_every == 0:
                 if val_set is not None:
                     validate()
                 checkpoint("last.pt")
-            if step >= total_steps or (deadline is not None and time.perf_counter() > deadline):
+            used = time_fraction()
+            if step >= total_steps or used > 1.0:
                 stop = True
                 break
     bar.close()
+    if os.environ.get(RANK_STATE_ENV):
+        dump = Path(os.environ[RANK_STATE_ENV])
+        dump.mkdir(parents=True, exist_ok=True)
+        save_checkpoint(dump / f"rank{rank}.pt", model, cfg, train=train, schedule={**schedule_state(), "rank": rank})
     if is_main:
-        if val_set is not None and step % args.val_every != 0:
+        if val_set is not None and step % train.val_every != 0:
             validate()
         checkpoint("last.pt")
         plot_curve(log_path, out / "curve.png")
