@@ -11,11 +11,23 @@ import numpy as np
 import onnx
 import pytest
 import torch
+from test_feature_cache import write_models
 
+from dclpose.core.artifacts import ArtifactError, read_manifest, sha256_file, verify_files, write_manifest
+from dclpose.core.bop.models import model_path, read_models_info
+from dclpose.core.feature_cache import FeatureCache, mesh_sha256, read_features
+from dclpose.core.rotations import random_rotations
 from dclpose.export import cli
 from dclpose.export.flops import graph_flops, node_flops
-from dclpose.export.graphs import (ENCODER_INPUTS, ENCODER_OUTPUTS, POSE_INPUTS, POSE_OUTPUTS, check_exportable, check_onnx,
-                           fold_batchnorm)
+from dclpose.export.graphs import (
+    ENCODER_INPUTS,
+    ENCODER_OUTPUTS,
+    POSE_INPUTS,
+    POSE_OUTPUTS,
+    check_exportable,
+    check_onnx,
+    fold_batchnorm,
+)
 from dclpose.export.parity import ParityError, Tolerances, check_parity, rotation_error_deg
 from dclpose.export.pipeline import export_artifacts
 from dclpose.export.quantize import quantize_pose, select_largest_nodes, synthetic_calibration
@@ -23,13 +35,8 @@ from dclpose.export.runtime import export_network
 from dclpose.model.checkpoint import load_model_checkpoint, save_checkpoint
 from dclpose.model.config import DCLConfig
 from dclpose.model.network import DCLNet
-from dclpose.core.artifacts import ArtifactError, read_manifest, sha256_file, verify_files, write_manifest
-from dclpose.core.bop.models import model_path, read_models_info
-from dclpose.core.feature_cache import FeatureCache, mesh_sha256, read_features
-from dclpose.core.rotations import random_rotations
 from dclpose.runtime.network import OrtNetwork
 from dclpose.runtime.sessions import SessionConfig
-from test_feature_cache import write_models
 
 TOL = Tolerances()  # R 0.01 deg, t 0.01 mm, confidences 1e-4
 
@@ -57,8 +64,14 @@ def exported(tmp_path_factory):
     rc = cli.main(["--checkpoint", str(ckpt), "--models", str(models), "--out", str(root / "art"), "-q"])
     assert rc == 0
     net, _, _ = load_model_checkpoint(ckpt)
-    return {"root": root, "models": models, "ckpt": ckpt, "art": root / "art", "net": net,
-            "manifest": read_manifest(root / "art")}
+    return {
+        "root": root,
+        "models": models,
+        "ckpt": ckpt,
+        "art": root / "art",
+        "net": net,
+        "manifest": read_manifest(root / "art"),
+    }
 
 
 def test_graphs_pass_the_full_onnx_check_with_the_contract(exported):
@@ -69,10 +82,18 @@ def test_graphs_pass_the_full_onnx_check_with_the_contract(exported):
     assert list(enc["inputs"]) == list(ENCODER_INPUTS) and list(enc["outputs"]) == list(ENCODER_OUTPUTS)
     assert list(pose["inputs"]) == list(POSE_INPUTS) and list(pose["outputs"]) == list(POSE_OUTPUTS)
     assert enc["outputs"]["model_features"] == ["batch", m.n_model, C]
-    assert pose["inputs"] == {"points_obs": ["batch", m.n_obs, 3], "colors_obs": ["batch", m.n_obs, 3],
-                              "model_features": ["batch", m.n_model, C], "points_model": ["batch", m.n_model, 3]}
-    assert pose["outputs"] == {"R": ["batch", 3, 3], "t_norm": ["batch", 3], "conf_obs": ["batch", m.n_obs],
-                               "pose_confidence": ["batch"]}
+    assert pose["inputs"] == {
+        "points_obs": ["batch", m.n_obs, 3],
+        "colors_obs": ["batch", m.n_obs, 3],
+        "model_features": ["batch", m.n_model, C],
+        "points_model": ["batch", m.n_model, 3],
+    }
+    assert pose["outputs"] == {
+        "R": ["batch", 3, 3],
+        "t_norm": ["batch", 3],
+        "conf_obs": ["batch", m.n_obs],
+        "pose_confidence": ["batch"],
+    }
     for g in (enc, pose):
         assert "BatchNormalization" not in g["op_counts"]
     for f in (m.encoder_file, m.pose_files["fp32"]):
@@ -90,8 +111,15 @@ def test_parity_recorded_at_export_passes(exported):
 def test_parity_batch_1_and_8(exported):
     m, net = exported["manifest"], exported["net"]
     entries = [read_features(m.path(e["file"])) for e in m.objects.values()]
-    report = check_parity(net, m.path(m.encoder_file), m.path(m.pose_files["fp32"]), diameter_m=0.15,
-                          batches=(1, 8), model_clouds=[(e.points_norm, e.colors) for e in entries], seed=7)
+    report = check_parity(
+        net,
+        m.path(m.encoder_file),
+        m.path(m.pose_files["fp32"]),
+        diameter_m=0.15,
+        batches=(1, 8),
+        model_clouds=[(e.points_norm, e.colors) for e in entries],
+        seed=7,
+    )
     print(report.format_table())
     report.raise_if_failed()
     for r in report.rows:
@@ -117,8 +145,15 @@ def test_served_chain_matches_torch_on_cached_features(exported):
     obs = np.stack([(e.points_norm @ r.T)[rng.choice(m.n_model, m.n_obs)] for r in R]).astype(np.float32)
     obs -= obs.mean(1, keepdims=True)
     cols = np.repeat(e.colors[None, : m.n_obs], 3, 0)
-    network = OrtNetwork(m.path(m.encoder_file), m.path(m.pose_files["fp32"]), m.model_version, m.n_obs, m.n_model,
-                         m.model_feature_dim, SessionConfig(threads=1))
+    network = OrtNetwork(
+        m.path(m.encoder_file),
+        m.path(m.pose_files["fp32"]),
+        m.model_version,
+        m.n_obs,
+        m.n_model,
+        m.model_feature_dim,
+        SessionConfig(threads=1),
+    )
     got = network.pose(obs, cols, np.repeat(e.features[None], 3, 0), np.repeat(e.points_norm[None], 3, 0))
     with torch.no_grad():
         pm = torch.from_numpy(np.repeat(e.points_norm[None], 3, 0))
@@ -139,8 +174,10 @@ def test_manifest_contents(exported):
     assert set(m.files) == {"object_encoder.onnx", "pose.onnx"}
     assert m.color_mean == tuple(DCLConfig.tiny().color_mean)
     assert sorted(m.objects) == [1, 5] and m.sampling_seed == 0
-    assert m.models_info == {"file": "models/models_info.json",
-                             "sha256": sha256_file(m.path("models/models_info.json"))}
+    assert m.models_info == {
+        "file": "models/models_info.json",
+        "sha256": sha256_file(m.path("models/models_info.json")),
+    }
     for oid, e in m.objects.items():
         assert e["file"] == f"features/obj_{oid:06d}.npz"
         assert e["sha256"] == sha256_file(m.path(e["file"]))
@@ -167,14 +204,30 @@ def test_verify_files_detects_tampering(exported, tmp_path):
         verify_files(m)
 
 
+def test_model_version_must_name_the_pose_graph(exported, tmp_path):
+    # a manifest edited to claim another model_version is refused; the exported one names pose.onnx
+    import dataclasses
+
+    m = read_manifest(exported["art"])
+    assert m.model_version.endswith("-" + m.files["pose.onnx"][:12])
+    verify_files(m)
+    forged = dataclasses.replace(m, model_version="dclnet-tiny-000000000000")
+    with pytest.raises(ArtifactError, match="does not name pose.onnx"):
+        verify_files(forged)
+
+
 def test_read_manifest_errors(exported, tmp_path):
     with pytest.raises(ArtifactError, match="not found"):
         read_manifest(tmp_path / "nowhere")
     with pytest.raises(ArtifactError, match="no manifest.json"):
         read_manifest(tmp_path)
     raw = json.loads((exported["art"] / "manifest.json").read_text())
-    for patch, msg in ((None, "invalid JSON"), ({"format_version": 2}, "format_version"),
-                       ({"pose_files": {"int8": "pose.onnx"}}, "fp32"), ({"n_obs": "64"}, "n_obs")):
+    for patch, msg in (
+        (None, "invalid JSON"),
+        ({"format_version": 2}, "format_version"),
+        ({"pose_files": {"int8": "pose.onnx"}}, "fp32"),
+        ({"n_obs": "64"}, "n_obs"),
+    ):
         text = "{not json" if patch is None else json.dumps({**raw, **patch})
         (tmp_path / "manifest.json").write_text(text)
         with pytest.raises(ArtifactError, match=msg):
@@ -195,8 +248,9 @@ def test_export_time_features_equal_ensure(exported, tmp_path):
     m, models = exported["manifest"], exported["models"]
     feats = tmp_path / "features"
     shutil.copytree(m.path(m.features_dir), feats)
-    network = export_network(m.path(m.encoder_file), m.path(m.pose_files["fp32"]), m.n_obs, m.n_model,
-                             m.model_feature_dim)
+    network = export_network(
+        m.path(m.encoder_file), m.path(m.pose_files["fp32"]), m.n_obs, m.n_model, m.model_feature_dim
+    )
     cache = FeatureCache(feats, m.encoder_sha256, network.encode, m.n_model, m.sampling_seed)
     infos = read_models_info(models / "models_info.json")
     for oid in m.objects:
@@ -256,8 +310,13 @@ def test_int8_quantisation_runs(exported, tmp_path, mode):
     if mode == "largest":
         names, frac = select_largest_nodes(onnx.load(str(m.path("pose.onnx"))), 0.8)
         assert frac >= 0.8 and info.nodes_quantized == len(names) and info.flops_fraction == pytest.approx(frac)
-    report = check_parity(exported["net"], m.path(m.encoder_file), out, batches=(1, 8), model_clouds=[
-        (e.points_norm, e.colors) for e in entries])
+    report = check_parity(
+        exported["net"],
+        m.path(m.encoder_file),
+        out,
+        batches=(1, 8),
+        model_clouds=[(e.points_norm, e.colors) for e in entries],
+    )
     for r in report.rows:  # int8 is not held to the fp32 tolerances; only sanity here
         assert np.isfinite(r["R_deg"]) and r["conf_obs"] < 0.1
 

@@ -11,21 +11,32 @@ import json
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from test_service_support import (
+    N_OBS,
+    H,
+    K,
+    W,
+    box_ply_bytes,
+    fake_engine,
+    frame_arrays,
+    multipart,
+    npy_bytes,
+    patch_features,
+    spec,
+)
 
 import dclpose.runtime.frames
+from dclpose.api.models import FrameSpec
 from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
 from dclpose.core.preprocess import preprocess_crop
 from dclpose.runtime.catalog import CatalogEntry
-from dclpose.service.deps import get_engine
 from dclpose.runtime.frames import decode_frame, decoded_bytes
+from dclpose.runtime.pipeline import PREPROCESS_BYTES_PX, WarningLimits, prepare_target
+from dclpose.service.deps import get_engine
 from dclpose.service.loader import engine_config
 from dclpose.service.main import create_app
-from dclpose.runtime.pipeline import PREPROCESS_BYTES_PX, WarningLimits, prepare_target
-from dclpose.service.problems import MEDIA_TYPE, PoseError, ProblemError
-from dclpose.api.models import FrameSpec
+from dclpose.service.problems import MEDIA_TYPE, PoseError
 from dclpose.service.settings import Settings
-from test_service_support import (H, K, N_OBS, W, box_ply_bytes, fake_engine, frame_arrays, multipart, npy_bytes,
-                                  patch_features, spec)
 
 
 def make_client(tmp_path, **engine_kw):
@@ -55,8 +66,10 @@ def many_masks(n: int) -> tuple[dict, dict]:
 @pytest.fixture
 def no_decoding(monkeypatch):
     """Fails the test if any image is decoded."""
+
     def boom(*a, **k):
         raise AssertionError("an image was decoded")
+
     for name in ("decode_rgb", "decode_depth", "decode_mask"):
         monkeypatch.setattr(dclpose.runtime.frames, name, boom)
 
@@ -69,10 +82,13 @@ def test_defaults_fit_the_shipped_memory_limit():
     assert s.max_image_pixels * (3 + 2 + 1) <= s.max_decoded_mb * 2**20
     # the pool holds at least one request at both of its limits (decoded + preprocessing)
     assert 2 * s.max_decoded_mb <= s.memory_pool_mb
-    c = engine_config(Settings(max_decoded_mb=10, memory_pool_mb=30, memory_wait_s=0.5,
-                               max_concurrent_onboarding=2))
-    assert (c.max_decoded_bytes, c.memory_pool_bytes, c.memory_wait_s, c.max_concurrent_onboarding) == \
-        (10 * 2**20, 30 * 2**20, 0.5, 2)
+    c = engine_config(Settings(max_decoded_mb=10, memory_pool_mb=30, memory_wait_s=0.5, max_concurrent_onboarding=2))
+    assert (c.max_decoded_bytes, c.memory_pool_bytes, c.memory_wait_s, c.max_concurrent_onboarding) == (
+        10 * 2**20,
+        30 * 2**20,
+        0.5,
+        2,
+    )
 
 
 def test_decoded_bytes_from_the_headers_alone(no_decoding):
@@ -82,10 +98,18 @@ def test_decoded_bytes_from_the_headers_alone(no_decoding):
     total, px = decoded_bytes(fs, encode_rgb(rgb), encode_depth(depth), masks, 10**9)
     assert px == H * W and total == H * W * (3 + 2 + 3)
     # float32 .npy depth counts 4 bytes a pixel; a mask named twice counts once
-    req2 = spec(depth_unit="m", depth_scale_mm=None,
-                targets=[{"object_id": 1, "mask": "mask_0"}, {"object_id": 2, "mask": "mask_0"}])
-    total, _ = decoded_bytes(FrameSpec.model_validate(req2), encode_rgb(rgb),
-                             npy_bytes(depth.astype(np.float32) / 1000), {"mask_0": masks["mask_0"]}, 10**9)
+    req2 = spec(
+        depth_unit="m",
+        depth_scale_mm=None,
+        targets=[{"object_id": 1, "mask": "mask_0"}, {"object_id": 2, "mask": "mask_0"}],
+    )
+    total, _ = decoded_bytes(
+        FrameSpec.model_validate(req2),
+        encode_rgb(rgb),
+        npy_bytes(depth.astype(np.float32) / 1000),
+        {"mask_0": masks["mask_0"]},
+        10**9,
+    )
     assert total == H * W * (3 + 4 + 1)
 
 
@@ -111,8 +135,7 @@ def test_header_sizes_that_disagree_are_refused_before_decoding(tmp_path, no_dec
     app, engine = make_client(tmp_path)
     small = encode_mask(np.ones((H // 2, W), bool))
     with TestClient(app) as c:
-        problem(c.post("/v1/pose", files=multipart(masks={"mask_0": small})), 422, "shape_mismatch",
-                "targets[0].mask")
+        problem(c.post("/v1/pose", files=multipart(masks={"mask_0": small})), 422, "shape_mismatch", "targets[0].mask")
     engine.close()
 
 
@@ -155,8 +178,7 @@ def test_a_mask_box_too_large_to_preprocess_is_refused(tmp_path):
     masks = {"mask_0": encode_mask(mask)}
     app, engine = make_client(tmp_path, max_decoded_bytes=int(area * PREPROCESS_BYTES_PX) - 1)
     with TestClient(app) as c:
-        body = problem(c.post("/v1/pose", files=multipart(masks=masks)), 422, "image_too_large",
-                       "targets[0].mask")
+        body = problem(c.post("/v1/pose", files=multipart(masks=masks)), 422, "image_too_large", "targets[0].mask")
         assert "bounding box" in body["detail"]
     engine.close()
     app, engine = make_client(tmp_path, max_decoded_bytes=int(area * PREPROCESS_BYTES_PX))
@@ -193,6 +215,7 @@ def test_the_memory_pool_waits_then_answers_memory_busy(tmp_path):
             async def second():
                 async with engine.reserve_memory(30):
                     order.append("second")
+
             task = asyncio.create_task(second())
             await asyncio.sleep(0.05)
             order.append("first done")
@@ -214,10 +237,14 @@ def test_a_pose_request_holds_its_memory_while_it_runs(tmp_path):
     async def spy(*a, **k):
         seen.append(engine.memory_in_use)
         return await real(*a, **k)
+
     engine.estimate = spy
+    files = multipart()
+    encoded = sum(len(part[1]) for name, part in files.items() if name != "request")
     with TestClient(app) as c:
-        assert c.post("/v1/pose", files=multipart()).status_code == 200
-    assert seen == [H * W * (3 + 2 + 1) + H * W * PREPROCESS_BYTES_PX] and engine.memory_in_use == 0
+        assert c.post("/v1/pose", files=files).status_code == 200
+    # decoded images + the preprocessing working set + the encoded parts, held until the answer
+    assert seen == [H * W * (3 + 2 + 1) + H * W * PREPROCESS_BYTES_PX + encoded] and engine.memory_in_use == 0
     engine.close()
 
 
@@ -244,20 +271,24 @@ def test_onboarding_beyond_the_concurrency_limit_is_503(tmp_path):
         r = c.post("/v1/objects", files=files)
         assert r.status_code == 201, r.text
         assert engine.onboarding_in_progress == 0  # released after it finished
-        r = c.post("/v1/objects", files={"mesh": ("x.ply", b"not a mesh", "application/octet-stream"),
-                                         "mesh_unit": (None, "mm")})
+        r = c.post(
+            "/v1/objects",
+            files={"mesh": ("x.ply", b"not a mesh", "application/octet-stream"), "mesh_unit": (None, "mm")},
+        )
         assert r.status_code == 422 and engine.onboarding_in_progress == 0  # released after a failure too
     engine.close()
 
 
 def test_openapi_and_problem_kinds_know_the_new_codes(tmp_path):
     from dclpose.service.problems import PROBLEMS
+
     assert PROBLEMS["memory_busy"].status == 503 and PROBLEMS["onboarding_busy"].status == 503
     assert json.loads(json.dumps(Settings().model_dump(mode="json")))["max_decoded_mb"] == 128
 
 
 def test_a_mesh_whose_diameter_is_too_expensive_is_bad_mesh(tmp_path, monkeypatch):
     import dclpose.runtime.onboarding
+
     monkeypatch.setattr(dclpose.runtime.onboarding, "DIAMETER_CPU_S", -1.0)  # any search is over budget
     app, engine = make_client(tmp_path)
     files = {"mesh": ("box.ply", box_ply_bytes(), "application/octet-stream"), "mesh_unit": (None, "mm")}

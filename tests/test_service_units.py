@@ -11,13 +11,13 @@ import pytest
 
 from dclpose.core.imageio import encode_depth, encode_rgb
 from dclpose.core.obj import parse_obj
+from dclpose.runtime.frames import sniff
+from dclpose.runtime.pipeline import fit_score
 from dclpose.service.__main__ import build_settings, parse_args
 from dclpose.service.batcher import BatcherStopped, MicroBatcher, QueueFull
-from dclpose.runtime.frames import sniff
 from dclpose.service.logs import JsonFormatter, RequestIdFilter, request_id_var
 from dclpose.service.metrics import Counter, Histogram, Metrics
-from dclpose.runtime.pipeline import fit_score
-from dclpose.service.problems import PoseError, ProblemError
+from dclpose.service.problems import PoseError
 from dclpose.service.settings import Settings, available_cpus
 
 
@@ -236,3 +236,21 @@ def test_session_options_spinning_follows_the_setting():
         opts = session_options(2, spin)
         assert opts.get_session_config_entry("session.intra_op.allow_spinning") == value
         assert opts.intra_op_num_threads == 2 and opts.inter_op_num_threads == 1
+
+
+def test_a_flood_of_one_error_is_rate_limited_and_counted():
+    from dclpose.service.logs import RateLimitFilter
+
+    now = [0.0]
+    f = RateLimitFilter(burst=5, window_s=10.0, clock=lambda: now[0])
+
+    def rec(msg, level=logging.ERROR, name="uvicorn.error"):
+        return logging.LogRecord(name, level, __file__, 1, msg, (), None)
+
+    flood = [f.filter(rec("Exception in ASGI application: [Errno 24] Too many open files")) for _ in range(10_000)]
+    assert sum(flood) == 5  # the burst, then nothing for this window
+    assert f.filter(rec("another error"))  # other kinds are counted apart
+    assert all(f.filter(rec("GET /v1/pose 200", logging.INFO, "dclpose.service.access")) for _ in range(100))
+    now[0] = 10.0  # next window: the first one through says how many were dropped
+    r = rec("Exception in ASGI application: [Errno 24] Too many open files")
+    assert f.filter(r) and r.suppressed == 9_995 and "9995 more like this suppressed" in r.getMessage()

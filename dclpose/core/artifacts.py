@@ -118,10 +118,22 @@ class Manifest:
 
 
 _REQUIRED = {
-    "format_version": int, "model_version": str, "config": dict, "n_obs": int, "n_model": int,
-    "model_feature_dim": int, "grid": int, "opset": int, "color_mean": list, "color_std": list,
-    "encoder_file": str, "pose_files": dict, "features_dir": str, "sampling_seed": int,
-    "files": dict, "objects": dict,
+    "format_version": int,
+    "model_version": str,
+    "config": dict,
+    "n_obs": int,
+    "n_model": int,
+    "model_feature_dim": int,
+    "grid": int,
+    "opset": int,
+    "color_mean": list,
+    "color_std": list,
+    "encoder_file": str,
+    "pose_files": dict,
+    "features_dir": str,
+    "sampling_seed": int,
+    "files": dict,
+    "objects": dict,
 }
 
 
@@ -145,8 +157,9 @@ def read_manifest(root) -> Manifest:
     if not isinstance(raw, dict):
         raise ArtifactError(f"{path}: expected a JSON object")
     if raw.get("format_version") != FORMAT_VERSION:
-        raise ArtifactError(f"{path}: format_version {raw.get('format_version')!r} is not supported "
-                            f"(this code reads {FORMAT_VERSION})")
+        raise ArtifactError(
+            f"{path}: format_version {raw.get('format_version')!r} is not supported (this code reads {FORMAT_VERSION})"
+        )
     for key, typ in _REQUIRED.items():
         if key not in raw:
             raise ArtifactError(f"{path}: missing key {key!r}")
@@ -166,17 +179,31 @@ def read_manifest(root) -> Manifest:
         if missing:
             raise ArtifactError(f"{path}: object {oid} lacks {sorted(missing)}")
     models_info = raw.get("models_info")
-    if models_info is not None and not (isinstance(models_info, dict) and isinstance(models_info.get("file"), str)
-                                        and isinstance(models_info.get("sha256"), str)):
+    if models_info is not None and not (
+        isinstance(models_info, dict)
+        and isinstance(models_info.get("file"), str)
+        and isinstance(models_info.get("sha256"), str)
+    ):
         raise ArtifactError(f"{path}: 'models_info' must be {{'file': str, 'sha256': str}}")
     return Manifest(
-        root=root, format_version=raw["format_version"], model_version=raw["model_version"],
-        config=raw["config"], n_obs=raw["n_obs"], n_model=raw["n_model"],
-        model_feature_dim=raw["model_feature_dim"], grid=raw["grid"], opset=raw["opset"],
-        color_mean=tuple(raw["color_mean"]), color_std=tuple(raw["color_std"]),
-        encoder_file=raw["encoder_file"], pose_files=dict(raw["pose_files"]),
-        features_dir=raw["features_dir"], sampling_seed=raw["sampling_seed"],
-        files=dict(raw["files"]), objects=objects, extra=dict(raw.get("extra", {})),
+        root=root,
+        format_version=raw["format_version"],
+        model_version=raw["model_version"],
+        config=raw["config"],
+        n_obs=raw["n_obs"],
+        n_model=raw["n_model"],
+        model_feature_dim=raw["model_feature_dim"],
+        grid=raw["grid"],
+        opset=raw["opset"],
+        color_mean=tuple(raw["color_mean"]),
+        color_std=tuple(raw["color_std"]),
+        encoder_file=raw["encoder_file"],
+        pose_files=dict(raw["pose_files"]),
+        features_dir=raw["features_dir"],
+        sampling_seed=raw["sampling_seed"],
+        files=dict(raw["files"]),
+        objects=objects,
+        extra=dict(raw.get("extra", {})),
         models_info=None if models_info is None else dict(models_info),
     )
 
@@ -202,8 +229,20 @@ def verify_files(manifest: Manifest, include_features: bool = False) -> None:
             raise ArtifactError(f"artefact file missing: {rel} (expected in {manifest.root})")
         got = sha256_file(p)
         if got != expected:
-            raise ArtifactError(f"artefact file {rel} has sha256 {got[:12]}..., the manifest says "
-                                f"{expected[:12]}... (modified or truncated)")
+            raise ArtifactError(
+                f"artefact file {rel} has sha256 {got[:12]}..., the manifest says "
+                f"{expected[:12]}... (modified or truncated)"
+            )
+    # model_version names the fp32 pose graph (dclnet-<name>-<first 12 hex of its sha256>): a manifest
+    # edited to claim another version, or a graph swapped with its hash, is refused
+    pose_rel = manifest.pose_files.get("fp32")
+    if pose_rel in manifest.files:
+        suffix = manifest.files[pose_rel][:12]
+        if not manifest.model_version.endswith("-" + suffix):
+            raise ArtifactError(
+                f"model_version {manifest.model_version!r} does not name {pose_rel} (sha256 {suffix}...): "
+                f"it must end with '-{suffix}' (was the manifest edited?)"
+            )
 
 
 def check_models_info(manifest: Manifest, models_info_path) -> str:
@@ -224,6 +263,8 @@ def check_models_info(manifest: Manifest, models_info_path) -> str:
         return "unverified"
     got = sha256_file(path)
     if got != manifest.models_info["sha256"]:
-        raise ArtifactError(f"artefact file {rel} has sha256 {got[:12]}..., the manifest says "
-                            f"{manifest.models_info['sha256'][:12]}... (modified or replaced)")
+        raise ArtifactError(
+            f"artefact file {rel} has sha256 {got[:12]}..., the manifest says "
+            f"{manifest.models_info['sha256'][:12]}... (modified or replaced)"
+        )
     return "ok"

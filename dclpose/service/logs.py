@@ -11,6 +11,7 @@ import contextvars
 import json
 import logging
 import sys
+import threading
 import time
 
 request_id_var: contextvars.ContextVar[str | None] = contextvars.ContextVar("request_id", default=None)
@@ -25,6 +26,44 @@ class RequestIdFilter(logging.Filter):
         if getattr(record, "request_id", None) is None:
             record.request_id = request_id_var.get()
         return True
+
+
+class RateLimitFilter(logging.Filter):
+    """Lets at most ``burst`` records of one kind (logger, level, message template) through per
+    ``window_s``, for WARNING and above; the rest are dropped and counted, and the next record of that
+    kind that passes says how many were. INFO (the access lines) always passes.
+
+    A flood of one error (e.g. uvicorn's "Too many open files" under a connection flood: 512k lines,
+    270 MB in a few seconds) then costs ``burst`` lines per window instead of filling the disk."""
+
+    def __init__(self, burst: int = 20, window_s: float = 10.0, clock=time.monotonic):
+        super().__init__()
+        self.burst, self.window_s, self.clock = int(burst), float(window_s), clock
+        self._state: dict[tuple, list] = {}  # key -> [window start, passed, dropped]
+        self._lock = threading.Lock()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno < logging.WARNING:
+            return True
+        key = (record.name, record.levelno, str(record.msg))
+        now = self.clock()
+        with self._lock:
+            st = self._state.get(key)
+            if st is None or now - st[0] >= self.window_s:
+                dropped = st[2] if st is not None else 0
+                self._state[key] = [now, 1, 0]
+                if len(self._state) > 10_000:  # unbounded message texts: forget the oldest kinds
+                    for k in list(self._state)[:5_000]:
+                        del self._state[k]
+                if dropped:
+                    record.suppressed = dropped
+                    record.msg = f"{record.msg} [{dropped} more like this suppressed in the last {self.window_s:g} s]"
+                return True
+            if st[1] < self.burst:
+                st[1] += 1
+                return True
+            st[2] += 1
+            return False
 
 
 class JsonFormatter(logging.Formatter):
@@ -50,6 +89,7 @@ def configure_logging(fmt: str = "json", level: str = "INFO") -> None:
     """Sends all logs (uvicorn's included) to stderr in the given format."""
     handler = logging.StreamHandler(sys.stderr)
     handler.addFilter(RequestIdFilter())
+    handler.addFilter(RateLimitFilter())
     if fmt == "json":
         handler.setFormatter(JsonFormatter())
     else:

@@ -7,11 +7,11 @@ import time
 from fastapi import APIRouter, Depends, Request
 from starlette.concurrency import run_in_threadpool
 
-from dclpose.service.deps import EngineDep, require_api_key
+from dclpose.api.models import PoseResponse
 from dclpose.runtime.frames import parse_json_request, parse_spec
+from dclpose.service.deps import EngineDep, require_api_key
 from dclpose.service.problems import ProblemError
 from dclpose.service.routes.common import file_bytes, problems, read_form
-from dclpose.api.models import PoseResponse
 
 router = APIRouter(tags=["pose"], dependencies=[Depends(require_api_key)])
 
@@ -33,22 +33,31 @@ OPENAPI_BODY = {
         "content": {
             "multipart/form-data": {
                 "schema": {
-                    "type": "object", "required": ["request", "rgb", "depth"],
+                    "type": "object",
+                    "required": ["request", "rgb", "depth"],
                     "properties": {
                         "request": {"$ref": "#/components/schemas/FrameSpec"},
                         "rgb": {"type": "string", "format": "binary", "description": "PNG or JPEG, 8-bit"},
-                        "depth": {"type": "string", "format": "binary",
-                                  "description": "16-bit PNG ('scaled') or float32 .npy in metres ('m')"},
-                        "mask_0": {"type": "string", "format": "binary",
-                                   "description": "a mask PNG (non-zero = object), of the images' size. Mask "
-                                                  "parts are named as targets[].mask says: mask_0 is the "
-                                                  "name the examples use; any other name is sent the same way"},
+                        "depth": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "16-bit PNG ('scaled') or float32 .npy in metres ('m')",
+                        },
+                        "mask_0": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "a mask PNG (non-zero = object), of the images' size. Mask "
+                            "parts are named as targets[].mask says: mask_0 is the "
+                            "name the examples use; any other name is sent the same way",
+                        },
                     },
-                    "additionalProperties": {"type": "string", "format": "binary",
-                                             "description": "mask PNGs, named by targets[].mask"},
+                    "additionalProperties": {
+                        "type": "string",
+                        "format": "binary",
+                        "description": "mask PNGs, named by targets[].mask",
+                    },
                 },
-                "encoding": {"request": {"contentType": "application/json"},
-                             "mask_0": {"contentType": "image/png"}},
+                "encoding": {"request": {"contentType": "application/json"}, "mask_0": {"contentType": "image/png"}},
             },
             "application/json": {"schema": {"$ref": "#/components/schemas/JsonPoseRequest"}},
         },
@@ -79,8 +88,11 @@ async def _read_multipart(request: Request, max_parts: int):
 
 
 @router.post(
-    "/v1/pose", response_model=PoseResponse, summary="Estimate the 6D pose of 1..n objects in one RGB-D frame",
-    responses=problems(400, 401, 404, 413, 415, 422, 503), openapi_extra=OPENAPI_BODY,
+    "/v1/pose",
+    response_model=PoseResponse,
+    summary="Estimate the 6D pose of 1..n objects in one RGB-D frame",
+    responses=problems(400, 401, 404, 413, 415, 422, 503),
+    openapi_extra=OPENAPI_BODY,
 )
 async def estimate_pose(request: Request, engine: EngineDep) -> dict:
     """Returns R, t (object -> camera: X_cam = R X_obj + t), confidences, fit scores and warnings.
@@ -93,13 +105,17 @@ async def estimate_pose(request: Request, engine: EngineDep) -> dict:
     if ctype == "multipart/form-data":
         spec, rgb, depth, masks = await _read_multipart(request, engine.config.max_targets + 8)
     elif ctype == "application/json":
-        body = await request.body()
-        spec, rgb, depth, masks = await run_in_threadpool(parse_json_request, body)
+        raw = await request.body()
+        spec, rgb, depth, masks = await run_in_threadpool(parse_json_request, raw)
     else:
-        raise ProblemError("unsupported_media_type", f"Content-Type {ctype or '(none)'!r}: send "
-                           "multipart/form-data or application/json")
+        raise ProblemError(
+            "unsupported_media_type",
+            f"Content-Type {ctype or '(none)'!r}: send multipart/form-data or application/json",
+        )
     engine.check_request(spec)
     need = engine.frame_memory(spec, rgb, depth, masks)  # image headers only: refuses before decoding
+    # the encoded parts stay held while the frame is decoded and estimated: they count against the pool too
+    need += len(rgb) + len(depth) + sum(len(m) for m in masks.values())
     async with engine.reserve_memory(need):
         frame = await run_in_threadpool(engine.decode, spec, rgb, depth, masks)
         timing = {"decode": (time.perf_counter() - t0) * 1e3}
