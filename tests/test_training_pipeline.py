@@ -8,19 +8,26 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
+from dclpose.core.bop.results import HEADER, read_results_csv
+from dclpose.core.objects import load_object_models
+from dclpose.model.checkpoint import load_model_checkpoint
 from dclpose.model.crops import load_or_build_crops
 from dclpose.model.dataset import Augment, PoseDataset
 from dclpose.model.evaluate import main as evaluate_main
-from dclpose.model.checkpoint import load_model_checkpoint
 from dclpose.model.train import main as train_main
-from dclpose.core.bop.results import HEADER, read_results_csv
-from dclpose.core.objects import load_object_models
 from dclpose.synth.cli import generate
 from dclpose.synth.scenes import SceneConfig
 
 torch.set_num_threads(1)
-CFG = replace(SceneConfig(), width=160, height=120, frames_per_scene=3, objects_per_scene=(3, 4),
-              distractors_per_scene=(0, 1), distance_m=(0.35, 0.5))
+CFG = replace(
+    SceneConfig(),
+    width=160,
+    height=120,
+    frames_per_scene=3,
+    objects_per_scene=(3, 4),
+    distractors_per_scene=(0, 1),
+    distance_m=(0.35, 0.5),
+)
 
 
 @pytest.fixture(scope="module")
@@ -102,8 +109,20 @@ def test_train_resume_and_evaluate_cli(data, tmp_path):
         train_main(["--out", str(run), "--resume", "--lr", "0.1"])
 
     out = tmp_path / "eval"
-    evaluate_main(["--checkpoint", str(run / "last.pt"), "--data", str(data), "--split", "val",
-                   "--out", str(out), "--threads", "1"])
+    evaluate_main(
+        [
+            "--checkpoint",
+            str(run / "last.pt"),
+            "--data",
+            str(data),
+            "--split",
+            "val",
+            "--out",
+            str(out),
+            "--threads",
+            "1",
+        ]
+    )
     md = (out / "metrics.md").read_text()
     assert "ADD(-S) < 0.1 d (%)" in md and "By visibility" in md and "Chamfer" in md
     assert (out / "results.csv").read_text().splitlines()[0] == HEADER
@@ -116,8 +135,22 @@ def test_train_resume_and_evaluate_cli(data, tmp_path):
     shared = {k: v for k, v in net.state_dict().items() if k in lsq.state_dict()}
     assert len(shared) == len(lsq.state_dict()) and all(torch.equal(v, lsq.state_dict()[k]) for k, v in shared.items())
     out_lsq = tmp_path / "eval_lsq"
-    evaluate_main(["--checkpoint", str(run / "last.pt"), "--data", str(data), "--split", "val",
-                   "--out", str(out_lsq), "--threads", "1", "--pose-head", "lsq"])
+    evaluate_main(
+        [
+            "--checkpoint",
+            str(run / "last.pt"),
+            "--data",
+            str(data),
+            "--split",
+            "val",
+            "--out",
+            str(out_lsq),
+            "--threads",
+            "1",
+            "--pose-head",
+            "lsq",
+        ]
+    )
     summary = json.loads((out_lsq / "metrics.json").read_text())
     assert summary["model_config"]["pose_head"] == "lsq"
     assert summary["n_targets"] == json.loads((out / "metrics.json").read_text())["n_targets"]
@@ -200,12 +233,38 @@ def test_a_run_from_before_the_checkpoint_format_resumes(data, tmp_path):
     net = DCLNet(cfg)
     run = tmp_path / "old_run"
     run.mkdir()
-    args = {"data": str(data), "train_split": "train", "val_split": "", "val_samples": 8, "preset": "tiny", "set": [],
-            "out": str(run), "resume": False, "batch_size": 4, "lr": 0.002, "epochs": 50.0, "max_minutes": None,
-            "max_steps": 2, "bf16": False, "threads": 1, "log_every": 1, "val_every": 1000, "seed": 3,
-            "no_augment": False, "init": None}
-    torch.save({"config": cfg.to_dict(), "model": net.state_dict(), "optimizer": torch.optim.Adam(net.parameters()).state_dict(),
-                "schedule": {"step": 2, "samples": 8, "best": -1.0, "elapsed_s": 1.0}, "args": args}, run / "last.pt")
+    args = {
+        "data": str(data),
+        "train_split": "train",
+        "val_split": "",
+        "val_samples": 8,
+        "preset": "tiny",
+        "set": [],
+        "out": str(run),
+        "resume": False,
+        "batch_size": 4,
+        "lr": 0.002,
+        "epochs": 50.0,
+        "max_minutes": None,
+        "max_steps": 2,
+        "bf16": False,
+        "threads": 1,
+        "log_every": 1,
+        "val_every": 1000,
+        "seed": 3,
+        "no_augment": False,
+        "init": None,
+    }
+    torch.save(
+        {
+            "config": cfg.to_dict(),
+            "model": net.state_dict(),
+            "optimizer": torch.optim.Adam(net.parameters()).state_dict(),
+            "schedule": {"step": 2, "samples": 8, "best": -1.0, "elapsed_s": 1.0},
+            "args": args,
+        },
+        run / "last.pt",
+    )
     train_main(["--out", str(run), "--resume", "--max-steps", "4", "--threads", "1", "--log-every", "1"])
     ckpt = load_checkpoint(run / "last.pt")
     assert ckpt["format"] == FORMAT_VERSION and "args" not in ckpt
@@ -213,3 +272,21 @@ def test_a_run_from_before_the_checkpoint_format_resumes(data, tmp_path):
     t = ckpt["train"]
     assert (t["lr"], t["batch_size"], t["seed"], t["val_split"], t["max_steps"]) == (0.002, 4, 3, "", 4)
     assert t["augment"] == "classic" and t["val_masks"] == "exact"  # what those runs trained with
+
+
+def test_an_unreadable_crop_cache_is_rebuilt(tmp_path, monkeypatch):
+    # a cache pickled by another layout of the package (module path gone) must be rebuilt, not fatal
+    import pickle
+
+    from dclpose.model import crops as C
+
+    built = []
+    monkeypatch.setattr(C, "extract_crops", lambda root, split, **kw: built.append(split) or ["crop"])
+    cache = tmp_path / "test" / "crops_cache.pkl"
+    cache.parent.mkdir()
+    # a pickle that references a module that does not exist (what `model.crops.Crop` became)
+    cache.write_bytes(b"cno_such_mod\nCls\n.")  # protocol 0: GLOBAL no_such_mod.Cls
+    with pytest.raises(ModuleNotFoundError):
+        pickle.loads(cache.read_bytes())
+    assert C.load_or_build_crops(tmp_path, "test") == ["crop"] and built == ["test"]
+    assert C.load_or_build_crops(tmp_path, "test") == ["crop"] and built == ["test"]  # now from the new cache

@@ -8,6 +8,7 @@ offset, so `dclpose.core.preprocess.preprocess_crop` sees exactly what it would 
 
 from __future__ import annotations
 
+import logging
 import os
 import pickle
 from dataclasses import dataclass
@@ -17,6 +18,8 @@ import numpy as np
 from tqdm import tqdm
 
 from dclpose.core.bop.scene import BopSplit
+
+log = logging.getLogger(__name__)
 
 CACHE_VERSION = 2
 
@@ -49,12 +52,21 @@ def padded_box(bbox_xywh, shape_hw, margin: float = 0.15, min_margin_px: int = 4
     return max(0, x - m), max(0, y - m), min(W, x + w + m), min(H, y + h + m)
 
 
-def extract_crops(root: Path, split: str, min_visib_fract: float = 0.1, min_px_visib: int = 100,
-                  obj_ids: list[int] | None = None, progress: bool = True) -> list[Crop]:
+def extract_crops(
+    root: Path,
+    split: str,
+    min_visib_fract: float = 0.1,
+    min_px_visib: int = 100,
+    obj_ids: list[int] | None = None,
+    progress: bool = True,
+) -> list[Crop]:
     """Returns the crops of every target with enough visible pixels in a BOP split."""
     bop = BopSplit(root, split)
-    targets = [t for t in bop.targets(obj_ids=obj_ids, min_visib_fract=min_visib_fract)
-               if t.info is None or t.info.px_count_visib >= min_px_visib]
+    targets = [
+        t
+        for t in bop.targets(obj_ids=obj_ids, min_visib_fract=min_visib_fract)
+        if t.info is None or t.info.px_count_visib >= min_px_visib
+    ]
     by_image: dict[tuple[int, int], list] = {}
     for t in targets:
         by_image.setdefault((t.scene_id, t.im_id), []).append(t)
@@ -65,10 +77,24 @@ def extract_crops(root: Path, split: str, min_visib_fract: float = 0.1, min_px_v
         for t in ts:
             mask = scene.mask_visib(im_id, t.gt_idx)
             x0, y0, x1, y1 = padded_box(t.info.bbox_visib_xywh, mask.shape)
-            crops.append(Crop(scene_id, im_id, t.gt_idx, t.obj_id, rgb[y0:y1, x0:x1].copy(),
-                              depth[y0:y1, x0:x1].copy(), float(cam.depth_scale_mm),
-                              mask[y0:y1, x0:x1].copy(), cam.K, (x0, y0), t.pose.R, t.pose.t_m,
-                              float(t.info.visib_fract), (mask.shape[1], mask.shape[0])))
+            crops.append(
+                Crop(
+                    scene_id,
+                    im_id,
+                    t.gt_idx,
+                    t.obj_id,
+                    rgb[y0:y1, x0:x1].copy(),
+                    depth[y0:y1, x0:x1].copy(),
+                    float(cam.depth_scale_mm),
+                    mask[y0:y1, x0:x1].copy(),
+                    cam.K,
+                    (x0, y0),
+                    t.pose.R,
+                    t.pose.t_m,
+                    float(t.info.visib_fract),
+                    (mask.shape[1], mask.shape[0]),
+                )
+            )
     return crops
 
 
@@ -77,8 +103,14 @@ def load_or_build_crops(root: Path, split: str, cache_dir: Path | None = None, *
     cache = Path(cache_dir or Path(root) / split) / "crops_cache.pkl"
     key = {"version": CACHE_VERSION, **{k: v for k, v in kw.items() if k != "progress"}}
     if cache.is_file():
-        with open(cache, "rb") as f:
-            stored = pickle.load(f)
+        try:
+            with open(cache, "rb") as f:
+                stored = pickle.load(f)
+        except (pickle.UnpicklingError, ImportError, AttributeError, EOFError) as e:
+            # a cache written by another layout of the package (e.g. before the dclpose namespace) or
+            # a truncated file: rebuilt, never fatal
+            log.warning("%s is unreadable (%s: %s); rebuilding it", cache, type(e).__name__, e)
+            stored = {}
         if stored.get("key") == key:
             return stored["crops"]
     crops = extract_crops(root, split, **kw)
