@@ -9,7 +9,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-train-dev-ray
 DEMO_DATA ?= data/demo
 
-.PHONY: setup demo test data data-test-realistic data-train-cam clean container-check
+.PHONY: setup demo test test-fast lint data data-test-realistic data-train-cam clean container-check
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,29 @@ setup: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# Lint (ruff, rules in pyproject.toml), formatting check and type check (mypy); .ci/run calls it.
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
+
+# The fast subset: core, runtime, api, service and client tests on the BASE install (no torch,
+# pybullet, OpenCV, scipy or Ray) in its own venv, .venv-fast (README, "Tests").
+FAST_VENV ?= .venv-fast
+FAST_STAMP := $(FAST_VENV)/.installed-test
+FAST_TESTS := tests/test_camera.py tests/test_rotations.py tests/test_preprocess.py tests/test_metrics.py \
+	tests/test_eval_exact.py tests/test_icp.py tests/test_ply.py tests/test_mesh_sampling.py \
+	tests/test_imageio_codecs.py tests/test_layering.py tests/test_api_contract.py \
+	tests/test_service_units.py tests/test_service_routes.py tests/test_service_limits.py
+
+$(FAST_STAMP): pyproject.toml
+	$(PYTHON) -m venv $(FAST_VENV)
+	$(FAST_VENV)/bin/python -m pip install --quiet --disable-pip-version-check -e ".[test]"
+	touch $(FAST_STAMP)
+
+test-fast: $(FAST_STAMP)
+	$(FAST_VENV)/bin/python -m pytest -q -p no:cacheprovider $(FAST_TESTS)
 
 # The main job: serve the bundled demo model (artifacts/demo) and query it with rendered frames.
 demo: $(STAMP)
@@ -48,4 +71,4 @@ container-check: $(STAMP)
 	bash deploy/container_check.sh
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) $(FAST_VENV) .pytest_cache

@@ -70,8 +70,9 @@ def eval_dir(run_dir: Path, extra: list[str]) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     ap.add_argument("--data", type=Path, required=True, help="BOP dataset root with train and test splits")
     ap.add_argument("--out", type=Path, required=True, help="folder for one run folder per variant")
     ap.add_argument("--preset", default="demo")
@@ -93,26 +94,66 @@ def main(argv: list[str] | None = None) -> None:
         run_dir = args.out / name
         if not finished(run_dir, args.steps):
             t0 = time.perf_counter()
-            run([py, "-m", "dclpose.model.train", "--data", str(args.data), "--preset", args.preset,
-                 "--out", str(run_dir), "--max-steps", str(args.steps), "--batch-size", str(args.batch_size),
-                 "--seed", str(args.seed), "--bf16", "--val-split", "", *threads,
-                 *(["--resume"] if (run_dir / "last.pt").exists() else []),
-                 *(["--set", *overrides] if overrides else []), *extra_train])
+            run(
+                [
+                    py,
+                    "-m",
+                    "dclpose.model.train",
+                    "--data",
+                    str(args.data),
+                    "--preset",
+                    args.preset,
+                    "--out",
+                    str(run_dir),
+                    "--max-steps",
+                    str(args.steps),
+                    "--batch-size",
+                    str(args.batch_size),
+                    "--seed",
+                    str(args.seed),
+                    "--bf16",
+                    "--val-split",
+                    "",
+                    *threads,
+                    *(["--resume"] if (run_dir / "last.pt").exists() else []),
+                    *(["--set", *overrides] if overrides else []),
+                    *extra_train,
+                ]
+            )
             wall[name] = time.perf_counter() - t0
         for _label, variant, extra in ROWS:
             if variant != name:
                 continue
             ev = eval_dir(run_dir, extra)
             if not (ev / "metrics.json").exists():
-                run([py, "-m", "dclpose.model.evaluate", "--checkpoint", str(run_dir / "last.pt"), "--data", str(args.data),
-                     "--split", args.split, "--out", str(ev), *threads, *extra])
+                run(
+                    [
+                        py,
+                        "-m",
+                        "dclpose.model.evaluate",
+                        "--checkpoint",
+                        str(run_dir / "last.pt"),
+                        "--data",
+                        str(args.data),
+                        "--split",
+                        args.split,
+                        "--out",
+                        str(ev),
+                        *threads,
+                        *extra,
+                    ]
+                )
 
-    lines = [f"Ablations, {args.preset} preset, {args.steps} steps x batch {args.batch_size} "
-             f"({args.steps * args.batch_size} samples) each from scratch, seed {args.seed}, bf16; "
-             f"`{args.split}` split; mean over objects. {date.today()}, {platform.node()} "
-             f"({len(os.sched_getaffinity(0))} CPUs).", "",
-             "| variant | targets | ADD-S AUC (%) | ADD-S < 2 cm (%) | ADD(-S) < 0.1 d (%) | RE median (deg) "
-             "| TE mean (mm) |", "|---|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        f"Ablations, {args.preset} preset, {args.steps} steps x batch {args.batch_size} "
+        f"({args.steps * args.batch_size} samples) each from scratch, seed {args.seed}, bf16; "
+        f"`{args.split}` split; mean over objects. {date.today()}, {platform.node()} "
+        f"({len(os.sched_getaffinity(0))} CPUs).",
+        "",
+        "| variant | targets | ADD-S AUC (%) | ADD-S < 2 cm (%) | ADD(-S) < 0.1 d (%) | RE median (deg) "
+        "| TE mean (mm) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
     for label, variant, extra in ROWS:
         path = eval_dir(args.out / variant, extra) / "metrics.json"
         if not path.exists():
@@ -120,8 +161,10 @@ def main(argv: list[str] | None = None) -> None:
             continue
         s = json.loads(path.read_text())
         m = s["mean"]
-        lines.append(f"| {label} | {s['n_targets']} | {m['adds_auc']:.2f} | {m['adds_lt_2cm']:.2f} | "
-                     f"{m['add_s_lt_0_1d']:.2f} | {m['re_median_deg']:.1f} | {m['te_mean_mm']:.2f} |")
+        lines.append(
+            f"| {label} | {s['n_targets']} | {m['adds_auc']:.2f} | {m['adds_lt_2cm']:.2f} | "
+            f"{m['add_s_lt_0_1d']:.2f} | {m['re_median_deg']:.1f} | {m['te_mean_mm']:.2f} |"
+        )
     table = "\n".join(lines) + "\n"
     print(table)
     if args.table:

@@ -33,8 +33,9 @@ ASYMMETRIC_KEY = "asymmetric_obj_ids"
 
 def asymmetric_ids(data: Path) -> list[int]:
     info = json.loads((data / "models" / "models_info.json").read_text())
-    return sorted(int(k) for k, v in info.items()
-                  if not v.get("symmetries_discrete") and not v.get("symmetries_continuous"))
+    return sorted(
+        int(k) for k, v in info.items() if not v.get("symmetries_discrete") and not v.get("symmetries_continuous")
+    )
 
 
 def headline(block: dict, asym: list[int]) -> dict:
@@ -57,8 +58,20 @@ def run_split(args, split: str) -> Path:
     out = args.out / split
     if not (out / "metrics.json").is_file():
         src = ["--checkpoint", str(args.checkpoint)] if args.checkpoint else ["--artifacts", str(args.artifacts)]
-        cmd = [sys.executable, "-m", "dclpose.model.evaluate", *src, "--data", str(args.data), "--split", split,
-               "--out", str(out), "--threads", str(args.threads)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "dclpose.model.evaluate",
+            *src,
+            "--data",
+            str(args.data),
+            "--split",
+            split,
+            "--out",
+            str(out),
+            "--threads",
+            str(args.threads),
+        ]
         if args.icp:
             cmd.append("--icp")
         if args.refine_iters is not None:
@@ -95,16 +108,23 @@ def main(argv: list[str] | None = None) -> int:
         else:
             rows.append((split, "network", headline(m, asym)))
     print(f"{label}; asymmetric objects: {asym}\n")
-    print("| split | stage | targets | ADD(-S) < 0.1 d (%) | ADD < 0.1 d, asym. (%) | RE median, asym. (deg) "
-          "| TE mean (mm) | ADD-S AUC | MSSD recall (%) | MSPD recall (%) |")
+    print(
+        "| split | stage | targets | ADD(-S) < 0.1 d (%) | ADD < 0.1 d, asym. (%) | RE median, asym. (deg) "
+        "| TE mean (mm) | ADD-S AUC | MSSD recall (%) | MSPD recall (%) |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for split, stage, h in rows:
-        print(f"| {split} | {stage} | {h['n']} | {h['add_s_01d']:.1f} | {h['add_01d_asym']:.1f} | "
-              f"{h['re_median_asym_deg']:.2f} | {h['te_mean_mm']:.2f} | {h['adds_auc']:.2f} | {h['mssd']:.1f} | "
-              f"{h['mspd']:.1f} |")
-    (args.out / "summary.json").write_text(json.dumps(
-        {"label": label, "asymmetric_obj_ids": asym, "rows": [{"split": s, "stage": st, **h} for s, st, h in rows]},
-        indent=2))
+        print(
+            f"| {split} | {stage} | {h['n']} | {h['add_s_01d']:.1f} | {h['add_01d_asym']:.1f} | "
+            f"{h['re_median_asym_deg']:.2f} | {h['te_mean_mm']:.2f} | {h['adds_auc']:.2f} | {h['mssd']:.1f} | "
+            f"{h['mspd']:.1f} |"
+        )
+    (args.out / "summary.json").write_text(
+        json.dumps(
+            {"label": label, "asymmetric_obj_ids": asym, "rows": [{"split": s, "stage": st, **h} for s, st, h in rows]},
+            indent=2,
+        )
+    )
     return 0
 
 

@@ -100,23 +100,23 @@ def _o3d():
 class BaselineParams:
     """Registration settings; lengths are multiples of the voxel size v unless named _m / _mm."""
 
-    voxel_fraction: float = 0.035      # v = voxel_fraction x object diameter (tuned on val) ...
-    voxel_mm: float | None = None      # ... unless an absolute voxel size is given (mm)
-    normal_radius: float = 2.0         # normal estimation radius, x v
+    voxel_fraction: float = 0.035  # v = voxel_fraction x object diameter (tuned on val) ...
+    voxel_mm: float | None = None  # ... unless an absolute voxel size is given (mm)
+    normal_radius: float = 2.0  # normal estimation radius, x v
     normal_max_nn: int = 30
-    fpfh_radius: float = 5.0           # FPFH radius, x v
+    fpfh_radius: float = 5.0  # FPFH radius, x v
     fpfh_max_nn: int = 100
-    ransac_distance: float = 1.5       # RANSAC inlier distance, x v
+    ransac_distance: float = 1.5  # RANSAC inlier distance, x v
     ransac_n: int = 3
     ransac_iterations: int = 100_000
     ransac_confidence: float = 0.999
-    edge_length: float = 0.9           # RANSAC edge-length checker similarity
+    edge_length: float = 0.9  # RANSAC edge-length checker similarity
     mutual_filter: bool = False
-    icp_voxel: float = 0.5             # ICP clouds downsampled at this x v
-    icp_distance: float = 1.0          # ICP correspondence distance, x v
+    icp_voxel: float = 0.5  # ICP clouds downsampled at this x v
+    icp_distance: float = 1.0  # ICP correspondence distance, x v
     icp_iterations: int = 50
-    direction: str = "obs-to-model"    # which cloud RANSAC and ICP move
-    model_samples: int = 30_000        # dense uniform surface sample of the mesh
+    direction: str = "obs-to-model"  # which cloud RANSAC and ICP move
+    model_samples: int = 30_000  # dense uniform surface sample of the mesh
 
     def voxel_m(self, diameter_m: float) -> float:
         """Returns the voxel size in metres for an object of this diameter."""
@@ -168,27 +168,31 @@ def fpfh(pc, voxel_m: float, p: BaselineParams):
     """Returns the FPFH features of a cloud that has normals."""
     reg = _o3d().pipelines.registration
     return reg.compute_fpfh_feature(
-        pc, _o3d().geometry.KDTreeSearchParamHybrid(radius=p.fpfh_radius * voxel_m, max_nn=p.fpfh_max_nn))
+        pc, _o3d().geometry.KDTreeSearchParamHybrid(radius=p.fpfh_radius * voxel_m, max_nn=p.fpfh_max_nn)
+    )
 
 
 @dataclass
 class ModelCloud:
     """One object's clouds for registration (object frame, metres), computed once per object."""
 
-    down: object          # open3d PointCloud at voxel v, with normals
-    features: object      # its FPFH
-    fine: object          # PointCloud at v x icp_voxel, with normals (ICP)
+    down: object  # open3d PointCloud at voxel v, with normals
+    features: object  # its FPFH
+    fine: object  # PointCloud at v x icp_voxel, with normals (ICP)
     voxel_m: float
-    seconds: float        # time it took to build (not part of the per-target time)
+    seconds: float  # time it took to build (not part of the per-target time)
 
 
-def model_cloud_from_mesh(vertices_m: np.ndarray, faces: np.ndarray, diameter_m: float,
-                          p: BaselineParams, seed: int = 0) -> ModelCloud:
+def model_cloud_from_mesh(
+    vertices_m: np.ndarray, faces: np.ndarray, diameter_m: float, p: BaselineParams, seed: int = 0
+) -> ModelCloud:
     """Returns a model's downsampled clouds with outward triangle normals and FPFH features."""
     o3d = _o3d()
     t0 = time.perf_counter()
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices_m, np.float64)),
-                                     o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(vertices_m, np.float64)),
+        o3d.utility.Vector3iVector(np.asarray(faces, np.int32)),
+    )
     o3d.utility.random.seed(int(seed))
     dense = mesh.sample_points_uniformly(number_of_points=p.model_samples, use_triangle_normal=True)
     v = p.voxel_m(diameter_m)
@@ -205,8 +209,9 @@ def observed_clouds(points_cam_m: np.ndarray, voxel_m: float, p: BaselineParams)
     out = []
     for v in (voxel_m, voxel_m * p.icp_voxel):
         d = pc.voxel_down_sample(v)
-        d.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius * voxel_m,
-                                                                max_nn=p.normal_max_nn))
+        d.estimate_normals(
+            o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius * voxel_m, max_nn=p.normal_max_nn)
+        )
         d.orient_normals_towards_camera_location(np.zeros(3))
         out.append(d)
     return out[0], fpfh(out[0], voxel_m, p), out[1]
@@ -226,33 +231,66 @@ def register(model: ModelCloud, points_cam_m: np.ndarray, p: BaselineParams) -> 
     t1 = time.perf_counter()
     if p.direction == "obs-to-model":
         src, dst, src_f, dst_f, src_fine, dst_fine, source = (
-            obs_down, model.down, obs_feat, model.features, obs_fine, model.fine, "observed")
+            obs_down,
+            model.down,
+            obs_feat,
+            model.features,
+            obs_fine,
+            model.fine,
+            "observed",
+        )
     elif p.direction == "model-to-obs":
         src, dst, src_f, dst_f, src_fine, dst_fine, source = (
-            model.down, obs_down, model.features, obs_feat, model.fine, obs_fine, "model")
+            model.down,
+            obs_down,
+            model.features,
+            obs_feat,
+            model.fine,
+            obs_fine,
+            "model",
+        )
     else:
         raise ValueError(f"direction must be one of {DIRECTIONS}, got {p.direction!r}")
     dist = p.ransac_distance * v
     ransac = reg.registration_ransac_based_on_feature_matching(
-        src, dst, src_f, dst_f, p.mutual_filter, dist,
-        reg.TransformationEstimationPointToPoint(False), p.ransac_n,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(p.edge_length),
-         reg.CorrespondenceCheckerBasedOnDistance(dist)],
-        reg.RANSACConvergenceCriteria(p.ransac_iterations, p.ransac_confidence))
+        src,
+        dst,
+        src_f,
+        dst_f,
+        p.mutual_filter,
+        dist,
+        reg.TransformationEstimationPointToPoint(False),
+        p.ransac_n,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(p.edge_length), reg.CorrespondenceCheckerBasedOnDistance(dist)],
+        reg.RANSACConvergenceCriteria(p.ransac_iterations, p.ransac_confidence),
+    )
     init = np.asarray(ransac.transformation)
     if ransac.fitness == 0.0:  # no hypothesis passed: start ICP from the centroids, unrotated
         shift = dst.get_center() - src.get_center()
         init = transform_from_pose(np.eye(3), shift)
     t2 = time.perf_counter()
-    icp = reg.registration_icp(src_fine, dst_fine, p.icp_distance * v, init,
-                               reg.TransformationEstimationPointToPlane(),
-                               reg.ICPConvergenceCriteria(max_iteration=p.icp_iterations))
+    icp = reg.registration_icp(
+        src_fine,
+        dst_fine,
+        p.icp_distance * v,
+        init,
+        reg.TransformationEstimationPointToPlane(),
+        reg.ICPConvergenceCriteria(max_iteration=p.icp_iterations),
+    )
     T = np.asarray(icp.transformation) if icp.fitness > 0 else init
     R, t = pose_from_transform(T, source)
     t3 = time.perf_counter()
-    return {"R": R, "t_m": t, "fitness": float(icp.fitness), "rmse_m": float(icp.inlier_rmse),
-            "ransac_fitness": float(ransac.fitness), "ms": 1000 * (t3 - t0),
-            "ms_features": 1000 * (t1 - t0), "ms_ransac": 1000 * (t2 - t1), "ms_icp": 1000 * (t3 - t2)}
+    return {
+        "R": R,
+        "t_m": t,
+        "fitness": float(icp.fitness),
+        "rmse_m": float(icp.inlier_rmse),
+        "ransac_fitness": float(ransac.fitness),
+        "ms": 1000 * (t3 - t0),
+        "ms_features": 1000 * (t1 - t0),
+        "ms_ransac": 1000 * (t2 - t1),
+        "ms_icp": 1000 * (t3 - t2),
+    }
 
 
 def observed_points(crop, diameter_m: float, index: int, n_obs: int = 0, eval_seed: int = 123) -> np.ndarray:
@@ -265,13 +303,29 @@ def observed_points(crop, diameter_m: float, index: int, n_obs: int = 0, eval_se
     depth_m = crop.depth.astype(np.float64) * (crop.depth_scale_mm / 1000.0)
     if n_obs > 0:
         seed = int(np.random.default_rng([eval_seed, 0, index]).integers(2**31))
-        obs = preprocess_crop(crop.rgb, depth_m, 1000.0, crop.mask_visib, crop.K, diameter_m, n_obs,
-                              crop_offset_xy=crop.offset_xy, seed=seed)
+        obs = preprocess_crop(
+            crop.rgb,
+            depth_m,
+            1000.0,
+            crop.mask_visib,
+            crop.K,
+            diameter_m,
+            n_obs,
+            crop_offset_xy=crop.offset_xy,
+            seed=seed,
+        )
         return obs.points_cam_m
-    obs = preprocess_crop(crop.rgb, depth_m, 1000.0, crop.mask_visib, crop.K, diameter_m,
-                          int(np.count_nonzero(crop.mask_visib)), crop_offset_xy=crop.offset_xy)
-    _, first = np.unique(obs.pixels_vu[:, 0] * crop.mask_visib.shape[1] + obs.pixels_vu[:, 1],
-                         return_index=True)
+    obs = preprocess_crop(
+        crop.rgb,
+        depth_m,
+        1000.0,
+        crop.mask_visib,
+        crop.K,
+        diameter_m,
+        int(np.count_nonzero(crop.mask_visib)),
+        crop_offset_xy=crop.offset_xy,
+    )
+    _, first = np.unique(obs.pixels_vu[:, 0] * crop.mask_visib.shape[1] + obs.pixels_vu[:, 1], return_index=True)
     return obs.points_cam_m[np.sort(first)]
 
 
@@ -296,10 +350,17 @@ def load_crops(data: Path, split: str, min_visib_fract: float, out: Path) -> lis
 
 def timing_rows(preds: list[dict]) -> list[dict]:
     """Returns per-object and 'all targets' rows of the per-target time (ms)."""
+
     def row(name, ms):
         ms = np.asarray(ms)
-        return {"obj_id": name, "n": len(ms), "median_ms": float(np.median(ms)), "mean_ms": float(ms.mean()),
-                "p90_ms": float(np.percentile(ms, 90)), "max_ms": float(ms.max())}
+        return {
+            "obj_id": name,
+            "n": len(ms),
+            "median_ms": float(np.median(ms)),
+            "mean_ms": float(ms.mean()),
+            "p90_ms": float(np.percentile(ms, 90)),
+            "max_ms": float(ms.max()),
+        }
 
     by_obj: dict = {}
     for p in preds:
@@ -311,28 +372,43 @@ def timing_rows(preds: list[dict]) -> list[dict]:
 
 def timing_markdown(rows: list[dict]) -> str:
     lines = ["| object | n | median (ms) | mean (ms) | p90 (ms) | max (ms) |", "|---|---:|---:|---:|---:|---:|"]
-    lines += [f"| {r['obj_id']} | {r['n']} | {r['median_ms']:.1f} | {r['mean_ms']:.1f} | {r['p90_ms']:.1f} | "
-              f"{r['max_ms']:.1f} |" for r in rows]
+    lines += [
+        f"| {r['obj_id']} | {r['n']} | {r['median_ms']:.1f} | {r['mean_ms']:.1f} | {r['p90_ms']:.1f} | "
+        f"{r['max_ms']:.1f} |"
+        for r in rows
+    ]
     return "\n".join(lines)
 
 
-def run_baseline(data: Path, split: str, out: Path, p: BaselineParams, max_samples: int | None = None,
-                 seed: int = 0, n_obs: int = 0, min_visib_fract: float = 0.1, metric_points: int = 512,
-                 progress: bool = True) -> tuple[dict, list, list]:
+def run_baseline(
+    data: Path,
+    split: str,
+    out: Path,
+    p: BaselineParams,
+    max_samples: int | None = None,
+    seed: int = 0,
+    n_obs: int = 0,
+    min_visib_fract: float = 0.1,
+    metric_points: int = 512,
+    progress: bool = True,
+) -> tuple[dict, list, list]:
     """Returns (summary, records, predictions) of the baseline over a split's targets."""
     from tqdm import tqdm
 
-    from dclpose.model.evaluate import visibility_breakdown
     from dclpose.core.bop.models import load_model
     from dclpose.core.evaluation import pose_error_record
     from dclpose.core.metrics import summarize
     from dclpose.core.objects import load_object_models
+    from dclpose.model.evaluate import visibility_breakdown
 
     o3d = _o3d()
     objects = load_object_models(data / "models", metric_points, seed=0)  # the evaluation's metric points
     crops = [c for c in load_crops(data, split, min_visib_fract, out) if c.obj_id in objects]
-    indices = (range(len(crops)) if max_samples is None else
-               np.linspace(0, len(crops) - 1, min(max_samples, len(crops))).astype(int))
+    indices = (
+        range(len(crops))
+        if max_samples is None
+        else np.linspace(0, len(crops) - 1, min(max_samples, len(crops))).astype(int)
+    )
     models = {}
     for oid in sorted({crops[i].obj_id for i in indices}):
         mesh = load_model(data / "models", oid)
@@ -347,87 +423,148 @@ def run_baseline(data: Path, split: str, out: Path, p: BaselineParams, max_sampl
         points = observed_points(crop, obj.diameter_m, idx, n_obs)
         o3d.utility.random.seed(int(np.random.default_rng([seed, idx]).integers(2**31)))
         res = register(models[crop.obj_id], points, p)
-        rec = pose_error_record(res["R"], res["t_m"], crop.R, crop.t_m, obj, crop.visib_fract, crop.K,
-                                crop.image_wh[0])
+        rec = pose_error_record(res["R"], res["t_m"], crop.R, crop.t_m, obj, crop.visib_fract, crop.K, crop.image_wh[0])
         records.append(rec)
         n_ok += rec.add_or_adds_m < 0.1 * rec.diameter_m
         bar.set_postfix_str(f"ADD(-S)<0.1d {100 * n_ok / len(records):.1f}%  {res['ms']:.0f} ms")
-        preds.append({"index": idx, "scene_id": crop.scene_id, "im_id": crop.im_id, "gt_idx": crop.gt_idx,
-                      "obj_id": crop.obj_id, "R": res["R"], "t_m": res["t_m"], "score": res["fitness"],
-                      "time_s": res["ms"] / 1000.0, "n_points": len(points),
-                      **{k: res[k] for k in ("ms", "ms_features", "ms_ransac", "ms_icp", "fitness", "rmse_m",
-                                             "ransac_fitness")},
-                      "adds_mm": 1000 * rec.adds_m, "add_s_mm": 1000 * rec.add_or_adds_m, "re_deg": rec.re_deg,
-                      "te_mm": 1000 * rec.te_m, "visib_fract": crop.visib_fract})
+        preds.append(
+            {
+                "index": idx,
+                "scene_id": crop.scene_id,
+                "im_id": crop.im_id,
+                "gt_idx": crop.gt_idx,
+                "obj_id": crop.obj_id,
+                "R": res["R"],
+                "t_m": res["t_m"],
+                "score": res["fitness"],
+                "time_s": res["ms"] / 1000.0,
+                "n_points": len(points),
+                **{
+                    k: res[k]
+                    for k in ("ms", "ms_features", "ms_ransac", "ms_icp", "fitness", "rmse_m", "ransac_fitness")
+                },
+                "adds_mm": 1000 * rec.adds_m,
+                "add_s_mm": 1000 * rec.add_or_adds_m,
+                "re_deg": rec.re_deg,
+                "te_mm": 1000 * rec.te_m,
+                "visib_fract": crop.visib_fract,
+            }
+        )
     table = summarize(records)
     summary = {
-        "method": "open3d FPFH + RANSAC + point-to-plane ICP", "data": str(data), "split": split,
-        "n_targets": len(records), "n_split_targets": len(crops), "max_samples": max_samples, "seed": seed,
-        "threads": o3d.utility.get_max_threads(), "open3d": o3d.__version__, "n_obs": n_obs or "all",
-        "params": asdict(p), "voxel_mm": {oid: 1000 * m.voxel_m for oid, m in models.items()},
+        "method": "open3d FPFH + RANSAC + point-to-plane ICP",
+        "data": str(data),
+        "split": split,
+        "n_targets": len(records),
+        "n_split_targets": len(crops),
+        "max_samples": max_samples,
+        "seed": seed,
+        "threads": o3d.utility.get_max_threads(),
+        "open3d": o3d.__version__,
+        "n_obs": n_obs or "all",
+        "params": asdict(p),
+        "voxel_mm": {oid: 1000 * m.voxel_m for oid, m in models.items()},
         "model_prep_ms": {oid: 1000 * m.seconds for oid, m in models.items()},
-        "symmetric": {oid: o.symmetric for oid, o in objects.items()}, "metric_points": metric_points,
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "loadavg": os.getloadavg(),
-                    "nice": os.nice(0)},
+        "symmetric": {oid: o.symmetric for oid, o in objects.items()},
+        "metric_points": metric_points,
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "loadavg": os.getloadavg(),
+            "nice": os.nice(0),
+        },
         "ransac_failures": sum(p_["ransac_fitness"] == 0 for p_ in preds),
-        "mean": table.mean, "per_object": table.rows, "by_visibility": visibility_breakdown(records),
+        "mean": table.mean,
+        "per_object": table.rows,
+        "by_visibility": visibility_breakdown(records),
         "timing": timing_rows(preds),
     }
     return summary, records, preds
 
 
 def write_outputs(out: Path, summary: dict, records: list, preds: list, command: str) -> None:
-    from dclpose.model.evaluate import bop_results
     from dclpose.core.bop.results import write_results_csv
     from dclpose.core.metrics import format_markdown, summarize
+    from dclpose.model.evaluate import bop_results
 
     out.mkdir(parents=True, exist_ok=True)
     table = summarize(records)
     vis = table.__class__(columns=table.columns, rows=summary["by_visibility"], mean=table.mean)
     p = summary["params"]
-    voxel = (f"{p['voxel_mm']} mm" if p["voxel_mm"] else
-             f"{p['voxel_fraction']} x diameter ({', '.join(f'{v:.1f}' for v in summary['voxel_mm'].values())} mm)")
-    md = [f"# {summary['method']} on `{summary['split']}` ({summary['n_targets']} targets)", "",
-          f"`{command}`", "",
-          f"open3d {summary['open3d']}, {summary['threads']} thread(s); voxel {voxel}; RANSAC "
-          f"{p['ransac_iterations']} iterations max (confidence {p['ransac_confidence']}); direction "
-          f"{p['direction']}; observed points: {summary['n_obs']}; RANSAC found no hypothesis on "
-          f"{summary['ransac_failures']} targets; load average at the end "
-          f"{', '.join(f'{x:.2f}' for x in summary['machine']['loadavg'])}.", "",
-          format_markdown(table), "",
-          "## By visibility (visib_fract buckets; mean over objects, last row all)", "", format_markdown(vis), "",
-          f"## Time per target (FPFH + RANSAC + ICP, {summary['threads']} thread(s), wall clock)", "",
-          timing_markdown(summary["timing"]), ""]
+    voxel = (
+        f"{p['voxel_mm']} mm"
+        if p["voxel_mm"]
+        else f"{p['voxel_fraction']} x diameter ({', '.join(f'{v:.1f}' for v in summary['voxel_mm'].values())} mm)"
+    )
+    md = [
+        f"# {summary['method']} on `{summary['split']}` ({summary['n_targets']} targets)",
+        "",
+        f"`{command}`",
+        "",
+        f"open3d {summary['open3d']}, {summary['threads']} thread(s); voxel {voxel}; RANSAC "
+        f"{p['ransac_iterations']} iterations max (confidence {p['ransac_confidence']}); direction "
+        f"{p['direction']}; observed points: {summary['n_obs']}; RANSAC found no hypothesis on "
+        f"{summary['ransac_failures']} targets; load average at the end "
+        f"{', '.join(f'{x:.2f}' for x in summary['machine']['loadavg'])}.",
+        "",
+        format_markdown(table),
+        "",
+        "## By visibility (visib_fract buckets; mean over objects, last row all)",
+        "",
+        format_markdown(vis),
+        "",
+        f"## Time per target (FPFH + RANSAC + ICP, {summary['threads']} thread(s), wall clock)",
+        "",
+        timing_markdown(summary["timing"]),
+        "",
+    ]
     (out / "metrics.md").write_text("\n".join(md))
-    summary = {**summary, "command": command,
-               "targets": [{k: v for k, v in pr.items() if k not in ("R", "t_m")} for pr in preds]}
+    summary = {
+        **summary,
+        "command": command,
+        "targets": [{k: v for k, v in pr.items() if k not in ("R", "t_m")} for pr in preds],
+    }
     (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=float))
     write_results_csv(out / "results.csv", bop_results(preds))
 
 
 def main(argv: list[str] | None = None) -> None:
     d = BaselineParams()
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     ap.add_argument("--data", type=Path, default=Path("data/demo"), help="BOP dataset root")
     ap.add_argument("--split", default="test")
     ap.add_argument("--out", type=Path, required=True, help="folder for metrics.md/json and results.csv")
     ap.add_argument("--max-samples", type=int, default=None, help="an evenly spaced subset of the targets")
     ap.add_argument("--min-visib-fract", type=float, default=0.1, help="as model.evaluate")
-    ap.add_argument("--voxel-size", type=float, default=None,
-                    help="voxel size in mm for every object; unset: --voxel-fraction x diameter")
+    ap.add_argument(
+        "--voxel-size",
+        type=float,
+        default=None,
+        help="voxel size in mm for every object; unset: --voxel-fraction x diameter",
+    )
     ap.add_argument("--voxel-fraction", type=float, default=d.voxel_fraction, help="voxel size / object diameter")
     ap.add_argument("--ransac-iterations", type=int, default=d.ransac_iterations)
     ap.add_argument("--ransac-confidence", type=float, default=d.ransac_confidence)
     ap.add_argument("--mutual-filter", action="store_true", help="keep only mutual FPFH nearest neighbours")
-    ap.add_argument("--direction", choices=DIRECTIONS, default=d.direction,
-                    help="which cloud RANSAC and ICP move onto the other")
+    ap.add_argument(
+        "--direction", choices=DIRECTIONS, default=d.direction, help="which cloud RANSAC and ICP move onto the other"
+    )
     ap.add_argument("--icp-distance", type=float, default=d.icp_distance, help="ICP correspondence distance, x voxel")
     ap.add_argument("--icp-iterations", type=int, default=d.icp_iterations)
-    ap.add_argument("--n-obs", type=int, default=0,
-                    help="0: every valid masked pixel; N: the network evaluation's own N-point sample")
-    ap.add_argument("--metric-points", type=int, default=512,
-                    help="model points for ADD/ADD-S (the demo model's N_Y, as its evaluation uses)")
+    ap.add_argument(
+        "--n-obs",
+        type=int,
+        default=0,
+        help="0: every valid masked pixel; N: the network evaluation's own N-point sample",
+    )
+    ap.add_argument(
+        "--metric-points",
+        type=int,
+        default=512,
+        help="model points for ADD/ADD-S (the demo model's N_Y, as its evaluation uses)",
+    )
     ap.add_argument("--threads", type=int, default=1, help="open3d threads (the timed part)")
     ap.add_argument("--seed", type=int, default=0, help="seeds open3d's RNG (per target, with its index)")
     ap.add_argument("--no-progress", action="store_true")
@@ -436,14 +573,29 @@ def main(argv: list[str] | None = None) -> None:
     o3d = _o3d()
     o3d.utility.set_max_threads(args.threads)
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-    p = BaselineParams(voxel_fraction=args.voxel_fraction, voxel_mm=args.voxel_size,
-                       ransac_iterations=args.ransac_iterations, ransac_confidence=args.ransac_confidence,
-                       mutual_filter=args.mutual_filter, direction=args.direction,
-                       icp_distance=args.icp_distance, icp_iterations=args.icp_iterations)
+    p = BaselineParams(
+        voxel_fraction=args.voxel_fraction,
+        voxel_mm=args.voxel_size,
+        ransac_iterations=args.ransac_iterations,
+        ransac_confidence=args.ransac_confidence,
+        mutual_filter=args.mutual_filter,
+        direction=args.direction,
+        icp_distance=args.icp_distance,
+        icp_iterations=args.icp_iterations,
+    )
     command = " ".join(["python", "bench/classical_baseline.py", *(sys.argv[1:] if argv is None else argv)])
-    summary, records, preds = run_baseline(args.data, args.split, args.out, p, args.max_samples, args.seed,
-                                           args.n_obs, args.min_visib_fract, args.metric_points,
-                                           not args.no_progress)
+    summary, records, preds = run_baseline(
+        args.data,
+        args.split,
+        args.out,
+        p,
+        args.max_samples,
+        args.seed,
+        args.n_obs,
+        args.min_visib_fract,
+        args.metric_points,
+        not args.no_progress,
+    )
     write_outputs(args.out, summary, records, preds, command)
     print((args.out / "metrics.md").read_text())
 

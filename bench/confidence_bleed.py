@@ -23,11 +23,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dclpose.model.crops import load_or_build_crops  # noqa: E402
-from dclpose.model.checkpoint import load_model_checkpoint  # noqa: E402
 from dclpose.core.imageio import read_mask  # noqa: E402
 from dclpose.core.objects import load_object_models  # noqa: E402
 from dclpose.core.preprocess import PreprocessError, normalise_model_points, preprocess_crop  # noqa: E402
+from dclpose.model.checkpoint import load_model_checkpoint  # noqa: E402
+from dclpose.model.crops import load_or_build_crops  # noqa: E402
 
 
 def exact_mask_crop(root: Path, split: str, crop) -> np.ndarray:
@@ -38,7 +38,7 @@ def exact_mask_crop(root: Path, split: str, crop) -> np.ndarray:
     full = read_mask(path)
     x0, y0 = crop.offset_xy
     h, w = crop.mask_visib.shape
-    return full[y0:y0 + h, x0:x0 + w]
+    return full[y0 : y0 + h, x0 : x0 + w]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -60,34 +60,58 @@ def main(argv: list[str] | None = None) -> int:
         obj = objects[crop.obj_id]
         depth_m = crop.depth.astype(np.float64) * (crop.depth_scale_mm / 1000.0)
         try:
-            obs = preprocess_crop(crop.rgb, depth_m, 1000.0, crop.mask_visib, crop.K, obj.diameter_m, cfg.n_obs,
-                                  crop_offset_xy=crop.offset_xy, seed=int(i))
+            obs = preprocess_crop(
+                crop.rgb,
+                depth_m,
+                1000.0,
+                crop.mask_visib,
+                crop.K,
+                obj.diameter_m,
+                cfg.n_obs,
+                crop_offset_xy=crop.offset_xy,
+                seed=int(i),
+            )
         except PreprocessError:
             continue
         exact = exact_mask_crop(args.data, args.split, crop)
         bled = ~exact[obs.pixels_vu[:, 0], obs.pixels_vu[:, 1]]
         f = lambda a: torch.as_tensor(np.asarray(a, np.float32))[None]  # noqa: E731
         with torch.no_grad():
-            out = net(f(obs.points_norm), f(obs.colors), f(normalise_model_points(obj.points_m, obj.diameter_m)),
-                      f(obj.colors))
+            out = net(
+                f(obs.points_norm),
+                f(obs.colors),
+                f(normalise_model_points(obj.points_m, obj.diameter_m)),
+                f(obj.colors),
+            )
         s = out["conf_obs"][0].float().numpy().reshape(-1)
         logits = out["conf_obs_logit"][0].float().numpy().reshape(-1)
         w = np.exp(logits - logits.max())
         w /= w.sum()  # the observed half of the pose head's softmax, renormalised
-        rows.setdefault(crop.obj_id, []).append((bled.mean(), s[bled].mean() if bled.any() else np.nan,
-                                                 s[~bled].mean() if (~bled).any() else np.nan, w[bled].sum()))
-    print(f"| object | targets | bled-in points (%) | mean s, bled-in | mean s, object | "
-          f"softmax weight on bled-in (%) |")
+        rows.setdefault(crop.obj_id, []).append(
+            (
+                bled.mean(),
+                s[bled].mean() if bled.any() else np.nan,
+                s[~bled].mean() if (~bled).any() else np.nan,
+                w[bled].sum(),
+            )
+        )
+    print(
+        "| object | targets | bled-in points (%) | mean s, bled-in | mean s, object | softmax weight on bled-in (%) |"
+    )
     print("|---|---:|---:|---:|---:|---:|")
     everything = []
     for oid in sorted(rows):
         a = np.array(rows[oid], np.float64)
         everything.append(a)
-        print(f"| {oid} | {len(a)} | {100 * a[:, 0].mean():.1f} | {np.nanmean(a[:, 1]):.3f} | "
-              f"{np.nanmean(a[:, 2]):.3f} | {100 * a[:, 3].mean():.1f} |")
+        print(
+            f"| {oid} | {len(a)} | {100 * a[:, 0].mean():.1f} | {np.nanmean(a[:, 1]):.3f} | "
+            f"{np.nanmean(a[:, 2]):.3f} | {100 * a[:, 3].mean():.1f} |"
+        )
     a = np.concatenate(everything)
-    print(f"| all | {len(a)} | {100 * a[:, 0].mean():.1f} | {np.nanmean(a[:, 1]):.3f} | "
-          f"{np.nanmean(a[:, 2]):.3f} | {100 * a[:, 3].mean():.1f} |")
+    print(
+        f"| all | {len(a)} | {100 * a[:, 0].mean():.1f} | {np.nanmean(a[:, 1]):.3f} | "
+        f"{np.nanmean(a[:, 2]):.3f} | {100 * a[:, 3].mean():.1f} |"
+    )
     return 0
 
 

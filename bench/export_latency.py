@@ -49,10 +49,15 @@ def matmul_peak_gflops(threads: int, n: int = 1024, reps: int = 10) -> float:
 
     from dclpose.export.runtime import ort_session
 
-    graph = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["y"])], "peak",
-                              [helper.make_tensor_value_info("a", TensorProto.FLOAT, [n, n]),
-                               helper.make_tensor_value_info("b", TensorProto.FLOAT, [n, n])],
-                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [n, n])])
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["a", "b"], ["y"])],
+        "peak",
+        [
+            helper.make_tensor_value_info("a", TensorProto.FLOAT, [n, n]),
+            helper.make_tensor_value_info("b", TensorProto.FLOAT, [n, n]),
+        ],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [n, n])],
+    )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "mm.onnx"
@@ -60,7 +65,7 @@ def matmul_peak_gflops(threads: int, n: int = 1024, reps: int = 10) -> float:
         sess = ort_session(path, threads)
         a, b = np.random.rand(n, n).astype(np.float32), np.random.rand(n, n).astype(np.float32)
         times = _time(lambda: sess.run(None, {"a": a, "b": b}), reps, 3)
-    return 2.0 * n ** 3 / min(times) / 1e9
+    return 2.0 * n**3 / min(times) / 1e9
 
 
 def _quick_artifacts(tmp: Path) -> tuple[Path, Path]:
@@ -81,34 +86,50 @@ def _quick_artifacts(tmp: Path) -> tuple[Path, Path]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="python bench/export_latency.py", description=__doc__.split("\n\n")[0],
-                                 epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python bench/export_latency.py",
+        description=__doc__.split("\n\n")[0],
+        epilog=__doc__.split("\n\n", 1)[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("--artifacts", type=Path, help="artefact folder written by python -m dclpose.export.cli")
-    ap.add_argument("--checkpoint", type=Path, default=None,
-                    help="checkpoint for the torch eager row (default: the manifest's extra.checkpoint.path)")
+    ap.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        help="checkpoint for the torch eager row (default: the manifest's extra.checkpoint.path)",
+    )
     ap.add_argument("--threads", type=int, default=2, help="intra-op threads for torch and onnxruntime (default 2)")
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 8], help="batch sizes (default 1 8)")
     ap.add_argument("--reps", type=int, default=20, help="timed runs per row (default 20)")
     ap.add_argument("--warmup", type=int, default=3, help="untimed runs per row (default 3)")
-    ap.add_argument("--int8", nargs="*", default=["full", "largest"], choices=("full", "largest"),
-                    help="int8 variants to quantise and time (default: full largest; none: --int8)")
+    ap.add_argument(
+        "--int8",
+        nargs="*",
+        default=["full", "largest"],
+        choices=("full", "largest"),
+        help="int8 variants to quantise and time (default: full largest; none: --int8)",
+    )
     ap.add_argument("--coverage", type=float, default=0.8, help="FLOP coverage of --int8 largest (default 0.8)")
     ap.add_argument("--calib-samples", type=int, default=32, help="synthetic calibration samples (default 32)")
     ap.add_argument("--torch-bf16", action="store_true", help="add a torch eager row under bf16 autocast")
     ap.add_argument("--no-torch", action="store_true", help="skip the torch eager rows")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
-    ap.add_argument("--quick", action="store_true",
-                    help="export a tiny random model into a temp folder and time it with 1 thread, 3 reps")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="export a tiny random model into a temp folder and time it with 1 thread, 3 reps",
+    )
     args = ap.parse_args(argv)
 
     import torch
 
+    from dclpose.core.artifacts import read_manifest, verify_files
+    from dclpose.core.feature_cache import read_features
     from dclpose.export.flops import graph_flops
     from dclpose.export.quantize import quantize_pose, synthetic_calibration
     from dclpose.export.runtime import ort_session, run_pose
     from dclpose.model.checkpoint import load_model_checkpoint
-    from dclpose.core.artifacts import read_manifest, verify_files
-    from dclpose.core.feature_cache import read_features
 
     tmp_ctx = tempfile.TemporaryDirectory()
     tmp = Path(tmp_ctx.name)
@@ -132,8 +153,10 @@ def main(argv: list[str] | None = None) -> None:
             out = tmp / f"pose_int8_{mode}.onnx"
             info = quantize_pose(graphs["ort fp32"], out, calib, mode=mode, coverage=args.coverage)
             graphs[f"ort int8 {mode}"] = out
-            print(f"int8 {mode}: {info.nodes_quantized} MatMul/Gemm/Conv nodes "
-                  f"({100 * info.flops_fraction:.0f} % of their FLOPs), {info.bytes_int8 / 1e6:.1f} MB")
+            print(
+                f"int8 {mode}: {info.nodes_quantized} MatMul/Gemm/Conv nodes "
+                f"({100 * info.flops_fraction:.0f} % of their FLOPs), {info.bytes_int8 / 1e6:.1f} MB"
+            )
 
     net = None
     if not args.no_torch:
@@ -145,47 +168,73 @@ def main(argv: list[str] | None = None) -> None:
 
     peak = matmul_peak_gflops(args.threads)
     flops = graph_flops(graphs["ort fp32"], batch=1)
-    print(f"threads {args.threads}; fp32 MatMul peak {peak:.0f} GFLOP/s; pose graph "
-          f"{flops / 1e9:.3f} GFLOP/sample (MatMul/Gemm/Conv); N_X={m.n_obs}, N_Y={m.n_model}, {m.model_version}")
+    print(
+        f"threads {args.threads}; fp32 MatMul peak {peak:.0f} GFLOP/s; pose graph "
+        f"{flops / 1e9:.3f} GFLOP/sample (MatMul/Gemm/Conv); N_X={m.n_obs}, N_Y={m.n_model}, {m.model_version}"
+    )
 
     rows = []
     for batch in args.batches:
         rng = np.random.default_rng(batch)
-        x = {"points_obs": (rng.random((batch, m.n_obs, 3)) - 0.5).astype(np.float32),
-             "colors_obs": rng.random((batch, m.n_obs, 3)).astype(np.float32),
-             "model_features": np.repeat(entry.features[None], batch, 0),
-             "points_model": np.repeat(entry.points_norm[None], batch, 0)}
+        x = {
+            "points_obs": (rng.random((batch, m.n_obs, 3)) - 0.5).astype(np.float32),
+            "colors_obs": rng.random((batch, m.n_obs, 3)).astype(np.float32),
+            "model_features": np.repeat(entry.features[None], batch, 0),
+            "points_model": np.repeat(entry.points_norm[None], batch, 0),
+        }
         runners = {}
         if net is not None:
             tx = {k: torch.from_numpy(v) for k, v in x.items()}
 
-            def eager(bf16=False):
+            def eager(bf16=False, tx=tx):
                 with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                    net.forward_with_model_features(tx["points_obs"], tx["colors_obs"], tx["model_features"],
-                                                    tx["points_model"])
+                    net.forward_with_model_features(
+                        tx["points_obs"], tx["colors_obs"], tx["model_features"], tx["points_model"]
+                    )
+
             runners["torch eager fp32"] = eager
             if args.torch_bf16:
                 runners["torch eager bf16"] = lambda: eager(True)
         for name, path in graphs.items():
             sess = ort_session(path, args.threads)
-            runners[name] = lambda sess=sess: run_pose(sess, x)
+            runners[name] = lambda sess=sess, x=x: run_pose(sess, x)
         for name, fn in runners.items():
             t = _time(fn, args.reps, args.warmup)
             med = statistics.median(t)
             p90 = float(np.percentile(t, 90))
             rate = flops * batch / med / 1e9
-            rows.append({"variant": name, "batch": batch, "threads": args.threads, "median_ms": 1000 * med,
-                         "p90_ms": 1000 * p90, "ms_per_sample": 1000 * med / batch, "samples_per_s": batch / med,
-                         "gflop_per_sample": flops / 1e9, "gflops": rate, "peak_fraction": rate / peak})
+            rows.append(
+                {
+                    "variant": name,
+                    "batch": batch,
+                    "threads": args.threads,
+                    "median_ms": 1000 * med,
+                    "p90_ms": 1000 * p90,
+                    "ms_per_sample": 1000 * med / batch,
+                    "samples_per_s": batch / med,
+                    "gflop_per_sample": flops / 1e9,
+                    "gflops": rate,
+                    "peak_fraction": rate / peak,
+                }
+            )
 
-    head = f"{'variant':<22}{'batch':>6}{'median ms':>11}{'p90 ms':>9}{'ms/sample':>11}{'samples/s':>11}{'GFLOP/s':>9}{'% peak':>8}"
+    head = (
+        f"{'variant':<22}{'batch':>6}{'median ms':>11}{'p90 ms':>9}"
+        f"{'ms/sample':>11}{'samples/s':>11}{'GFLOP/s':>9}{'% peak':>8}"
+    )
     print(head)
     for r in rows:
-        print(f"{r['variant']:<22}{r['batch']:>6}{r['median_ms']:>11.2f}{r['p90_ms']:>9.2f}{r['ms_per_sample']:>11.2f}"
-              f"{r['samples_per_s']:>11.1f}{r['gflops']:>9.1f}{100 * r['peak_fraction']:>7.0f}%")
+        print(
+            f"{r['variant']:<22}{r['batch']:>6}{r['median_ms']:>11.2f}{r['p90_ms']:>9.2f}{r['ms_per_sample']:>11.2f}"
+            f"{r['samples_per_s']:>11.1f}{r['gflops']:>9.1f}{100 * r['peak_fraction']:>7.0f}%"
+        )
     if args.json:
-        args.json.write_text(json.dumps({"peak_gflops": peak, "gflop_per_sample": flops / 1e9,
-                                         "model_version": m.model_version, "rows": rows}, indent=2))
+        args.json.write_text(
+            json.dumps(
+                {"peak_gflops": peak, "gflop_per_sample": flops / 1e9, "model_version": m.model_version, "rows": rows},
+                indent=2,
+            )
+        )
     tmp_ctx.cleanup()
 
 

@@ -44,18 +44,20 @@ def step_of(ckpt: Path) -> int:
 
 def time_pose_graph(art: Path, threads: int, batch: int, reps: int) -> float:
     """Median ms of one pose-graph call at `batch` on the artefacts' own cached features."""
-    from dclpose.export.runtime import ort_session, run_pose
     from dclpose.core.artifacts import read_manifest
     from dclpose.core.feature_cache import feature_path, read_features
+    from dclpose.export.runtime import ort_session, run_pose
 
     m = read_manifest(art)
     sess = ort_session(m.path(m.pose_files["fp32"]), threads)
     obj = read_features(feature_path(m.path(m.features_dir), sorted(m.objects)[0]))
     rng = np.random.default_rng(0)
-    inputs = {"points_obs": rng.normal(scale=0.2, size=(batch, m.n_obs, 3)).astype(np.float32),
-              "colors_obs": rng.random((batch, m.n_obs, 3), dtype=np.float32),
-              "model_features": np.repeat(obj.features[None], batch, 0).astype(np.float32),
-              "points_model": np.repeat(obj.points_norm[None], batch, 0).astype(np.float32)}
+    inputs = {
+        "points_obs": rng.normal(scale=0.2, size=(batch, m.n_obs, 3)).astype(np.float32),
+        "colors_obs": rng.random((batch, m.n_obs, 3), dtype=np.float32),
+        "model_features": np.repeat(obj.features[None], batch, 0).astype(np.float32),
+        "points_model": np.repeat(obj.points_norm[None], batch, 0).astype(np.float32),
+    }
     inputs = {i.name: inputs[i.name] for i in sess.get_inputs()}
     for _ in range(3):
         run_pose(sess, inputs)
@@ -68,11 +70,13 @@ def time_pose_graph(art: Path, threads: int, batch: int, reps: int) -> float:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     ap.add_argument("--data", type=Path, required=True, help="BOP dataset root with train and test splits")
-    ap.add_argument("--init", type=Path, default=ROOT / "checkpoints" / "demo" / "model.pt",
-                    help="weights every grid starts from")
+    ap.add_argument(
+        "--init", type=Path, default=ROOT / "checkpoints" / "demo" / "model.pt", help="weights every grid starts from"
+    )
     ap.add_argument("--grids", type=int, nargs="+", default=[16, 24, 32])
     ap.add_argument("--steps", type=int, default=200, help="fine-tuning steps per grid (equal for all)")
     ap.add_argument("--batch-size", type=int, default=8)
@@ -90,20 +94,77 @@ def main(argv: list[str] | None = None) -> None:
         run_dir = args.out / f"g{g}"
         ckpt = run_dir / "last.pt"
         if not args.skip_train and not (ckpt.exists() and step_of(ckpt) >= args.steps):
-            run([py, "-m", "dclpose.model.train", "--data", str(args.data), "--preset", "demo", "--init", str(args.init),
-                 "--set", f"grid={g}", "--out", str(run_dir), "--max-steps", str(args.steps),
-                 "--batch-size", str(args.batch_size), "--lr", str(args.lr), "--bf16", "--val-split", "",
-                 "--threads", str(args.train_threads), *(["--resume"] if ckpt.exists() else [])])
+            run(
+                [
+                    py,
+                    "-m",
+                    "dclpose.model.train",
+                    "--data",
+                    str(args.data),
+                    "--preset",
+                    "demo",
+                    "--init",
+                    str(args.init),
+                    "--set",
+                    f"grid={g}",
+                    "--out",
+                    str(run_dir),
+                    "--max-steps",
+                    str(args.steps),
+                    "--batch-size",
+                    str(args.batch_size),
+                    "--lr",
+                    str(args.lr),
+                    "--bf16",
+                    "--val-split",
+                    "",
+                    "--threads",
+                    str(args.train_threads),
+                    *(["--resume"] if ckpt.exists() else []),
+                ]
+            )
         if ckpt.exists() and not (run_dir / "eval" / "metrics.json").exists():
-            run([py, "-m", "dclpose.model.evaluate", "--checkpoint", str(ckpt), "--data", str(args.data), "--split", "test",
-                 "--out", str(run_dir / "eval"), "--threads", str(args.train_threads),
-                 *(["--max-samples", str(args.eval_samples)] if args.eval_samples else [])])
+            run(
+                [
+                    py,
+                    "-m",
+                    "dclpose.model.evaluate",
+                    "--checkpoint",
+                    str(ckpt),
+                    "--data",
+                    str(args.data),
+                    "--split",
+                    "test",
+                    "--out",
+                    str(run_dir / "eval"),
+                    "--threads",
+                    str(args.train_threads),
+                    *(["--max-samples", str(args.eval_samples)] if args.eval_samples else []),
+                ]
+            )
         if ckpt.exists() and not (run_dir / "art" / "manifest.json").exists():
-            run([py, "-m", "dclpose.export.cli", "--checkpoint", str(ckpt), "--models", str(args.data / "models"),
-                 "--out", str(run_dir / "art"), "--overwrite", "--parity-batches", "1", "--name", f"grid{g}", "-q"])
+            run(
+                [
+                    py,
+                    "-m",
+                    "dclpose.export.cli",
+                    "--checkpoint",
+                    str(ckpt),
+                    "--models",
+                    str(args.data / "models"),
+                    "--out",
+                    str(run_dir / "art"),
+                    "--overwrite",
+                    "--parity-batches",
+                    "1",
+                    "--name",
+                    f"grid{g}",
+                    "-q",
+                ]
+            )
 
-    from dclpose.export.flops import graph_flops
     from dclpose.core.artifacts import read_manifest
+    from dclpose.export.flops import graph_flops
 
     rows = []
     for g in args.grids:
@@ -118,15 +179,26 @@ def main(argv: list[str] | None = None) -> None:
         b8 = time_pose_graph(art, args.threads, 8, max(5, args.reps // 4)) / 8
         s = json.loads((run_dir / "eval" / "metrics.json").read_text())
         mean = s["mean"]
-        rows.append(f"| {g}^3 | {gflop:.2f} | {b1:.2f} | {b8:.2f} | {s['n_targets']} | {mean['adds_auc']:.2f} | "
-                    f"{mean['add_s_lt_0_1d']:.2f} |")
+        rows.append(
+            f"| {g}^3 | {gflop:.2f} | {b1:.2f} | {b8:.2f} | {s['n_targets']} | {mean['adds_auc']:.2f} | "
+            f"{mean['add_s_lt_0_1d']:.2f} |"
+        )
         print(rows[-1], flush=True)
-    table = "\n".join([
-        f"Grid sweep, {date.today()}, {platform.node()} ({len(os.sched_getaffinity(0))} CPUs): each grid fine-tuned "
-        f"from `{args.init}` for {args.steps} steps x batch {args.batch_size} (lr {args.lr}, bf16), onnxruntime "
-        f"fp32 with {args.threads} threads, median of {args.reps} calls.", "",
-        "| grid | GFLOP / sample | pose graph b1 (ms) | b8 per sample (ms) | test targets | ADD-S AUC (%) "
-        "| ADD(-S) < 0.1 d (%) |", "|---|---:|---:|---:|---:|---:|---:|", *rows]) + "\n"
+    table = (
+        "\n".join(
+            [
+                f"Grid sweep, {date.today()}, {platform.node()} ({len(os.sched_getaffinity(0))} CPUs): "
+                f"each grid fine-tuned from `{args.init}` for {args.steps} steps x batch {args.batch_size} "
+                f"(lr {args.lr}, bf16), onnxruntime fp32 with {args.threads} threads, median of {args.reps} calls.",
+                "",
+                "| grid | GFLOP / sample | pose graph b1 (ms) | b8 per sample (ms) | test targets | ADD-S AUC (%) "
+                "| ADD(-S) < 0.1 d (%) |",
+                "|---|---:|---:|---:|---:|---:|---:|",
+                *rows,
+            ]
+        )
+        + "\n"
+    )
     print(table)
     (args.out / "table.md").write_text(table)
 

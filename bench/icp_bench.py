@@ -115,8 +115,12 @@ def symmetric_errors(R, t, R_gt, t_gt, syms_R, syms_t):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--models", type=Path, default=ROOT / "artifacts" / "demo" / "models",
-                    help="BOP models folder (models_info.json + obj_XXXXXX.ply in mm)")
+    ap.add_argument(
+        "--models",
+        type=Path,
+        default=ROOT / "artifacts" / "demo" / "models",
+        help="BOP models folder (models_info.json + obj_XXXXXX.ply in mm)",
+    )
     ap.add_argument("--objects", type=int, nargs="*", default=None, help="object ids (default: all)")
     ap.add_argument("--points", type=int, nargs="+", default=[512, 1000, 1500])
     ap.add_argument("--iters", type=int, nargs="+", default=[5, 10, 15])
@@ -136,8 +140,10 @@ def main(argv=None) -> int:
     infos = read_models_info(args.models / "models_info.json")
     ids = args.objects or sorted(infos)
     rng = np.random.default_rng(args.seed)
-    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; BLAS threads pinned to 1"
-          f"{' (threadpoolctl)' if limits is not None else ' (environment)'}\n")
+    print(
+        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; BLAS threads pinned to 1"
+        f"{' (threadpoolctl)' if limits is not None else ' (environment)'}\n"
+    )
 
     rows_build, rows_time = [], {}
     for oid in ids:
@@ -146,15 +152,27 @@ def main(argv=None) -> int:
         model = build_icp_model(mesh.vertices, mesh.faces, info.diameter_m)
         c0 = time.process_time()
         build_icp_model(mesh.vertices, mesh.faces, info.diameter_m)  # again, for its CPU time
-        rows_build.append((oid, info.diameter_m * 1e3, len(model.points), model.grid.shape, model.voxel * 1e3,
-                           model.nbytes / 1e6, model.build_s * 1e3, (time.process_time() - c0) * 1e3))
-        syms_R, syms_t = info.symmetry_transformations(np.deg2rad(1.0)) if info.is_symmetric else (
-            np.eye(3)[None], np.zeros((1, 3)))
+        rows_build.append(
+            (
+                oid,
+                info.diameter_m * 1e3,
+                len(model.points),
+                model.grid.shape,
+                model.voxel * 1e3,
+                model.nbytes / 1e6,
+                model.build_s * 1e3,
+                (time.process_time() - c0) * 1e3,
+            )
+        )
+        syms_R, syms_t = (
+            info.symmetry_transformations(np.deg2rad(1.0)) if info.is_symmetric else (np.eye(3)[None], np.zeros((1, 3)))
+        )
         for _ in range(args.views):
             R_gt = random_rotations(1, rng)[0]
             t_gt = np.array([rng.uniform(-0.08, 0.08), rng.uniform(-0.06, 0.06), rng.uniform(0.45, 0.8)])
-            view = synthetic_view(mesh.vertices, mesh.faces, R_gt, t_gt, rng, noise_m=args.noise_mm / 1e3,
-                                  outliers=args.outliers)
+            view = synthetic_view(
+                mesh.vertices, mesh.faces, R_gt, t_gt, rng, noise_m=args.noise_mm / 1e3, outliers=args.outliers
+            )
             axis = rng.normal(size=3)
             dR = axis_angle_to_matrix(axis / np.linalg.norm(axis) * np.deg2rad(args.perturb_deg))
             dt = rng.normal(size=3)
@@ -171,30 +189,49 @@ def main(argv=None) -> int:
                         cpu.append(time.process_time() - c_s)
                     te, re = symmetric_errors(res.R, res.t, R_gt, t_gt, syms_R, syms_t)
                     te0, re0 = symmetric_errors(R0, t0, R_gt, t_gt, syms_R, syms_t)
-                    rows_time.setdefault((n, it), []).append((statistics.median(times) * 1e3, res.iterations,
-                                                              te, re, te0, re0, statistics.median(cpu) * 1e3,
-                                                              min(times) * 1e3, res.applied))
+                    rows_time.setdefault((n, it), []).append(
+                        (
+                            statistics.median(times) * 1e3,
+                            res.iterations,
+                            te,
+                            re,
+                            te0,
+                            re0,
+                            statistics.median(cpu) * 1e3,
+                            min(times) * 1e3,
+                            res.applied,
+                        )
+                    )
 
     print("## Build, once per object\n")
-    print("| object | diameter (mm) | model points | grid | voxel (mm) | size (MB) | build wall (ms) "
-          "| build CPU (ms) |")
+    print(
+        "| object | diameter (mm) | model points | grid | voxel (mm) | size (MB) | build wall (ms) | build CPU (ms) |"
+    )
     print("|---:|---:|---:|---|---:|---:|---:|---:|")
     for oid, d, m, g, vox, mb, ms, cpu in rows_build:
         print(f"| {oid} | {d:.0f} | {m} | {'x'.join(map(str, g))} | {vox:.2f} | {mb:.2f} | {ms:.0f} | {cpu:.0f} |")
-    print(f"| median | | | | | | {statistics.median(r[-2] for r in rows_build):.0f} | "
-          f"{statistics.median(r[-1] for r in rows_build):.0f} |\n")
-    print(f"## refine_pose per object ({len(ids)} objects x {args.views} views, {args.reps} reps; noise "
-          f"{args.noise_mm:g} mm, {100 * args.outliers:.0f} % outliers, start {args.perturb_mm:g} mm / "
-          f"{args.perturb_deg:g} deg off)\n")
-    print("| points | max iterations | CPU ms (median) | wall ms (median) | wall ms (best) | wall ms (p90) | "
-          "mean iterations | applied | TE after (mm, mean) | RE after (deg, mean) | TE before | RE before |")
+    print(
+        f"| median | | | | | | {statistics.median(r[-2] for r in rows_build):.0f} | "
+        f"{statistics.median(r[-1] for r in rows_build):.0f} |\n"
+    )
+    print(
+        f"## refine_pose per object ({len(ids)} objects x {args.views} views, {args.reps} reps; noise "
+        f"{args.noise_mm:g} mm, {100 * args.outliers:.0f} % outliers, start {args.perturb_mm:g} mm / "
+        f"{args.perturb_deg:g} deg off)\n"
+    )
+    print(
+        "| points | max iterations | CPU ms (median) | wall ms (median) | wall ms (best) | wall ms (p90) | "
+        "mean iterations | applied | TE after (mm, mean) | RE after (deg, mean) | TE before | RE before |"
+    )
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for (n, it), rs in sorted(rows_time.items()):
         a = np.array([r[:8] for r in rs], float)
         applied = np.mean([r[8] for r in rs]) * 100
-        print(f"| {n} | {it} | {np.median(a[:, 6]):.2f} | {np.median(a[:, 0]):.2f} | {np.median(a[:, 7]):.2f} | "
-              f"{np.quantile(a[:, 0], 0.9):.2f} | {a[:, 1].mean():.1f} | {applied:.0f} % | {a[:, 2].mean():.2f} | "
-              f"{a[:, 3].mean():.2f} | {a[:, 4].mean():.2f} | {a[:, 5].mean():.2f} |")
+        print(
+            f"| {n} | {it} | {np.median(a[:, 6]):.2f} | {np.median(a[:, 0]):.2f} | {np.median(a[:, 7]):.2f} | "
+            f"{np.quantile(a[:, 0], 0.9):.2f} | {a[:, 1].mean():.1f} | {applied:.0f} % | {a[:, 2].mean():.2f} | "
+            f"{a[:, 3].mean():.2f} | {a[:, 4].mean():.2f} | {a[:, 5].mean():.2f} |"
+        )
     return 0
 
 

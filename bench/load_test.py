@@ -58,11 +58,16 @@ def synthetic_frame(object_id: int, diameter_mm: float, n_targets: int):
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
     depth = np.zeros((H, W), np.uint16)
-    depth[r0:r0 + side, c0:c0 + side] = z_mm
+    depth[r0 : r0 + side, c0 : c0 + side] = z_mm
     mask = depth > 0
     K = [f, 0.0, (W - 1) / 2, 0.0, f, (H - 1) / 2, 0.0, 0.0, 1.0]
-    spec = {"K": K, "depth_unit": "scaled", "depth_scale_mm": 1.0,
-            "targets": [{"object_id": object_id, "mask": "mask_0"}] * n_targets, "options": {"t_unit": "mm"}}
+    spec = {
+        "K": K,
+        "depth_unit": "scaled",
+        "depth_scale_mm": 1.0,
+        "targets": [{"object_id": object_id, "mask": "mask_0"}] * n_targets,
+        "options": {"t_unit": "mm"},
+    }
     return spec, {"rgb": encode_rgb(rgb), "depth": encode_depth(depth), "mask_0": encode_mask(mask)}
 
 
@@ -81,8 +86,13 @@ def bop_frame(scene_dir: Path, im_id: int, min_px: int, known: set[int]):
             targets.append({"object_id": gt.obj_id, "mask": f"mask_{k}"})
     if not targets:
         sys.exit(f"no known object with >= {min_px} visible pixels in {scene_dir} image {im_id}")
-    spec = {"K": cam.K.reshape(-1).tolist(), "depth_unit": "scaled", "depth_scale_mm": cam.depth_scale_mm,
-            "targets": targets, "options": {"t_unit": "mm"}}
+    spec = {
+        "K": cam.K.reshape(-1).tolist(),
+        "depth_unit": "scaled",
+        "depth_scale_mm": cam.depth_scale_mm,
+        "targets": targets,
+        "options": {"t_unit": "mm"},
+    }
     return spec, files
 
 
@@ -92,8 +102,9 @@ def multipart(spec: dict, files: dict[str, bytes]) -> dict:
     return out
 
 
-async def worker(client: httpx.AsyncClient, files: dict, stop_at: float, budget: list[int], stats: dict,
-                 headers: dict) -> None:
+async def worker(
+    client: httpx.AsyncClient, files: dict, stop_at: float, budget: list[int], stats: dict, headers: dict
+) -> None:
     while time.perf_counter() < stop_at and budget[0] > 0:
         budget[0] -= 1
         t0 = time.perf_counter()
@@ -144,12 +155,19 @@ async def run(args) -> dict:
         wall = time.perf_counter() - t0
     lat = np.asarray(stats["latency"]) * 1e3
     ok = len(lat)
-    pct = {name: (round(float(np.percentile(lat, q)), 2) if ok else None)
-           for name, q in (("p50", 50), ("p90", 90), ("p99", 99), ("max", 100))}
+    pct = {
+        name: (round(float(np.percentile(lat, q)), 2) if ok else None)
+        for name, q in (("p50", 50), ("p90", 90), ("p99", 99), ("max", 100))
+    }
     return {
-        "url": args.url, "clients": args.clients, "targets_per_request": len(spec["targets"]),
-        "wall_s": round(wall, 3), "requests_ok": ok, "status_counts": {str(k): v for k, v in stats["status"].items()},
-        "requests_per_s": round(ok / wall, 3), "targets_per_s": round(stats["targets"] / wall, 3),
+        "url": args.url,
+        "clients": args.clients,
+        "targets_per_request": len(spec["targets"]),
+        "wall_s": round(wall, 3),
+        "requests_ok": ok,
+        "status_counts": {str(k): v for k, v in stats["status"].items()},
+        "requests_per_s": round(ok / wall, 3),
+        "targets_per_s": round(stats["targets"] / wall, 3),
         "latency_ms": pct,
         "server_timing_ms_mean": {k: round(float(np.mean(v)), 3) for k, v in stats["server"].items()},
     }
@@ -170,10 +188,16 @@ def parse_args(argv=None):
     p.add_argument("--api-key")
     p.add_argument("--out", help="also write the summary as JSON here")
     args = p.parse_args(argv)
-    if not (1 <= args.clients <= MAX_CLIENTS and 0 < args.duration <= MAX_DURATION_S
-            and 1 <= args.max_requests <= MAX_REQUESTS and 1 <= args.targets <= 64):
-        p.error(f"need 1 <= clients <= {MAX_CLIENTS}, 0 < duration <= {MAX_DURATION_S}, "
-                f"1 <= max-requests <= {MAX_REQUESTS}, 1 <= targets <= 64")
+    if not (
+        1 <= args.clients <= MAX_CLIENTS
+        and 0 < args.duration <= MAX_DURATION_S
+        and 1 <= args.max_requests <= MAX_REQUESTS
+        and 1 <= args.targets <= 64
+    ):
+        p.error(
+            f"need 1 <= clients <= {MAX_CLIENTS}, 0 < duration <= {MAX_DURATION_S}, "
+            f"1 <= max-requests <= {MAX_REQUESTS}, 1 <= targets <= 64"
+        )
     check_local(args.url)
     return args
 

@@ -66,13 +66,16 @@ def scenario(name: str):
         depth[1000:2000, 1500:2500] = 500
         mask[1000:2000, 1500:2500] = True
         rgb[1000:2000, 1500:2500] = 128
-    files = {"rgb": ("rgb.png", encode_rgb(rgb), "image/png"),
-             "depth": ("depth.png", encode_depth(depth), "image/png")}
+    files = {"rgb": ("rgb.png", encode_rgb(rgb), "image/png"), "depth": ("depth.png", encode_depth(depth), "image/png")}
     m = encode_mask(mask)
     for i in range(n_masks):
         files[f"mask_{i}"] = (f"mask_{i}.png", m, "image/png")
-    req = {"K": K, "depth_unit": "scaled", "depth_scale_mm": 1.0,
-           "targets": [{"object_id": 1, "mask": f"mask_{i}"} for i in range(n_masks)]}
+    req = {
+        "K": K,
+        "depth_unit": "scaled",
+        "depth_scale_mm": 1.0,
+        "targets": [{"object_id": 1, "mask": f"mask_{i}"} for i in range(n_masks)],
+    }
     files["request"] = (None, json.dumps(req), "application/json")
     return files, sum(len(v[1]) for k, v in files.items() if k != "request")
 
@@ -90,9 +93,25 @@ def main() -> int:
     args = ap.parse_args()
     env = dict(os.environ, PYTHONPATH=args.code_root, POSE_LOG_LEVEL="WARNING", POSE_ICP="off")
     env.update(kv.split("=", 1) for kv in args.env)
-    proc = subprocess.Popen([sys.executable, "-m", "dclpose.service", "--model-dir", args.model_dir, "--host", "127.0.0.1",
-                             "--port", str(args.port), "--threads", "1"], cwd=args.code_root, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "dclpose.service",
+            "--model-dir",
+            args.model_dir,
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(args.port),
+            "--threads",
+            "1",
+        ],
+        cwd=args.code_root,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     url = f"http://127.0.0.1:{args.port}"
     try:
         deadline = time.monotonic() + 180
@@ -118,7 +137,7 @@ def main() -> int:
             before = status_kib(proc.pid)
             codes: dict[str, int] = {}
 
-            def post(_):
+            def post(_, files=files):
                 try:
                     r = httpx.post(url + "/v1/pose", files=files, timeout=args.timeout_s)
                 except httpx.HTTPError as e:
@@ -133,8 +152,11 @@ def main() -> int:
             time.sleep(1.0)
             after = status_kib(proc.pid)
             st = ", ".join(f"{n}x {c}" for c, n in sorted(codes.items()))
-            print(f"{name:<8} {nbytes / 1e6:9.2f} {st:<28} {before['VmRSS'] / 1024:10.0f} "
-                  f"{after['VmHWM'] / 1024:8.0f} {after['VmRSS'] / 1024:8.0f}", flush=True)
+            print(
+                f"{name:<8} {nbytes / 1e6:9.2f} {st:<28} {before['VmRSS'] / 1024:10.0f} "
+                f"{after['VmHWM'] / 1024:8.0f} {after['VmRSS'] / 1024:8.0f}",
+                flush=True,
+            )
     finally:
         proc.terminate()
         try:

@@ -75,12 +75,15 @@ def object_frames(data: Path, split: str, obj_ids: list[int], min_px: int) -> di
                     continue
                 cam = scene.camera(im)
                 rgb, depth = scene.rgb(im), scene.depth_raw(im)
-                spec = {"K": cam.K.reshape(-1).tolist(), "depth_unit": "scaled",
-                        "depth_scale_mm": cam.depth_scale_mm, "options": {"t_unit": "mm"},
-                        "targets": [{"object_id": gt.obj_id, "mask": "mask"}]}
+                spec = {
+                    "K": cam.K.reshape(-1).tolist(),
+                    "depth_unit": "scaled",
+                    "depth_scale_mm": cam.depth_scale_mm,
+                    "options": {"t_unit": "mm"},
+                    "targets": [{"object_id": gt.obj_id, "mask": "mask"}],
+                }
                 files = {"rgb": encode_rgb(rgb), "depth": encode_depth(depth), "mask": encode_mask(mask)}
-                found[gt.obj_id] = {"spec": spec, "form": multipart(spec, files),
-                                    "arrays": (rgb, depth, cam, mask)}
+                found[gt.obj_id] = {"spec": spec, "form": multipart(spec, files), "arrays": (rgb, depth, cam, mask)}
             if len(found) == len(obj_ids):
                 return found
     missing = sorted(set(obj_ids) - set(found))
@@ -103,8 +106,9 @@ def raw_onnxruntime(artifacts: Path, frames: dict[int, dict], threads: int, repe
         pre, pose = [], []
         for i in range(repeats + 3):
             t0 = time.perf_counter()
-            cloud = preprocess_crop(rgb, depth, cam.depth_scale_mm, mask, cam.K, feats.diameter_m, manifest.n_obs,
-                                    seed=i)
+            cloud = preprocess_crop(
+                rgb, depth, cam.depth_scale_mm, mask, cam.K, feats.diameter_m, manifest.n_obs, seed=i
+            )
             t1 = time.perf_counter()
             net.pose(cloud.points_norm[None], cloud.colors[None], feats.features[None], feats.points_norm[None])
             t2 = time.perf_counter()
@@ -116,14 +120,41 @@ def raw_onnxruntime(artifacts: Path, frames: dict[int, dict], threads: int, repe
 
 
 class Server:
-    def __init__(self, artifacts: Path, threads: int, max_batch: int, delay_ms: float, queue_limit: int,
-                 log: Path, spinning: bool = False):
+    def __init__(
+        self,
+        artifacts: Path,
+        threads: int,
+        max_batch: int,
+        delay_ms: float,
+        queue_limit: int,
+        log: Path,
+        spinning: bool = False,
+    ):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.cmd = [sys.executable, "-m", "dclpose.service", "--model-dir", str(artifacts), "--host", "127.0.0.1",
-                    "--port", str(self.port), "--threads", str(threads), "--max-batch", str(max_batch),
-                    "--max-queue-delay-ms", str(delay_ms), "--queue-limit", str(queue_limit),
-                    "--log-format", "text", "--log-level", "WARNING"]
+        self.cmd = [
+            sys.executable,
+            "-m",
+            "dclpose.service",
+            "--model-dir",
+            str(artifacts),
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(self.port),
+            "--threads",
+            str(threads),
+            "--max-batch",
+            str(max_batch),
+            "--max-queue-delay-ms",
+            str(delay_ms),
+            "--queue-limit",
+            str(queue_limit),
+            "--log-format",
+            "text",
+            "--log-level",
+            "WARNING",
+        ]
         self.log = log
         self.env = {**os.environ, "POSE_ORT_SPINNING": "true" if spinning else "false"}
         self.proc: subprocess.Popen | None = None
@@ -149,8 +180,11 @@ class Server:
 
     def rss_mb(self) -> dict:
         status = Path(f"/proc/{self.proc.pid}/status").read_text()
-        vals = {line.split(":")[0]: int(line.split()[1]) for line in status.splitlines()
-                if line.startswith(("VmRSS", "VmHWM"))}
+        vals = {
+            line.split(":")[0]: int(line.split()[1])
+            for line in status.splitlines()
+            if line.startswith(("VmRSS", "VmHWM"))
+        }
         return {"rss_mb": vals["VmRSS"] / 1024, "peak_rss_mb": vals["VmHWM"] / 1024}
 
     def alive(self) -> bool:
@@ -206,13 +240,21 @@ async def load(url: str, forms: list[tuple[int, dict]], clients: int, duration_s
         wall = time.perf_counter() - t0
     all_lat = np.concatenate([np.asarray(v) for v in stats["lat"].values()]) if stats["lat"] else np.zeros(0)
     pct = lambda a, q: round(float(np.percentile(a, q)), 2) if len(a) else None  # noqa: E731
-    return {"clients": clients, "wall_s": round(wall, 2), "requests_ok": int(len(all_lat)),
-            "status_counts": {str(k): v for k, v in stats["status"].items()},
-            "requests_per_s": round(len(all_lat) / wall, 2), "targets_per_s": round(stats["targets"] / wall, 2),
-            "p50_ms": pct(all_lat, 50), "p99_ms": pct(all_lat, 99), "max_ms": pct(all_lat, 100),
-            "per_object": {oid: {"n": len(v), "p50_ms": pct(v, 50), "p99_ms": pct(v, 99)}
-                           for oid, v in sorted(stats["lat"].items())},
-            "server_timing_ms_mean": {k: round(float(np.mean(v)), 3) for k, v in stats["server"].items()}}
+    return {
+        "clients": clients,
+        "wall_s": round(wall, 2),
+        "requests_ok": int(len(all_lat)),
+        "status_counts": {str(k): v for k, v in stats["status"].items()},
+        "requests_per_s": round(len(all_lat) / wall, 2),
+        "targets_per_s": round(stats["targets"] / wall, 2),
+        "p50_ms": pct(all_lat, 50),
+        "p99_ms": pct(all_lat, 99),
+        "max_ms": pct(all_lat, 100),
+        "per_object": {
+            oid: {"n": len(v), "p50_ms": pct(v, 50), "p99_ms": pct(v, 99)} for oid, v in sorted(stats["lat"].items())
+        },
+        "server_timing_ms_mean": {k: round(float(np.mean(v)), 3) for k, v in stats["server"].items()},
+    }
 
 
 def md_table(header: list[str], rows: list[list]) -> str:
@@ -222,18 +264,27 @@ def md_table(header: list[str], rows: list[list]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     ap.add_argument("--artifacts", type=Path, default=ROOT / "artifacts" / "demo", help="exported model folder")
     ap.add_argument("--data", type=Path, required=True, help="BOP dataset root of the query frames")
     ap.add_argument("--split", default="test")
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads of each server")
-    ap.add_argument("--configs", default="1:0,4:2,8:4",
-                    help="batching settings to compare, MAX_BATCH:MAX_QUEUE_DELAY_MS comma-separated; "
-                         "the first one also gives the per-object table")
-    ap.add_argument("--spin-modes", nargs="+", choices=("on", "off"), default=["off"],
-                    help="onnxruntime intra-op spinning of the servers (POSE_ORT_SPINNING); each --configs entry "
-                         "runs once per mode")
+    ap.add_argument(
+        "--configs",
+        default="1:0,4:2,8:4",
+        help="batching settings to compare, MAX_BATCH:MAX_QUEUE_DELAY_MS comma-separated; "
+        "the first one also gives the per-object table",
+    )
+    ap.add_argument(
+        "--spin-modes",
+        nargs="+",
+        choices=("on", "off"),
+        default=["off"],
+        help="onnxruntime intra-op spinning of the servers (POSE_ORT_SPINNING); each --configs entry "
+        "runs once per mode",
+    )
     ap.add_argument("--duration", type=float, default=30.0, help="seconds of the concurrency-16 point (max 120)")
     ap.add_argument("--short-duration", type=float, default=10.0, help="seconds of the concurrency 1 and 4 points")
     ap.add_argument("--max-requests", type=int, default=20000, help="request cap of every load point")
@@ -244,8 +295,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--min-px", type=int, default=400, help="visible pixels of the chosen target per object")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "service_bench")
     args = ap.parse_args(argv)
-    if not (0 < args.duration <= MAX_DURATION_S and 0 < args.short_duration <= MAX_DURATION_S
-            and 0 < args.overload_duration <= MAX_DURATION_S and 1 <= args.overload_clients <= 64):
+    if not (
+        0 < args.duration <= MAX_DURATION_S
+        and 0 < args.short_duration <= MAX_DURATION_S
+        and 0 < args.overload_duration <= MAX_DURATION_S
+        and 1 <= args.overload_clients <= 64
+    ):
         ap.error(f"durations must be in (0, {MAX_DURATION_S}] s and overload clients in [1, 64]")
     configs = [tuple(float(x) for x in c.split(":")) for c in args.configs.split(",")]
     args.out.mkdir(parents=True, exist_ok=True)
@@ -261,24 +316,47 @@ def main(argv: list[str] | None = None) -> int:
     raw_pose = float(np.median([r["pose_graph_ms"] for r in raw.values()]))
     raw_pre = float(np.median([r["preprocess_ms"] for r in raw.values()]))
 
-    results = {"machine": {"node": platform.node(), "cpus": len(os.sched_getaffinity(0)),
-                           "processor": platform.processor() or platform.machine(), "python": platform.python_version()},
-               "date_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"), "args": {
-                   k: str(v) for k, v in vars(args).items()}, "raw": raw, "configs": []}
+    results = {
+        "machine": {
+            "node": platform.node(),
+            "cpus": len(os.sched_getaffinity(0)),
+            "processor": platform.processor() or platform.machine(),
+            "python": platform.python_version(),
+        },
+        "date_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "args": {k: str(v) for k, v in vars(args).items()},
+        "raw": raw,
+        "configs": [],
+    }
     for (max_batch, delay), spin in [(c, m) for c in configs for m in args.spin_modes]:
-        srv = Server(args.artifacts, args.threads, int(max_batch), delay, 64,
-                     args.out / f"server_b{int(max_batch)}_d{delay:g}_spin{spin}.log", spinning=spin == "on")
+        srv = Server(
+            args.artifacts,
+            args.threads,
+            int(max_batch),
+            delay,
+            64,
+            args.out / f"server_b{int(max_batch)}_d{delay:g}_spin{spin}.log",
+            spinning=spin == "on",
+        )
         print(f"server max_batch={int(max_batch)} delay={delay:g} ms spinning {spin}", flush=True)
         cold = srv.start()
         try:
-            entry = {"max_batch": int(max_batch), "delay_ms": delay, "spinning": spin, "cold_start_s": round(cold, 2),
-                     "points": []}
+            entry = {
+                "max_batch": int(max_batch),
+                "delay_ms": delay,
+                "spinning": spin,
+                "cold_start_s": round(cold, 2),
+                "points": [],
+            }
             for c in CONCURRENCY:
                 dur = args.duration if c == 16 else args.short_duration
                 point = asyncio.run(load(srv.url, forms, c, dur, args.max_requests))
                 entry["points"].append(point)
-                print(f"  c={c}: {point['requests_per_s']} req/s p50 {point['p50_ms']} ms p99 {point['p99_ms']} ms "
-                      f"status {point['status_counts']}", flush=True)
+                print(
+                    f"  c={c}: {point['requests_per_s']} req/s p50 {point['p50_ms']} ms p99 {point['p99_ms']} ms "
+                    f"status {point['status_counts']}",
+                    flush=True,
+                )
             entry.update(srv.rss_mb())
         finally:
             srv.stop()
@@ -286,8 +364,15 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"overload: queue limit {args.overload_queue_limit}, {args.overload_clients} clients", flush=True)
     first_batch, first_delay = configs[0]
-    srv = Server(args.artifacts, args.threads, int(first_batch), first_delay, args.overload_queue_limit,
-                 args.out / "server_overload.log", spinning=args.spin_modes[0] == "on")
+    srv = Server(
+        args.artifacts,
+        args.threads,
+        int(first_batch),
+        first_delay,
+        args.overload_queue_limit,
+        args.out / "server_overload.log",
+        spinning=args.spin_modes[0] == "on",
+    )
     srv.start()
     try:
         before = srv.rss_mb()
@@ -295,55 +380,147 @@ def main(argv: list[str] | None = None) -> int:
         after = srv.rss_mb()
         with httpx.Client(timeout=5) as c:
             ready_after = c.get(srv.url + "/readyz").status_code
-        results["overload"] = {**point, "rss_before_mb": before["rss_mb"], "rss_after_mb": after["rss_mb"],
-                               "peak_rss_mb": after["peak_rss_mb"], "alive_after": srv.alive(),
-                               "readyz_after": ready_after}
+        results["overload"] = {
+            **point,
+            "rss_before_mb": before["rss_mb"],
+            "rss_after_mb": after["rss_mb"],
+            "peak_rss_mb": after["peak_rss_mb"],
+            "alive_after": srv.alive(),
+            "readyz_after": ready_after,
+        }
     finally:
         srv.stop()
 
     # ---------------------------------------------------------------- tables
     base = results["configs"][0]
     c1 = base["points"][0]
+
     def obj_row(oid):
         o = c1["per_object"].get(oid)
         if not o:
             return [oid, "no answer", "", f"{raw[oid]['preprocess_ms']:.2f}", f"{raw[oid]['pose_graph_ms']:.2f}", ""]
-        return [oid, o["p50_ms"], o["p99_ms"], f"{raw[oid]['preprocess_ms']:.2f}", f"{raw[oid]['pose_graph_ms']:.2f}",
-                f"{o['p50_ms'] / raw[oid]['pose_graph_ms']:.2f}"]
+        return [
+            oid,
+            o["p50_ms"],
+            o["p99_ms"],
+            f"{raw[oid]['preprocess_ms']:.2f}",
+            f"{raw[oid]['pose_graph_ms']:.2f}",
+            f"{o['p50_ms'] / raw[oid]['pose_graph_ms']:.2f}",
+        ]
 
-    per_obj = md_table(["object", "HTTP p50 (ms)", "HTTP p99 (ms)", "raw preprocess (ms)", "raw pose graph (ms)",
-                        "HTTP p50 / raw pose graph"], [obj_row(oid) for oid in obj_ids])
+    per_obj = md_table(
+        [
+            "object",
+            "HTTP p50 (ms)",
+            "HTTP p99 (ms)",
+            "raw preprocess (ms)",
+            "raw pose graph (ms)",
+            "HTTP p50 / raw pose graph",
+        ],
+        [obj_row(oid) for oid in obj_ids],
+    )
     conc = md_table(
-        ["max batch", "delay (ms)", "ORT spinning", "clients", "requests/s", "p50 (ms)", "p99 (ms)", "errors",
-         "cold start (s)", "peak RSS (MB)"],
-        [[e["max_batch"], f"{e['delay_ms']:g}", e["spinning"], p["clients"], p["requests_per_s"], p["p50_ms"], p["p99_ms"],
-          sum(v for k, v in p["status_counts"].items() if k != "200"), e["cold_start_s"], f"{e['peak_rss_mb']:.0f}"]
-         for e in results["configs"] for p in e["points"]])
+        [
+            "max batch",
+            "delay (ms)",
+            "ORT spinning",
+            "clients",
+            "requests/s",
+            "p50 (ms)",
+            "p99 (ms)",
+            "errors",
+            "cold start (s)",
+            "peak RSS (MB)",
+        ],
+        [
+            [
+                e["max_batch"],
+                f"{e['delay_ms']:g}",
+                e["spinning"],
+                p["clients"],
+                p["requests_per_s"],
+                p["p50_ms"],
+                p["p99_ms"],
+                sum(v for k, v in p["status_counts"].items() if k != "200"),
+                e["cold_start_s"],
+                f"{e['peak_rss_mb']:.0f}",
+            ]
+            for e in results["configs"]
+            for p in e["points"]
+        ],
+    )
     ov = results["overload"]
     overload = md_table(
-        ["clients", "queue limit", "seconds", "200", "503", "other", "RSS before / after / peak (MB)",
-         "alive after", "/readyz after"],
-        [[ov["clients"], args.overload_queue_limit, ov["wall_s"], ov["status_counts"].get("200", 0),
-          ov["status_counts"].get("503", 0),
-          sum(v for k, v in ov["status_counts"].items() if k not in ("200", "503")),
-          f"{ov['rss_before_mb']:.0f} / {ov['rss_after_mb']:.0f} / {ov['peak_rss_mb']:.0f}", ov["alive_after"],
-          ov["readyz_after"]]])
+        [
+            "clients",
+            "queue limit",
+            "seconds",
+            "200",
+            "503",
+            "other",
+            "RSS before / after / peak (MB)",
+            "alive after",
+            "/readyz after",
+        ],
+        [
+            [
+                ov["clients"],
+                args.overload_queue_limit,
+                ov["wall_s"],
+                ov["status_counts"].get("200", 0),
+                ov["status_counts"].get("503", 0),
+                sum(v for k, v in ov["status_counts"].items() if k not in ("200", "503")),
+                f"{ov['rss_before_mb']:.0f} / {ov['rss_after_mb']:.0f} / {ov['peak_rss_mb']:.0f}",
+                ov["alive_after"],
+                ov["readyz_after"],
+            ]
+        ],
+    )
     c1_p50 = c1["p50_ms"]
-    overhead = (f"HTTP overhead at concurrency 1 (max batch {base['max_batch']}, spinning {base['spinning']}): p50 {c1_p50} ms end to end vs "
-                f"{raw_pose:.2f} ms raw pose graph + {raw_pre:.2f} ms preprocessing (medians over objects) in "
-                f"this process: end-to-end / pose graph = {c1_p50 / raw_pose:.2f}, "
-                f"end-to-end / (preprocessing + pose graph) = {c1_p50 / (raw_pose + raw_pre):.2f}.")
+    overhead = (
+        f"HTTP overhead at concurrency 1 (max batch {base['max_batch']}, spinning {base['spinning']}): "
+        f"p50 {c1_p50} ms end to end vs "
+        f"{raw_pose:.2f} ms raw pose graph + {raw_pre:.2f} ms preprocessing (medians over objects) in "
+        f"this process: end-to-end / pose graph = {c1_p50 / raw_pose:.2f}, "
+        f"end-to-end / (preprocessing + pose graph) = {c1_p50 / (raw_pose + raw_pre):.2f}."
+    )
     m = results["machine"]
-    head = (f"{results['date_utc']}, {m['node']} ({m['cpus']} CPUs, {m['processor']}, Python {m['python']}), "
-            f"server threads {args.threads}; command: `python bench/service_bench.py "
-            f"{' '.join(argv if argv is not None else sys.argv[1:])}`")
-    stages = md_table(["max batch", "delay (ms)", "ORT spinning", "clients", *STAGES],
-                      [[e["max_batch"], f"{e['delay_ms']:g}", e["spinning"], p["clients"],
-                        *[p["server_timing_ms_mean"].get(k, "") for k in STAGES]]
-                       for e in results["configs"] for p in e["points"]])
-    text = "\n\n".join([head, "Per object, concurrency 1:", per_obj, overhead,
-                        "Server stages (mean ms per request, from the answers' timing_ms):", stages,
-                        "Concurrency and batching:", conc, "Overload:", overload]) + "\n"
+    head = (
+        f"{results['date_utc']}, {m['node']} ({m['cpus']} CPUs, {m['processor']}, Python {m['python']}), "
+        f"server threads {args.threads}; command: `python bench/service_bench.py "
+        f"{' '.join(argv if argv is not None else sys.argv[1:])}`"
+    )
+    stages = md_table(
+        ["max batch", "delay (ms)", "ORT spinning", "clients", *STAGES],
+        [
+            [
+                e["max_batch"],
+                f"{e['delay_ms']:g}",
+                e["spinning"],
+                p["clients"],
+                *[p["server_timing_ms_mean"].get(k, "") for k in STAGES],
+            ]
+            for e in results["configs"]
+            for p in e["points"]
+        ],
+    )
+    text = (
+        "\n\n".join(
+            [
+                head,
+                "Per object, concurrency 1:",
+                per_obj,
+                overhead,
+                "Server stages (mean ms per request, from the answers' timing_ms):",
+                stages,
+                "Concurrency and batching:",
+                conc,
+                "Overload:",
+                overload,
+            ]
+        )
+        + "\n"
+    )
     print(text)
     (args.out / "tables.md").write_text(text)
     (args.out / "results.json").write_text(json.dumps(results, indent=2, default=str) + "\n")

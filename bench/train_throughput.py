@@ -18,10 +18,10 @@ from datetime import date
 import numpy as np
 import torch
 
+from dclpose.core.rotations import random_rotations
 from dclpose.model.config import DCLConfig
 from dclpose.model.losses import dcl_loss
 from dclpose.model.network import DCLNet
-from dclpose.core.rotations import random_rotations
 
 
 def make_batch(cfg: DCLConfig, B: int, seed: int = 0) -> dict:
@@ -30,12 +30,19 @@ def make_batch(cfg: DCLConfig, B: int, seed: int = 0) -> dict:
     model = rng.uniform(-0.4, 0.4, size=(B, cfg.n_model, 3))
     R = random_rotations(B, rng)
     obs = np.einsum("bij,bnj->bni", R, model[:, : cfg.n_obs]) + rng.normal(scale=0.01, size=(B, cfg.n_obs, 3))
-    return {"points_obs": f(obs), "colors_obs": f(rng.random((B, cfg.n_obs, 3))), "points_model": f(model),
-            "colors_model": f(rng.random((B, cfg.n_model, 3))), "R_gt": f(R), "t_gt_norm": f(np.zeros((B, 3)))}
+    return {
+        "points_obs": f(obs),
+        "colors_obs": f(rng.random((B, cfg.n_obs, 3))),
+        "points_model": f(model),
+        "colors_model": f(rng.random((B, cfg.n_model, 3))),
+        "R_gt": f(R),
+        "t_gt_norm": f(np.zeros((B, 3))),
+    }
 
 
 def time_steps(net, opt, cfg, batch, steps: int, bf16: bool) -> float:
     """Returns seconds per step over `steps` steps (after one untimed warm-up step)."""
+
     def step():
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             out = net(batch["points_obs"], batch["colors_obs"], batch["points_model"], batch["colors_model"])
@@ -69,13 +76,18 @@ def main() -> None:
     for _ in range(args.rounds):
         for bf16 in (False, True):
             times[bf16].append(time_steps(net, opt, cfg, batch, args.steps, bf16))
-    print(f"{args.preset} preset, batch {args.batch_size}, {args.threads} threads, torch {torch.__version__}, "
-          f"{platform.processor() or platform.machine()}, {date.today()}; median of {args.rounds} rounds x {args.steps} steps")
+    print(
+        f"{args.preset} preset, batch {args.batch_size}, {args.threads} threads, torch {torch.__version__}, "
+        f"{platform.processor() or platform.machine()}, {date.today()}; "
+        f"median of {args.rounds} rounds x {args.steps} steps"
+    )
     print("\n| precision | s / step | samples / s | speed-up |\n|---|---:|---:|---:|")
     base = np.median(times[False])
     for bf16 in (False, True):
         med = float(np.median(times[bf16]))
-        print(f"| {'bf16 autocast' if bf16 else 'fp32'} | {med:.3f} | {args.batch_size / med:.1f} | {base / med:.2f}x |")
+        print(
+            f"| {'bf16 autocast' if bf16 else 'fp32'} | {med:.3f} | {args.batch_size / med:.1f} | {base / med:.2f}x |"
+        )
 
 
 if __name__ == "__main__":

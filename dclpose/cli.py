@@ -39,8 +39,10 @@ def _usage() -> str:
 def _bench(argv: list[str]) -> int:
     names = sorted(p.stem for p in BENCH_DIR.glob("*.py")) if BENCH_DIR.is_dir() else []
     if not names:
-        print("dclpose bench: the benchmarks are scripts in a source checkout (bench/), not in this install",
-              file=sys.stderr)
+        print(
+            "dclpose bench: the benchmarks are scripts in a source checkout (bench/), not in this install",
+            file=sys.stderr,
+        )
         return 2
     if not argv or argv[0] in ("-h", "--help"):
         print("usage: dclpose bench NAME [options]\n\nbenchmarks: " + ", ".join(names))
@@ -77,8 +79,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         module = importlib.import_module(module_name)
     except ImportError as exc:  # a torch-side command without the `train` extra
-        print(f"dclpose {command}: needs a package that is not installed ({exc.name}); "
-              f"install the extra, e.g. pip install 'dclpose[train]'", file=sys.stderr)
+        print(
+            f"dclpose {command}: needs a package that is not installed ({exc.name}); "
+            f"install the extra, e.g. pip install 'dclpose[train]'",
+            file=sys.stderr,
+        )
         return 2
     sys.argv = [f"dclpose {command}", *rest]
     result = module.main(rest)

@@ -87,7 +87,7 @@ def resolve_threads(env: dict[str, str] | None = None) -> tuple[int, str]:
         return int(given), "POSE_THREADS"
     quota = cgroup_cpu_limit()
     n = container_threads(quota, affinity_cpus())
-    return n, ("cgroup quota %.2f CPUs" % quota if quota is not None else "CPU affinity")
+    return n, (f"cgroup quota {quota:.2f} CPUs" if quota is not None else "CPU affinity")
 
 
 def serve(args: list[str]) -> int:
@@ -96,8 +96,9 @@ def serve(args: list[str]) -> int:
     host = env.get("POSE_HOST", "0.0.0.0")
     port = env.get("POSE_PORT", "8080")
     cmd = [sys.executable, "-m", "dclpose.service", "--host", host, "--port", port, *args]
-    print(f"entrypoint: onnxruntime threads {threads} ({source}); exec {' '.join(cmd[1:])}",
-          file=sys.stderr, flush=True)
+    print(
+        f"entrypoint: onnxruntime threads {threads} ({source}); exec {' '.join(cmd[1:])}", file=sys.stderr, flush=True
+    )
     os.execve(sys.executable, cmd, env)
     return 127  # not reached
 

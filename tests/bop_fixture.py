@@ -29,8 +29,9 @@ def rot(axis, angle_deg) -> np.ndarray:
 
 def box_mesh_mm(sx, sy, sz):
     """An axis-aligned box centred at the origin: 8 vertices, 12 triangles."""
-    v = np.array([[x, y, z] for x in (-sx / 2, sx / 2) for y in (-sy / 2, sy / 2)
-                  for z in (-sz / 2, sz / 2)], np.float32)
+    v = np.array(
+        [[x, y, z] for x in (-sx / 2, sx / 2) for y in (-sy / 2, sy / 2) for z in (-sz / 2, sz / 2)], np.float32
+    )
     quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
     f = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))], np.int32)
     return v, f
@@ -65,16 +66,16 @@ class BopFixture:
     im_ids: list
     depth_scale: float
     obj_ids: list
-    cameras: dict = field(default_factory=dict)      # im_id -> raw scene_camera entry
-    gts: dict = field(default_factory=dict)          # im_id -> raw scene_gt list (mm)
-    gt_infos: dict = field(default_factory=dict)     # im_id -> raw scene_gt_info list
-    rgb: dict = field(default_factory=dict)          # im_id -> HxWx3 uint8 RGB
-    depth_png: dict = field(default_factory=dict)    # im_id -> HxW uint16
-    masks: dict = field(default_factory=dict)        # (im_id, gt_idx) -> HxW bool
+    cameras: dict = field(default_factory=dict)  # im_id -> raw scene_camera entry
+    gts: dict = field(default_factory=dict)  # im_id -> raw scene_gt list (mm)
+    gt_infos: dict = field(default_factory=dict)  # im_id -> raw scene_gt_info list
+    rgb: dict = field(default_factory=dict)  # im_id -> HxWx3 uint8 RGB
+    depth_png: dict = field(default_factory=dict)  # im_id -> HxW uint16
+    masks: dict = field(default_factory=dict)  # (im_id, gt_idx) -> HxW bool
     masks_visib: dict = field(default_factory=dict)
-    models_mm: dict = field(default_factory=dict)    # obj_id -> (vertices float32 mm, faces)
+    models_mm: dict = field(default_factory=dict)  # obj_id -> (vertices float32 mm, faces)
     models_info: dict = field(default_factory=dict)  # raw models_info.json
-    targets: list = field(default_factory=list)      # raw test_targets_bop19.json
+    targets: list = field(default_factory=list)  # raw test_targets_bop19.json
 
     @property
     def scene_dir(self) -> Path:
@@ -85,8 +86,9 @@ def _dump(path: Path, content) -> None:
     path.write_text(json.dumps(content, indent=2))
 
 
-def write_bop_dataset(root, *, split: str, scene_id: int, im_ids, obj_ids, depth_scale: float,
-                      textured: bool, seed: int = 0) -> BopFixture:
+def write_bop_dataset(
+    root, *, split: str, scene_id: int, im_ids, obj_ids, depth_scale: float, textured: bool, seed: int = 0
+) -> BopFixture:
     root = Path(root)
     rng = np.random.default_rng(seed)
     fx = BopFixture(root, split, scene_id, list(im_ids), depth_scale, list(obj_ids))
@@ -117,15 +119,18 @@ def write_bop_dataset(root, *, split: str, scene_id: int, im_ids, obj_ids, depth
         sx, sy, sz = sizes[oid]
         fx.models_info[str(oid)] = {
             "diameter": float(np.sqrt(sx * sx + sy * sy + sz * sz)),
-            "min_x": -sx / 2, "min_y": -sy / 2, "min_z": -sz / 2,
-            "size_x": sx, "size_y": sy, "size_z": sz}
-    fx.models_info[str(obj_ids[0])]["symmetries_continuous"] = [
-        {"axis": [0, 0, 1], "offset": [0, 0, 0]}]
+            "min_x": -sx / 2,
+            "min_y": -sy / 2,
+            "min_z": -sz / 2,
+            "size_x": sx,
+            "size_y": sy,
+            "size_z": sz,
+        }
+    fx.models_info[str(obj_ids[0])]["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
     disc = np.eye(4)
     disc[:3, :3] = rot([0, 0, 1], 180)
     disc[:3, 3] = [20.0, -4.5, 0.0]
-    fx.models_info[str(obj_ids[1])]["symmetries_discrete"] = [
-        [float(round(x, 12)) + 0.0 for x in disc.reshape(-1)]]
+    fx.models_info[str(obj_ids[1])]["symmetries_discrete"] = [[float(round(x, 12)) + 0.0 for x in disc.reshape(-1)]]
     _dump(mdir / "models_info.json", fx.models_info)
 
     for k, im_id in enumerate(fx.im_ids):
@@ -140,22 +145,26 @@ def write_bop_dataset(root, *, split: str, scene_id: int, im_ids, obj_ids, depth
             t = [-30.25 + 10 * gi, 12.5 - k, 800.0 + 50.5 * gi]
             gts.append({"cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": t, "obj_id": oid})
             m = np.zeros((H, W), bool)
-            m[2 + gi * 6:12 + gi * 6, 3 + k:20 + k] = True
+            m[2 + gi * 6 : 12 + gi * 6, 3 + k : 20 + k] = True
             mv = m.copy()
-            mv[:, :8 + k] = False
+            mv[:, : 8 + k] = False
             if gi == 1:
-                mv[:, : 18 + k] = False        # the second object is mostly occluded
+                mv[:, : 18 + k] = False  # the second object is mostly occluded
             fx.masks[(im_id, gi)], fx.masks_visib[(im_id, gi)] = m, mv
             cv2.imwrite(str(sdir / "mask" / f"{im_id:06d}_{gi:06d}.png"), m.astype(np.uint8) * 255)
-            cv2.imwrite(str(sdir / "mask_visib" / f"{im_id:06d}_{gi:06d}.png"),
-                        mv.astype(np.uint8) * 255)
+            cv2.imwrite(str(sdir / "mask_visib" / f"{im_id:06d}_{gi:06d}.png"), mv.astype(np.uint8) * 255)
             ys, xs = np.nonzero(m)
             yv, xv = np.nonzero(mv)
-            infos.append({
-                "bbox_obj": [int(xs.min()), int(ys.min()), int(np.ptp(xs) + 1), int(np.ptp(ys) + 1)],
-                "bbox_visib": [int(xv.min()), int(yv.min()), int(np.ptp(xv) + 1), int(np.ptp(yv) + 1)],
-                "px_count_all": int(m.sum()), "px_count_valid": int(m.sum()),
-                "px_count_visib": int(mv.sum()), "visib_fract": float(mv.sum() / m.sum())})
+            infos.append(
+                {
+                    "bbox_obj": [int(xs.min()), int(ys.min()), int(np.ptp(xs) + 1), int(np.ptp(ys) + 1)],
+                    "bbox_visib": [int(xv.min()), int(yv.min()), int(np.ptp(xv) + 1), int(np.ptp(yv) + 1)],
+                    "px_count_all": int(m.sum()),
+                    "px_count_valid": int(m.sum()),
+                    "px_count_visib": int(mv.sum()),
+                    "visib_fract": float(mv.sum() / m.sum()),
+                }
+            )
         fx.gts[im_id], fx.gt_infos[im_id] = gts, infos
         rgb = rng.integers(0, 256, (H, W, 3)).astype(np.uint8)
         cv2.imwrite(str(sdir / "rgb" / f"{im_id:06d}.png"), rgb[:, :, ::-1])
@@ -179,11 +188,13 @@ def write_bop_dataset(root, *, split: str, scene_id: int, im_ids, obj_ids, depth
 
 def write_ycbv_like(root) -> BopFixture:
     """YCB-V test layout: scene 48, images 1 and 2 (in 0.1 mm depth units), objects 13 and 16."""
-    return write_bop_dataset(root, split="test", scene_id=48, im_ids=[1, 2], obj_ids=[13, 16],
-                             depth_scale=0.1, textured=True, seed=1)
+    return write_bop_dataset(
+        root, split="test", scene_id=48, im_ids=[1, 2], obj_ids=[13, 16], depth_scale=0.1, textured=True, seed=1
+    )
 
 
 def write_lmo_like(root) -> BopFixture:
     """LM-O test layout: scene 2, images 3 and 7 (mm depth), objects 1 and 10."""
-    return write_bop_dataset(root, split="test", scene_id=2, im_ids=[3, 7], obj_ids=[1, 10],
-                             depth_scale=1.0, textured=False, seed=2)
+    return write_bop_dataset(
+        root, split="test", scene_id=2, im_ids=[3, 7], obj_ids=[1, 10], depth_scale=1.0, textured=False, seed=2
+    )

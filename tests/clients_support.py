@@ -51,14 +51,28 @@ def build_artefacts(root: Path, n_frames: int = N_FRAMES) -> Path:
     from dclpose.synth.scenes import SceneConfig
 
     torch.set_num_threads(1)
-    scene = replace(SceneConfig(), width=160, height=120, frames_per_scene=n_frames, objects_per_scene=(3, 3),
-                    distractors_per_scene=(0, 0), distance_m=(0.35, 0.45))
+    scene = replace(
+        SceneConfig(),
+        width=160,
+        height=120,
+        frames_per_scene=n_frames,
+        objects_per_scene=(3, 3),
+        distractors_per_scene=(0, 0),
+        distance_m=(0.35, 0.45),
+    )
     generate(root, "test", 1, scene, seed=2, workers=1, progress=False, obj_ids=OBJ_IDS)
     torch.manual_seed(0)
     cfg = DCLConfig.tiny()
     ckpt = root / "tiny.pt"
-    torch.save({"config": cfg.to_dict(), "model": DCLNet(cfg).state_dict(), "args": {"preset": "tiny"},
-                "schedule": {"step": 0}}, ckpt)
+    torch.save(
+        {
+            "config": cfg.to_dict(),
+            "model": DCLNet(cfg).state_dict(),
+            "args": {"preset": "tiny"},
+            "schedule": {"step": 0},
+        },
+        ckpt,
+    )
     export_artifacts(ckpt, root / "models", root / "art", parity_batches=(1,), threads=1)
     return root
 
@@ -80,10 +94,14 @@ def wait_ready(url: str, timeout_s: float = 60.0, proc: subprocess.Popen | None 
 
 
 class ServiceProcess:
-    """``python -m dclpose.service`` on 127.0.0.1:port in a subprocess; ``kill()`` is SIGKILL, ``start()`` restarts it."""
+    """``python -m dclpose.service`` on 127.0.0.1:port in a subprocess.
 
-    def __init__(self, artefacts: Path, port: int | None = None, log_path: Path | None = None,
-                 extra_env: dict | None = None):
+    ``kill()`` is SIGKILL, ``start()`` restarts it.
+    """
+
+    def __init__(
+        self, artefacts: Path, port: int | None = None, log_path: Path | None = None, extra_env: dict | None = None
+    ):
         self.artefacts = artefacts
         self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -91,14 +109,38 @@ class ServiceProcess:
         self.extra_env = extra_env or {}
         self.proc: subprocess.Popen | None = None
 
-    def start(self, wait: bool = True, timeout_s: float = 60.0) -> "ServiceProcess":
+    def start(self, wait: bool = True, timeout_s: float = 60.0) -> ServiceProcess:
         env = {**quiet_env(), **self.extra_env}
         log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(
-            ["nice", "-n", "10", sys.executable, "-m", "dclpose.service", "--model-dir", str(self.artefacts / "art"),
-             "--models-dir", str(self.artefacts / "models"), "--onboard-dir", str(self.artefacts / "onboarded"),
-             "--host", "127.0.0.1", "--port", str(self.port), "--threads", "1", "--log-format", "text"],
-            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+            [
+                "nice",
+                "-n",
+                "10",
+                sys.executable,
+                "-m",
+                "dclpose.service",
+                "--model-dir",
+                str(self.artefacts / "art"),
+                "--models-dir",
+                str(self.artefacts / "models"),
+                "--onboard-dir",
+                str(self.artefacts / "onboarded"),
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+                "--threads",
+                "1",
+                "--log-format",
+                "text",
+            ],
+            cwd=ROOT,
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
         log.close()
         if wait:
             wait_ready(self.url, timeout_s, self.proc)
@@ -117,7 +159,7 @@ class ServiceProcess:
             except subprocess.TimeoutExpired:
                 self.kill()
 
-    def __enter__(self) -> "ServiceProcess":
+    def __enter__(self) -> ServiceProcess:
         return self.start() if self.proc is None else self
 
     def __exit__(self, *exc) -> None:
@@ -139,12 +181,13 @@ class ThreadServer:
 
             config = uvicorn_config(app, settings, "127.0.0.1", self.port, lifespan=lifespan)
         else:
-            config = uvicorn.Config(app, host="127.0.0.1", port=self.port, log_config=None, access_log=False,
-                                    lifespan=lifespan)
+            config = uvicorn.Config(
+                app, host="127.0.0.1", port=self.port, log_config=None, access_log=False, lifespan=lifespan
+            )
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
-    def __enter__(self) -> "ThreadServer":
+    def __enter__(self) -> ThreadServer:
         self.thread.start()
         deadline = time.monotonic() + 30
         while not self.server.started:
@@ -163,8 +206,15 @@ def real_service_app(artefacts: Path):
     from dclpose.service.main import create_app
     from dclpose.service.settings import Settings
 
-    return create_app(Settings(model_dir=artefacts / "art", models_dir=artefacts / "models",
-                               onboard_dir=artefacts / "onboarded", threads=1, log_format="text"))
+    return create_app(
+        Settings(
+            model_dir=artefacts / "art",
+            models_dir=artefacts / "models",
+            onboard_dir=artefacts / "onboarded",
+            threads=1,
+            log_format="text",
+        )
+    )
 
 
 class ScriptedApp:

@@ -46,9 +46,14 @@ SCANNED = (ROOT / "dclpose" / "runtime", ROOT / "dclpose" / "service", ROOT / "d
 
 #: the section of docs/API.md (its "## " heading, without backticks) that documents each body
 ROOT_SECTIONS: dict[type[BaseModel], str] = {
-    api.FrameSpec: "POST /v1/pose", api.JsonPoseRequest: "POST /v1/pose", api.PoseResponse: "POST /v1/pose",
-    api.ObjectList: "Objects", api.ObjectOnboarded: "Objects", api.SymmetrySpec: "Objects",
-    api.Health: "Health and metrics", api.Problem: "Errors",
+    api.FrameSpec: "POST /v1/pose",
+    api.JsonPoseRequest: "POST /v1/pose",
+    api.PoseResponse: "POST /v1/pose",
+    api.ObjectList: "Objects",
+    api.ObjectOnboarded: "Objects",
+    api.SymmetrySpec: "Objects",
+    api.Health: "Health and metrics",
+    api.Problem: "Errors",
 }
 #: the models a section's field tables (first column `field`) and field bullets ("- `path`: ...") describe
 FIELD_LISTS: dict[str, tuple[type[BaseModel], ...]] = {
@@ -171,8 +176,14 @@ def reachable() -> dict[type[BaseModel], set[str]]:
 def api_models() -> list[type[BaseModel]]:
     """Returns the body models defined in dclpose.api.models (their common bases excluded)."""
     bases = {b for m in vars(api).values() if isinstance(m, type) for b in m.__mro__[1:]}
-    return [m for m in vars(api).values() if isinstance(m, type) and issubclass(m, BaseModel)
-            and m.__module__ == api.__name__ and (m.model_fields or m not in bases)]
+    return [
+        m
+        for m in vars(api).values()
+        if isinstance(m, type)
+        and issubclass(m, BaseModel)
+        and m.__module__ == api.__name__
+        and (m.model_fields or m not in bases)
+    ]
 
 
 def resolve(path: str, models: tuple[type[BaseModel], ...]) -> bool:
@@ -183,8 +194,12 @@ def resolve(path: str, models: tuple[type[BaseModel], ...]) -> bool:
     for model in models:
         current: list[type[BaseModel]] = [model]
         for part in parts:
-            nxt = [sub for m in current if part in m.model_fields
-                   for sub in (submodels(m.model_fields[part].annotation) or [None])]
+            nxt = [
+                sub
+                for m in current
+                if part in m.model_fields
+                for sub in (submodels(m.model_fields[part].annotation) or [None])
+            ]
             if not nxt:
                 break
             current = [m for m in nxt if m is not None]
@@ -197,12 +212,16 @@ def resolve(path: str, models: tuple[type[BaseModel], ...]) -> bool:
 def undocumented_fields(doc: str) -> list[str]:
     """Fields of the api models that the section documenting their body does not name."""
     secs = sections(doc)
-    problems = [f"ROOT_SECTIONS names section {s!r}, which docs/API.md lacks"
-                for s in set(ROOT_SECTIONS.values()) if s not in secs]
+    problems = [
+        f"ROOT_SECTIONS names section {s!r}, which docs/API.md lacks"
+        for s in set(ROOT_SECTIONS.values())
+        if s not in secs
+    ]
     names = {s: named(t) for s, t in secs.items()}
     models = reachable()
-    problems += [f"{m.__name__} is not reachable from ROOT_SECTIONS: add its body there"
-                 for m in api_models() if m not in models]
+    problems += [
+        f"{m.__name__} is not reachable from ROOT_SECTIONS: add its body there" for m in api_models() if m not in models
+    ]
     for model, where in models.items():
         for name, f in model.model_fields.items():
             wire = f.alias or name
@@ -224,7 +243,9 @@ def unknown_documented_fields(doc: str) -> list[str]:
         for row in field_rows:
             path = first_code(row[0])
             if path is None or not resolve(path, models):
-                problems.append(f"{section}: field table row {row[0]!r} is not a field of {[m.__name__ for m in models]}")
+                problems.append(
+                    f"{section}: field table row {row[0]!r} is not a field of {[m.__name__ for m in models]}"
+                )
         if models is not None and section not in ROUTE_BULLETS:
             for path in re.findall(r"^\s*- `([^`]+)`", prose(text), re.MULTILINE):
                 if not resolve(path, models):
@@ -303,8 +324,10 @@ def emitted_warnings(text: str, constants: dict[str, str], makers: set[str] = fr
     tree = ast.parse(text)
     makers = set(makers) | _warning_makers(tree) | {"_warn"}
     codes = set()
-    module_level = ast.Module(body=[n for n in tree.body if not isinstance(
-        n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))], type_ignores=[])
+    module_level = ast.Module(
+        body=[n for n in tree.body if not isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))],
+        type_ignores=[],
+    )
     scopes = [module_level, *(n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)))]
     for scope in scopes:  # a local resolves within its own function (and the functions nested in it)
         local: dict[str, set[str]] = {}
@@ -322,8 +345,13 @@ def emitted_warnings(text: str, constants: dict[str, str], makers: set[str] = fr
     for node in ast.walk(tree):
         if code := _warning_dict_code(node):
             codes.add(code)
-        ref = node.id if isinstance(node, ast.Name) and isinstance(node.ctx, ast.Load) else \
-            node.attr if isinstance(node, ast.Attribute) else None
+        ref = (
+            node.id
+            if isinstance(node, ast.Name) and isinstance(node.ctx, ast.Load)
+            else node.attr
+            if isinstance(node, ast.Attribute)
+            else None
+        )
         if ref in constants:
             codes.add(constants[ref])
     return codes
@@ -341,8 +369,10 @@ def _defines(text: str, names: set[str]) -> bool:
 
 #: where each kind of answer gets its warnings: the modules defining these, and these files
 PRODUCERS = {
-    "pose": ({"finish_target", "prepare_target", "preprocess_crop"},
-             {"dclpose/service/engine.py", "dclpose/service/routes/pose.py"}),
+    "pose": (
+        {"finish_target", "prepare_target", "preprocess_crop"},
+        {"dclpose/service/engine.py", "dclpose/service/routes/pose.py"},
+    ),
     "onboarding": ({"OnboardStore", "check_mesh_m"}, {"dclpose/service/routes/objects.py"}),
 }
 
@@ -367,8 +397,11 @@ def warning_drift(doc: str, sources: dict[str, str]) -> list[str]:
     problems = []
     if not documented:
         problems.append(f"docs/API.md has no warnings table (## {WARNINGS_SECTION}, first column `code`)")
-    problems += [f"warning {c!r} is emitted ({', '.join(p for p, cs in by_file.items() if c in cs)}) but not "
-                 f"in docs/API.md's warnings table" for c in sorted(emitted - set(documented))]
+    problems += [
+        f"warning {c!r} is emitted ({', '.join(p for p, cs in by_file.items() if c in cs)}) but not "
+        f"in docs/API.md's warnings table"
+        for c in sorted(emitted - set(documented))
+    ]
     problems += [f"warning {c!r} is documented but no code emits it" for c in sorted(set(documented) - emitted)]
     for kind, (defs, files) in PRODUCERS.items():
         paths = {p for p, text in sources.items() if p in files or _defines(text, defs)}
@@ -377,14 +410,22 @@ def warning_drift(doc: str, sources: dict[str, str]) -> list[str]:
             continue
         produced = set().union(*(by_file[p] for p in paths))
         said = {c for c, where in documented.items() if kind in where}
-        problems += [f"warning {c!r} is documented on {kind} answers but {sorted(paths)} never emit it"
-                     for c in sorted(said - produced)]
-        problems += [f"warning {c!r} is emitted on {kind} answers ({sorted(paths)}) but documented only for "
-                     f"{sorted(documented.get(c, ()))}" for c in sorted(produced - said) if c in documented]
+        problems += [
+            f"warning {c!r} is documented on {kind} answers but {sorted(paths)} never emit it"
+            for c in sorted(said - produced)
+        ]
+        problems += [
+            f"warning {c!r} is emitted on {kind} answers ({sorted(paths)}) but documented only for "
+            f"{sorted(documented.get(c, ()))}"
+            for c in sorted(produced - said)
+            if c in documented
+        ]
     described = {c.strip() for c in (api.Warning_.model_fields["code"].description or "").split("|")}
     problems += [f"api.Warning_.code's description lacks {c!r}" for c in sorted(set(documented) - described)]
-    problems += [f"api.Warning_.code's description lists {c!r}, which is not documented"
-                 for c in sorted(described - set(documented))]
+    problems += [
+        f"api.Warning_.code's description lists {c!r}, which is not documented"
+        for c in sorted(described - set(documented))
+    ]
     return problems
 
 
@@ -397,11 +438,17 @@ def problem_drift(doc: str) -> list[str]:
         for row in rows:
             if (code := first_code(row[0])) and len(row) > 1:
                 table[code] = row[1]
-    problems = [f"problem {k!r} (status {p.status}) is not in docs/API.md's error table"
-                for k, p in PROBLEMS.items() if k not in table]
+    problems = [
+        f"problem {k!r} (status {p.status}) is not in docs/API.md's error table"
+        for k, p in PROBLEMS.items()
+        if k not in table
+    ]
     problems += [f"problem {k!r} is documented but not in PROBLEMS" for k in table if k not in PROBLEMS]
-    problems += [f"problem {k!r}: docs/API.md says status {table[k]}, PROBLEMS {p.status}"
-                 for k, p in PROBLEMS.items() if k in table and table[k] != str(p.status)]
+    problems += [
+        f"problem {k!r}: docs/API.md says status {table[k]}, PROBLEMS {p.status}"
+        for k, p in PROBLEMS.items()
+        if k in table and table[k] != str(p.status)
+    ]
     return problems
 
 
@@ -444,14 +491,17 @@ def settings_drift(doc: str, settings=None) -> list[str]:
     rows = {}
     for table in tables_headed(doc, "variable"):
         for row in table:
-            if (var := first_code(row[0])):
+            if var := first_code(row[0]):
                 rows[var] = row
     problems = [] if rows else ["docs/API.md has no environment variable table (first column `variable`)"]
     fields = settings.model_fields
     envs = {(f.alias or (prefix + name)).upper(): name for name, f in fields.items()}
     problems += [f"{var} is in docs/API.md but not a field of Settings" for var in rows if var.upper() not in envs]
-    problems += [f"Settings.{name} ({var}) is not in docs/API.md's environment variable table"
-                 for var, name in envs.items() if var not in {v.upper() for v in rows}]
+    problems += [
+        f"Settings.{name} ({var}) is not in docs/API.md's environment variable table"
+        for var, name in envs.items()
+        if var not in {v.upper() for v in rows}
+    ]
     for var, row in rows.items():
         name = envs.get(var.upper())
         if name is None or len(row) < 2:
@@ -476,8 +526,12 @@ def service_flags() -> list[str]:
 
 def flag_drift(flags: list[str], settings=None) -> list[str]:
     fields = (settings or _settings()).model_fields
-    return [f"dclpose serve --{f} is not a Settings field (POSE_{f.replace('-', '_').upper()}): docs/API.md "
-            f"says every flag is also an environment variable" for f in flags if f.replace("-", "_") not in fields]
+    return [
+        f"dclpose serve --{f} is not a Settings field (POSE_{f.replace('-', '_').upper()}): docs/API.md "
+        f"says every flag is also an environment variable"
+        for f in flags
+        if f.replace("-", "_") not in fields
+    ]
 
 
 # ----------------------------------------------------------------------------- checks: citations
@@ -572,29 +626,38 @@ def _drop(text: str, pattern: str) -> str:
 def _add_row(text: str, after: str, row: str) -> str:
     lines = text.splitlines()
     i = next(i for i, line in enumerate(lines) if re.search(after, line))
-    return "\n".join(lines[:i + 1] + [row] + lines[i + 1:])
+    return "\n".join(lines[: i + 1] + [row] + lines[i + 1 :])
 
 
 BROKEN_DOCS = {  # name -> (edit of the doc, the check that must fire)
     "field never named": (lambda d: d.replace("depth_scale_mm", "depth scale"), undocumented_fields),
-    "unknown field row": (lambda d: _add_row(d, r"^\| `depth_unit` \|", "| `depth_scale` | no | typo |"),
-                          unknown_documented_fields),
-    "unknown answer key": (lambda d: d.replace('"fit_score": 0.93', '"fit_scores": 0.93'),
-                           unknown_documented_fields),
+    "unknown field row": (
+        lambda d: _add_row(d, r"^\| `depth_unit` \|", "| `depth_scale` | no | typo |"),
+        unknown_documented_fields,
+    ),
+    "unknown answer key": (lambda d: d.replace('"fit_score": 0.93', '"fit_scores": 0.93'), unknown_documented_fields),
     "unknown bullet": (lambda d: d.replace("- `n_points`:", "- `n_point`:"), unknown_documented_fields),
     "problem row dropped": (lambda d: _drop(d, r"^\| `queue_full` \|"), problem_drift),
-    "unknown problem row": (lambda d: _add_row(d, r"^\| `queue_full` \|", "| `queue_empty` | 503 | no |"),
-                            problem_drift),
+    "unknown problem row": (
+        lambda d: _add_row(d, r"^\| `queue_full` \|", "| `queue_empty` | 503 | no |"),
+        problem_drift,
+    ),
     "problem status wrong": (lambda d: d.replace("| `queue_full` | 503 |", "| `queue_full` | 429 |"), problem_drift),
     "env row dropped": (lambda d: _drop(d, r"^\| `POSE_ICP` \|"), settings_drift),
-    "unknown env row": (lambda d: _add_row(d, r"^\| `POSE_ICP` \|", "| `POSE_ICP_MODE` | `on` | typo |"),
-                        settings_drift),
-    "env default wrong": (lambda d: re.sub(r"\| `POSE_MAX_TARGETS` \| 64 \|", "| `POSE_MAX_TARGETS` | 32 |", d),
-                          settings_drift),
+    "unknown env row": (
+        lambda d: _add_row(d, r"^\| `POSE_ICP` \|", "| `POSE_ICP_MODE` | `on` | typo |"),
+        settings_drift,
+    ),
+    "env default wrong": (
+        lambda d: re.sub(r"\| `POSE_MAX_TARGETS` \| 64 \|", "| `POSE_MAX_TARGETS` | 32 |", d),
+        settings_drift,
+    ),
     "warning row dropped": (lambda d: _drop(d, r"^\| `near_border` \|"), None),
     "unknown warning row": (lambda d: _add_row(d, r"^\| `near_border` \|", "| `far_border` | pose | no |"), None),
-    "warning on the wrong answers": (lambda d: re.sub(r"^(\| `low_fit` \|)[^|]*\|", r"\1 onboarding |", d,
-                                                      flags=re.MULTILINE), None),
+    "warning on the wrong answers": (
+        lambda d: re.sub(r"^(\| `low_fit` \|)[^|]*\|", r"\1 onboarding |", d, flags=re.MULTILINE),
+        None,
+    ),
     "stale citation": (lambda d: d + "\nSee DESIGN.md and `python -m dclpose.services`.\n", "citations"),
 }
 
@@ -625,6 +688,7 @@ def test_each_check_fires_on_broken_code(doc):
         pass
 
     assert settings_drift(doc, Fewer) == settings_drift(doc)  # a subclass reads the same fields
+
     class More(_settings()):
         brand_new_knob: int = 3
 
@@ -632,7 +696,7 @@ def test_each_check_fires_on_broken_code(doc):
 
 
 def test_the_warning_scan_reads_the_forms_the_code_uses():
-    src = '''
+    src = """
 W = {"code": "const_one", "message": "m"}
 
 def _w(code, message):
@@ -646,16 +710,25 @@ def f(x):
     kind = "a_one" if "valid" in x else "b_one" if x else "c_one"
     out = [_w(kind, x), _w("direct", x), dict(W), _w(getattr(x, "code", "fallback"), x), NoteWarning("note", x)]
     return out
-'''
-    assert emitted_warnings(src, warning_constants({"m.py": src})) == {"const_one", "a_one", "b_one", "c_one",
-                                                                       "direct", "fallback", "note"}
+"""
+    assert emitted_warnings(src, warning_constants({"m.py": src})) == {
+        "const_one",
+        "a_one",
+        "b_one",
+        "c_one",
+        "direct",
+        "fallback",
+        "note",
+    }
 
 
 # ----------------------------------------------------------------------------- the client on the api models
 def test_the_client_and_the_api_import_nothing_of_the_service():
-    code = ("import sys, dclpose.api.models, dclpose.clients, dclpose.clients.client; "
-            "bad = sorted(m for m in sys.modules if m.startswith(('dclpose.service', 'torch'))); "
-            "assert not bad, bad")
+    code = (
+        "import sys, dclpose.api.models, dclpose.clients, dclpose.clients.client; "
+        "bad = sorted(m for m in sys.modules if m.startswith(('dclpose.service', 'torch'))); "
+        "assert not bad, bad"
+    )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert res.returncode == 0, res.stderr
     for path in (ROOT / "dclpose" / "api").rglob("*.py"):
@@ -668,14 +741,15 @@ def test_the_client_sends_the_api_request_model():
     depth = np.zeros((8, 8), np.uint16)
     depth[2:6, 2:6] = 500
     rgb, mask = np.zeros((8, 8, 3), np.uint8), depth > 0
-    files = build_pose_request(rgb, depth, np.eye(3), [(3, mask, (0, 0, 4, 4))], depth_scale_mm=1.0,
-                               crop_offset_xy=(2, 3), seed=7, t_unit="mm")
+    files = build_pose_request(
+        rgb, depth, np.eye(3), [(3, mask, (0, 0, 4, 4))], depth_scale_mm=1.0, crop_offset_xy=(2, 3), seed=7, t_unit="mm"
+    )
     spec = api.FrameSpec.model_validate_json(files["request"][1])  # what the service parses
     assert (spec.targets[0].object_id, spec.targets[0].bbox_xywh, spec.crop_offset_xy) == (3, [0, 0, 4, 4], (2, 3))
     assert (spec.options.seed, spec.options.t_unit, spec.depth_unit) == (7, "mm", "scaled")
     bare = json.loads(build_pose_request(rgb, depth, np.eye(3), [(3, mask)], depth_scale_mm=1.0)["request"][1])
     assert "crop_offset_xy" not in bare and "bbox_xywh" not in bare["targets"][0]  # only what was given
-    for bad in (dict(t_unit="cm"), dict(seed=-1), dict(seed=2 ** 32)):  # the api's limits, before sending
+    for bad in (dict(t_unit="cm"), dict(seed=-1), dict(seed=2**32)):  # the api's limits, before sending
         with pytest.raises(ValueError):
             build_pose_request(rgb, depth, np.eye(3), [(3, mask)], depth_scale_mm=1.0, **bad)
     with pytest.raises(ValueError):
@@ -699,19 +773,38 @@ def test_the_client_reads_answers_through_the_api_models():
     )
 
     body = _example(api.PoseResponse)
-    failed = {"object_id": 2, "mask": "m1", "t_unit": "mm", "warnings": [],
-              "error": {"type": "/problems/empty_mask", "code": "empty_mask", "title": "Empty", "status": 422,
-                        "detail": "no pixel", "instance": "/v1/pose", "request_id": "r", "field": "targets[1]"}}
+    failed = {
+        "object_id": 2,
+        "mask": "m1",
+        "t_unit": "mm",
+        "warnings": [],
+        "error": {
+            "type": "/problems/empty_mask",
+            "code": "empty_mask",
+            "title": "Empty",
+            "status": 422,
+            "detail": "no pixel",
+            "instance": "/v1/pose",
+            "request_id": "r",
+            "field": "targets[1]",
+        },
+    }
     body = {**body, "results": [*body["results"], failed]}
     a = PoseAnswer.from_json(body)
     r, f = a.results
-    assert r.ok and np.allclose(r.t_m, np.asarray(body["results"][0]["t"]) / 1000) and r.fit_threshold_m == pytest.approx(0.0056)
+    assert (
+        r.ok
+        and np.allclose(r.t_m, np.asarray(body["results"][0]["t"]) / 1000)
+        and r.fit_threshold_m == pytest.approx(0.0056)
+    )
     assert not f.ok and (f.error.code, f.error.status, f.error.field) == ("empty_mask", 422, "targets[1]")
     assert a.timing_ms == body["timing_ms"] and a.raw == body
     ray_body = {**body, "timing_ms": {"read": 1.0, "decode": 2.0, "total": 3.0}}  # the Ray engine's stages
     assert PoseAnswer.from_json(ray_body).timing_ms["read"] == 1.0
-    for broken in ({**body, "results": [{**body["results"][0], "t_unit": "cm"}]},
-                   {k: v for k, v in body.items() if k != "model_version"}):
+    for broken in (
+        {**body, "results": [{**body["results"][0], "t_unit": "cm"}]},
+        {k: v for k, v in body.items() if k != "model_version"},
+    ):
         with pytest.raises(ValidationError):
             PoseAnswer.from_json(broken)
     o = ObjectInfo.from_json({**_example(api.ObjectInfo), "warnings": [{"code": "unseen_object", "message": "m"}]})

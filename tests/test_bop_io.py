@@ -5,16 +5,33 @@ import json
 import cv2
 import numpy as np
 import pytest
-
 from bop_fixture import H, W, write_lmo_like, write_ycbv_like
+
 from dclpose.core import imageio
-from dclpose.core.bop import (BopScene, BopSplit, CameraInfo, GtInfo, GtPose, ModelInfo, PoseResult,
-                          ResultsWriter, load_model, model_path, read_models_info,
-                          read_results_csv, read_scene_camera, read_scene_gt, read_scene_gt_info,
-                          write_models_info, write_results_csv, write_scene_camera,
-                          write_scene_gt, write_scene_gt_info)
-from dclpose.core.bop.scene import TargetFilter
+from dclpose.core.bop import (
+    BopScene,
+    BopSplit,
+    CameraInfo,
+    GtInfo,
+    GtPose,
+    ModelInfo,
+    PoseResult,
+    ResultsWriter,
+    load_model,
+    model_path,
+    read_models_info,
+    read_results_csv,
+    read_scene_camera,
+    read_scene_gt,
+    read_scene_gt_info,
+    write_models_info,
+    write_results_csv,
+    write_scene_camera,
+    write_scene_gt,
+    write_scene_gt_info,
+)
 from dclpose.core.bop.results import HEADER
+from dclpose.core.bop.scene import TargetFilter
 from dclpose.core.symmetry import symmetry_transformations
 
 
@@ -56,7 +73,7 @@ def test_models_info_write_round_trip(ycbv, tmp_path):
     write_models_info(out, infos)
     raw = json.loads(out.read_text())
     assert list(raw) == ["13", "16"]
-    assert raw["16"]["symmetries_discrete"][0][3] == 20.0          # mm again
+    assert raw["16"]["symmetries_discrete"][0][3] == 20.0  # mm again
     assert raw["13"]["diameter"] == pytest.approx(ycbv.models_info["13"]["diameter"], abs=1e-9)
     again = read_models_info(out)
     np.testing.assert_allclose(again[16].symmetries_discrete, infos[16].symmetries_discrete)
@@ -80,11 +97,10 @@ def test_load_model_converts_mm_to_m(ycbv, lmo):
 
 
 def test_symmetry_transformations():
-    R, t = symmetry_transformations(None, [(np.array([0, 0, 1.0]), np.zeros(3))],
-                                    max_sym_disc_step_rad=np.deg2rad(10))
+    R, t = symmetry_transformations(None, [(np.array([0, 0, 1.0]), np.zeros(3))], max_sym_disc_step_rad=np.deg2rad(10))
     assert len(R) == 36
     np.testing.assert_allclose(R[0], np.eye(3))
-    np.testing.assert_allclose(R[:, :, 2], np.tile([0, 0, 1.0], (36, 1)), atol=1e-12)   # about z
+    np.testing.assert_allclose(R[:, :, 2], np.tile([0, 0, 1.0], (36, 1)), atol=1e-12)  # about z
     np.testing.assert_allclose(R[:, 2, :], np.tile([0, 0, 1.0], (36, 1)), atol=1e-12)
     np.testing.assert_allclose(t, 0, atol=1e-15)
     d = np.eye(4)
@@ -103,7 +119,7 @@ def test_symmetry_transformations():
 def test_model_info_symmetries_default_step(ycbv):
     infos = read_models_info(ycbv.root / "models" / "models_info.json")
     R, _ = infos[13].symmetry_transformations()
-    assert len(R) == 315                               # bop_toolkit's default (1 % of diameter)
+    assert len(R) == 315  # bop_toolkit's default (1 % of diameter)
     assert len(infos[16].symmetry_transformations()[0]) == 2
     R_mm, _ = infos[13].symmetry_transformations(max_disc_error_m=0.001)
     assert len(R_mm) == int(np.ceil(np.pi * infos[13].diameter_m / 0.001))
@@ -172,7 +188,11 @@ def test_targets_and_filters(ycbv):
     split = BopSplit(ycbv.root, "test")
     all_t = list(split.targets())
     assert [(t.scene_id, t.im_id, t.gt_idx, t.obj_id) for t in all_t] == [
-        (48, 1, 0, 13), (48, 1, 1, 16), (48, 2, 0, 13), (48, 2, 1, 16)]
+        (48, 1, 0, 13),
+        (48, 1, 1, 16),
+        (48, 2, 0, 13),
+        (48, 2, 1, 16),
+    ]
     np.testing.assert_array_equal(all_t[1].pose.t_m, np.array(ycbv.gts[1][1]["cam_t_m2c"]) / 1000)
     assert all_t[1].info.visib_fract == ycbv.gt_infos[1][1]["visib_fract"]
     assert [t.obj_id for t in split.targets(obj_ids=[16])] == [16, 16]
@@ -190,21 +210,26 @@ def test_targets_without_ground_truth(tmp_path):
     split = BopSplit(fx.root, "test")
     t = list(split.targets(targets_file=split.default_targets_path))
     assert [(x.im_id, x.obj_id, x.gt_idx, x.pose) for x in t] == [
-        (1, 13, None, None), (1, 16, None, None), (2, 16, None, None)]
+        (1, 13, None, None),
+        (1, 16, None, None),
+        (2, 16, None, None),
+    ]
     assert list(split.targets()) == []
 
 
 def test_scene_writers_round_trip(tmp_path):
     R = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
-    cams = {0: CameraInfo(np.array([[500.0, 0, 319.5], [0, 500, 239.5], [0, 0, 1]]), 0.1),
-            7: CameraInfo(np.eye(3), 1.0, R_w2c=R, t_w2c_m=np.array([0.1, -0.2, 0.7]))}
+    cams = {
+        0: CameraInfo(np.array([[500.0, 0, 319.5], [0, 500, 239.5], [0, 0, 1]]), 0.1),
+        7: CameraInfo(np.eye(3), 1.0, R_w2c=R, t_w2c_m=np.array([0.1, -0.2, 0.7])),
+    }
     gts = {0: [GtPose(5, R, np.array([0.0125, -0.03025, 0.8]))], 7: []}
     infos = {0: [GtInfo((1, 2, 30, 40), (3, 4, 10, 20), 1200, 1100, 600, 0.5)], 7: []}
     write_scene_camera(tmp_path / "scene_camera.json", cams)
     write_scene_gt(tmp_path / "scene_gt.json", gts)
     write_scene_gt_info(tmp_path / "scene_gt_info.json", infos)
     raw_gt = json.loads((tmp_path / "scene_gt.json").read_text())
-    assert raw_gt["0"][0]["cam_t_m2c"] == [12.5, -30.25, 800.0]     # millimetres on disk
+    assert raw_gt["0"][0]["cam_t_m2c"] == [12.5, -30.25, 800.0]  # millimetres on disk
     assert raw_gt["0"][0]["cam_R_m2c"] == R.reshape(-1).tolist()
     assert (tmp_path / "scene_gt.json").read_text().startswith('{\n  "0": [{"cam_R_m2c"')
     assert json.loads((tmp_path / "scene_camera.json").read_text())["7"]["cam_t_w2c"] == [100.0, -200.0, 700.0]
@@ -231,8 +256,10 @@ def test_bad_scene_json_names_file(tmp_path):
 # ----------------------------------------------------------------------------- results
 def _results():
     R = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
-    return [PoseResult(48, 1, 13, 0.9, R, np.array([0.0125, -0.03025, 0.8]), 0.25),
-            PoseResult(48, 2, 16, 1.0, np.eye(3), np.array([0.1, 0.2, 0.3]))]
+    return [
+        PoseResult(48, 1, 13, 0.9, R, np.array([0.0125, -0.03025, 0.8]), 0.25),
+        PoseResult(48, 2, 16, 1.0, np.eye(3), np.array([0.1, 0.2, 0.3])),
+    ]
 
 
 def test_results_csv_round_trip(tmp_path):
@@ -268,7 +295,7 @@ def test_results_writer_appends_and_resumes(tmp_path):
     with ResultsWriter(p) as w:
         w.write(r[0])
     with open(p, "a") as f:
-        f.write("48,2,16,0.5,1 0 0")                  # a crash mid-row
+        f.write("48,2,16,0.5,1 0 0")  # a crash mid-row
     with ResultsWriter(p) as w:
         assert w.done_images() == {(48, 1)}
         w.write(r[1])
@@ -312,12 +339,28 @@ def _strip_gt_info(fx, drop) -> None:
 
 
 def _expected(fx, im_id):
-    return [GtInfo(tuple(e["bbox_obj"]), tuple(e["bbox_visib"]), e["px_count_all"], e["px_count_valid"],
-                   e["px_count_visib"], e["visib_fract"]) for e in fx.gt_infos[im_id]]
+    return [
+        GtInfo(
+            tuple(e["bbox_obj"]),
+            tuple(e["bbox_visib"]),
+            e["px_count_all"],
+            e["px_count_valid"],
+            e["px_count_visib"],
+            e["visib_fract"],
+        )
+        for e in fx.gt_infos[im_id]
+    ]
 
 
-@pytest.mark.parametrize("drop", [("visib_fract",), ("px_count_visib", "bbox_visib"),
-                                  ("px_count_all", "bbox_obj", "px_count_valid", "visib_fract"), "file"])
+@pytest.mark.parametrize(
+    "drop",
+    [
+        ("visib_fract",),
+        ("px_count_visib", "bbox_visib"),
+        ("px_count_all", "bbox_obj", "px_count_valid", "visib_fract"),
+        "file",
+    ],
+)
 def test_missing_gt_info_fields_are_derived_from_the_masks(tmp_path, drop):
     fx = write_ycbv_like(tmp_path / "ycbv")
     if drop == "file":
@@ -329,8 +372,13 @@ def test_missing_gt_info_fields_are_derived_from_the_masks(tmp_path, drop):
         got = sc.gt_info(im_id)
         want = _expected(fx, im_id)
         for g, w in zip(got, want):
-            assert (g.bbox_obj_xywh, g.bbox_visib_xywh, g.px_count_all, g.px_count_valid, g.px_count_visib) == \
-                (w.bbox_obj_xywh, w.bbox_visib_xywh, w.px_count_all, w.px_count_valid, w.px_count_visib)
+            assert (g.bbox_obj_xywh, g.bbox_visib_xywh, g.px_count_all, g.px_count_valid, g.px_count_visib) == (
+                w.bbox_obj_xywh,
+                w.bbox_visib_xywh,
+                w.px_count_all,
+                w.px_count_valid,
+                w.px_count_visib,
+            )
             assert abs(g.visib_fract - w.visib_fract) < 1e-12
     visible = list(BopSplit(fx.root, "test").targets(min_visib_fract=0.5))
     assert {t.obj_id for t in visible} == {13}

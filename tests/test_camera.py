@@ -8,10 +8,13 @@ K = np.array([[600.0, 0.0, 319.5], [0.0, 610.0, 239.5], [0.0, 0.0, 1.0]])
 
 def test_check_K_accepts_9_values_and_rejects_bad_matrices():
     assert check_K(K.reshape(-1)).shape == (3, 3)
-    for bad in (np.eye(2), np.array([[np.nan, 0, 1], [0, 1, 1], [0, 0, 1]]),
-                np.array([[-5.0, 0, 1], [0, 5, 1], [0, 0, 1]]),
-                np.array([[5.0, 0.1, 1], [0, 5, 1], [0, 0, 1]]),
-                np.array([[5.0, 0, 1], [0, 5, 1], [0, 0, 2]])):
+    for bad in (
+        np.eye(2),
+        np.array([[np.nan, 0, 1], [0, 1, 1], [0, 0, 1]]),
+        np.array([[-5.0, 0, 1], [0, 5, 1], [0, 0, 1]]),
+        np.array([[5.0, 0.1, 1], [0, 5, 1], [0, 0, 1]]),
+        np.array([[5.0, 0, 1], [0, 5, 1], [0, 0, 2]]),
+    ):
         with pytest.raises(ValueError):
             check_K(bad)
 
@@ -33,7 +36,7 @@ def test_backproject_then_project_returns_the_pixels_in_full_and_cropped_images(
     np.testing.assert_allclose(uv, vu[:, ::-1], atol=1e-9)
 
     x0, y0 = 200, 100  # the same pixels seen through a crop, with the full image's K
-    crop_depth, crop_mask = depth[y0:y0 + 150, x0:x0 + 220], mask[y0:y0 + 150, x0:x0 + 220]
+    crop_depth, crop_mask = depth[y0 : y0 + 150, x0 : x0 + 220], mask[y0 : y0 + 150, x0 : x0 + 220]
     pts_crop, vu_crop = backproject_depth(crop_depth, K, crop_mask, crop_offset_xy=(x0, y0))
     inside = (vu[:, 0] >= y0) & (vu[:, 0] < y0 + 150) & (vu[:, 1] >= x0) & (vu[:, 1] < x0 + 220)
     np.testing.assert_allclose(np.sort(pts_crop, axis=0), np.sort(points[inside], axis=0), atol=1e-12)

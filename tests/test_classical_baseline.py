@@ -32,8 +32,8 @@ def test_pose_from_transform_both_directions():
     cb = _load()
     pts = np.random.default_rng(0).normal(size=(50, 3)) * 0.05
     cam = pts @ R_GT.T + T_GT
-    T_m2c = cb.transform_from_pose(R_GT, T_GT)               # open3d result with the model as source
-    T_c2m = np.linalg.inv(T_m2c)                             # ... with the observed cloud as source
+    T_m2c = cb.transform_from_pose(R_GT, T_GT)  # open3d result with the model as source
+    T_c2m = np.linalg.inv(T_m2c)  # ... with the observed cloud as source
     for T, source in ((T_m2c, "model"), (T_c2m, "observed")):
         R, t = cb.pose_from_transform(T, source)
         np.testing.assert_allclose(R, R_GT, atol=1e-12)
@@ -46,8 +46,11 @@ def test_pose_from_transform_both_directions():
 def _boxes_mesh(o3d):
     """An asymmetric object of three boxes (about 13 x 6 x 9 cm), centred, as (vertices, faces)."""
     mesh = o3d.geometry.TriangleMesh()
-    for size, corner in (((0.10, 0.06, 0.04), (0.0, 0.0, 0.0)), ((0.03, 0.03, 0.05), (0.0, 0.0, 0.04)),
-                         ((0.03, 0.02, 0.02), (0.10, 0.04, 0.0))):
+    for size, corner in (
+        ((0.10, 0.06, 0.04), (0.0, 0.0, 0.0)),
+        ((0.03, 0.03, 0.05), (0.0, 0.0, 0.04)),
+        ((0.03, 0.02, 0.02), (0.10, 0.04, 0.0)),
+    ):
         box = o3d.geometry.TriangleMesh.create_box(*size)
         box.translate(corner)
         mesh += box
@@ -59,8 +62,11 @@ def _boxes_mesh(o3d):
 def test_register_recovers_known_pose(direction):
     # exc_type=ImportError: on a fresh Debian the wheel is installed but its import fails with an
     # ImportError (libusb-1.0.so.0 missing: `apt-get install libusb-1.0-0`), not ModuleNotFoundError.
-    o3d = pytest.importorskip("open3d", exc_type=ImportError,
-                              reason="open3d (the baseline extra) does not import here; see bench/classical_baseline.py")
+    o3d = pytest.importorskip(
+        "open3d",
+        exc_type=ImportError,
+        reason="open3d (the baseline extra) does not import here; see bench/classical_baseline.py",
+    )
     cb = _load()
     o3d.utility.set_max_threads(1)
     o3d.utility.random.seed(0)

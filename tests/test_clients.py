@@ -9,13 +9,21 @@ import time
 
 import numpy as np
 import pytest
+from clients_support import ScriptedApp, ThreadServer, free_port
 
 from dclpose.clients.balancer import EndpointPool
-from dclpose.clients.client import (AsyncPoseClient, PoseClient, PoseConnectionError, PoseServiceError, PoseTarget,
-                            RetryPolicy, build_pose_request, parse_retry_after)
+from dclpose.clients.client import (
+    AsyncPoseClient,
+    PoseClient,
+    PoseConnectionError,
+    PoseServiceError,
+    PoseTarget,
+    RetryPolicy,
+    build_pose_request,
+    parse_retry_after,
+)
 from dclpose.clients.journal import JournalError, ResultJournal, read_journal
 from dclpose.core.bop.results import HEADER, read_results_csv
-from clients_support import ScriptedApp, ThreadServer, free_port
 
 H, W = 24, 32
 K = [50.0, 0, 15.5, 0, 50.0, 11.5, 0, 0, 1]
@@ -31,8 +39,15 @@ def frame():
 
 
 def problem(code: str, status: int, detail: str = "it failed", field=None, request_id="srv-id") -> bytes:
-    body = {"type": f"/problems/{code}", "code": code, "status": status, "title": code.replace("_", " "),
-            "detail": detail, "instance": "/v1/pose", "request_id": request_id}
+    body = {
+        "type": f"/problems/{code}",
+        "code": code,
+        "status": status,
+        "title": code.replace("_", " "),
+        "detail": detail,
+        "instance": "/v1/pose",
+        "request_id": request_id,
+    }
     if field:
         body["field"] = field
     return json.dumps(body).encode()
@@ -44,13 +59,29 @@ JSON = {"content-type": "application/json"}
 
 def answer(t_unit="mm", request_id="rid-1") -> bytes:
     t = [10.0, -20.0, 500.0] if t_unit == "mm" else [0.01, -0.02, 0.5]
-    return json.dumps({
-        "request_id": request_id, "model_version": "fake-1",
-        "results": [{"object_id": 1, "mask": "mask_0", "R": np.eye(3).tolist(), "t": t, "t_unit": t_unit,
-                     "quat_wxyz": [1, 0, 0, 0], "confidence": 0.8, "fit_score": 0.9, "fit_threshold_mm": 5.0,
-                     "n_points": 80, "warnings": [{"code": "near_border", "message": "touches the edge"}],
-                     "error": None}],
-        "timing_ms": {"decode": 1, "preprocess": 1, "queue": 0, "inference": 5, "postprocess": 1, "total": 8}}).encode()
+    return json.dumps(
+        {
+            "request_id": request_id,
+            "model_version": "fake-1",
+            "results": [
+                {
+                    "object_id": 1,
+                    "mask": "mask_0",
+                    "R": np.eye(3).tolist(),
+                    "t": t,
+                    "t_unit": t_unit,
+                    "quat_wxyz": [1, 0, 0, 0],
+                    "confidence": 0.8,
+                    "fit_score": 0.9,
+                    "fit_threshold_mm": 5.0,
+                    "n_points": 80,
+                    "warnings": [{"code": "near_border", "message": "touches the edge"}],
+                    "error": None,
+                }
+            ],
+            "timing_ms": {"decode": 1, "preprocess": 1, "queue": 0, "inference": 5, "postprocess": 1, "total": 8},
+        }
+    ).encode()
 
 
 def pose_call(client, **kw):
@@ -60,9 +91,13 @@ def pose_call(client, **kw):
 
 # ----------------------------------------------------------------------------- retries
 def test_503_with_retry_after_is_retried_after_the_wait_then_answers():
-    app = ScriptedApp([(503, {**PROBLEM, "Retry-After": "1"}, problem("queue_full", 503)),
-                       (503, {**PROBLEM, "Retry-After": "1"}, problem("queue_full", 503)),
-                       (200, JSON, answer())])
+    app = ScriptedApp(
+        [
+            (503, {**PROBLEM, "Retry-After": "1"}, problem("queue_full", 503)),
+            (503, {**PROBLEM, "Retry-After": "1"}, problem("queue_full", 503)),
+            (200, JSON, answer()),
+        ]
+    )
     with ThreadServer(app) as srv, PoseClient(srv.url, retry=RetryPolicy(max_attempts=4)) as c:
         a = pose_call(c, request_id="mine-1")
     assert [p for _, p, _ in app.requests] == ["/v1/pose"] * 3
@@ -97,8 +132,13 @@ def test_permanent_503_and_4xx_are_not_retried():
         with pytest.raises(PoseServiceError) as e:
             pose_call(c)
     err = e.value
-    assert (err.status, err.code, err.detail, err.field, err.request_id) == \
-        (422, "too_few_points", "only 12 pixels", "targets[0]", "srv-id")
+    assert (err.status, err.code, err.detail, err.field, err.request_id) == (
+        422,
+        "too_few_points",
+        "only 12 pixels",
+        "targets[0]",
+        "srv-id",
+    )
     assert len(app.requests) == 1
 
 
@@ -155,12 +195,23 @@ def test_policy_backoff_is_exponential_capped_and_jittered():
 # ----------------------------------------------------------------------------- requests
 def test_pose_request_names_every_unit_and_refuses_ambiguous_depth():
     rgb, depth, mask = frame()
-    files = build_pose_request(rgb, depth, np.reshape(K, (3, 3)), [PoseTarget(5, mask, (1, 2, 3, 4)), (7, "m")],
-                               depth_scale_mm=0.1, masks={"m": mask}, seed=3, partial=True, t_unit="mm")
+    files = build_pose_request(
+        rgb,
+        depth,
+        np.reshape(K, (3, 3)),
+        [PoseTarget(5, mask, (1, 2, 3, 4)), (7, "m")],
+        depth_scale_mm=0.1,
+        masks={"m": mask},
+        seed=3,
+        partial=True,
+        t_unit="mm",
+    )
     spec = json.loads(files["request"][1])
     assert spec["depth_unit"] == "scaled" and spec["depth_scale_mm"] == 0.1 and spec["K"] == K
-    assert spec["targets"] == [{"object_id": 5, "mask": "mask_0", "bbox_xywh": [1, 2, 3, 4]},
-                               {"object_id": 7, "mask": "m"}]
+    assert spec["targets"] == [
+        {"object_id": 5, "mask": "mask_0", "bbox_xywh": [1, 2, 3, 4]},
+        {"object_id": 7, "mask": "m"},
+    ]
     assert spec["options"] == {"t_unit": "mm", "seed": 3, "partial": True}
     assert {"rgb", "depth", "mask_0", "m"} <= files.keys()
     f = build_pose_request(rgb, depth.astype(np.float32) / 1000, K, [(1, mask)])
@@ -218,7 +269,7 @@ def test_journal_resumes_from_every_state_a_kill_can_leave(tmp_path):
     full = csv.read_text()
     assert full == _expected([0, 1])
     # killed while writing image 1's CSV rows: half of them on disk
-    csv.write_text(full[:len(full) - 30])
+    csv.write_text(full[: len(full) - 30])
     with ResultJournal(jl, csv) as j:
         assert set(j.done) == {(0, 0), (0, 1)} and j.repaired == "appended"
     assert csv.read_text() == full

@@ -14,12 +14,12 @@ from collections import Counter
 import httpx
 import numpy as np
 import pytest
+from clients_support import N_FRAMES, ROOT, ServiceProcess, build_artefacts, quiet_env
 
 from dclpose.clients.batch import main as batch_main
 from dclpose.clients.client import AsyncPoseClient, PoseClient, PoseServiceError, PoseTarget, RetryPolicy
 from dclpose.clients.evaluate import main as evaluate_main
 from dclpose.clients.journal import read_journal
-from clients_support import N_FRAMES, ROOT, ServiceProcess, build_artefacts, quiet_env
 from dclpose.core.bop.results import HEADER, read_results_csv
 from dclpose.core.bop.scene import BopScene
 from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
@@ -46,8 +46,12 @@ def planned_targets(root) -> Counter:
 
 def estimated_targets(jsonl) -> Counter:
     """(im_id, obj_id) -> targets the service answered with a pose, from the journal."""
-    return Counter((r["im_id"], t["object_id"]) for r in read_journal(jsonl)
-                   for t in (r["response"] or {}).get("results", []) if t["R"] is not None)
+    return Counter(
+        (r["im_id"], t["object_id"])
+        for r in read_journal(jsonl)
+        for t in (r["response"] or {}).get("results", [])
+        if t["R"] is not None
+    )
 
 
 def check_outputs(out, root):
@@ -66,14 +70,31 @@ def check_outputs(out, root):
 
 
 def batch_cmd(root, url, out, *extra) -> list[str]:
-    return ["nice", "-n", "10", sys.executable, "-m", "dclpose.clients.batch", "--dataset", str(root), "--split", "test",
-            "--url", url, "--out", str(out), "--no-progress", *extra]
+    return [
+        "nice",
+        "-n",
+        "10",
+        sys.executable,
+        "-m",
+        "dclpose.clients.batch",
+        "--dataset",
+        str(root),
+        "--split",
+        "test",
+        "--url",
+        url,
+        "--out",
+        str(out),
+        "--no-progress",
+        *extra,
+    ]
 
 
 def run_until_lines(cmd, jsonl, n_lines, timeout_s=60.0):
     """Starts cmd and returns (process, lines seen) once the journal has n_lines lines."""
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=quiet_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, env=quiet_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
+    )
     deadline = time.monotonic() + timeout_s
     lines = 0
     while time.monotonic() < deadline and proc.poll() is None:
@@ -100,17 +121,30 @@ def test_clients_answer_like_the_service(service, artefacts):
             c.object(99)
         assert (e.value.status, e.value.code) == (404, "unknown_object") and e.value.request_id
         with pytest.raises(PoseServiceError) as e:
-            c.pose(rgb, depth, cam.K, [PoseTarget(99, masks[keep[0]])], depth_scale_mm=cam.depth_scale_mm,
-                   request_id="cl-404")
+            c.pose(
+                rgb,
+                depth,
+                cam.K,
+                [PoseTarget(99, masks[keep[0]])],
+                depth_scale_mm=cam.depth_scale_mm,
+                request_id="cl-404",
+            )
         assert (e.value.status, e.value.code, e.value.request_id) == (404, "unknown_object", "cl-404")
     assert a.request_id == "cl-1" and a.model_version.startswith("dclnet-tiny-") and len(a.results) == len(keep)
 
     # the raw HTTP answer (t in mm) for the same inputs and seed
-    spec = {"K": cam.K.reshape(-1).tolist(), "depth_unit": "scaled", "depth_scale_mm": cam.depth_scale_mm,
-            "targets": [{"object_id": t.object_id, "mask": f"m{i}"} for i, t in enumerate(targets)],
-            "options": {"t_unit": "mm", "seed": 4}}
-    files = {"request": (None, json.dumps(spec), "application/json"), "rgb": ("rgb.png", encode_rgb(rgb)),
-             "depth": ("depth.png", encode_depth(depth))}
+    spec = {
+        "K": cam.K.reshape(-1).tolist(),
+        "depth_unit": "scaled",
+        "depth_scale_mm": cam.depth_scale_mm,
+        "targets": [{"object_id": t.object_id, "mask": f"m{i}"} for i, t in enumerate(targets)],
+        "options": {"t_unit": "mm", "seed": 4},
+    }
+    files = {
+        "request": (None, json.dumps(spec), "application/json"),
+        "rgb": ("rgb.png", encode_rgb(rgb)),
+        "depth": ("depth.png", encode_depth(depth)),
+    }
     files.update({f"m{i}": (f"m{i}.png", encode_mask(t.mask)) for i, t in enumerate(targets)})
     raw = httpx.post(service.url + "/v1/pose", files=files, timeout=30).json()["results"]
     for r, ref in zip(a.results, raw):
@@ -134,9 +168,26 @@ def test_clients_answer_like_the_service(service, artefacts):
 # ----------------------------------------------------------------------------- the batch CLI
 def test_batch_writes_bop_results_overlays_and_evaluates(service, artefacts, tmp_path, capsys):
     out = tmp_path / "run"
-    argv = ["--dataset", str(artefacts), "--split", "test", "--url", service.url, "--out", str(out), "--no-progress",
-            "--concurrency", "2", "--overlays", str(out / "vis"), "--overlay-sample", "2", "--evaluate",
-            "--summary-json", str(out / "summary.json")]
+    argv = [
+        "--dataset",
+        str(artefacts),
+        "--split",
+        "test",
+        "--url",
+        service.url,
+        "--out",
+        str(out),
+        "--no-progress",
+        "--concurrency",
+        "2",
+        "--overlays",
+        str(out / "vis"),
+        "--overlay-sample",
+        "2",
+        "--evaluate",
+        "--summary-json",
+        str(out / "summary.json"),
+    ]
     assert batch_main(argv) == 0
     text = capsys.readouterr().out
     rows, records = check_outputs(out, artefacts)
@@ -161,13 +212,31 @@ def test_batch_writes_bop_results_overlays_and_evaluates(service, artefacts, tmp
     before = (out / "results.csv").read_bytes(), (out / "results.jsonl").read_bytes()
     assert batch_main(argv[:-5] + ["--summary-json", str(out / "again.json")]) == 0
     again = json.loads((out / "again.json").read_text())
-    assert again["images"] == {"planned": N_FRAMES, "skipped_already_done": N_FRAMES, "estimated": 0,
-                               "failed_permanent": 0, "failed_transient": 0}
+    assert again["images"] == {
+        "planned": N_FRAMES,
+        "skipped_already_done": N_FRAMES,
+        "estimated": 0,
+        "failed_permanent": 0,
+        "failed_transient": 0,
+    }
     assert ((out / "results.csv").read_bytes(), (out / "results.jsonl").read_bytes()) == before
 
     # the evaluation CLI prints the same table from the CSV alone
-    assert evaluate_main(["--dataset", str(artefacts), "--split", "test", "--results", str(out / "results.csv"),
-                          "--model-dir", str(artefacts / "art")]) == 0
+    assert (
+        evaluate_main(
+            [
+                "--dataset",
+                str(artefacts),
+                "--split",
+                "test",
+                "--results",
+                str(out / "results.csv"),
+                "--model-dir",
+                str(artefacts / "art"),
+            ]
+        )
+        == 0
+    )
     table = capsys.readouterr().out
     assert table.split("| object |", 1)[1] == text.split("| object |", 1)[1]
 
@@ -175,8 +244,9 @@ def test_batch_writes_bop_results_overlays_and_evaluates(service, artefacts, tmp
 def test_client_killed_mid_run_resumes_without_redoing_or_duplicating(service, artefacts, tmp_path):
     out = tmp_path / "run"
     jsonl = out / "results.jsonl"
-    proc, lines = run_until_lines(batch_cmd(artefacts, service.url, out, "--max-rate", "5", "--concurrency", "1"),
-                                  jsonl, 2)
+    proc, lines = run_until_lines(
+        batch_cmd(artefacts, service.url, out, "--max-rate", "5", "--concurrency", "1"), jsonl, 2
+    )
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(10)
     assert 2 <= lines < N_FRAMES, "the run should have been killed mid-way"
@@ -184,11 +254,27 @@ def test_client_killed_mid_run_resumes_without_redoing_or_duplicating(service, a
     # the worst moments a kill can hit: the last image's CSV rows half-written, a journal line half-written
     csv = out / "results.csv"
     text = csv.read_text()
-    csv.write_text(text[:len(text) - 25])
+    csv.write_text(text[: len(text) - 25])
     with open(jsonl, "ab") as f:
         f.write(b'{"scene_id":0,"im_id":7,"frame":"000000/0000')
-    assert batch_main(["--dataset", str(artefacts), "--split", "test", "--url", service.url, "--out", str(out),
-                       "--no-progress", "--summary-json", str(out / "s.json")]) == 0
+    assert (
+        batch_main(
+            [
+                "--dataset",
+                str(artefacts),
+                "--split",
+                "test",
+                "--url",
+                service.url,
+                "--out",
+                str(out),
+                "--no-progress",
+                "--summary-json",
+                str(out / "s.json"),
+            ]
+        )
+        == 0
+    )
     s = json.loads((out / "s.json").read_text())
     assert s["images"]["skipped_already_done"] == len(done)
     assert s["images"]["estimated"] == N_FRAMES - len(done)  # nothing redone
@@ -201,8 +287,11 @@ def test_server_killed_mid_run_and_restarted(artefacts, tmp_path):
     jsonl = out / "results.jsonl"
     with ServiceProcess(artefacts, log_path=tmp_path / "service.log") as srv:
         retry = ["--max-attempts", "60", "--backoff", "0.05", "--max-backoff", "0.3", "--max-retry-after", "0.3"]
-        proc, lines = run_until_lines(batch_cmd(artefacts, srv.url, out, "--max-rate", "5", "--concurrency", "2",
-                                                "--timeout", "10", *retry), jsonl, 2)
+        proc, lines = run_until_lines(
+            batch_cmd(artefacts, srv.url, out, "--max-rate", "5", "--concurrency", "2", "--timeout", "10", *retry),
+            jsonl,
+            2,
+        )
         srv.kill()
         assert lines < N_FRAMES and proc.poll() is None, "the server should have been killed mid-run"
         time.sleep(0.3)
@@ -217,8 +306,12 @@ def test_server_killed_mid_run_and_restarted(artefacts, tmp_path):
         first = read_journal(jsonl)
         assert len(first) == N_FRAMES and max(r["attempts"] for r in first) > 1  # some images were retried
         # a rerun after a complete run is a no-op; the final CSV holds every target exactly once
-        assert batch_main(["--dataset", str(artefacts), "--split", "test", "--url", srv.url, "--out", str(out),
-                           "--no-progress"]) == 0
+        assert (
+            batch_main(
+                ["--dataset", str(artefacts), "--split", "test", "--url", srv.url, "--out", str(out), "--no-progress"]
+            )
+            == 0
+        )
     assert read_journal(jsonl) == first
     check_outputs(out, artefacts)
 
@@ -231,8 +324,22 @@ def test_service_gone_for_good_stops_early_with_one_line_and_resumes(artefacts, 
     jsonl = out / "results.jsonl"
     with ServiceProcess(artefacts, log_path=tmp_path / "service.log") as srv:
         retry = ["--max-attempts", "2", "--backoff", "0.05", "--max-backoff", "0.05", "--timeout", "5"]
-        proc, lines = run_until_lines(batch_cmd(artefacts, srv.url, out, "--max-rate", "5", "--concurrency", "1",
-                                                "--max-consecutive-failures", "2", *retry), jsonl, 2)
+        proc, lines = run_until_lines(
+            batch_cmd(
+                artefacts,
+                srv.url,
+                out,
+                "--max-rate",
+                "5",
+                "--concurrency",
+                "1",
+                "--max-consecutive-failures",
+                "2",
+                *retry,
+            ),
+            jsonl,
+            2,
+        )
         srv.kill()
         assert lines < N_FRAMES and proc.poll() is None, "the server should have been killed mid-run"
         t0 = time.monotonic()
@@ -250,10 +357,14 @@ def test_service_gone_for_good_stops_early_with_one_line_and_resumes(artefacts, 
         kept = read_journal(jsonl)
         assert 0 < len(kept) < N_FRAMES and all(r["status"] == "ok" for r in kept)
         srv.start()  # the same port
-        assert batch_main(["--dataset", str(artefacts), "--split", "test", "--url", srv.url, "--out", str(out),
-                           "--no-progress"]) == 0
+        assert (
+            batch_main(
+                ["--dataset", str(artefacts), "--split", "test", "--url", srv.url, "--out", str(out), "--no-progress"]
+            )
+            == 0
+        )
     final = read_journal(jsonl)
-    assert len(final) == N_FRAMES and final[:len(kept)] == kept
+    assert len(final) == N_FRAMES and final[: len(kept)] == kept
     check_outputs(out, artefacts)
 
 
@@ -264,8 +375,9 @@ def test_frames_folder_and_segmenter_masks_give_the_same_rows(service, artefacts
         (frames / sub).mkdir(parents=True)
     seg.mkdir(parents=True)
     cam = scene.camera(0)
-    (frames / "camera.json").write_text(json.dumps({"K": cam.K.reshape(-1).tolist(),
-                                                    "depth_scale_mm": cam.depth_scale_mm}))
+    (frames / "camera.json").write_text(
+        json.dumps({"K": cam.K.reshape(-1).tolist(), "depth_scale_mm": cam.depth_scale_mm})
+    )
     for im in scene.im_ids():
         shutil.copy(scene.rgb_path(im), frames / "rgb" / f"{im:06d}.png")
         shutil.copy(scene.depth_path(im), frames / "depth" / f"{im:06d}.png")
@@ -275,8 +387,12 @@ def test_frames_folder_and_segmenter_masks_give_the_same_rows(service, artefacts
     common = ["--url", service.url, "--no-progress"]
     assert batch_main(["--dataset", str(artefacts), "--out", str(tmp_path / "bop"), *common]) == 0
     assert batch_main(["--frames", str(frames), "--out", str(tmp_path / "fr"), *common]) == 0
-    assert batch_main(["--dataset", str(artefacts), "--mask-dir", str(tmp_path / "seg"),
-                       "--out", str(tmp_path / "sg"), *common]) == 0
+    assert (
+        batch_main(
+            ["--dataset", str(artefacts), "--mask-dir", str(tmp_path / "seg"), "--out", str(tmp_path / "sg"), *common]
+        )
+        == 0
+    )
     ref = read_results_csv(tmp_path / "bop" / "results.csv")
     key = lambda r: (r.im_id, r.obj_id)  # noqa: E731
     for name in ("fr", "sg"):

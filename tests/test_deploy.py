@@ -24,6 +24,7 @@ PORT = 8080
 
 # ---- helpers ----------------------------------------------------------------------------------
 
+
 def k8s_docs() -> list[tuple[Path, dict]]:
     out = []
     for path in sorted(K8S_DIR.glob("*.yaml")):
@@ -131,6 +132,7 @@ def has_route(client, path: str) -> bool:
 
 # ---- Kubernetes -------------------------------------------------------------------------------
 
+
 def test_k8s_manifests_validate_against_the_schemas():
     docs = k8s_docs()
     assert {d["kind"] for _, d in docs} >= {"Deployment", "Service", "HorizontalPodAutoscaler"}
@@ -188,6 +190,7 @@ def test_k8s_cpu_matches_threads_and_runs_as_non_root():
 
 # ---- compose ----------------------------------------------------------------------------------
 
+
 def test_compose_matches_k8s_and_the_image():
     svc = compose()["services"]["pose"]
     c = pose_container()
@@ -205,6 +208,7 @@ def test_compose_matches_k8s_and_the_image():
 
 
 # ---- Dockerfile -------------------------------------------------------------------------------
+
 
 def test_dockerfile_args_stages_and_user():
     pre, stages = dockerfile_stages()
@@ -264,7 +268,10 @@ def test_image_gets_neither_opencv_nor_scipy_but_the_make_install_does():
     assert names(extras["cv"]) == {"opencv-python-headless", "scipy"}
     # `make setup` / `make test` install the extras named in the Makefile: they hold OpenCV and scipy
     make = (ROOT / "Makefile").read_text()
-    (installed,) = re.findall(r'pip install [^\n]*-e "\.\[([a-z,-]+)\]"', make)
+    # the main venv's install (the STAMP rule); `make test-fast` has its own base-only venv (.venv-fast)
+    (installed,) = re.findall(r'\$\(PY\) -m pip install [^\n]*-e "\.\[([a-z,-]+)\]"', make)
+    (fast,) = re.findall(r'\$\(FAST_VENV\)/bin/python -m pip install [^\n]*-e "\.\[([a-z,-]+)\]"', make)
+    assert fast == "test" and not names(extras["test"]) & {"torch", "opencv-python-headless", "scipy", "pybullet"}
     have = set().union(*(names(extras[e]) for e in installed.split(",")))
     assert names(extras["cv"]) <= have, installed
     # the builder proves it: it refuses cv2 and scipy and imports the service without them
@@ -285,6 +292,7 @@ def test_dockerignore_keeps_local_state_out():
 
 
 # ---- the entrypoint's thread count ------------------------------------------------------------
+
 
 def test_threads_follow_the_cgroup_quota(tmp_path):
     ep = entrypoint_module()
@@ -323,6 +331,7 @@ def test_threads_env_overrides():
 
 # ---- secrets, cache, memory ---------------------------------------------------------------------
 
+
 def _mib(q: str) -> float:
     units = {"Ki": 1 / 1024, "Mi": 1, "Gi": 1024, "k": 1e3 / 2**20, "M": 1e6 / 2**20, "G": 1e9 / 2**20}
     for u, f in sorted(units.items(), key=lambda kv: -len(kv[0])):
@@ -338,6 +347,7 @@ def test_k8s_reads_the_api_keys_from_a_required_secret():
     assert ref["name"] and ref["key"] and not ref.get("optional", False)
     assert "value" not in key
     from dclpose.service.settings import Settings
+
     assert "api_keys" in Settings.model_fields  # the variable the service reads is POSE_API_KEYS
     text = (ROOT / "deploy" / "README.md").read_text()
     assert f"kubectl create secret generic {ref['name']}" in text and ref["key"] in text
@@ -372,8 +382,10 @@ def test_compose_needs_an_api_key_and_has_a_cache_tmpfs():
     assert env["POSE_API_KEYS"].startswith("${POSE_API_KEYS:?")  # `compose up` fails when unset
     assert any(t.split(":")[0] == env["POSE_CACHE_DIR"] for t in svc["tmpfs"])
     assert svc["read_only"] is True
-    assert env["POSE_MEMORY_POOL_MB"] == {e["name"]: e.get("value") for e in pose_container()["env"]}[
-        "POSE_MEMORY_POOL_MB"]
+    assert (
+        env["POSE_MEMORY_POOL_MB"]
+        == {e["name"]: e.get("value") for e in pose_container()["env"]}["POSE_MEMORY_POOL_MB"]
+    )
 
 
 def test_the_image_creates_the_cache_dir_for_the_app_user():

@@ -34,13 +34,22 @@ def _box(sx, sy, sz):
 def _prism(radius, height, sections):
     a = 2 * np.pi * np.arange(sections) / sections
     ring = np.stack([radius * np.cos(a), radius * np.sin(a)], 1)
-    v = np.concatenate([np.c_[ring, np.full(sections, -height / 2)], np.c_[ring, np.full(sections, height / 2)],
-                        [[0, 0, -height / 2], [0, 0, height / 2]]])
+    v = np.concatenate(
+        [
+            np.c_[ring, np.full(sections, -height / 2)],
+            np.c_[ring, np.full(sections, height / 2)],
+            [[0, 0, -height / 2], [0, 0, height / 2]],
+        ]
+    )
     f = []
     for i in range(sections):
         j = (i + 1) % sections
-        f += [(i, j, sections + j), (i, sections + j, sections + i),
-              (2 * sections, j, i), (2 * sections + 1, sections + i, sections + j)]
+        f += [
+            (i, j, sections + j),
+            (i, sections + j, sections + i),
+            (2 * sections, j, i),
+            (2 * sections + 1, sections + i, sections + j),
+        ]
     return v, np.array(f)
 
 
@@ -60,8 +69,12 @@ def objects(tmp_path_factory):
         d = float(np.max(np.linalg.norm(v[:, None] - v[None], axis=2)))
         infos[obj_id] = ModelInfo(obj_id, d)
     infos[BOX] = ModelInfo(BOX, infos[BOX].diameter_m, symmetries_discrete=np.stack([_flip(a) for a in range(3)]))
-    infos[CAN] = ModelInfo(CAN, infos[CAN].diameter_m, symmetries_discrete=_flip(0)[None],
-                           symmetries_continuous=[(np.array([0.0, 0.0, 1.0]), np.zeros(3))])
+    infos[CAN] = ModelInfo(
+        CAN,
+        infos[CAN].diameter_m,
+        symmetries_discrete=_flip(0)[None],
+        symmetries_continuous=[(np.array([0.0, 0.0, 1.0]), np.zeros(3))],
+    )
     write_models_info(models / "models_info.json", infos)
     return load_object_models(models, 64)
 

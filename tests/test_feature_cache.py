@@ -11,12 +11,21 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import pytest
-
 from bop_fixture import box_mesh_mm, write_raw_ply
+
 from dclpose.core import artifacts, fileio
 from dclpose.core.bop.models import load_model, model_path, read_models_info
-from dclpose.core.feature_cache import (CacheError, FeatureCache, MissingEntryError, ObjectFeatures, StaleCacheError,
-                                    feature_path, mesh_sha256, read_features, write_features)
+from dclpose.core.feature_cache import (
+    CacheError,
+    FeatureCache,
+    MissingEntryError,
+    ObjectFeatures,
+    StaleCacheError,
+    feature_path,
+    mesh_sha256,
+    read_features,
+    write_features,
+)
 from dclpose.core.preprocess import normalise_model_points
 
 N = 64
@@ -32,9 +41,11 @@ def write_models(root, sizes=SIZES_MM, seed=0):
         v, f = box_mesh_mm(*size)
         col = rng.integers(0, 256, (len(v), 3)).astype(np.uint8)
         write_raw_ply(root / f"obj_{oid:06d}.ply", v, f, {"red": col[:, 0], "green": col[:, 1], "blue": col[:, 2]})
-        info[str(oid)] = {"diameter": float(np.linalg.norm(size)),
-                          **{f"min_{a}": -s / 2 for a, s in zip("xyz", size)},
-                          **{f"size_{a}": s for a, s in zip("xyz", size)}}
+        info[str(oid)] = {
+            "diameter": float(np.linalg.norm(size)),
+            **{f"min_{a}": -s / 2 for a, s in zip("xyz", size)},
+            **{f"size_{a}": s for a, s in zip("xyz", size)},
+        }
     if 1 in sizes:
         info["1"]["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
     (root / "models_info.json").write_text(json.dumps(info))
@@ -45,6 +56,7 @@ def fake_encoder(scale=1.0):
     def encode(points, colors):
         assert points.shape == colors.shape == (1, N, 3) and points.dtype == np.float32
         return (scale * np.concatenate([points, colors, np.sin(3 * points)], -1)).astype(np.float32)
+
     return encode
 
 

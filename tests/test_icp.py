@@ -28,8 +28,22 @@ F_PX = 600.0
 
 def box_mesh(half=(0.04, 0.03, 0.02)):
     v = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * half
-    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    f = np.array(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+        ]
+    )
     return v, f
 
 
@@ -75,7 +89,8 @@ def view(v, f, R, t, rng, n_points=1000, noise_m=0.3e-3, n_dense=150_000):
     front = np.einsum("ij,ij->i", nrm[face] @ R.T, pts) < 0
     pts = pts[front]
     pix = np.rint(F_PX * pts[:, 1] / pts[:, 2]).astype(np.int64) * 100_000 + np.rint(
-        F_PX * pts[:, 0] / pts[:, 2]).astype(np.int64)
+        F_PX * pts[:, 0] / pts[:, 2]
+    ).astype(np.int64)
     order = np.lexsort((pts[:, 2], pix))
     first = np.ones(len(order), bool)
     first[1:] = pix[order][1:] != pix[order][:-1]
@@ -118,8 +133,7 @@ def scene(rng, name=None, distance=0.6):
 def perturb(R, t, rng, deg=3.0, mm=4.0):
     a = rng.normal(size=3)
     d = rng.normal(size=3)
-    return (axis_angle_to_matrix(a / np.linalg.norm(a) * np.deg2rad(deg)) @ R,
-            t + d / np.linalg.norm(d) * mm / 1e3)
+    return (axis_angle_to_matrix(a / np.linalg.norm(a) * np.deg2rad(deg)) @ R, t + d / np.linalg.norm(d) * mm / 1e3)
 
 
 @pytest.fixture(scope="module")
@@ -246,8 +260,9 @@ def test_guard_rails_keep_the_input_pose(models):
     res = refine_pose(m, pts, R0, t0, IcpParams(worse_tolerance_m=-1.0))
     _unchanged(res, R0, t0, "residual_worse")
     assert res.residual_after_mm < res.residual_before_mm  # reported even when not applied
-    _unchanged(refine_pose(m, pts, R0, t0, IcpParams(max_residual_fraction=1e-4, max_residual_m=1e-5)), R0, t0,
-               "poor_fit")
+    _unchanged(
+        refine_pose(m, pts, R0, t0, IcpParams(max_residual_fraction=1e-4, max_residual_m=1e-5)), R0, t0, "poor_fit"
+    )
     # the observed points of another shape: a flat patch through the box's middle
     g = np.linspace(-0.035, 0.035, 30)
     patch = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
@@ -258,8 +273,20 @@ def test_guard_rails_keep_the_input_pose(models):
     ok = refine_pose(m, pts, R0, t0)
     assert ok.applied and ok.moved_mm > 1.0 and ok.moved_deg > 1.0
     s = ok.summary()
-    assert set(s) == {"applied", "reason", "iterations", "moved_mm", "moved_deg", "inlier_fraction",
-                      "residual_before_mm", "residual_after_mm"} and s["applied"] is True
+    assert (
+        set(s)
+        == {
+            "applied",
+            "reason",
+            "iterations",
+            "moved_mm",
+            "moved_deg",
+            "inlier_fraction",
+            "residual_before_mm",
+            "residual_after_mm",
+        }
+        and s["applied"] is True
+    )
 
 
 def test_deterministic_and_sized_per_object(models):

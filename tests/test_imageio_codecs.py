@@ -28,12 +28,11 @@ def _pack_rows(samples: np.ndarray, bit_depth: int) -> list[bytes]:
         return [r.astype(">u2").tobytes() for r in samples]
     if bit_depth == 8:
         return [r.astype(np.uint8).tobytes() for r in samples]
-    bits = np.unpackbits(samples.astype(np.uint8)[..., None], axis=-1)[..., 8 - bit_depth:]
+    bits = np.unpackbits(samples.astype(np.uint8)[..., None], axis=-1)[..., 8 - bit_depth :]
     return [np.packbits(r.reshape(-1)).tobytes() for r in bits]
 
 
-def make_png(samples: np.ndarray, bit_depth: int, colour_type: int, plte=None, trns=None,
-             interlace=False) -> bytes:
+def make_png(samples: np.ndarray, bit_depth: int, colour_type: int, plte=None, trns=None, interlace=False) -> bytes:
     """A PNG of samples (h, w) or (h, w, c) in file order, filter 0 on every row."""
     s = samples if samples.ndim == 3 else samples[..., None]
     h, w, c = s.shape
@@ -45,8 +44,9 @@ def make_png(samples: np.ndarray, bit_depth: int, colour_type: int, plte=None, t
                 raw += b"".join(b"\0" + r for r in _pack_rows(sub.reshape(sub.shape[0], -1), bit_depth))
     else:
         raw = b"".join(b"\0" + r for r in _pack_rows(s.reshape(h, w * c), bit_depth))
-    out = b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, bit_depth, colour_type, 0, 0,
-                                                                 int(interlace)))
+    out = b"\x89PNG\r\n\x1a\n" + _chunk(
+        b"IHDR", struct.pack(">IIBBBBB", w, h, bit_depth, colour_type, 0, 0, int(interlace))
+    )
     if plte is not None:
         out += _chunk(b"PLTE", np.asarray(plte, np.uint8).tobytes())
     if trns is not None:
@@ -79,26 +79,32 @@ def png_cases():
         cases["grey_alpha8" + sfx] = (make_png(la8, 8, 4, interlace=il), la8[..., [0, 0, 0, 1]])
         cases["grey_alpha16" + sfx] = (make_png(la16, 16, 4, interlace=il), la16[..., [0, 0, 0, 1]])
     for bits in (1, 2, 4):
-        g = rng.integers(0, 2 ** bits, (H, W), dtype=np.uint8)
-        cases[f"grey{bits}"] = (make_png(g, bits, 0), (g * (255 // (2 ** bits - 1))).astype(np.uint8))
-        pal = rng.integers(0, 256, (2 ** bits, 3), dtype=np.uint8)
+        g = rng.integers(0, 2**bits, (H, W), dtype=np.uint8)
+        cases[f"grey{bits}"] = (make_png(g, bits, 0), (g * (255 // (2**bits - 1))).astype(np.uint8))
+        pal = rng.integers(0, 256, (2**bits, 3), dtype=np.uint8)
         cases[f"palette{bits}"] = (make_png(g, bits, 3, plte=pal), pal[g])
     idx = rng.integers(0, 16, (H, W), dtype=np.uint8)
     pal = rng.integers(0, 256, (16, 3), dtype=np.uint8)
     cases["palette8"] = (make_png(idx, 8, 3, plte=pal), pal[idx])
     alpha = np.r_[np.arange(0, 200, 20), np.full(6, 255)].astype(np.uint8)  # tRNS shorter than PLTE
-    cases["palette8_trns"] = (make_png(idx, 8, 3, plte=pal, trns=alpha[:10].tobytes()),
-                              np.concatenate([pal[idx], alpha[idx][..., None]], axis=-1))
+    cases["palette8_trns"] = (
+        make_png(idx, 8, 3, plte=pal, trns=alpha[:10].tobytes()),
+        np.concatenate([pal[idx], alpha[idx][..., None]], axis=-1),
+    )
     cases["grey8_trns"] = (make_png(grey8, 8, 0, trns=struct.pack(">H", int(grey8[0, 0]))), grey8)
     cases["grey16_trns"] = (make_png(grey16, 16, 0, trns=struct.pack(">H", int(grey16[0, 0]))), grey16)
     key8 = rgb8[0, 0]
     a8 = np.where((rgb8 == key8).all(-1), 0, 255).astype(np.uint8)
-    cases["rgb8_trns"] = (make_png(rgb8, 8, 2, trns=struct.pack(">HHH", *map(int, key8))),
-                          np.concatenate([rgb8, a8[..., None]], axis=-1))
+    cases["rgb8_trns"] = (
+        make_png(rgb8, 8, 2, trns=struct.pack(">HHH", *map(int, key8))),
+        np.concatenate([rgb8, a8[..., None]], axis=-1),
+    )
     key16 = rgb16[0, 0]
     a16 = np.where((rgb16 == key16).all(-1), 0, 65535).astype(np.uint16)
-    cases["rgb16_trns"] = (make_png(rgb16, 16, 2, trns=struct.pack(">HHH", *map(int, key16))),
-                           np.concatenate([rgb16, a16[..., None]], axis=-1))
+    cases["rgb16_trns"] = (
+        make_png(rgb16, 16, 2, trns=struct.pack(">HHH", *map(int, key16))),
+        np.concatenate([rgb16, a16[..., None]], axis=-1),
+    )
     return cases
 
 
@@ -158,10 +164,15 @@ def corrupt_cases():
     png = CASES["rgb8"][0]
     idat = png.index(b"IDAT")
     broken = bytearray(png)
-    broken[idat + 8:idat + 24] = bytes(16)  # zeroed deflate stream
-    return {"garbage": b"not an image", "png_magic_only": png[:8], "png_header_only": png[:60],
-            "png_truncated": png[:len(png) // 2], "png_broken_stream": bytes(broken),
-            "jpeg_magic_only": b"\xff\xd8\xff\xe0" + bytes(20)}
+    broken[idat + 8 : idat + 24] = bytes(16)  # zeroed deflate stream
+    return {
+        "garbage": b"not an image",
+        "png_magic_only": png[:8],
+        "png_header_only": png[:60],
+        "png_truncated": png[: len(png) // 2],
+        "png_broken_stream": bytes(broken),
+        "jpeg_magic_only": b"\xff\xd8\xff\xe0" + bytes(20),
+    }
 
 
 @pytest.mark.parametrize("codec", CODECS)

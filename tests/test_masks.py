@@ -134,8 +134,7 @@ def test_never_empty_and_input_not_modified():
     m = _disc()
     before = m.copy()
     for seed in range(10):
-        corrupt_mask(m, MaskNoise.segmenter(), np.random.default_rng(seed), allowed=np.ones_like(m),
-                     neighbours=[~m])
+        corrupt_mask(m, MaskNoise.segmenter(), np.random.default_rng(seed), allowed=np.ones_like(m), neighbours=[~m])
     assert np.array_equal(m, before)
     empty = np.zeros((8, 8), bool)
     assert not corrupt_mask(empty, MaskNoise(), np.random.default_rng(0)).any()
@@ -154,8 +153,10 @@ def test_bleed_fraction_on_a_hand_made_case():
 
 def test_segmenter_preset_bleeds_a_few_percent_on_a_mid_sized_object():
     m = _disc(H=160, W=160, c=(80, 80), r=35)  # ~ a demo object at 640 x 480
-    fr = [bleed_fraction(corrupt_mask(m, MaskNoise.segmenter(), np.random.default_rng(s),
-                                      allowed=np.ones_like(m)), m) for s in range(200)]
+    fr = [
+        bleed_fraction(corrupt_mask(m, MaskNoise.segmenter(), np.random.default_rng(s), allowed=np.ones_like(m)), m)
+        for s in range(200)
+    ]
     assert 0.02 < np.mean(fr) < 0.12
     assert max(fr) < 0.5
 

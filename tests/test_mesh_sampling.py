@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from dclpose.core.mesh import (bbox_extents, farthest_point_sample, mesh_diameter, sample_surface,
-                           triangle_areas)
+from dclpose.core.mesh import bbox_extents, farthest_point_sample, mesh_diameter, sample_surface, triangle_areas
 
 
 def unit_cube():
@@ -20,8 +19,8 @@ def test_points_lie_on_cube_surface():
     assert pts.shape == (3000, 3) and col.shape == (3000, 3) and col.dtype == np.float32
     a = np.abs(pts)
     assert np.all(a <= 0.5 + 1e-12)
-    np.testing.assert_allclose(a.max(axis=1), 0.5, atol=1e-12)     # on one face each
-    np.testing.assert_array_equal(col, 0.5)                          # grey without colours
+    np.testing.assert_allclose(a.max(axis=1), 0.5, atol=1e-12)  # on one face each
+    np.testing.assert_array_equal(col, 0.5)  # grey without colours
     # Six equal faces get roughly equal shares.
     face_axis = np.argmax(a, axis=1) * 2 + (np.take_along_axis(pts, np.argmax(a, 1)[:, None], 1)[:, 0] > 0)
     counts = np.bincount(face_axis, minlength=6)
@@ -37,8 +36,16 @@ def test_deterministic_for_a_given_rng():
 
 
 def test_area_weighting():
-    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0],          # area 0.5
-                  [5, 0, 0], [8, 0, 0], [5, 3, 0.0]])       # area 4.5
+    v = np.array(
+        [
+            [0, 0, 0],
+            [1, 0, 0],
+            [0, 1, 0],  # area 0.5
+            [5, 0, 0],
+            [8, 0, 0],
+            [5, 3, 0.0],
+        ]
+    )  # area 4.5
     f = np.array([[0, 1, 2], [3, 4, 5]])
     np.testing.assert_allclose(triangle_areas(v, f), [0.5, 4.5])
     pts, _ = sample_surface(v, f, 20000, np.random.default_rng(1))
@@ -56,17 +63,17 @@ def test_vertex_colour_interpolation():
     np.testing.assert_allclose(col, np.tile([1, 0, 0], (50, 1)))
     c2 = np.array([[0, 0, 0], [255, 0, 0], [0, 0, 0]], np.uint8)
     pts, col = sample_surface(v, f, 50, np.random.default_rng(0), vertex_colors=c2)
-    np.testing.assert_allclose(col[:, 0], pts[:, 0], atol=1e-6)      # red = barycentric weight
+    np.testing.assert_allclose(col[:, 0], pts[:, 0], atol=1e-6)  # red = barycentric weight
 
 
 def test_texture_lookup_on_a_quad():
     v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.0]])
     f = np.array([[0, 1, 2], [0, 2, 3]])
-    uv = v[:, :2].copy()                                             # u = x, v = y
+    uv = v[:, :2].copy()  # u = x, v = y
     tex = np.zeros((4, 4, 3), np.uint8)
-    tex[:2, :2] = (255, 0, 0)      # top-left: red   (v high, u low)
-    tex[:2, 2:] = (0, 255, 0)      # top-right: green
-    tex[2:] = (0, 0, 255)          # bottom: blue    (v low)
+    tex[:2, :2] = (255, 0, 0)  # top-left: red   (v high, u low)
+    tex[:2, 2:] = (0, 255, 0)  # top-right: green
+    tex[2:] = (0, 0, 255)  # bottom: blue    (v low)
     pts, col = sample_surface(v, f, 4000, np.random.default_rng(3), uv=uv, texture=tex)
     x, y = pts[:, 0], pts[:, 1]
     np.testing.assert_allclose(col[(y > 0.75) & (x < 0.25)], [[1, 0, 0]] * int(np.sum((y > 0.75) & (x < 0.25))))
@@ -96,9 +103,9 @@ def test_diameter_and_bbox():
     v, _ = unit_cube()
     assert mesh_diameter(v) == pytest.approx(np.sqrt(3), abs=1e-12)
     square = np.array([[x, y, 0.0] for x in np.linspace(0, 1, 7) for y in np.linspace(0, 1, 7)])
-    assert mesh_diameter(square) == pytest.approx(np.sqrt(2), abs=1e-12)          # coplanar
+    assert mesh_diameter(square) == pytest.approx(np.sqrt(2), abs=1e-12)  # coplanar
     line = np.outer(np.linspace(-1, 2, 20), [1.0, 2.0, 2.0])
-    assert mesh_diameter(line) == pytest.approx(9.0, abs=1e-12)                   # collinear
+    assert mesh_diameter(line) == pytest.approx(9.0, abs=1e-12)  # collinear
     pts = np.random.default_rng(0).normal(size=(500, 3))
     brute = np.max(np.linalg.norm(pts[:, None] - pts[None], axis=2))
     assert mesh_diameter(pts) == pytest.approx(brute, abs=1e-12)

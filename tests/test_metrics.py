@@ -181,10 +181,10 @@ def test_mspd_known_shift():
 def test_recalls_known():
     assert M.mssd_recall([0.0, np.inf], 1.0) == 50.0
     assert M.mssd_recall([0.12], [1.0]) == 80.0  # below 0.15 ... 0.50
-    assert M.mssd_recall([0.1], [1.0]) == 80.0   # strict '<': 0.10 does not count
+    assert M.mssd_recall([0.1], [1.0]) == 80.0  # strict '<': 0.10 does not count
     assert M.mssd_recall([0.012, 0.0], [0.1, 0.1]) == 90.0  # (8 + 10) / 20
-    assert M.mspd_recall([12.0], 640) == 80.0     # below 15 ... 50 px
-    assert M.mspd_recall([12.0], 1280) == 90.0    # thresholds 10 ... 100 px
+    assert M.mspd_recall([12.0], 640) == 80.0  # below 15 ... 50 px
+    assert M.mspd_recall([12.0], 1280) == 90.0  # thresholds 10 ... 100 px
     assert M.mspd_recall([12.0, 60.0], [640, 1280]) == 60.0  # (8 + 4) / 20
 
 
@@ -194,18 +194,12 @@ def test_recalls_known():
 def _records():
     r = M.PoseErrorRecord
     return [
-        r(obj_id=1, adds_m=0.0, add_m=0.005, symmetric=False, diameter_m=0.1, re_deg=10.0,
-          te_m=0.001, mssd_m=0.012),
-        r(obj_id=1, adds_m=0.03, add_m=0.2, symmetric=False, diameter_m=0.1, re_deg=30.0,
-          te_m=0.003, mssd_m=0.0),
-        dict(obj_id=2, adds_m=0.001, add_m=1.0, symmetric=True, diameter_m=0.2, re_deg=1.0,
-             te_m=0.01, visib_fract=0.9),
-        dict(obj_id=2, adds_m=0.002, add_m=1.0, symmetric=True, diameter_m=0.2, re_deg=2.0,
-             te_m=0.02),
-        dict(obj_id=2, adds_m=0.5, add_m=1.0, symmetric=True, diameter_m=0.2, re_deg=90.0,
-             te_m=0.03),
-        dict(obj_id=3, adds_m=0.0, add_m=0.0, symmetric=False, diameter_m=0.1, re_deg=0.0,
-             te_m=0.0, visib_fract=0.05),
+        r(obj_id=1, adds_m=0.0, add_m=0.005, symmetric=False, diameter_m=0.1, re_deg=10.0, te_m=0.001, mssd_m=0.012),
+        r(obj_id=1, adds_m=0.03, add_m=0.2, symmetric=False, diameter_m=0.1, re_deg=30.0, te_m=0.003, mssd_m=0.0),
+        dict(obj_id=2, adds_m=0.001, add_m=1.0, symmetric=True, diameter_m=0.2, re_deg=1.0, te_m=0.01, visib_fract=0.9),
+        dict(obj_id=2, adds_m=0.002, add_m=1.0, symmetric=True, diameter_m=0.2, re_deg=2.0, te_m=0.02),
+        dict(obj_id=2, adds_m=0.5, add_m=1.0, symmetric=True, diameter_m=0.2, re_deg=90.0, te_m=0.03),
+        dict(obj_id=3, adds_m=0.0, add_m=0.0, symmetric=False, diameter_m=0.1, re_deg=0.0, te_m=0.0, visib_fract=0.05),
     ]
 
 
@@ -213,10 +207,24 @@ def test_summarize_counts_and_means():
     table = M.summarize(_records(), min_visib_fract=0.1)
     assert [r["obj_id"] for r in table.rows] == [1, 2] and [r["n"] for r in table.rows] == [2, 3]
     o1, o2 = table.rows
-    expect1 = dict(adds_auc=85.0, adds_lt_2cm=50.0, add_s_lt_0_1d=50.0, re_mean_deg=20.0,
-                   re_median_deg=20.0, te_mean_mm=2.0, mssd_recall=90.0)
-    expect2 = dict(adds_auc=(99 + 98) / 3, adds_lt_2cm=200 / 3, add_s_lt_0_1d=200 / 3,
-                   re_mean_deg=31.0, re_median_deg=2.0, te_mean_mm=20.0, mssd_recall=None)
+    expect1 = dict(
+        adds_auc=85.0,
+        adds_lt_2cm=50.0,
+        add_s_lt_0_1d=50.0,
+        re_mean_deg=20.0,
+        re_median_deg=20.0,
+        te_mean_mm=2.0,
+        mssd_recall=90.0,
+    )
+    expect2 = dict(
+        adds_auc=(99 + 98) / 3,
+        adds_lt_2cm=200 / 3,
+        add_s_lt_0_1d=200 / 3,
+        re_mean_deg=31.0,
+        re_median_deg=2.0,
+        te_mean_mm=20.0,
+        mssd_recall=None,
+    )
     for row, expect in ((o1, expect1), (o2, expect2)):
         for k, v in expect.items():
             assert row[k] == v if v is None else abs(row[k] - v) < 1e-9, (row["obj_id"], k)
@@ -232,8 +240,14 @@ def test_format_markdown_has_units():
     md = M.format_markdown(M.summarize(_records()))
     lines = md.splitlines()
     assert len(lines) == 2 + 3 + 1
-    for unit in ["ADD-S AUC (%, 0-10 cm)", "ADD-S < 2 cm (%)", "ADD(-S) < 0.1 d (%)",
-                 "(deg)", "TE mean (mm)", "MSSD recall (%)"]:
+    for unit in [
+        "ADD-S AUC (%, 0-10 cm)",
+        "ADD-S < 2 cm (%)",
+        "ADD(-S) < 0.1 d (%)",
+        "(deg)",
+        "TE mean (mm)",
+        "MSSD recall (%)",
+    ]:
         assert unit in lines[0]
     assert lines[-1].startswith("| mean over objects | 6 |")
     assert all(line.count("|") == lines[0].count("|") for line in lines)
@@ -243,23 +257,23 @@ def test_format_markdown_has_units():
 
 
 def test_bad_shapes_raise(cloud):
-    I, t = np.eye(3), np.zeros(3)
+    eye3, t = np.eye(3), np.zeros(3)
     with pytest.raises(ValueError, match=r"got shape \(3, 4\)"):
-        M.add_m(np.zeros((3, 4)), t, I, t, cloud)
+        M.add_m(np.zeros((3, 4)), t, eye3, t, cloud)
     with pytest.raises(ValueError, match=r"got shape \(4,\)"):
-        M.adds_m(I, np.zeros(4), I, t, cloud)
+        M.adds_m(eye3, np.zeros(4), eye3, t, cloud)
     with pytest.raises(ValueError, match=r"got shape \(10, 2\)"):
-        M.add_m(I, t, I, t, np.zeros((10, 2)))
+        M.add_m(eye3, t, eye3, t, np.zeros((10, 2)))
     with pytest.raises(ValueError, match=r"got shape \(2, 2\)"):
         M.auc_adds(np.zeros((2, 2)))
     with pytest.raises(ValueError, match=r"got shape \(0, 3\)"):
         M.chamfer_distance_m(np.zeros((0, 3)), cloud)
     with pytest.raises(ValueError, match=r"got shape \(2, 3\)"):
-        M.mssd_m(I, t, I, t, cloud, np.zeros((2, 3)))
+        M.mssd_m(eye3, t, eye3, t, cloud, np.zeros((2, 3)))
     with pytest.raises(ValueError, match=r"got shape \(1, 3\)"):
-        M.mssd_m(I, t, I, t, cloud, np.stack([I, I]), np.zeros((1, 3)))
+        M.mssd_m(eye3, t, eye3, t, cloud, np.stack([eye3, eye3]), np.zeros((1, 3)))
     with pytest.raises(ValueError, match=r"got shape \(2, 2\)"):
-        M.mspd_px(I, t, I, t, cloud, np.eye(2))
+        M.mspd_px(eye3, t, eye3, t, cloud, np.eye(2))
     with pytest.raises(ValueError, match=r"got shape \(3,\)"):
         M.mssd_recall([0.1, 0.2], [0.1, 0.2, 0.3])
     with pytest.raises(ValueError, match="NaN"):

@@ -6,18 +6,42 @@ from pathlib import Path
 import pytest
 import torch
 
-from dclpose.model.checkpoint import (FORMAT_VERSION, load_checkpoint, load_model_checkpoint, model_from_checkpoint,
-                                      save_checkpoint, train_config)
+from dclpose.model.checkpoint import (
+    FORMAT_VERSION,
+    load_checkpoint,
+    load_model_checkpoint,
+    model_from_checkpoint,
+    save_checkpoint,
+    train_config,
+)
 from dclpose.model.config import DCLConfig, TrainConfig
 from dclpose.model.network import DCLNet
 
 ROOT = Path(__file__).resolve().parents[1]
 
 # the argparse namespace a format-1 checkpoint kept as "args" (before --augment / --val-masks existed)
-OLD_ARGS = {"data": "data/demo", "train_split": "train", "val_split": "val", "val_samples": 400, "preset": "tiny",
-            "set": ["grid=8"], "out": "runs/old", "resume": False, "batch_size": 8, "lr": 0.0005, "epochs": 50.0,
-            "max_minutes": 95.0, "max_steps": 9000, "bf16": True, "threads": None, "log_every": 20,
-            "val_every": 1000, "seed": 0, "no_augment": False, "init": None}
+OLD_ARGS = {
+    "data": "data/demo",
+    "train_split": "train",
+    "val_split": "val",
+    "val_samples": 400,
+    "preset": "tiny",
+    "set": ["grid=8"],
+    "out": "runs/old",
+    "resume": False,
+    "batch_size": 8,
+    "lr": 0.0005,
+    "epochs": 50.0,
+    "max_minutes": 95.0,
+    "max_steps": 9000,
+    "bf16": True,
+    "threads": None,
+    "log_every": 20,
+    "val_every": 1000,
+    "seed": 0,
+    "no_augment": False,
+    "init": None,
+}
 
 
 def inputs(n=64, seed=1):
@@ -39,8 +63,14 @@ def test_round_trip_keeps_weights_configs_schedule_and_optimizer(tmp_path):
             super().__init__()
             self.module = module
 
-    path = save_checkpoint(tmp_path / "a.pt", Wrapped(net), cfg, train=train, optimizer=opt,
-                           schedule={"step": 3, "samples": 12, "best": -1.0, "elapsed_s": 1.5, "world_size": 1})
+    path = save_checkpoint(
+        tmp_path / "a.pt",
+        Wrapped(net),
+        cfg,
+        train=train,
+        optimizer=opt,
+        schedule={"step": 3, "samples": 12, "best": -1.0, "elapsed_s": 1.5, "world_size": 1},
+    )
     assert path == tmp_path / "a.pt" and sorted(p.name for p in tmp_path.iterdir()) == ["a.pt"]  # no temp file left
     ckpt = load_checkpoint(path)
     assert ckpt["format"] == FORMAT_VERSION == 2
@@ -64,15 +94,27 @@ def test_format_1_checkpoints_still_load(tmp_path):
     torch.manual_seed(0)
     cfg = DCLConfig.tiny()
     net = DCLNet(cfg)
-    old = {"config": cfg.to_dict(), "model": net.state_dict(), "optimizer": torch.optim.Adam(net.parameters()).state_dict(),
-           "schedule": {"step": 7, "samples": 56, "best": 12.5, "elapsed_s": 60.0}, "args": OLD_ARGS}
+    old = {
+        "config": cfg.to_dict(),
+        "model": net.state_dict(),
+        "optimizer": torch.optim.Adam(net.parameters()).state_dict(),
+        "schedule": {"step": 7, "samples": 56, "best": 12.5, "elapsed_s": 60.0},
+        "args": OLD_ARGS,
+    }
     torch.save(old, tmp_path / "old.pt")
     back, cfg_back, ckpt = load_model_checkpoint(tmp_path / "old.pt")
     assert ckpt["format"] == 1 and cfg_back == cfg and ckpt["args"] == OLD_ARGS
     assert all(torch.equal(v, net.state_dict()[k]) for k, v in back.state_dict().items())
     train = train_config(ckpt)
-    assert (train.data, train.preset, train.overrides, train.batch_size, train.lr, train.max_steps, train.bf16) == \
-        ("data/demo", "tiny", ("grid=8",), 8, 0.0005, 9000, True)
+    assert (train.data, train.preset, train.overrides, train.batch_size, train.lr, train.max_steps, train.bf16) == (
+        "data/demo",
+        "tiny",
+        ("grid=8",),
+        8,
+        0.0005,
+        9000,
+        True,
+    )
     # options those runs did not have take the values they trained with
     assert train.augment == "classic" and train.val_masks == "exact" and train.warmup_steps == 200
     assert TrainConfig.from_legacy_args({**OLD_ARGS, "no_augment": True}).augment == "none"
@@ -95,8 +137,14 @@ def test_the_committed_demo_model_loads():
     assert {p.dtype for p in net.parameters()} == {torch.float32}
     assert ckpt["schedule"]["step"] == 6273
     train = train_config(ckpt)
-    assert (train.preset, train.lr, train.bf16, train.augment, train.val_masks, train.train_split) == \
-        ("demo", 0.0005, True, "realistic", "segmenter", "train,train_cam")
+    assert (train.preset, train.lr, train.bf16, train.augment, train.val_masks, train.train_split) == (
+        "demo",
+        0.0005,
+        True,
+        "realistic",
+        "segmenter",
+        "train,train_cam",
+    )
 
 
 def test_not_a_checkpoint_and_newer_formats_are_refused(tmp_path):
@@ -127,8 +175,13 @@ def test_resume_keeps_the_run_and_changes_only_what_may_change(tmp_path):
     assert run.resume_with(same) == run
     # the schedule, the training splits and the validation cadence may change
     more = run.resume_with({"max_steps": 300, "train_split": "train,train_cam", "val_every": 20, "val_samples": 9})
-    assert (more.max_steps, more.train_split, more.val_every, more.val_samples, more.lr) == \
-        (300, "train,train_cam", 20, 9, 5e-4)
+    assert (more.max_steps, more.train_split, more.val_every, more.val_samples, more.lr) == (
+        300,
+        "train,train_cam",
+        20,
+        9,
+        5e-4,
+    )
     # a schedule given in epochs alone replaces the run's step count
     by_epochs = run.resume_with({"epochs": 80})
     assert by_epochs.epochs == 80.0 and by_epochs.max_steps is None

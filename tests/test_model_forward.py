@@ -1,4 +1,5 @@
 """DCLNet smoke and contract tests on the tiny config (batch 2, 64 points), plus one overfit run."""
+
 import json
 import math
 
@@ -165,7 +166,7 @@ def test_voxelize_mean_matches_numpy():
                 sel = (ijk[b] == (i, j, k)).all(1)
                 ref[b, c, i, j, k] = feats[b, sel, c].numpy().mean()
     np.testing.assert_allclose(vox, ref, atol=1e-6)
-    assert voxel_index(pts, G, h).max() < G ** 3
+    assert voxel_index(pts, G, h).max() < G**3
 
 
 @pytest.mark.parametrize("stride", [1, 2, 4])

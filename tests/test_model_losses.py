@@ -1,4 +1,5 @@
 """model.losses and model.geometry against numpy / scipy references (float64 throughout)."""
+
 import math
 
 import numpy as np
@@ -6,13 +7,17 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from dclpose.model.config import DCLConfig
-from dclpose.model.geometry import (
-    geodesic_angle, inverse_transform_points, matrix_to_rotation_6d, rotation_6d_to_matrix, transform_points,
-)
-from dclpose.model.losses import dcl_loss
 from dclpose.core import rotations as np_rot
 from dclpose.core.metrics import add_m, adds_m
+from dclpose.model.config import DCLConfig
+from dclpose.model.geometry import (
+    geodesic_angle,
+    inverse_transform_points,
+    matrix_to_rotation_6d,
+    rotation_6d_to_matrix,
+    transform_points,
+)
+from dclpose.model.losses import dcl_loss
 
 CFG = DCLConfig.tiny()
 TOL = dict(atol=1e-9, rtol=0)  # float64 references
@@ -34,8 +39,10 @@ def rot_z(angle):
 def ring_model(n_theta=16):
     """Points on three rings about z at angles 2 pi j / n_theta: exactly invariant under those turns."""
     th = 2 * np.pi * np.arange(n_theta) / n_theta
-    rings = [np.stack([r * np.cos(th), r * np.sin(th), np.full_like(th, z)], 1)
-             for r, z in ((0.3, -0.2), (0.2, 0.0), (0.35, 0.25))]
+    rings = [
+        np.stack([r * np.cos(th), r * np.sin(th), np.full_like(th, z)], 1)
+        for r, z in ((0.3, -0.2), (0.2, 0.0), (0.35, 0.25))
+    ]
     return torch.from_numpy(np.concatenate(rings))
 
 
@@ -47,9 +54,12 @@ def np_add(R, t, R_gt, t_gt, points, b=None):
 
 def make_out(R, t, p_xo=None, p_yc=None, logit_obs=None, logit_model=None, R_more=(), t_more=()):
     return {
-        "R_iters": torch.stack([R, *R_more], 1), "t_iters": torch.stack([t, *t_more], 1),
-        "points_obs_in_object": p_xo, "points_model_in_camera": p_yc,
-        "conf_obs_logit": logit_obs, "conf_model_logit": logit_model,
+        "R_iters": torch.stack([R, *R_more], 1),
+        "t_iters": torch.stack([t, *t_more], 1),
+        "points_obs_in_object": p_xo,
+        "points_model_in_camera": p_yc,
+        "conf_obs_logit": logit_obs,
+        "conf_model_logit": logit_model,
     }
 
 
@@ -106,8 +116,9 @@ def test_pose_loss_is_add_and_metres_reporting():
     L = dcl_loss(make_out(P["R"], P["t"]), P["po"], P["pm"], P["R_gt"], P["t_gt"], CFG, scale_m=scale_m)
     add = [np_add(P["R"], P["t"], P["R_gt"], P["t_gt"], P["pm"], b) for b in range(2)]
     np.testing.assert_allclose(float(L["pose"]), np.mean(add), **TOL)
-    add_metres = [np_add(P["R"], s * P["t"], P["R_gt"], s * P["t_gt"], s * P["pm"], b)
-                  for b, s in enumerate(scale_m.tolist())]
+    add_metres = [
+        np_add(P["R"], s * P["t"], P["R_gt"], s * P["t_gt"], s * P["pm"], b) for b, s in enumerate(scale_m.tolist())
+    ]
     np.testing.assert_allclose(float(L["pose_m"]), np.mean(add_metres), **TOL)
     np.testing.assert_allclose(float(L["loss"]), CFG.w_pose * np.mean(add), **TOL)  # no FDA outputs here
 
@@ -118,12 +129,22 @@ def test_reconstruction_and_confidence_terms_match_the_paper():
     L = dcl_loss(out, P["po"], P["pm"], P["R_gt"], P["t_gt"], CFG)
     n = {k: v.numpy() for k, v in P.items()}
     R_gt, t_gt, R, t = n["R_gt"], n["t_gt"][:, None], n["R"], n["t"][:, None]
-    to_obj = lambda X, R_, t_: np.einsum("bnj,bji->bni", X - t_, R_)  # R^T (x - t) for row vectors
-    to_cam = lambda Y, R_, t_: np.einsum("bij,bnj->bni", R_, Y) + t_
+
+    def to_obj(X, R_, t_):  # R^T (x - t) for row vectors
+        return np.einsum("bnj,bji->bni", X - t_, R_)
+
+    def to_cam(Y, R_, t_):
+        return np.einsum("bij,bnj->bni", R_, Y) + t_
+
     p2p = np.linalg.norm(n["p_xo"] - to_obj(n["po"], R_gt, t_gt), axis=-1).mean()
     c2c = np.linalg.norm(n["p_yc"] - to_cam(n["pm"], R_gt, t_gt), axis=-1).mean()
-    d = np.concatenate([np.linalg.norm(n["p_xo"] - to_obj(n["po"], R, t), axis=-1),
-                        np.linalg.norm(n["p_yc"] - to_cam(n["pm"], R, t), axis=-1)], axis=1)
+    d = np.concatenate(
+        [
+            np.linalg.norm(n["p_xo"] - to_obj(n["po"], R, t), axis=-1),
+            np.linalg.norm(n["p_yc"] - to_cam(n["pm"], R, t), axis=-1),
+        ],
+        axis=1,
+    )
     s = 1 / (1 + np.exp(-np.concatenate([n["lo"], n["lm"]], axis=1)))
     conf = (d * s - CFG.conf_w * np.log(s)).mean()
     pose = np.linalg.norm(to_cam(n["pm"], R, t) - to_cam(n["pm"], R_gt, t_gt), axis=-1).mean()
@@ -160,8 +181,10 @@ def test_symmetric_pose_loss_is_adds():
     sym = torch.tensor([True, False])
     L = dcl_loss(make_out(P["R"], P["t"]), P["po"], P["pm"], P["R_gt"], P["t_gt"], CFG, sym_continuous=sym)
     n = {k: v.numpy() for k, v in P.items()}
-    ref = [adds_m(n["R"][0], n["t"][0], n["R_gt"][0], n["t_gt"][0], n["pm"][0]),
-           add_m(n["R"][1], n["t"][1], n["R_gt"][1], n["t_gt"][1], n["pm"][1])]
+    ref = [
+        adds_m(n["R"][0], n["t"][0], n["R_gt"][0], n["t_gt"][0], n["pm"][0]),
+        add_m(n["R"][1], n["t"][1], n["R_gt"][1], n["t_gt"][1], n["pm"][1]),
+    ]
     np.testing.assert_allclose(float(L["pose"]), np.mean(ref), **TOL)
 
 

@@ -1,4 +1,5 @@
 """Weighted Kabsch (the least-squares ablation head)."""
+
 import pytest
 import torch
 from scipy.spatial.transform import Rotation

@@ -46,7 +46,7 @@ def test_lateral_jitter_moves_edges_by_about_sigma_and_keeps_flat_regions():
     depth = np.full((400, 100), 0.6)
     depth[:, 50:] = 0.9  # a vertical step edge between columns 49 and 50
     out = lateral_jitter(depth, sigma, rng)
-    wrong = (out != depth)
+    wrong = out != depth
     assert not wrong[:, :40].any() and not wrong[:, 60:].any()  # > 6 sigma from the edge: untouched
     # a pixel reads the other side when its x offset crosses the edge: E|rint(N(0, sigma))| per row
     per_row = wrong.sum(axis=1).mean()
@@ -65,8 +65,8 @@ def test_quantisation_steps_grow_with_z_squared():
     levels = np.unique(out)
     gaps = np.diff(levels)
     mid = (levels[1:] + levels[:-1]) / 2
-    np.testing.assert_allclose(gaps, step * mid ** 2, rtol=0.01)
-    assert np.abs(out - z[0]).max() <= 0.5 * step * 1.6 ** 2 * 1.01  # never off by more than half a step
+    np.testing.assert_allclose(gaps, step * mid**2, rtol=0.01)
+    assert np.abs(out - z[0]).max() <= 0.5 * step * 1.6**2 * 1.01  # never off by more than half a step
     near, far = gaps[mid < 0.6].mean(), gaps[mid > 1.4].mean()
     assert far / near > (1.4 / 0.6) ** 2 * 0.95
 

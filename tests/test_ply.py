@@ -10,8 +10,22 @@ from dclpose.core.ply import read_ply, write_ply
 
 def _cube():
     v = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], np.float64) * 0.5
-    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    f = np.array(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+        ]
+    )
     return v, f
 
 
@@ -81,16 +95,24 @@ end_header
     np.testing.assert_array_equal(m.vertices[:, 0], [0, 1, 1, 0, 0.5, 2])
     np.testing.assert_array_equal(m.vertices[:, 2], [0, 0, 0, 0, 1, 2])
     np.testing.assert_array_equal(m.colors[:, 0], [10, 11, 12, 13, 14, 15])
-    np.testing.assert_array_equal(m.faces, [[0, 1, 2], [0, 2, 3], [0, 1, 4],
-                                            [0, 1, 2], [0, 2, 3], [0, 3, 5]])
+    np.testing.assert_array_equal(m.faces, [[0, 1, 2], [0, 2, 3], [0, 1, 4], [0, 1, 2], [0, 2, 3], [0, 3, 5]])
     assert m.normals is None and m.uv is None and m.texture_file is None
 
 
 def _binary_ply(bo: str, faces, extra_element: bool) -> bytes:
     fmt = {"<": "binary_little_endian", ">": "binary_big_endian"}[bo]
-    head = ["ply", f"format {fmt} 1.0", "comment TextureFile sub/t.png", "element vertex 5",
-            "property double x", "property float s", "property float y", "property float t",
-            "property int8 tag", "property float64 z"]
+    head = [
+        "ply",
+        f"format {fmt} 1.0",
+        "comment TextureFile sub/t.png",
+        "element vertex 5",
+        "property double x",
+        "property float s",
+        "property float y",
+        "property float t",
+        "property int8 tag",
+        "property float64 z",
+    ]
     body = b""
     verts = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0.5, 0.5, 1)]
     for i, (x, y, z) in enumerate(verts):
@@ -112,7 +134,7 @@ def test_binary_mixed_polygons_endianness_unknown_element(tmp_path, bo):
     m = read_ply(p)
     np.testing.assert_array_equal(m.vertices[4], [0.5, 0.5, 1])
     np.testing.assert_array_equal(m.faces, [[0, 1, 2], [0, 2, 3], [0, 1, 4], [1, 2, 4]])
-    np.testing.assert_allclose(m.uv[:, 0], m.vertices[:, 0] * 0.5)           # s/t names
+    np.testing.assert_allclose(m.uv[:, 0], m.vertices[:, 0] * 0.5)  # s/t names
     np.testing.assert_allclose(m.uv[:, 1], m.vertices[:, 1] * 0.25)
     assert m.texture_file == str((tmp_path / "sub" / "t.png").resolve())
 
@@ -137,23 +159,28 @@ def test_large_binary_file_loads(tmp_path):
 
 def test_point_cloud_without_faces(tmp_path):
     p = tmp_path / "pc.ply"
-    p.write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
-                 "property float z\nend_header\n1 2 3\n4 5 6\n")
+    p.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n1 2 3\n4 5 6\n"
+    )
     m = read_ply(p)
     assert m.vertices.shape == (2, 3) and m.faces.shape == (0, 3)
 
 
-@pytest.mark.parametrize("content", [
-    b"not a ply\n",
-    b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\n",                 # no end_header
-    b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-    b"property float z\nend_header\n" + b"\0" * 20,                                  # truncated
-    b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n"
-    b"element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n3 0 1 2\n",
-    b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n"
-    b"end_header\n0 zero 0\n",
-    b"ply\nformat ascii 1.0\nelement vertex 1\nproperty quux x\nend_header\n0\n",
-])
+@pytest.mark.parametrize(
+    "content",
+    [
+        b"not a ply\n",
+        b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\n",  # no end_header
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        b"property float z\nend_header\n" + b"\0" * 20,  # truncated
+        b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n"
+        b"element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n3 0 1 2\n",
+        b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n"
+        b"end_header\n0 zero 0\n",
+        b"ply\nformat ascii 1.0\nelement vertex 1\nproperty quux x\nend_header\n0\n",
+    ],
+)
 def test_malformed_files_raise_value_error_with_path(tmp_path, content):
     p = tmp_path / "broken.ply"
     p.write_bytes(content)
@@ -168,7 +195,9 @@ def test_missing_file(tmp_path):
 
 def test_float_colours_are_scaled(tmp_path):
     p = tmp_path / "c.ply"
-    p.write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
-                 "property float z\nproperty float red\nproperty float green\nproperty float blue\n"
-                 "end_header\n0 0 0 1.0 0.5 0\n")
+    p.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
+        "property float z\nproperty float red\nproperty float green\nproperty float blue\n"
+        "end_header\n0 0 0 1.0 0.5 0\n"
+    )
     assert read_ply(p).colors.tolist() == [[255, 128, 0]]

@@ -38,7 +38,7 @@ def test_outputs_are_the_network_inputs_with_the_normalisation_it_applied():
     np.testing.assert_allclose(obs.centre_m[2], 0.7, atol=1e-9)
     np.testing.assert_allclose(obs.points_cam_m[:, 2], 0.7, atol=1e-7)
     # a 48 px square at 0.7 m and f = 600 px spans 47/600*0.7 m between pixel centres
-    span_m = (obs.points_cam_m[:, 0].max() - obs.points_cam_m[:, 0].min())
+    span_m = obs.points_cam_m[:, 0].max() - obs.points_cam_m[:, 0].min()
     assert span_m <= 47 / 600 * 0.7 + 1e-9
 
 
@@ -53,8 +53,14 @@ def test_crop_offset_gives_the_same_points_as_the_full_image():
     rgb, depth, mask = crop(h=480, w=640)
     K_full = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
     full = run(rgb, depth, mask, K=K_full, n_points=48 * 48)
-    sub = run(rgb[30:100, 20:110], depth[30:100, 20:110], mask[30:100, 20:110], K=K_full,
-              crop_offset_xy=(20, 30), n_points=48 * 48)
+    sub = run(
+        rgb[30:100, 20:110],
+        depth[30:100, 20:110],
+        mask[30:100, 20:110],
+        K=K_full,
+        crop_offset_xy=(20, 30),
+        n_points=48 * 48,
+    )
     np.testing.assert_allclose(np.sort(full.points_cam_m, 0), np.sort(sub.points_cam_m, 0), atol=1e-9)
 
 

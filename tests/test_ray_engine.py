@@ -13,10 +13,10 @@ from collections import Counter
 
 import numpy as np
 import pytest
+from clients_support import N_FRAMES, ROOT, ServiceProcess, build_artefacts, quiet_env
 
 from dclpose.clients.batch import main as batch_main
 from dclpose.clients.journal import read_journal
-from clients_support import N_FRAMES, ROOT, ServiceProcess, build_artefacts, quiet_env
 from dclpose.core.bop.results import HEADER, read_results_csv
 
 pytestmark = pytest.mark.slow
@@ -34,16 +34,37 @@ def http_out(artefacts, tmp_path_factory):
     """The reference: the HTTP engine against a live service on 127.0.0.1 (stopped before Ray starts)."""
     out = tmp_path_factory.mktemp("http")
     with ServiceProcess(artefacts) as s:
-        assert batch_main(["--dataset", str(artefacts), "--split", "test", "--url", s.url, "--out", str(out),
-                           "--no-progress", "--concurrency", "2"]) == 0
+        assert (
+            batch_main(
+                [
+                    "--dataset",
+                    str(artefacts),
+                    "--split",
+                    "test",
+                    "--url",
+                    s.url,
+                    "--out",
+                    str(out),
+                    "--no-progress",
+                    "--concurrency",
+                    "2",
+                ]
+            )
+            == 0
+        )
     return out
 
 
 @pytest.fixture(scope="module")
 def ray_address():
     ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
-    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=96 * 1024 * 1024,
-             logging_level="WARNING", runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        object_store_memory=96 * 1024 * 1024,
+        logging_level="WARNING",
+        runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}},
+    )
     try:
         yield ray.get_runtime_context().gcs_address
     finally:
@@ -52,10 +73,34 @@ def ray_address():
 
 def ray_batch(artefacts, address, out, *extra) -> dict:
     """Runs the Ray engine in a subprocess joined to the module's instance; returns its summary."""
-    cmd = ["nice", "-n", "10", sys.executable, "-m", "dclpose.clients.batch", "--dataset", str(artefacts), "--split", "test",
-           "--engine", "ray", "--model-dir", str(artefacts / "art"), "--ray-address", address, "--ray-workers", "2",
-           "--ray-batch-size", "2", "--out", str(out), "--no-progress", "--summary-json", str(out / "summary.json"),
-           *extra]
+    cmd = [
+        "nice",
+        "-n",
+        "10",
+        sys.executable,
+        "-m",
+        "dclpose.clients.batch",
+        "--dataset",
+        str(artefacts),
+        "--split",
+        "test",
+        "--engine",
+        "ray",
+        "--model-dir",
+        str(artefacts / "art"),
+        "--ray-address",
+        address,
+        "--ray-workers",
+        "2",
+        "--ray-batch-size",
+        "2",
+        "--out",
+        str(out),
+        "--no-progress",
+        "--summary-json",
+        str(out / "summary.json"),
+        *extra,
+    ]
     (out / "summary.json").unlink(missing_ok=True)
     p = subprocess.run(cmd, cwd=ROOT, env=quiet_env(), capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
     assert p.returncode == 0, p.stdout + p.stderr
@@ -69,8 +114,13 @@ def test_ray_engine_matches_http_and_resumes(artefacts, http_out, ray_address, t
     first = ray_batch(artefacts, ray_address, out, "--limit", "3")
     assert first["images"]["estimated"] == 3 and first["notes"]["ray workers"] == 2
     second = ray_batch(artefacts, ray_address, out)
-    assert second["images"] == {"planned": N_FRAMES, "skipped_already_done": 3, "estimated": N_FRAMES - 3,
-                                "failed_permanent": 0, "failed_transient": 0}
+    assert second["images"] == {
+        "planned": N_FRAMES,
+        "skipped_already_done": 3,
+        "estimated": N_FRAMES - 3,
+        "failed_permanent": 0,
+        "failed_transient": 0,
+    }
     # a third finds everything done: Ray is not even started, the files are unchanged
     before = (out / "results.csv").read_bytes(), (out / "results.jsonl").read_bytes()
     third = ray_batch(artefacts, ray_address, out)
@@ -136,10 +186,25 @@ NO_RAY = textwrap.dedent("""
 
 
 def test_ray_engine_without_ray_or_model_dir_is_a_usage_error(artefacts, tmp_path):
-    base = ["--dataset", str(artefacts), "--split", "test", "--out", str(tmp_path / "o"), "--no-progress",
-            "--engine", "ray"]
-    p = subprocess.run([sys.executable, "-c", NO_RAY, *base, "--model-dir", str(artefacts / "art")], cwd=ROOT,
-                       env=quiet_env(), capture_output=True, text=True, timeout=120)
+    base = [
+        "--dataset",
+        str(artefacts),
+        "--split",
+        "test",
+        "--out",
+        str(tmp_path / "o"),
+        "--no-progress",
+        "--engine",
+        "ray",
+    ]
+    p = subprocess.run(
+        [sys.executable, "-c", NO_RAY, *base, "--model-dir", str(artefacts / "art")],
+        cwd=ROOT,
+        env=quiet_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 2 and "pip install 'dclpose[ray]'" in p.stderr, p.stdout + p.stderr
     assert not (tmp_path / "o").exists()  # refused before any output was opened
     assert batch_main(base) == 2  # no --model-dir

@@ -7,10 +7,10 @@ from dclpose.core import rotations as rot
 
 # One tolerance table for the whole file.
 TOL = {
-    "exact": 1e-12,      # closed-form known values
+    "exact": 1e-12,  # closed-form known values
     "round_trip": 1e-9,  # float64 conversions there and back
-    "ortho": 1e-12,      # R R^T = I, det = +1
-    "angle_deg": 1e-6,   # geodesic angles of known pairs (arccos loses precision near 0/180)
+    "ortho": 1e-12,  # R R^T = I, det = +1
+    "angle_deg": 1e-6,  # geodesic angles of known pairs (arccos loses precision near 0/180)
     "uniform_mean": 0.02,  # |mean of R entries| over 20000 uniform rotations
 }
 
@@ -104,8 +104,9 @@ def test_near_pi_and_near_zero_angles():
 
 def test_random_rotations_are_rotations(random_R):
     assert random_R.shape == (1000, 3, 3)
-    np.testing.assert_allclose(random_R @ np.swapaxes(random_R, -1, -2),
-                               np.broadcast_to(np.eye(3), random_R.shape), atol=TOL["ortho"])
+    np.testing.assert_allclose(
+        random_R @ np.swapaxes(random_R, -1, -2), np.broadcast_to(np.eye(3), random_R.shape), atol=TOL["ortho"]
+    )
     np.testing.assert_allclose(np.linalg.det(random_R), 1.0, atol=TOL["ortho"])
     assert rot.is_rotation_matrix(random_R).all()
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from clients_support import ThreadServer, wait_ready
 
 from dclpose.core.bop.scene import BopScene
 from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
@@ -25,14 +26,14 @@ from dclpose.service.main import create_app
 from dclpose.service.settings import Settings
 from dclpose.synth.cli import generate
 from dclpose.synth.scenes import SceneConfig
-from clients_support import ThreadServer, wait_ready
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "artifacts" / "demo"
 # Uncluttered frames of the demo's asymmetric objects (duck, teddy, mug, bunny), so the rotation
 # error needs no symmetry handling; 0.45-0.55 m as a tabletop robot camera.
-SCENE = replace(SceneConfig(), frames_per_scene=2, objects_per_scene=(3, 3), distractors_per_scene=(0, 0),
-                distance_m=(0.45, 0.55))
+SCENE = replace(
+    SceneConfig(), frames_per_scene=2, objects_per_scene=(3, 3), distractors_per_scene=(0, 0), distance_m=(0.45, 0.55)
+)
 OBJ_IDS = [1, 2, 3, 6]
 MIN_PX = 400
 
@@ -46,8 +47,7 @@ def rendered(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def demo_url(tmp_path_factory):
-    settings = Settings(model_dir=DEMO, onboard_dir=tmp_path_factory.mktemp("onboarded"), threads=1,
-                        log_format="text")
+    settings = Settings(model_dir=DEMO, onboard_dir=tmp_path_factory.mktemp("onboarded"), threads=1, log_format="text")
     with ThreadServer(create_app(settings)) as srv:
         wait_ready(srv.url, timeout_s=30)
         yield srv.url
@@ -64,11 +64,20 @@ def frame_files(scene: BopScene, im: int):
         targets.append({"object_id": gt.obj_id, "mask": name})
         files[name] = (f"{name}.png", encode_mask(m), "image/png")
         gts.append(gt)
-    request = {"K": cam.K.reshape(-1).tolist(), "depth_unit": "scaled", "depth_scale_mm": cam.depth_scale_mm,
-               "targets": targets, "options": {"t_unit": "mm"}}
-    files.update({"request": (None, json.dumps(request), "application/json"),
-                  "rgb": ("rgb.png", encode_rgb(scene.rgb(im)), "image/png"),
-                  "depth": ("depth.png", encode_depth(scene.depth_raw(im)), "image/png")})
+    request = {
+        "K": cam.K.reshape(-1).tolist(),
+        "depth_unit": "scaled",
+        "depth_scale_mm": cam.depth_scale_mm,
+        "targets": targets,
+        "options": {"t_unit": "mm"},
+    }
+    files.update(
+        {
+            "request": (None, json.dumps(request), "application/json"),
+            "rgb": ("rgb.png", encode_rgb(scene.rgb(im)), "image/png"),
+            "depth": ("depth.png", encode_depth(scene.depth_raw(im)), "image/png"),
+        }
+    )
     return files, gts
 
 
@@ -93,8 +102,10 @@ def test_demo_model_answers_rendered_frames_within_1cm_and_5deg(rendered, demo_u
                     trans_mm.append(float(np.linalg.norm(np.asarray(res["t"], float) - gt.t_m * 1000)))
     rot_deg, trans_mm = np.array(rot_deg), np.array(trans_mm)
     ok = (rot_deg < 5) & (trans_mm < 10)
-    summary = (f"{ok.sum()}/{ok.size} within 1 cm and 5 deg; median {np.median(rot_deg):.1f} deg, "
-               f"{np.median(trans_mm):.1f} mm; worst {rot_deg.max():.1f} deg, {trans_mm.max():.1f} mm")
+    summary = (
+        f"{ok.sum()}/{ok.size} within 1 cm and 5 deg; median {np.median(rot_deg):.1f} deg, "
+        f"{np.median(trans_mm):.1f} mm; worst {rot_deg.max():.1f} deg, {trans_mm.max():.1f} mm"
+    )
     print(summary)
     assert ok.size >= 12, "the render should give at least a dozen targets"
     assert np.median(trans_mm) < 5 and np.median(rot_deg) < 3, summary

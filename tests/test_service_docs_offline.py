@@ -14,9 +14,9 @@ import shutil
 import subprocess
 
 import pytest
+from clients_support import ThreadServer
 from fastapi.testclient import TestClient
 
-from clients_support import ThreadServer
 from dclpose.service.main import create_app
 from dclpose.service.settings import Settings
 
@@ -48,10 +48,13 @@ def test_docs_page_names_no_outside_url(client, page):
     assert urls and all(u.startswith("/") and not u.startswith("//") for u in urls), urls
 
 
-@pytest.mark.parametrize("page, wanted", [
-    ("/docs", {"swagger-ui-bundle.js", "swagger-ui.css", "favicon.png", "openapi.json"}),
-    ("/redoc", {"redoc.standalone.js", "favicon.png", "openapi.json"}),
-])
+@pytest.mark.parametrize(
+    "page, wanted",
+    [
+        ("/docs", {"swagger-ui-bundle.js", "swagger-ui.css", "favicon.png", "openapi.json"}),
+        ("/redoc", {"redoc.standalone.js", "favicon.png", "openapi.json"}),
+    ],
+)
 def test_every_asset_of_the_docs_is_served_here_without_a_key(client, page, wanted):
     urls = referenced_urls(client.get(page).text)
     assert {u.rsplit("/", 1)[-1] for u in urls} >= wanted, urls
@@ -85,11 +88,23 @@ CHROMIUM = next((shutil.which(n) for n in ("chromium", "chromium-browser", "goog
 def test_headless_chromium_renders_the_operations_offline(tmp_path):
     app = create_app(Settings(api_keys=[KEY]))  # no model: /docs needs none
     with ThreadServer(app) as srv:
-        cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--no-first-run",
-               "--disable-extensions", "--disable-background-networking", f"--user-data-dir={tmp_path / 'profile'}",
-               # any host but the service's is unresolvable: a CDN asset could not load even with internet
-               "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
-               "--window-size=1280,900", "--virtual-time-budget=8000", "--dump-dom", f"{srv.url}/docs"]
+        cmd = [
+            CHROMIUM,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-dev-shm-usage",
+            "--no-first-run",
+            "--disable-extensions",
+            "--disable-background-networking",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            # any host but the service's is unresolvable: a CDN asset could not load even with internet
+            "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
+            "--window-size=1280,900",
+            "--virtual-time-budget=8000",
+            "--dump-dom",
+            f"{srv.url}/docs",
+        ]
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     dom = done.stdout
     assert done.returncode == 0, done.stderr[-2000:]

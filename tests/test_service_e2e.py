@@ -11,24 +11,31 @@ import httpx
 import numpy as np
 import pytest
 import torch
+from clients_support import ThreadServer, wait_ready
 
+from dclpose.core.bop.scene import BopScene
+from dclpose.core.feature_cache import feature_path, read_features
+from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
+from dclpose.core.preprocess import preprocess_crop
 from dclpose.export.parity import rotation_error_deg  # chord-based: exact far below 0.01 deg
 from dclpose.export.pipeline import export_artifacts
 from dclpose.model.config import DCLConfig
 from dclpose.model.network import DCLNet
 from dclpose.model.train import load_model_checkpoint
-from dclpose.core.bop.scene import BopScene
-from dclpose.core.feature_cache import feature_path, read_features
-from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
-from dclpose.core.preprocess import preprocess_crop
 from dclpose.service.main import create_app
 from dclpose.service.settings import Settings
 from dclpose.synth.cli import generate
 from dclpose.synth.scenes import SceneConfig
-from clients_support import ThreadServer, wait_ready
 
-SCENE = replace(SceneConfig(), width=160, height=120, frames_per_scene=1, objects_per_scene=(3, 3),
-                distractors_per_scene=(0, 0), distance_m=(0.35, 0.45))
+SCENE = replace(
+    SceneConfig(),
+    width=160,
+    height=120,
+    frames_per_scene=1,
+    objects_per_scene=(3, 3),
+    distractors_per_scene=(0, 0),
+    distance_m=(0.35, 0.45),
+)
 OBJ_IDS = [1, 5, 7]
 MIN_PX = 60
 
@@ -41,16 +48,28 @@ def artefacts(tmp_path_factory):
     torch.manual_seed(0)
     cfg = DCLConfig.tiny()
     ckpt = root / "tiny.pt"
-    torch.save({"config": cfg.to_dict(), "model": DCLNet(cfg).state_dict(), "args": {"preset": "tiny"},
-                "schedule": {"step": 0}}, ckpt)
+    torch.save(
+        {
+            "config": cfg.to_dict(),
+            "model": DCLNet(cfg).state_dict(),
+            "args": {"preset": "tiny"},
+            "schedule": {"step": 0},
+        },
+        ckpt,
+    )
     export_artifacts(ckpt, root / "models", root / "art", parity_batches=(1,), threads=1)
     return root
 
 
 @pytest.fixture(scope="module")
 def server(artefacts):
-    settings = Settings(model_dir=artefacts / "art", models_dir=artefacts / "models",
-                        onboard_dir=artefacts / "onboarded", threads=1, log_format="text")
+    settings = Settings(
+        model_dir=artefacts / "art",
+        models_dir=artefacts / "models",
+        onboard_dir=artefacts / "onboarded",
+        threads=1,
+        log_format="text",
+    )
     with ThreadServer(create_app(settings)) as srv:
         wait_ready(srv.url, timeout_s=30)
         yield srv.url
@@ -71,11 +90,20 @@ def frame_request(root):
         masks[name] = m
         files[name] = (f"{name}.png", encode_mask(m), "image/png")
     assert len(targets) >= 2, "the rendered frame should show at least two objects"
-    request = {"K": cam.K.reshape(-1).tolist(), "depth_unit": "scaled", "depth_scale_mm": cam.depth_scale_mm,
-               "targets": targets, "options": {"t_unit": "mm", "seed": 7}}
-    files.update({"request": (None, json.dumps(request), "application/json"),
-                  "rgb": ("rgb.png", encode_rgb(rgb), "image/png"),
-                  "depth": ("depth.png", encode_depth(depth), "image/png")})
+    request = {
+        "K": cam.K.reshape(-1).tolist(),
+        "depth_unit": "scaled",
+        "depth_scale_mm": cam.depth_scale_mm,
+        "targets": targets,
+        "options": {"t_unit": "mm", "seed": 7},
+    }
+    files.update(
+        {
+            "request": (None, json.dumps(request), "application/json"),
+            "rgb": ("rgb.png", encode_rgb(rgb), "image/png"),
+            "depth": ("depth.png", encode_depth(depth), "image/png"),
+        }
+    )
     return files, (rgb, depth, cam, masks, targets)
 
 
@@ -84,8 +112,12 @@ def torch_pose(root, rgb, depth, cam, mask, obj_id, seed):
     net, cfg, _ = load_model_checkpoint(root / "tiny.pt")
     obj = read_features(feature_path(root / "art" / "features", obj_id))
     cloud = preprocess_crop(rgb, depth, cam.depth_scale_mm, mask, cam.K, obj.diameter_m, cfg.n_obs, seed=seed)
-    out = net(torch.from_numpy(cloud.points_norm[None]), torch.from_numpy(cloud.colors[None]),
-              torch.from_numpy(obj.points_norm[None]), torch.from_numpy(obj.colors[None]))
+    out = net(
+        torch.from_numpy(cloud.points_norm[None]),
+        torch.from_numpy(cloud.colors[None]),
+        torch.from_numpy(obj.points_norm[None]),
+        torch.from_numpy(obj.colors[None]),
+    )
     R = out["R"][0].double().numpy()
     t_m = cloud.centre_m + obj.diameter_m * out["t_norm"][0].double().numpy()
     return R, t_m, float(out["pose_confidence"][0])
@@ -119,6 +151,7 @@ def test_service_rebuilds_a_stale_cache_entry_at_start(artefacts, tmp_path, capl
     import shutil
 
     from fastapi.testclient import TestClient
+
     from dclpose.core.feature_cache import write_features
 
     art = tmp_path / "art"
@@ -205,12 +238,19 @@ def test_a_feature_file_rewritten_for_another_object_is_not_served(artefacts, tm
     import shutil
 
     from fastapi.testclient import TestClient
+
     from dclpose.core.feature_cache import write_features
 
     art = _copy_art(artefacts, tmp_path)
     five = read_features(feature_path(art / "features", 5))
-    forged = replace(read_features(feature_path(art / "features", 1)), obj_id=5, mesh_sha256=five.mesh_sha256,
-                     diameter_m=five.diameter_m, symmetric=five.symmetric, continuous=five.continuous)
+    forged = replace(
+        read_features(feature_path(art / "features", 1)),
+        obj_id=5,
+        mesh_sha256=five.mesh_sha256,
+        diameter_m=five.diameter_m,
+        symmetric=five.symmetric,
+        continuous=five.continuous,
+    )
     write_features(feature_path(art / "features", 5), forged)
     app = create_app(Settings(model_dir=art, threads=1, load_in_background=False))  # art/models: rebuilt
     with TestClient(app) as c:
@@ -247,12 +287,15 @@ def test_models_info_is_covered_by_the_manifest(artefacts, tmp_path, caplog):
     """A models_info.json edited after the export is not used (logged); a manifest from before the
     hash existed still loads, with a warning."""
     from fastapi.testclient import TestClient
+
     from dclpose.core.artifacts import sha256_file
 
     art = _copy_art(artefacts, tmp_path)
     raw = json.loads((art / "manifest.json").read_text())
-    assert raw["models_info"] == {"file": "models/models_info.json",
-                                  "sha256": sha256_file(art / "models" / "models_info.json")}
+    assert raw["models_info"] == {
+        "file": "models/models_info.json",
+        "sha256": sha256_file(art / "models" / "models_info.json"),
+    }
     info = json.loads((art / "models" / "models_info.json").read_text())
     info["5"]["diameter"] *= 2  # would otherwise rebuild object 5 at twice its size
     (art / "models" / "models_info.json").write_text(json.dumps(info))

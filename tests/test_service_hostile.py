@@ -3,23 +3,20 @@ problem+json 4xx, after which the service still answers. Fake network, as in the
 the slow-client tests run a real uvicorn on 127.0.0.1 with 1 s timeouts.
 """
 
-import base64
 import json
 import socket
 import time
 
 import httpx
-import numpy as np
 import pytest
-from fastapi.testclient import TestClient
-
 from clients_support import ThreadServer, wait_ready
-from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
+from fastapi.testclient import TestClient
+from test_service_routes import assert_problem, make_client
+from test_service_support import box_ply_bytes, fake_engine, json_body, multipart, spec
+
 from dclpose.service.deps import get_engine
 from dclpose.service.main import create_app
 from dclpose.service.settings import Settings
-from test_service_routes import assert_problem, make_client
-from test_service_support import box_ply_bytes, fake_engine, frame_arrays, json_body, multipart, spec
 
 DEEP = 100_000
 
@@ -43,9 +40,11 @@ def deep_json(n: int = DEEP) -> str:
 
 
 def ascii_ply(face_line: str, n_faces: str = "1") -> bytes:
-    return ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
-            f"element face {n_faces}\nproperty list uchar int vertex_indices\nend_header\n"
-            f"0 0 0\n100 0 0\n0 100 0\n{face_line}\n").encode()
+    return (
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element face {n_faces}\nproperty list uchar int vertex_indices\nend_header\n"
+        f"0 0 0\n100 0 0\n0 100 0\n{face_line}\n"
+    ).encode()
 
 
 def npy_header_only(shape, dtype="<f8") -> bytes:
@@ -76,7 +75,7 @@ def test_json_nested_100000_deep_as_the_body_is_422(client):
     r = client.post("/v1/pose", content=deep_json(), headers={"content-type": "application/json"})
     assert_problem(r, 422, "validation_error")
     # inside a field, too (the depth scan skips brackets in strings: base64 images pass)
-    body = json.dumps(json_body()).replace('"options": {', '"options": {"x": ' + deep_json() + ', ', 1)
+    body = json.dumps(json_body()).replace('"options": {', '"options": {"x": ' + deep_json() + ", ", 1)
     r = client.post("/v1/pose", content=body, headers={"content-type": "application/json"})
     assert_problem(r, 422, "validation_error")
     still_answers(client)
@@ -88,24 +87,23 @@ def test_json_nested_100000_deep_as_the_request_part_is_422(client):
 
 
 def test_json_nested_100000_deep_as_symmetries_is_422(client):
-    r = client.post("/v1/objects", files={"mesh": ("box.ply", box_ply_bytes())},
-                    data={"mesh_unit": "mm", "symmetries": deep_json()})
+    r = client.post(
+        "/v1/objects", files={"mesh": ("box.ply", box_ply_bytes())}, data={"mesh_unit": "mm", "symmetries": deep_json()}
+    )
     assert_problem(r, 422, "validation_error", "symmetries")
     still_answers(client)
 
 
 @pytest.mark.parametrize("count", ["inf", "-1", "nan", "2.5", "99999999"])
 def test_an_ascii_ply_with_a_bad_face_count_is_422_bad_mesh(client, count):
-    r = client.post("/v1/objects", files={"mesh": ("bad.ply", ascii_ply(f"{count} 0 1 2"))},
-                    data={"mesh_unit": "mm"})
+    r = client.post("/v1/objects", files={"mesh": ("bad.ply", ascii_ply(f"{count} 0 1 2"))}, data={"mesh_unit": "mm"})
     assert_problem(r, 422, "bad_mesh", "mesh")
     still_answers(client)
 
 
 @pytest.mark.parametrize("n_faces", ["inf", "-1", "99999999999", "１"])
 def test_an_ascii_ply_with_a_bad_element_count_is_422_bad_mesh(client, n_faces):
-    r = client.post("/v1/objects", files={"mesh": ("bad.ply", ascii_ply("3 0 1 2", n_faces))},
-                    data={"mesh_unit": "mm"})
+    r = client.post("/v1/objects", files={"mesh": ("bad.ply", ascii_ply("3 0 1 2", n_faces))}, data={"mesh_unit": "mm"})
     assert_problem(r, 422, "bad_mesh", "mesh")
     still_answers(client)
 
@@ -121,10 +119,10 @@ def test_a_valid_ascii_ply_still_onboards(client):
 @pytest.mark.parametrize("object_id", ["1", 1.0, True])
 def test_object_id_must_be_a_json_integer(client, object_id):
     s = spec(targets=[{"object_id": object_id, "mask": "mask_0"}])
-    assert_problem(client.post("/v1/pose", files=multipart(s)), 422, "validation_error",
-                   "request.targets[0].object_id")
-    assert_problem(client.post("/v1/pose", json=json_body(targets=s["targets"])), 422, "validation_error",
-                   "targets[0].object_id")
+    assert_problem(client.post("/v1/pose", files=multipart(s)), 422, "validation_error", "request.targets[0].object_id")
+    assert_problem(
+        client.post("/v1/pose", json=json_body(targets=s["targets"])), 422, "validation_error", "targets[0].object_id"
+    )
 
 
 @pytest.mark.parametrize("name", ["rgb", "request", "depth", "mask_0"])
@@ -146,8 +144,11 @@ def test_duplicate_json_keys_are_refused(client):
     body = assert_problem(client.post("/v1/pose", files=multipart(dup)), 422, "validation_error", "request")
     assert "depth_scale_mm" in body["detail"]
     raw = json.dumps(json_body())
-    r = client.post("/v1/pose", content=raw[:-1] + ', "K": [1, 0, 0, 0, 1, 0, 0, 0, 1]}',
-                    headers={"content-type": "application/json"})
+    r = client.post(
+        "/v1/pose",
+        content=raw[:-1] + ', "K": [1, 0, 0, 0, 1, 0, 0, 0, 1]}',
+        headers={"content-type": "application/json"},
+    )
     assert_problem(r, 422, "validation_error")
     nested = json.dumps(spec()).replace('"t_unit": "mm"', '"t_unit": "mm", "t_unit": "m"')
     assert_problem(client.post("/v1/pose", files=multipart(nested)), 422, "validation_error", "request")
@@ -155,8 +156,9 @@ def test_duplicate_json_keys_are_refused(client):
 
 @pytest.mark.parametrize("offset", [[1e5, 0], [0, -1e5], [1e308, 0], [-1e308, -1e308], [-1000, 0]])
 def test_an_implausible_crop_offset_is_422_bad_argument(client, offset):
-    assert_problem(client.post("/v1/pose", files=multipart(spec(crop_offset_xy=offset))), 422, "bad_argument",
-                   "crop_offset_xy")
+    assert_problem(
+        client.post("/v1/pose", files=multipart(spec(crop_offset_xy=offset))), 422, "bad_argument", "crop_offset_xy"
+    )
 
 
 def test_a_plausible_crop_offset_is_accepted(client):
@@ -164,17 +166,23 @@ def test_a_plausible_crop_offset_is_accepted(client):
     assert r.status_code == 200, r.text
 
 
-@pytest.mark.parametrize("K", [[1e-300, 0, 31.5, 0, 1e-300, 23.5, 0, 0, 1],
-                               [1e300, 0, 31.5, 0, 1e300, 23.5, 0, 0, 1],
-                               [60, 0, 1e300, 0, 60, 23.5, 0, 0, 1]])
+@pytest.mark.parametrize(
+    "K",
+    [
+        [1e-300, 0, 31.5, 0, 1e-300, 23.5, 0, 0, 1],
+        [1e300, 0, 31.5, 0, 1e300, 23.5, 0, 0, 1],
+        [60, 0, 1e300, 0, 60, 23.5, 0, 0, 1],
+    ],
+)
 def test_absurd_intrinsics_are_422_bad_intrinsics(client, K):
     assert_problem(client.post("/v1/pose", files=multipart(spec(K=K))), 422, "bad_intrinsics", "K")
 
 
 @pytest.mark.parametrize("scale", [1e300, 1e-300])
 def test_an_absurd_depth_scale_is_422_bad_depth_scale(client, scale):
-    assert_problem(client.post("/v1/pose", files=multipart(spec(depth_scale_mm=scale))), 422, "bad_depth_scale",
-                   "depth_scale_mm")
+    assert_problem(
+        client.post("/v1/pose", files=multipart(spec(depth_scale_mm=scale))), 422, "bad_depth_scale", "depth_scale_mm"
+    )
 
 
 # ----------------------------------------------------------------------------- 4. schema
@@ -221,7 +229,7 @@ def _read_until_closed(sock: socket.socket, limit_s: float = 5.0) -> tuple[bytes
     while time.monotonic() - t0 < limit_s:
         try:
             chunk = sock.recv(65536)
-        except (socket.timeout, TimeoutError):
+        except TimeoutError:
             break
         except ConnectionResetError:
             return data, time.monotonic() - t0
@@ -244,8 +252,10 @@ def test_a_client_stuck_mid_headers_is_closed(slow_server):
 
 def test_a_body_shorter_than_its_content_length_is_408_then_closed(slow_server):
     with socket.create_connection(("127.0.0.1", slow_server.port), timeout=5) as sock:
-        sock.sendall(b"POST /v1/pose HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
-                     b"Content-Length: 1000\r\n\r\n{\"K\": [1,")
+        sock.sendall(
+            b"POST /v1/pose HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+            b'Content-Length: 1000\r\n\r\n{"K": [1,'
+        )
         data, dt = _read_until_closed(sock)
     assert dt < 3.0
     head, _, body = data.partition(b"\r\n\r\n")
@@ -253,9 +263,11 @@ def test_a_body_shorter_than_its_content_length_is_408_then_closed(slow_server):
     assert b"connection: close" in head.lower()
     assert json.loads(body)["code"] == "request_timeout"
     with socket.create_connection(("127.0.0.1", slow_server.port), timeout=5) as sock:  # multipart, too
-        sock.sendall(b"POST /v1/pose HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: multipart/form-data; "
-                     b"boundary=xyz\r\nContent-Length: 5000\r\n\r\n--xyz\r\nContent-Disposition: form-data; "
-                     b"name=\"request\"\r\n\r\n{")
+        sock.sendall(
+            b"POST /v1/pose HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: multipart/form-data; "
+            b"boundary=xyz\r\nContent-Length: 5000\r\n\r\n--xyz\r\nContent-Disposition: form-data; "
+            b'name="request"\r\n\r\n{'
+        )
         data, dt = _read_until_closed(sock)
     assert dt < 3.0 and data.startswith(b"HTTP/1.1 408"), data[:300]
     assert httpx.get(slow_server.url + "/readyz", timeout=5).status_code == 200

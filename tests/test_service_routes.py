@@ -10,14 +10,27 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
+from test_service_support import (
+    PATCH,
+    FakeNetwork,
+    H,
+    W,
+    box_obj_text,
+    box_ply_bytes,
+    expected_t_m,
+    fake_engine,
+    frame_arrays,
+    json_body,
+    multipart,
+    npy_bytes,
+    spec,
+)
 
 from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
 from dclpose.service.deps import get_engine
 from dclpose.service.main import create_app
 from dclpose.service.problems import MEDIA_TYPE, PROBLEMS
 from dclpose.service.settings import Settings
-from test_service_support import (PATCH, FakeNetwork, H, W, box_obj_text, box_ply_bytes, expected_t_m, fake_engine,
-                                  frame_arrays, json_body, multipart, npy_bytes, spec)
 
 
 def make_client(tmp_path, settings=None, **engine_kw):
@@ -144,8 +157,17 @@ def test_icp_refines_the_network_pose_unless_it_is_off(tmp_path, mode):
     (res,) = r.json()["results"]
     icp = res["refinement"]["icp"]
     network_t = expected_t_m() * 1000 + [0, 0, 3.0]
-    keys = {"applied", "reason", "iterations", "moved_mm", "moved_deg", "inlier_fraction", "residual_before_mm",
-            "residual_after_mm", "source"}
+    keys = {
+        "applied",
+        "reason",
+        "iterations",
+        "moved_mm",
+        "moved_deg",
+        "inlier_fraction",
+        "residual_before_mm",
+        "residual_after_mm",
+        "source",
+    }
     assert set(icp) == keys
     if mode == "on":  # the observed patch lies at 500 mm: ICP takes the 3 mm back (the plane fixes z only)
         assert icp["applied"] is True and icp["moved_mm"] == pytest.approx(3.0, abs=0.05)
@@ -154,9 +176,17 @@ def test_icp_refines_the_network_pose_unless_it_is_off(tmp_path, mode):
         np.testing.assert_allclose(res["R"], np.eye(3), atol=1e-4)
         assert res["fit_score"] == 1.0
     else:  # off: the network's pose; auto: the fake objects have no mesh, so no ICP either
-        assert icp == {"applied": False, "reason": "disabled" if mode == "off" else "no_mesh", "iterations": 0,
-                       "moved_mm": 0.0, "moved_deg": 0.0, "inlier_fraction": None, "residual_before_mm": None,
-                       "residual_after_mm": None, "source": None if mode == "off" else "points"}
+        assert icp == {
+            "applied": False,
+            "reason": "disabled" if mode == "off" else "no_mesh",
+            "iterations": 0,
+            "moved_mm": 0.0,
+            "moved_deg": 0.0,
+            "inlier_fraction": None,
+            "residual_before_mm": None,
+            "residual_after_mm": None,
+            "source": None if mode == "off" else "points",
+        }
         np.testing.assert_allclose(res["t"], network_t, atol=1e-3)
         np.testing.assert_allclose(res["R"], np.eye(3), atol=1e-6)
 
@@ -202,8 +232,12 @@ def test_pose_warns_near_border_and_out_of_range(client):
     corner[0:10, 0:10] = True
     depth[0:10, 0:10] = 500
     req = spec(targets=[{"object_id": 1, "mask": "mask_0"}, {"object_id": 1, "mask": "corner"}])
-    r = client.post("/v1/pose", files=multipart(req, depth=encode_depth(depth),
-                                                masks={"mask_0": encode_mask(mask), "corner": encode_mask(corner)}))
+    r = client.post(
+        "/v1/pose",
+        files=multipart(
+            req, depth=encode_depth(depth), masks={"mask_0": encode_mask(mask), "corner": encode_mask(corner)}
+        ),
+    )
     assert r.status_code == 200, r.text
     near, border = ({w["code"] for w in res["warnings"]} for res in r.json()["results"])
     assert near == {"depth_out_of_range"} and border == {"near_border"}
@@ -239,8 +273,9 @@ def test_pose_bbox_restricts_the_mask(client):
 def test_pose_partial_reports_failed_targets(client):
     _, _, mask = frame_arrays()
     empty = encode_mask(np.zeros_like(mask))
-    req = spec(targets=[{"object_id": 1, "mask": "mask_0"}, {"object_id": 1, "mask": "empty"}],
-               options={"partial": True})
+    req = spec(
+        targets=[{"object_id": 1, "mask": "mask_0"}, {"object_id": 1, "mask": "empty"}], options={"partial": True}
+    )
     r = client.post("/v1/pose", files=multipart(req, masks={"mask_0": encode_mask(mask), "empty": empty}))
     assert r.status_code == 200, r.text
     ok, bad = r.json()["results"]
@@ -250,13 +285,21 @@ def test_pose_partial_reports_failed_targets(client):
 
 # ----------------------------------------------------------------------------- pose errors
 def test_unknown_object_is_404(client):
-    assert_problem(client.post("/v1/pose", files=multipart(spec(targets=[{"object_id": 99, "mask": "mask_0"}]))),
-                   404, "unknown_object", "targets[0].object_id")
+    assert_problem(
+        client.post("/v1/pose", files=multipart(spec(targets=[{"object_id": 99, "mask": "mask_0"}]))),
+        404,
+        "unknown_object",
+        "targets[0].object_id",
+    )
 
 
 def test_unavailable_object_is_503(client):
-    assert_problem(client.post("/v1/pose", files=multipart(spec(targets=[{"object_id": 3, "mask": "mask_0"}]))),
-                   503, "object_unavailable", "targets[0].object_id")
+    assert_problem(
+        client.post("/v1/pose", files=multipart(spec(targets=[{"object_id": 3, "mask": "mask_0"}]))),
+        503,
+        "object_unavailable",
+        "targets[0].object_id",
+    )
 
 
 def test_corrupt_image_is_422(client):
@@ -273,8 +316,12 @@ def test_eight_bit_depth_is_422_bad_depth_dtype(client):
     float64_png_as_m = spec(depth_unit="m", depth_scale_mm=None)
     assert_problem(client.post("/v1/pose", files=multipart(float64_png_as_m)), 422, "bad_depth_dtype", "depth")
     ints = spec(depth_unit="m", depth_scale_mm=None)
-    assert_problem(client.post("/v1/pose", files=multipart(ints, depth=npy_bytes(depth.astype(np.int32)))),
-                   422, "bad_depth_dtype", "depth")
+    assert_problem(
+        client.post("/v1/pose", files=multipart(ints, depth=npy_bytes(depth.astype(np.int32)))),
+        422,
+        "bad_depth_dtype",
+        "depth",
+    )
 
 
 def test_sixteen_bit_rgb_is_422_bad_dtype(client):
@@ -283,20 +330,22 @@ def test_sixteen_bit_rgb_is_422_bad_dtype(client):
 
 
 def test_missing_units_are_422(client):
-    assert_problem(client.post("/v1/pose", files=multipart(spec(depth_unit=None))), 422, "missing_units",
-                   "depth_unit")
-    assert_problem(client.post("/v1/pose", files=multipart(spec(depth_scale_mm=None))), 422, "missing_units",
-                   "depth_scale_mm")
+    assert_problem(client.post("/v1/pose", files=multipart(spec(depth_unit=None))), 422, "missing_units", "depth_unit")
+    assert_problem(
+        client.post("/v1/pose", files=multipart(spec(depth_scale_mm=None))), 422, "missing_units", "depth_scale_mm"
+    )
 
 
 def test_bad_depth_scale_is_422(client):
-    assert_problem(client.post("/v1/pose", files=multipart(spec(depth_scale_mm=-1.0))), 422, "bad_depth_scale",
-                   "depth_scale_mm")
+    assert_problem(
+        client.post("/v1/pose", files=multipart(spec(depth_scale_mm=-1.0))), 422, "bad_depth_scale", "depth_scale_mm"
+    )
 
 
 def test_bad_intrinsics_are_422(client):
-    assert_problem(client.post("/v1/pose", files=multipart(spec(K=[1, 0, 0, 0, -1, 0, 0, 0, 1]))), 422,
-                   "bad_intrinsics", "K")
+    assert_problem(
+        client.post("/v1/pose", files=multipart(spec(K=[1, 0, 0, 0, -1, 0, 0, 0, 1]))), 422, "bad_intrinsics", "K"
+    )
     assert_problem(client.post("/v1/pose", files=multipart(spec(K=[1, 2, 3]))), 422, "bad_intrinsics", "K")
 
 
@@ -304,25 +353,42 @@ def test_schema_violations_are_422_validation_error_with_the_field(client):
     s = spec()
     del s["K"]
     assert_problem(client.post("/v1/pose", files=multipart(s)), 422, "validation_error", "request.K")
-    assert_problem(client.post("/v1/pose", files=multipart(spec(depth_scale=1.0))), 422, "validation_error",
-                   "request.depth_scale")
-    assert_problem(client.post("/v1/pose", files=multipart(spec(options={"t_unit": "cm"}))), 422,
-                   "validation_error", "request.options.t_unit")
-    assert_problem(client.post("/v1/pose", files=multipart(spec(targets=[])), ), 422, "validation_error",
-                   "request.targets")
-    assert_problem(client.post("/v1/pose", files=multipart(spec(targets=[{"object_id": -1, "mask": "m"}]))), 422,
-                   "validation_error", "request.targets[0].object_id")
-    assert_problem(client.post("/v1/pose", json=json_body(targets=[{"object_id": 1}])), 422, "validation_error",
-                   "targets[0].mask")
+    assert_problem(
+        client.post("/v1/pose", files=multipart(spec(depth_scale=1.0))), 422, "validation_error", "request.depth_scale"
+    )
+    assert_problem(
+        client.post("/v1/pose", files=multipart(spec(options={"t_unit": "cm"}))),
+        422,
+        "validation_error",
+        "request.options.t_unit",
+    )
+    assert_problem(
+        client.post(
+            "/v1/pose",
+            files=multipart(spec(targets=[])),
+        ),
+        422,
+        "validation_error",
+        "request.targets",
+    )
+    assert_problem(
+        client.post("/v1/pose", files=multipart(spec(targets=[{"object_id": -1, "mask": "m"}]))),
+        422,
+        "validation_error",
+        "request.targets[0].object_id",
+    )
+    assert_problem(
+        client.post("/v1/pose", json=json_body(targets=[{"object_id": 1}])), 422, "validation_error", "targets[0].mask"
+    )
     assert_problem(client.post("/v1/pose", files=multipart("{not json")), 422, "validation_error", "request")
-    assert_problem(client.post("/v1/pose", content=b"{", headers={"content-type": "application/json"}), 422,
-                   "validation_error")
+    assert_problem(
+        client.post("/v1/pose", content=b"{", headers={"content-type": "application/json"}), 422, "validation_error"
+    )
     body = json_body()
     del body["masks"]
     assert_problem(client.post("/v1/pose", json=body), 422, "validation_error", "masks")
     bad_box = spec(targets=[{"object_id": 1, "mask": "mask_0", "bbox_xywh": [0, 0, 0, 5]}])
-    assert_problem(client.post("/v1/pose", files=multipart(bad_box)), 422, "validation_error",
-                   "targets[0].bbox_xywh")
+    assert_problem(client.post("/v1/pose", files=multipart(bad_box)), 422, "validation_error", "targets[0].bbox_xywh")
 
 
 def test_missing_parts_are_422(client):
@@ -340,19 +406,29 @@ def test_missing_parts_are_422(client):
 
 def test_shape_mismatch_is_422(client):
     small = encode_mask(np.ones((H // 2, W // 2), bool))
-    assert_problem(client.post("/v1/pose", files=multipart(masks={"mask_0": small})), 422, "shape_mismatch",
-                   "targets[0].mask")
-    assert_problem(client.post("/v1/pose", files=multipart(depth=encode_depth(np.zeros((H, W + 1), np.uint16)))),
-                   422, "shape_mismatch", "depth")
+    assert_problem(
+        client.post("/v1/pose", files=multipart(masks={"mask_0": small})), 422, "shape_mismatch", "targets[0].mask"
+    )
+    assert_problem(
+        client.post("/v1/pose", files=multipart(depth=encode_depth(np.zeros((H, W + 1), np.uint16)))),
+        422,
+        "shape_mismatch",
+        "depth",
+    )
 
 
 def test_empty_mask_and_too_few_points_are_422(client):
     mask = np.zeros((H, W), bool)
-    assert_problem(client.post("/v1/pose", files=multipart(masks={"mask_0": encode_mask(mask)})), 422,
-                   "empty_mask", "targets[0]")
+    assert_problem(
+        client.post("/v1/pose", files=multipart(masks={"mask_0": encode_mask(mask)})), 422, "empty_mask", "targets[0]"
+    )
     mask[20:23, 30:33] = True  # 9 pixels < 32
-    assert_problem(client.post("/v1/pose", files=multipart(masks={"mask_0": encode_mask(mask)})), 422,
-                   "too_few_points", "targets[0]")
+    assert_problem(
+        client.post("/v1/pose", files=multipart(masks={"mask_0": encode_mask(mask)})),
+        422,
+        "too_few_points",
+        "targets[0]",
+    )
 
 
 def test_invalid_depth_is_422(client):
@@ -360,8 +436,9 @@ def test_invalid_depth_is_422(client):
     d = depth.astype(np.float32) / 1000
     d[0, 0] = np.nan
     req = spec(depth_unit="m", depth_scale_mm=None)
-    assert_problem(client.post("/v1/pose", files=multipart(req, depth=npy_bytes(d))), 422, "invalid_depth",
-                   "targets[0]")
+    assert_problem(
+        client.post("/v1/pose", files=multipart(req, depth=npy_bytes(d))), 422, "invalid_depth", "targets[0]"
+    )
 
 
 def test_too_many_pixels_is_422(tmp_path):
@@ -387,8 +464,9 @@ def test_body_over_the_limit_is_413(tmp_path):
 
 
 def test_unsupported_media_type_is_415(client):
-    assert_problem(client.post("/v1/pose", content=b"x", headers={"content-type": "text/plain"}), 415,
-                   "unsupported_media_type")
+    assert_problem(
+        client.post("/v1/pose", content=b"x", headers={"content-type": "text/plain"}), 415, "unsupported_media_type"
+    )
 
 
 def test_malformed_multipart_is_400(client):
@@ -466,13 +544,16 @@ def test_get_object_with_a_bad_id_is_422(client):
 
 def test_onboard_a_ply_in_mm_then_estimate_with_it(client, tmp_path):
     sym = {"symmetries_discrete": [[1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]]}
-    r = client.post("/v1/objects", files={"mesh": ("box.ply", box_ply_bytes(80.0))},
-                    data={"mesh_unit": "mm", "object_id": "10", "symmetries": json.dumps(sym)})
+    r = client.post(
+        "/v1/objects",
+        files={"mesh": ("box.ply", box_ply_bytes(80.0))},
+        data={"mesh_unit": "mm", "object_id": "10", "symmetries": json.dumps(sym)},
+    )
     assert r.status_code == 201, r.text
     body = r.json()
     assert r.headers["location"] == "/v1/objects/10"
     assert body["object_id"] == 10 and body["source"] == "onboarded" and body["available"]
-    assert body["diameter_mm"] == pytest.approx(80 * 3 ** 0.5, rel=1e-5)
+    assert body["diameter_mm"] == pytest.approx(80 * 3**0.5, rel=1e-5)
     assert body["symmetries"]["discrete"][0][5] == -1 and body["symmetric"]
     assert "unseen_object" in {w["code"] for w in body["warnings"]}
     assert client.get("/v1/objects/10").status_code == 200
@@ -489,45 +570,83 @@ def test_onboard_a_ply_in_mm_then_estimate_with_it(client, tmp_path):
 
 
 def test_onboard_an_obj_in_metres_gets_the_next_id(client):
-    r = client.post("/v1/objects", files={"mesh": ("cube.obj", box_obj_text(0.06).encode())},
-                    data={"mesh_unit": "m"})
+    r = client.post("/v1/objects", files={"mesh": ("cube.obj", box_obj_text(0.06).encode())}, data={"mesh_unit": "m"})
     assert r.status_code == 201, r.text
-    assert r.json()["object_id"] == 4 and r.json()["diameter_mm"] == pytest.approx(60 * 3 ** 0.5, rel=1e-6)
+    assert r.json()["object_id"] == 4 and r.json()["diameter_mm"] == pytest.approx(60 * 3**0.5, rel=1e-6)
 
 
 def test_onboard_without_mesh_unit_is_422_missing_units(client):
-    assert_problem(client.post("/v1/objects", files={"mesh": ("box.ply", box_ply_bytes())}), 422,
-                   "missing_units", "mesh_unit")
+    assert_problem(
+        client.post("/v1/objects", files={"mesh": ("box.ply", box_ply_bytes())}), 422, "missing_units", "mesh_unit"
+    )
 
 
 def test_onboard_with_the_wrong_unit_is_422_bad_mesh(client):
-    body = assert_problem(client.post("/v1/objects", files={"mesh": ("box.ply", box_ply_bytes(80.0))},
-                                      data={"mesh_unit": "m"}), 422, "bad_mesh", "mesh_unit")
+    body = assert_problem(
+        client.post("/v1/objects", files={"mesh": ("box.ply", box_ply_bytes(80.0))}, data={"mesh_unit": "m"}),
+        422,
+        "bad_mesh",
+        "mesh_unit",
+    )
     assert "millimetres" in body["detail"]
 
 
 def test_onboard_a_corrupt_mesh_is_422_bad_mesh(client):
-    assert_problem(client.post("/v1/objects", files={"mesh": ("x.ply", b"ply\nformat ascii 1.0\nelement v")},
-                               data={"mesh_unit": "mm"}), 422, "bad_mesh", "mesh")
-    assert_problem(client.post("/v1/objects", files={"mesh": ("x.obj", b"v 0 0 0\nv 1 1 1\n")},
-                               data={"mesh_unit": "mm"}), 422, "bad_mesh", "mesh")
-    assert_problem(client.post("/v1/objects", files={"mesh": ("x.stl", b"solid")}, data={"mesh_unit": "mm"}),
-                   422, "bad_mesh", "mesh")
+    assert_problem(
+        client.post(
+            "/v1/objects", files={"mesh": ("x.ply", b"ply\nformat ascii 1.0\nelement v")}, data={"mesh_unit": "mm"}
+        ),
+        422,
+        "bad_mesh",
+        "mesh",
+    )
+    assert_problem(
+        client.post("/v1/objects", files={"mesh": ("x.obj", b"v 0 0 0\nv 1 1 1\n")}, data={"mesh_unit": "mm"}),
+        422,
+        "bad_mesh",
+        "mesh",
+    )
+    assert_problem(
+        client.post("/v1/objects", files={"mesh": ("x.stl", b"solid")}, data={"mesh_unit": "mm"}),
+        422,
+        "bad_mesh",
+        "mesh",
+    )
 
 
 def test_onboard_an_existing_id_is_409(client):
-    assert_problem(client.post("/v1/objects", files={"mesh": ("box.ply", box_ply_bytes())},
-                               data={"mesh_unit": "mm", "object_id": "1"}), 409, "object_exists", "object_id")
+    assert_problem(
+        client.post(
+            "/v1/objects", files={"mesh": ("box.ply", box_ply_bytes())}, data={"mesh_unit": "mm", "object_id": "1"}
+        ),
+        409,
+        "object_exists",
+        "object_id",
+    )
 
 
 def test_onboard_bad_symmetries_are_422(client):
     sym = {"symmetries_discrete": [[2, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]}
-    assert_problem(client.post("/v1/objects", files={"mesh": ("box.ply", box_ply_bytes())},
-                               data={"mesh_unit": "mm", "symmetries": json.dumps(sym)}), 422,
-                   "validation_error", "symmetries.symmetries_discrete[0]")
-    assert_problem(client.post("/v1/objects", files={"mesh": ("box.ply", box_ply_bytes())},
-                               data={"mesh_unit": "mm", "symmetries": '{"sym": 1}'}), 422,
-                   "validation_error", "symmetries.sym")
+    assert_problem(
+        client.post(
+            "/v1/objects",
+            files={"mesh": ("box.ply", box_ply_bytes())},
+            data={"mesh_unit": "mm", "symmetries": json.dumps(sym)},
+        ),
+        422,
+        "validation_error",
+        "symmetries.symmetries_discrete[0]",
+    )
+    assert_problem(
+        client.post(
+            "/v1/objects",
+            files={"mesh": ("box.ply", box_ply_bytes())},
+            data={"mesh_unit": "mm", "symmetries": '{"sym": 1}'},
+        ),
+        422,
+        "validation_error",
+        "symmetries.sym",
+    )
 
 
 def test_onboard_needs_multipart(client):
@@ -541,8 +660,11 @@ def test_metrics_expose_requests_batches_and_errors(client):
     r = client.get("/metrics")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain; version=0.0.4")
     # parsed: prometheus_client writes labels sorted by name (0.26) and numbers as floats (1.0, le="1.0")
-    samples = {(s.name, tuple(sorted(s.labels.items()))): s.value
-               for family in text_string_to_metric_families(r.text) for s in family.samples}
+    samples = {
+        (s.name, tuple(sorted(s.labels.items()))): s.value
+        for family in text_string_to_metric_families(r.text)
+        for s in family.samples
+    }
 
     def value(name, **labels):
         return samples.get((name, tuple(sorted(labels.items()))))

@@ -18,11 +18,11 @@ from hypothesis import HealthCheck, settings
 
 schemathesis = pytest.importorskip("schemathesis")
 from schemathesis.checks import not_a_server_error  # noqa: E402
+from test_service_support import fake_engine  # noqa: E402
 
 from dclpose.service.deps import get_engine  # noqa: E402
 from dclpose.service.main import create_app  # noqa: E402
 from dclpose.service.settings import Settings  # noqa: E402
-from test_service_support import fake_engine  # noqa: E402
 
 EXAMPLES = int(os.environ.get("SCHEMATHESIS_EXAMPLES", "25"))
 
@@ -39,7 +39,6 @@ schema = schemathesis.openapi.from_asgi("/openapi.json", _app(_TMP))
 
 
 @schema.parametrize()
-@settings(max_examples=EXAMPLES, deadline=None, derandomize=True,
-          suppress_health_check=list(HealthCheck))
+@settings(max_examples=EXAMPLES, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 def test_no_input_gives_a_server_error(case):
     case.call_and_validate(checks=[not_a_server_error])

@@ -20,9 +20,9 @@ import numpy as np
 from dclpose.core.feature_cache import FeatureCache, ObjectFeatures
 from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
 from dclpose.core.preprocess import preprocess_crop
-from dclpose.service.catalog import CatalogEntry, ObjectCatalog
+from dclpose.runtime.catalog import CatalogEntry, ObjectCatalog
+from dclpose.runtime.onboarding import OnboardStore
 from dclpose.service.engine import Engine, EngineConfig
-from dclpose.service.onboarding import OnboardStore
 
 N_OBS = N_MODEL = 64
 FEATURE_DIM = 4
@@ -57,8 +57,12 @@ class FakeNetwork:
             time.sleep(self.delay_s)
         if self.fail is not None:
             raise self.fail
-        return {"R": np.tile(np.eye(3, dtype=np.float32), (B, 1, 1)), "t_norm": np.zeros((B, 3), np.float32),
-                "conf_obs": np.full((B, N_OBS), 0.5, np.float32), "pose_confidence": np.full(B, 0.75, np.float32)}
+        return {
+            "R": np.tile(np.eye(3, dtype=np.float32), (B, 1, 1)),
+            "t_norm": np.zeros((B, 3), np.float32),
+            "conf_obs": np.full((B, N_OBS), 0.5, np.float32),
+            "pose_confidence": np.full(B, 0.75, np.float32),
+        }
 
 
 def patch_features(obj_id: int, diameter_m: float = 0.1, symmetric=False, continuous=False) -> ObjectFeatures:
@@ -69,21 +73,35 @@ def patch_features(obj_id: int, diameter_m: float = 0.1, symmetric=False, contin
     syms_R = np.eye(3)[None] if not symmetric else np.stack([np.eye(3), np.diag([1.0, -1.0, -1.0])])
     net = FakeNetwork()
     feats = net.encode((pts / diameter_m)[None], np.full((1, 64, 3), 0.5, np.float32))[0]
-    return ObjectFeatures(obj_id=obj_id, points_m=pts, colors=np.full((64, 3), 0.5, np.float32), features=feats,
-                          diameter_m=diameter_m, syms_R=syms_R, syms_t_m=np.zeros((len(syms_R), 3)),
-                          symmetric=symmetric, continuous=continuous, mesh_sha256="mesh-" + str(obj_id),
-                          encoder_sha256="fake-encoder", n_points=64, seed=0)
+    return ObjectFeatures(
+        obj_id=obj_id,
+        points_m=pts,
+        colors=np.full((64, 3), 0.5, np.float32),
+        features=feats,
+        diameter_m=diameter_m,
+        syms_R=syms_R,
+        syms_t_m=np.zeros((len(syms_R), 3)),
+        symmetric=symmetric,
+        continuous=continuous,
+        mesh_sha256="mesh-" + str(obj_id),
+        encoder_sha256="fake-encoder",
+        n_points=64,
+        seed=0,
+    )
 
 
 def fake_engine(tmp_path, metrics=None, network=None, **config) -> Engine:
     """An Engine with objects 1 (plain), 2 (continuous symmetry), 3 (unavailable) and onboarding in tmp_path."""
     net = network or FakeNetwork()
-    entries = [CatalogEntry(1, "export", "ok", patch_features(1), 0.1),
-               CatalogEntry(2, "export", "rebuilt:stale_encoder", patch_features(2, symmetric=True, continuous=True),
-                            0.1),
-               CatalogEntry(3, "export", "corrupt", None, 0.1, detail="checksum mismatch")]
-    store = OnboardStore(tmp_path / "onboarded",
-                         FeatureCache(tmp_path / "onboarded" / "features", "fake-encoder", net.encode, N_MODEL, 0))
+    entries = [
+        CatalogEntry(1, "export", "ok", patch_features(1), 0.1),
+        CatalogEntry(2, "export", "rebuilt:stale_encoder", patch_features(2, symmetric=True, continuous=True), 0.1),
+        CatalogEntry(3, "export", "corrupt", None, 0.1, detail="checksum mismatch"),
+    ]
+    store = OnboardStore(
+        tmp_path / "onboarded",
+        FeatureCache(tmp_path / "onboarded" / "features", "fake-encoder", net.encode, N_MODEL, 0),
+    )
     return Engine(net, ObjectCatalog(entries), EngineConfig(**config), metrics, store)
 
 
@@ -113,20 +131,31 @@ def npy_bytes(a: np.ndarray) -> bytes:
 
 
 def spec(**over) -> dict:
-    s = {"K": K, "depth_unit": "scaled", "depth_scale_mm": 1.0,
-         "targets": [{"object_id": 1, "mask": "mask_0"}], "options": {"t_unit": "mm"}}
+    s = {
+        "K": K,
+        "depth_unit": "scaled",
+        "depth_scale_mm": 1.0,
+        "targets": [{"object_id": 1, "mask": "mask_0"}],
+        "options": {"t_unit": "mm"},
+    }
     s.update(over)
     return s
 
 
-def multipart(request: dict | str | None = None, rgb: bytes | None = None, depth: bytes | None = None,
-              masks: dict[str, bytes] | None = None) -> dict:
+def multipart(
+    request: dict | str | None = None,
+    rgb: bytes | None = None,
+    depth: bytes | None = None,
+    masks: dict[str, bytes] | None = None,
+) -> dict:
     """Returns the `files` argument of an httpx multipart request."""
     a_rgb, a_depth, a_mask = frame_arrays()
     req = spec() if request is None else request
-    files = {"request": (None, req if isinstance(req, str) else json.dumps(req), "application/json"),
-             "rgb": ("rgb.png", encode_rgb(a_rgb) if rgb is None else rgb, "image/png"),
-             "depth": ("depth.png", encode_depth(a_depth) if depth is None else depth, "image/png")}
+    files = {
+        "request": (None, req if isinstance(req, str) else json.dumps(req), "application/json"),
+        "rgb": ("rgb.png", encode_rgb(a_rgb) if rgb is None else rgb, "image/png"),
+        "depth": ("depth.png", encode_depth(a_depth) if depth is None else depth, "image/png"),
+    }
     for name, data in ({"mask_0": encode_mask(a_mask)} if masks is None else masks).items():
         files[name] = (f"{name}.png", data, "image/png")
     return files
@@ -134,9 +163,12 @@ def multipart(request: dict | str | None = None, rgb: bytes | None = None, depth
 
 def json_body(**over) -> dict:
     a_rgb, a_depth, a_mask = frame_arrays()
-    body = {**spec(), "rgb": base64.b64encode(encode_rgb(a_rgb)).decode(),
-            "depth": base64.b64encode(encode_depth(a_depth)).decode(),
-            "masks": {"mask_0": base64.b64encode(encode_mask(a_mask)).decode()}}
+    body = {
+        **spec(),
+        "rgb": base64.b64encode(encode_rgb(a_rgb)).decode(),
+        "depth": base64.b64encode(encode_depth(a_depth)).decode(),
+        "masks": {"mask_0": base64.b64encode(encode_mask(a_mask)).decode()},
+    }
     body.update(over)
     return body
 
@@ -150,8 +182,22 @@ def box_ply_bytes(size_mm: float = 80.0) -> bytes:
 
     h = size_mm / 2
     v = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)], np.float64)
-    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    f = np.array(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+        ]
+    )
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / "box.ply"
         write_ply(p, v, f, colors=np.full((8, 3), 180, np.uint8))

@@ -35,7 +35,7 @@ def point_sets():
 
 
 def cdist_max(p: np.ndarray) -> float:
-    return max(float(cdist(p[s:s + 1000], p).max()) for s in range(0, len(p), 1000))
+    return max(float(cdist(p[s : s + 1000], p).max()) for s in range(0, len(p), 1000))
 
 
 @pytest.mark.parametrize("name", sorted(point_sets()))
@@ -84,9 +84,20 @@ def _poses(n, seed):
     q = rng.normal(size=(n, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     w, x, y, z = q.T
-    R = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                  2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                  2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(n, 3, 3)
+    R = np.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        ],
+        -1,
+    ).reshape(n, 3, 3)
     return R, rng.normal(scale=0.05, size=(n, 3)) + [0, 0, 0.6]
 
 
@@ -122,8 +133,7 @@ def test_metrics_give_the_same_adds_and_chamfer_without_scipy(monkeypatch):
 def _ring(n, rng, noise=0.0):
     """A torus-like ring (the shape the radial pre-filter prunes to its outer rim)."""
     u, v = rng.uniform(0, 2 * np.pi, n), rng.uniform(0, 2 * np.pi, n)
-    p = np.stack([(0.1 + 0.03 * np.cos(v)) * np.cos(u), (0.1 + 0.03 * np.cos(v)) * np.sin(u),
-                  0.03 * np.sin(v)], 1)
+    p = np.stack([(0.1 + 0.03 * np.cos(v)) * np.cos(u), (0.1 + 0.03 * np.cos(v)) * np.sin(u), 0.03 * np.sin(v)], 1)
     return p + noise * rng.standard_normal(p.shape)
 
 
@@ -133,17 +143,21 @@ def test_the_radial_filter_keeps_the_exact_diameter_against_brute_force(seed):
     rims, an off-centre cloud and exact ties (a regular polygon): bit-equal to the brute-force max."""
     rng = np.random.default_rng(seed)
     k = np.arange(12) * (2 * np.pi / 12)
-    sets = [_ring(1500, rng), _ring(1500, rng, 1e-4),
-            np.concatenate([_ring(800, rng) * [1, 1, 0.1], rng.normal(0, 0.01, (300, 3))]),
-            rng.normal(0, 1, (1200, 3)) * [5, 1, 0.2] + [100, -3, 7],
-            np.stack([np.cos(k), np.sin(k), np.zeros(12)], 1),  # ties: 6 farthest pairs
-            np.repeat(rng.normal(0, 1, (50, 3)), 4, axis=0)]  # duplicated points
+    sets = [
+        _ring(1500, rng),
+        _ring(1500, rng, 1e-4),
+        np.concatenate([_ring(800, rng) * [1, 1, 0.1], rng.normal(0, 0.01, (300, 3))]),
+        rng.normal(0, 1, (1200, 3)) * [5, 1, 0.2] + [100, -3, 7],
+        np.stack([np.cos(k), np.sin(k), np.zeros(12)], 1),  # ties: 6 farthest pairs
+        np.repeat(rng.normal(0, 1, (50, 3)), 4, axis=0),
+    ]  # duplicated points
     for p in sets:
         assert max_pairwise_distance(p) == cdist_max(p)
 
 
 def test_the_diameter_of_a_large_ring_is_fast():
     import time
+
     p = _ring(300_000, np.random.default_rng(0))
     t0 = time.process_time()
     d = max_pairwise_distance(p)
@@ -153,8 +167,9 @@ def test_the_diameter_of_a_large_ring_is_fast():
 
 def test_the_diameter_search_stops_at_its_cpu_budget():
     from dclpose.core.spatial import DiameterBudgetExceeded
+
     i = np.arange(20_000) + 0.5  # a Fibonacci sphere: every point on the hull, nothing pruned
-    phi, th = np.arccos(1 - 2 * i / len(i)), np.pi * (1 + 5 ** 0.5) * i
+    phi, th = np.arccos(1 - 2 * i / len(i)), np.pi * (1 + 5**0.5) * i
     p = np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], 1)
     with pytest.raises(DiameterBudgetExceeded):
         max_pairwise_distance(p, max_cpu_s=-1.0)

@@ -10,12 +10,14 @@ from dclpose.core.bop.models import load_model, read_models_info
 from dclpose.core.bop.scene import BopScene, BopSplit
 from dclpose.core.camera import backproject_depth
 from dclpose.core.mesh import sample_surface
-from dclpose.synth.cli import generate, main as synth_main
+from dclpose.synth.cli import generate
+from dclpose.synth.cli import main as synth_main
 from dclpose.synth.objects import DEMO_OBJECTS
 from dclpose.synth.scenes import SceneConfig
 
-CFG = replace(SceneConfig(), width=320, height=240, frames_per_scene=2,
-              objects_per_scene=(8, 8), distractors_per_scene=(2, 2))
+CFG = replace(
+    SceneConfig(), width=320, height=240, frames_per_scene=2, objects_per_scene=(8, 8), distractors_per_scene=(2, 2)
+)
 
 
 @pytest.fixture(scope="module")
@@ -122,9 +124,34 @@ def test_train_and_test_splits_come_from_different_scenes(tmp_path):
 
 
 def test_cli_with_noise_and_two_workers(tmp_path, capsys):
-    synth_main(["--out", str(tmp_path), "--split", "train", "--scenes", "2", "--frames-per-scene", "1",
-                "--width", "96", "--height", "72", "--depth-noise", "--color-jitter", "0.2",
-                "--objects", "1", "5", "7", "--objects-per-scene", "2", "3", "--workers", "2"])
+    synth_main(
+        [
+            "--out",
+            str(tmp_path),
+            "--split",
+            "train",
+            "--scenes",
+            "2",
+            "--frames-per-scene",
+            "1",
+            "--width",
+            "96",
+            "--height",
+            "72",
+            "--depth-noise",
+            "--color-jitter",
+            "0.2",
+            "--objects",
+            "1",
+            "5",
+            "7",
+            "--objects-per-scene",
+            "2",
+            "3",
+            "--workers",
+            "2",
+        ]
+    )
     assert '"scenes_rendered": 2' in capsys.readouterr().out
     split = BopSplit(tmp_path, "train")
     assert {t.obj_id for t in split.targets()} <= {1, 5, 7}

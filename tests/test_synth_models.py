@@ -34,15 +34,15 @@ def _surface_distance_upper_bound(points, v, f, chunk=256):
     a, b, c, n, area2 = a[ok], b[ok], c[ok], n[ok] / area2[ok, None], area2[ok]
     out = np.full(len(points), np.inf)
     for s in range(0, len(points), chunk):
-        p = points[s:s + chunk, None, :]                      # (m, 1, 3)
-        h = np.einsum("mfk,fk->mf", p - a[None], n)           # signed plane distance
+        p = points[s : s + chunk, None, :]  # (m, 1, 3)
+        h = np.einsum("mfk,fk->mf", p - a[None], n)  # signed plane distance
         q = p - h[..., None] * n[None]
         # barycentric coordinates of q in each triangle (in its plane)
         w = []
         for u0, u1 in ((b, c), (c, a), (a, b)):
             w.append(np.einsum("mfk,fk->mf", np.cross(u1[None] - u0[None], q - u0[None]), n))
         inside = (np.stack(w) / area2 >= -1e-5).all(axis=0)  # barycentric, float32-rounded vertices
-        out[s:s + chunk] = np.where(inside, np.abs(h), np.inf).min(axis=1)
+        out[s : s + chunk] = np.where(inside, np.abs(h), np.inf).min(axis=1)
     return out
 
 

@@ -14,14 +14,22 @@ from dclpose.core.bop.scene import BopScene, BopSplit
 from dclpose.core.camera import backproject_depth
 from dclpose.core.imageio import read_mask
 from dclpose.core.mesh import sample_surface
-from dclpose.synth.cli import generate, main as synth_main
+from dclpose.synth.cli import generate
+from dclpose.synth.cli import main as synth_main
 from dclpose.synth.masks import MaskNoise, bleed_fraction
 from dclpose.synth.noise import DepthNoise
 from dclpose.synth.render import Light, PinholeCamera, look_at, render
 from dclpose.synth.scenes import CameraVariety, SceneConfig
 
-SMALL = replace(SceneConfig(), width=160, height=120, frames_per_scene=2, objects_per_scene=(6, 6),
-                distractors_per_scene=(2, 2), distance_m=(0.4, 0.6))
+SMALL = replace(
+    SceneConfig(),
+    width=160,
+    height=120,
+    frames_per_scene=2,
+    objects_per_scene=(6, 6),
+    distractors_per_scene=(2, 2),
+    distance_m=(0.4, 0.6),
+)
 VARIETY = CameraVariety(resolutions=((160, 120), (224, 126)), distance_m=(0.3, 0.7))
 
 
@@ -35,8 +43,9 @@ def plane_client():
     p.disconnect(c)
 
 
-@pytest.mark.parametrize("W, H, fov, shift", [(160, 120, 60.0, (9, -5)), (224, 126, 45.0, (-11, 6)),
-                                              (97, 131, 68.0, (4, 7))])
+@pytest.mark.parametrize(
+    "W, H, fov, shift", [(160, 120, 60.0, (9, -5)), (224, 126, 45.0, (-11, 6)), (97, 131, 68.0, (4, 7))]
+)
 def test_off_centre_principal_point_matches_the_rendered_plane(plane_client, W, H, fov, shift):
     eye = np.array([0.5, 0.3, 0.6])
     R, _ = look_at(eye, [0.0, 0.0, 0.0])
@@ -80,8 +89,9 @@ def _masks(scene: BopScene, im_id: int, gt_idx: int):
 def test_mask_visib_holds_segmenter_masks_and_mask_visib_gt_the_exact_ones(mask_split):
     root, clean, _ = mask_split
     scene, ref = BopScene(root / "test_masks" / "000000"), BopScene(clean / "test_masks" / "000000")
-    assert sorted(p.name for p in (scene.dir / "mask_visib").iterdir()) == \
-        sorted(p.name for p in (scene.dir / "mask_visib_gt").iterdir())
+    assert sorted(p.name for p in (scene.dir / "mask_visib").iterdir()) == sorted(
+        p.name for p in (scene.dir / "mask_visib_gt").iterdir()
+    )
     n_visible = n_changed = 0
     for im_id in scene.im_ids():
         depth = scene.depth_m(im_id)
@@ -113,8 +123,12 @@ def test_bleed_fraction_is_recorded_and_plausible(mask_split):
     stats = gen["stats"]["mask_noise"]["all_visible"]
     assert summary["mask_noise"]["all_visible"] == stats
     scene = BopScene(root / "test_masks" / "000000")
-    fr = [bleed_fraction(*_masks(scene, im, g)[:2]) for im in scene.im_ids()
-          for g, info in enumerate(scene.gt_info(im)) if info.px_count_visib > 0]
+    fr = [
+        bleed_fraction(*_masks(scene, im, g)[:2])
+        for im in scene.im_ids()
+        for g, info in enumerate(scene.gt_info(im))
+        if info.px_count_visib > 0
+    ]
     assert stats["masks"] == len(fr)
     assert stats["bleed_fraction_mean"] == pytest.approx(np.mean(fr), abs=1e-4)
     # 160 x 120 objects are ~4x smaller than at 640 x 480, so a few px is a larger fraction
@@ -142,7 +156,7 @@ def test_camera_variety_draws_intrinsics_per_scene_within_range(cam_split):
         raw = json.loads((scene.dir / "scene_camera.json").read_text())
         per_scene = {(e["width"], e["height"], tuple(e["cam_K"])) for e in raw.values()}
         assert len(per_scene) == 1  # drawn once per scene
-        (W, H, K), = per_scene
+        ((W, H, K),) = per_scene
         K = np.asarray(K).reshape(3, 3)
         assert (W, H) in VARIETY.resolutions
         for im_id in scene.im_ids():  # the resolution is the drawn one, in every image and mask
@@ -184,8 +198,14 @@ def test_camera_variety_ground_truth_matches_depth_with_the_per_image_K(cam_spli
 
 
 def test_camera_variety_per_frame_and_for_a_train_split(tmp_path):
-    cfg = replace(SMALL, frames_per_scene=3, objects_per_scene=(3, 3), distractors_per_scene=(0, 0),
-                  camera_variety=replace(VARIETY, per_frame=True), color_jitter=0.15)
+    cfg = replace(
+        SMALL,
+        frames_per_scene=3,
+        objects_per_scene=(3, 3),
+        distractors_per_scene=(0, 0),
+        camera_variety=replace(VARIETY, per_frame=True),
+        color_jitter=0.15,
+    )
     generate(tmp_path, "train_cam", 1, cfg, seed=5, workers=1, progress=False)
     raw = json.loads((tmp_path / "train_cam" / "000000" / "scene_camera.json").read_text())
     assert len({tuple(e["cam_K"]) for e in raw.values()}) == 3
@@ -196,8 +216,15 @@ def test_camera_variety_per_frame_and_for_a_train_split(tmp_path):
 def test_sensor_depth_noise_on_a_rendered_split(tmp_path):
     cfg = replace(SMALL, frames_per_scene=1)
     generate(tmp_path / "clean", "test_noisy", 1, cfg, seed=2, workers=1, progress=False)
-    generate(tmp_path / "noisy", "test_noisy", 1, replace(cfg, depth_noise=DepthNoise.sensor()), seed=2,
-             workers=1, progress=False)
+    generate(
+        tmp_path / "noisy",
+        "test_noisy",
+        1,
+        replace(cfg, depth_noise=DepthNoise.sensor()),
+        seed=2,
+        workers=1,
+        progress=False,
+    )
     a, b = (BopScene(tmp_path / r / "test_noisy" / "000000") for r in ("clean", "noisy"))
     np.testing.assert_array_equal(a.rgb(0), b.rgb(0))  # same scene and camera, only the depth differs
     da, db = a.depth_m(0), b.depth_m(0)
@@ -210,18 +237,63 @@ def test_sensor_depth_noise_on_a_rendered_split(tmp_path):
 
 
 def test_cli_realistic_options(tmp_path, capsys):
-    synth_main(["--out", str(tmp_path), "--split", "test_cam", "--scenes", "1", "--frames-per-scene", "1",
-                "--objects", "1", "5", "--objects-per-scene", "2", "2", "--distractors", "0", "0",
-                "--camera-variety", "--mask-noise", "--depth-noise", "sensor", "--workers", "1"])
+    synth_main(
+        [
+            "--out",
+            str(tmp_path),
+            "--split",
+            "test_cam",
+            "--scenes",
+            "1",
+            "--frames-per-scene",
+            "1",
+            "--objects",
+            "1",
+            "5",
+            "--objects-per-scene",
+            "2",
+            "2",
+            "--distractors",
+            "0",
+            "0",
+            "--camera-variety",
+            "--mask-noise",
+            "--depth-noise",
+            "sensor",
+            "--workers",
+            "1",
+        ]
+    )
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["scenes_rendered"] == 1 and "mask_noise" in out and "cameras" in out
     gen = json.loads((tmp_path / "test_cam" / "generation.json").read_text())
     assert gen["config"]["camera_variety"]["resolutions"] == [[640, 480], [1280, 720]]
     assert gen["config"]["depth_noise"]["disparity_step_m2"] == DepthNoise.sensor().disparity_step_m2
     assert not (tmp_path / "camera.json").exists()
-    synth_main(["--out", str(tmp_path), "--split", "plain", "--scenes", "1", "--frames-per-scene", "1",
-                "--width", "64", "--height", "48", "--objects", "1", "--objects-per-scene", "1", "1",
-                "--depth-noise", "--workers", "1"])  # the bare flag still means the basic model
+    synth_main(
+        [
+            "--out",
+            str(tmp_path),
+            "--split",
+            "plain",
+            "--scenes",
+            "1",
+            "--frames-per-scene",
+            "1",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--objects",
+            "1",
+            "--objects-per-scene",
+            "1",
+            "1",
+            "--depth-noise",
+            "--workers",
+            "1",
+        ]
+    )  # the bare flag still means the basic model
     gen = json.loads((tmp_path / "plain" / "generation.json").read_text())
     assert gen["config"]["depth_noise"] == json.loads(json.dumps(DepthNoise().__dict__))
     assert json.loads((tmp_path / "camera.json").read_text())["width"] == 64

@@ -49,8 +49,16 @@ def test_serving_path_imports_without_torch():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     imported = out.stdout.split()
-    for module in ("dclpose.core.camera", "dclpose.core.preprocess", "dclpose.core.rotations", "dclpose.core.metrics",
-                   "dclpose.core.bop.scene", "dclpose.core.bop.models", "dclpose.core.bop.results", "dclpose.core.icp"):
+    for module in (
+        "dclpose.core.camera",
+        "dclpose.core.preprocess",
+        "dclpose.core.rotations",
+        "dclpose.core.metrics",
+        "dclpose.core.bop.scene",
+        "dclpose.core.bop.models",
+        "dclpose.core.bop.results",
+        "dclpose.core.icp",
+    ):
         assert module in imported
 
 
@@ -148,7 +156,10 @@ def test_service_serves_without_opencv_and_scipy():
     assert res["pose_json"] == 200
     status, body = res["onboard"]
     assert status == 201, body
-    assert abs(body["diameter_mm"] - 80 * 3 ** 0.5) < 1e-3
+    assert abs(body["diameter_mm"] - 80 * 3**0.5) < 1e-3
     assert res["pose_onboarded"] == 200
-    assert res["errors"] == {"corrupt": [422, "corrupt_image"], "eight_bit_depth": [422, "bad_depth_dtype"],
-                             "sixteen_bit_rgb": [422, "bad_dtype"]}
+    assert res["errors"] == {
+        "corrupt": [422, "corrupt_image"],
+        "eight_bit_depth": [422, "bad_depth_dtype"],
+        "sixteen_bit_rgb": [422, "bad_dtype"],
+    }

@@ -19,12 +19,13 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_training_pipeline import data  # noqa: F401  (the tiny rendered train / val splits)
 
 from dclpose.model.checkpoint import load_checkpoint, save_checkpoint
 from dclpose.model.config import DCLConfig
 from dclpose.model.network import DCLNet
-from dclpose.model.train import RANK_STATE_ENV, main as train_main
-from test_training_pipeline import data  # noqa: F401  (the tiny rendered train / val splits)
+from dclpose.model.train import RANK_STATE_ENV
+from dclpose.model.train import main as train_main
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMON = ["--threads", "1", "--log-every", "2"]
@@ -42,21 +43,53 @@ def test_ddp_ranks_hold_identical_weights_and_the_checkpoint_resumes(data, tmp_p
     cfg = DCLConfig.tiny()
     init = save_checkpoint(tmp_path / "init.pt", DCLNet(cfg), cfg)
     run, dump = tmp_path / "run", tmp_path / "ranks"
-    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR",
-                                                             "MASTER_PORT")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
+    }
     env.update(OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1", **{RANK_STATE_ENV: str(dump)})
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "dclpose.model.train", "--data", str(data), "--preset", "tiny", "--out", str(run),
-           "--init", str(init), "--max-steps", "1000", "--max-minutes", str(BUDGET_MIN), "--batch-size", "2",
-           "--warmup-steps", "2", "--val-every", "5", "--val-samples", "2", *COMMON]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "dclpose.model.train",
+        "--data",
+        str(data),
+        "--preset",
+        "tiny",
+        "--out",
+        str(run),
+        "--init",
+        str(init),
+        "--max-steps",
+        "1000",
+        "--max-minutes",
+        str(BUDGET_MIN),
+        "--batch-size",
+        "2",
+        "--warmup-steps",
+        "2",
+        "--val-every",
+        "5",
+        "--val-samples",
+        "2",
+        *COMMON,
+    ]
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-6000:]
 
     ranks = [load_checkpoint(dump / f"rank{r}.pt") for r in (0, 1)]
     n = ranks[0]["schedule"]["step"]
     assert 1 <= n < 1000, "the time budget did not end the run"
-    assert [(c["schedule"]["rank"], c["schedule"]["world_size"], c["schedule"]["step"]) for c in ranks] == \
-        [(0, 2, n), (1, 2, n)]
+    assert [(c["schedule"]["rank"], c["schedule"]["world_size"], c["schedule"]["step"]) for c in ranks] == [
+        (0, 2, n),
+        (1, 2, n),
+    ]
     net = DCLNet(cfg)
     params = [name for name, _ in net.named_parameters()]
     start = load_checkpoint(init)["model"]

@@ -19,14 +19,24 @@ class Strict(BaseModel):
 
 
 class Target(Strict):
-    object_id: int = Field(..., ge=0, strict=True,
-                           description="object id of the catalogue (GET /v1/objects); a JSON integer "
-                                       "(\"2\", 2.0 and true are refused)")
-    mask: str = Field(..., min_length=1, max_length=128,
-                      description="name of the mask image: a multipart part, or a key of `masks` in JSON")
+    object_id: int = Field(
+        ...,
+        ge=0,
+        strict=True,
+        description='object id of the catalogue (GET /v1/objects); a JSON integer ("2", 2.0 and true are refused)',
+    )
+    mask: str = Field(
+        ...,
+        min_length=1,
+        max_length=128,
+        description="name of the mask image: a multipart part, or a key of `masks` in JSON",
+    )
     bbox_xywh: list[float] | None = Field(
-        None, min_length=4, max_length=4,
-        description="optional (x, y, w, h) in full-image pixels; the mask is restricted to it")
+        None,
+        min_length=4,
+        max_length=4,
+        description="optional (x, y, w, h) in full-image pixels; the mask is restricted to it",
+    )
 
 
 class Options(Strict):
@@ -39,6 +49,7 @@ def _frame_schema(examples: list[dict]):
     """Returns the json_schema_extra of a frame model: its examples, and depth_unit marked required
     (without null). The model itself lets it be absent so that its absence is answered as
     missing_units, with the units explained, rather than as a generic validation_error."""
+
     def extra(schema: dict) -> None:
         schema["examples"] = examples
         req = schema.setdefault("required", [])
@@ -50,6 +61,7 @@ def _frame_schema(examples: list[dict]):
             options = [o for o in prop.pop("anyOf", []) if o.get("type") != "null"]
             if len(options) == 1:
                 prop.update(options[0])
+
     return extra
 
 
@@ -57,22 +69,35 @@ class FrameSpec(Strict):
     """Everything about a frame except the image bytes (the multipart `request` part)."""
 
     K: list[float] | list[list[float]] = Field(
-        ..., description="3x3 intrinsics of the FULL image, row-major: 9 numbers or 3 rows of 3")
+        ..., description="3x3 intrinsics of the FULL image, row-major: 9 numbers or 3 rows of 3"
+    )
     depth_unit: Literal["scaled", "m"] | None = Field(
-        None, description="required. 'scaled': uint16 PNG, mm = value x depth_scale_mm; "
-                          "'m': float32 .npy in metres")
+        None, description="required. 'scaled': uint16 PNG, mm = value x depth_scale_mm; 'm': float32 .npy in metres"
+    )
     depth_scale_mm: float | None = Field(
-        None, description="millimetres per depth unit (1.0 for mm PNGs, 0.1 for YCB-V); required with 'scaled'")
+        None, description="millimetres per depth unit (1.0 for mm PNGs, 0.1 for YCB-V); required with 'scaled'"
+    )
     crop_offset_xy: tuple[float, float] = Field(
-        (0.0, 0.0), description="(x0, y0) of the images' top-left pixel in the full image (for crops)")
+        (0.0, 0.0), description="(x0, y0) of the images' top-left pixel in the full image (for crops)"
+    )
     targets: list[Target] = Field(..., min_length=1)
     options: Options = Field(default_factory=Options)
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra=_frame_schema([{
-        "K": K_EXAMPLE, "depth_unit": "scaled", "depth_scale_mm": 1.0, "crop_offset_xy": [0, 0],
-        "targets": [{"object_id": 1, "mask": "mask_0"}, {"object_id": 5, "mask": "mask_1"}],
-        "options": {"t_unit": "mm", "seed": 0},
-    }]))
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra=_frame_schema(
+            [
+                {
+                    "K": K_EXAMPLE,
+                    "depth_unit": "scaled",
+                    "depth_scale_mm": 1.0,
+                    "crop_offset_xy": [0, 0],
+                    "targets": [{"object_id": 1, "mask": "mask_0"}, {"object_id": 5, "mask": "mask_1"}],
+                    "options": {"t_unit": "mm", "seed": 0},
+                }
+            ]
+        ),
+    )
 
 
 class JsonPoseRequest(FrameSpec):
@@ -82,19 +107,34 @@ class JsonPoseRequest(FrameSpec):
     depth: str = Field(..., description="base64 16-bit PNG ('scaled') or float32 .npy ('m')")
     masks: dict[str, str] = Field(..., description="mask name -> base64 PNG (non-zero = object)")
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra=_frame_schema([{
-        "rgb": "<base64 PNG>", "depth": "<base64 16-bit PNG>", "masks": {"mask_0": "<base64 PNG>"},
-        "K": K_EXAMPLE, "depth_unit": "scaled", "depth_scale_mm": 1.0,
-        "targets": [{"object_id": 1, "mask": "mask_0"}], "options": {"t_unit": "mm"},
-    }]))
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra=_frame_schema(
+            [
+                {
+                    "rgb": "<base64 PNG>",
+                    "depth": "<base64 16-bit PNG>",
+                    "masks": {"mask_0": "<base64 PNG>"},
+                    "K": K_EXAMPLE,
+                    "depth_unit": "scaled",
+                    "depth_scale_mm": 1.0,
+                    "targets": [{"object_id": 1, "mask": "mask_0"}],
+                    "options": {"t_unit": "mm"},
+                }
+            ]
+        ),
+    )
 
 
 class Warning_(BaseModel):
     """A note that does not fail the target (docs/API.md, "Warnings")."""
 
-    code: str = Field(..., description="few_points | depth_outliers | missing_depth | near_border | "
-                                        "depth_out_of_range | low_fit | symmetric_object | unseen_object | "
-                                        "mesh_off_centre | preprocess")
+    code: str = Field(
+        ...,
+        description="few_points | depth_outliers | missing_depth | near_border | "
+        "depth_out_of_range | low_fit | symmetric_object | unseen_object | "
+        "mesh_off_centre | preprocess",
+    )
     message: str = Field(..., description="for people; the code is the stable part")
 
 
@@ -116,17 +156,21 @@ class IcpRefinement(BaseModel):
 
     applied: bool = Field(..., description="the answered pose is the ICP-refined one")
     reason: str | None = Field(
-        None, description="why not applied: disabled | no_model | no_mesh | invalid_input | too_few_points | "
-                          "few_inliers | moved_too_far | rotated_too_far | residual_worse | poor_fit | fit_worse")
+        None,
+        description="why not applied: disabled | no_model | no_mesh | invalid_input | too_few_points | "
+        "few_inliers | moved_too_far | rotated_too_far | residual_worse | poor_fit | fit_worse",
+    )
     iterations: int = Field(..., description="Gauss-Newton updates made")
     moved_mm: float = Field(..., description="how far the refinement moved t (0 when not applied)")
     moved_deg: float = Field(..., description="how far it turned R (0 when not applied)")
     inlier_fraction: float | None = Field(None, description="observed points kept (non-zero weight) at the end")
     residual_before_mm: float | None = Field(
-        None, description="median distance of the observed points to the model surface at the network's pose")
+        None, description="median distance of the observed points to the model surface at the network's pose"
+    )
     residual_after_mm: float | None = Field(None, description="the same at the refined pose")
     source: Literal["mesh", "points"] | None = Field(
-        None, description="the model surface: the object's mesh, or its cached points when the mesh is unknown")
+        None, description="the model surface: the object's mesh, or its cached points when the mesh is unknown"
+    )
 
 
 class Refinement(BaseModel):
@@ -142,7 +186,8 @@ class TargetPose(BaseModel):
     quat_wxyz: list[float] | None = Field(None, description="the rotation as a unit quaternion, w >= 0")
     confidence: float | None = Field(None, description="the network's pose confidence (mean point confidence)")
     fit_score: float | None = Field(
-        None, description="fraction of observed points within fit_threshold_mm of the posed model points")
+        None, description="fraction of observed points within fit_threshold_mm of the posed model points"
+    )
     fit_threshold_mm: float | None = None
     n_points: int | None = Field(None, description="masked pixels with valid depth that were used")
     refinement: Refinement | None = Field(None, description="what ran after the network (ICP)")
@@ -165,26 +210,59 @@ class PoseResponse(BaseModel):
     results: list[TargetPose]
     timing_ms: Timing
 
-    model_config = ConfigDict(json_schema_extra={"examples": [{
-        "request_id": "7f3c9a0e2b6d4c1e9f8a7b6c5d4e3f2a", "model_version": "dclnet-demo-0123456789ab",
-        "results": [{
-            "object_id": 1, "mask": "mask_0", "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
-            "t": [12.5, -40.2, 512.0], "t_unit": "mm", "quat_wxyz": [1, 0, 0, 0], "confidence": 0.81,
-            "fit_score": 0.93, "fit_threshold_mm": 5.6, "n_points": 1840,
-            "refinement": {"icp": {"applied": True, "reason": None, "iterations": 6, "moved_mm": 2.4,
-                                   "moved_deg": 1.1, "inlier_fraction": 0.94, "residual_before_mm": 2.1,
-                                   "residual_after_mm": 0.8, "source": "mesh"}},
-            "warnings": []}],
-        "timing_ms": {"decode": 2.1, "preprocess": 1.3, "queue": 0.1, "inference": 21.7,
-                      "postprocess": 0.6, "total": 26.3},
-    }]})
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "request_id": "7f3c9a0e2b6d4c1e9f8a7b6c5d4e3f2a",
+                    "model_version": "dclnet-demo-0123456789ab",
+                    "results": [
+                        {
+                            "object_id": 1,
+                            "mask": "mask_0",
+                            "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
+                            "t": [12.5, -40.2, 512.0],
+                            "t_unit": "mm",
+                            "quat_wxyz": [1, 0, 0, 0],
+                            "confidence": 0.81,
+                            "fit_score": 0.93,
+                            "fit_threshold_mm": 5.6,
+                            "n_points": 1840,
+                            "refinement": {
+                                "icp": {
+                                    "applied": True,
+                                    "reason": None,
+                                    "iterations": 6,
+                                    "moved_mm": 2.4,
+                                    "moved_deg": 1.1,
+                                    "inlier_fraction": 0.94,
+                                    "residual_before_mm": 2.1,
+                                    "residual_after_mm": 0.8,
+                                    "source": "mesh",
+                                }
+                            },
+                            "warnings": [],
+                        }
+                    ],
+                    "timing_ms": {
+                        "decode": 2.1,
+                        "preprocess": 1.3,
+                        "queue": 0.1,
+                        "inference": 21.7,
+                        "postprocess": 0.6,
+                        "total": 26.3,
+                    },
+                }
+            ]
+        }
+    )
 
 
 class Symmetries(BaseModel):
     discrete: list[list[float]] = Field(
-        default_factory=list, description="4x4 row-major transforms (16 numbers), translation in mm")
-    continuous: list[dict] = Field(
-        default_factory=list, description="[{axis: [x, y, z], offset_mm: [x, y, z]}]")
+        default_factory=list, description="4x4 row-major transforms (16 numbers), translation in mm"
+    )
+    continuous: list[dict] = Field(default_factory=list, description="[{axis: [x, y, z], offset_mm: [x, y, z]}]")
 
 
 class ObjectInfo(BaseModel):
@@ -200,11 +278,25 @@ class ObjectInfo(BaseModel):
     available: bool
     mesh_sha256: str | None = None
 
-    model_config = ConfigDict(json_schema_extra={"examples": [{
-        "object_id": 5, "diameter_mm": 118.2, "symmetric": True, "continuous_symmetry": True,
-        "symmetries": {"discrete": [], "continuous": [{"axis": [0, 0, 1], "offset_mm": [0, 0, 0]}]},
-        "n_symmetry_transforms": 64, "n_points": 512, "source": "export", "cache_status": "ok",
-        "available": True, "mesh_sha256": "3b1f..."}]})
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "object_id": 5,
+                    "diameter_mm": 118.2,
+                    "symmetric": True,
+                    "continuous_symmetry": True,
+                    "symmetries": {"discrete": [], "continuous": [{"axis": [0, 0, 1], "offset_mm": [0, 0, 0]}]},
+                    "n_symmetry_transforms": 64,
+                    "n_points": 512,
+                    "source": "export",
+                    "cache_status": "ok",
+                    "available": True,
+                    "mesh_sha256": "3b1f...",
+                }
+            ]
+        }
+    )
 
 
 class ObjectList(BaseModel):
@@ -215,17 +307,22 @@ class SymmetrySpec(Strict):
     """Symmetries of an onboarded object, in the mesh's unit (as mesh_unit says)."""
 
     symmetries_discrete: list[list[float]] = Field(
-        default_factory=list, description="4x4 row-major transforms (16 numbers each), translation in mesh_unit")
+        default_factory=list, description="4x4 row-major transforms (16 numbers each), translation in mesh_unit"
+    )
     symmetries_continuous: list[dict] = Field(
-        default_factory=list, description="[{axis: [x, y, z], offset: [x, y, z] in mesh_unit}]")
+        default_factory=list, description="[{axis: [x, y, z], offset: [x, y, z] in mesh_unit}]"
+    )
 
 
 class Health(BaseModel):
     """The 200 answer of /livez and /readyz; a service that is not ready answers 503 not_ready (a Problem)."""
 
     status: Literal["ok"]
-    detail: str | None = Field(None, description="always null in a 200: the 503 not_ready problem's detail says "
-                                                 "whether the model is still loading or why loading failed")
+    detail: str | None = Field(
+        None,
+        description="always null in a 200: the 503 not_ready problem's detail says "
+        "whether the model is still loading or why loading failed",
+    )
     model_version: str | None = Field(None, description="the loaded model (/readyz only)")
 
 

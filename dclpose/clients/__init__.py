@@ -5,8 +5,30 @@
 - ``python -m dclpose.clients.evaluate``: a results CSV against the split's ground truth (model.evaluate's table).
 """
 
-from dclpose.clients.client import (AsyncPoseClient, ObjectInfo, PoseAnswer, PoseClient, PoseConnectionError,
-                            PoseServiceError, PoseTarget, PoseWarning, Problem, RetryPolicy, TargetPose)
+from dclpose.clients.client import (
+    AsyncPoseClient,
+    ObjectInfo,
+    PoseAnswer,
+    PoseClient,
+    PoseConnectionError,
+    PoseServiceError,
+    PoseTarget,
+    PoseWarning,
+    Problem,
+    RetryPolicy,
+    TargetPose,
+)
 
-__all__ = ["PoseClient", "AsyncPoseClient", "PoseTarget", "PoseAnswer", "TargetPose", "PoseWarning", "Problem",
-           "ObjectInfo", "PoseServiceError", "PoseConnectionError", "RetryPolicy"]
+__all__ = [
+    "PoseClient",
+    "AsyncPoseClient",
+    "PoseTarget",
+    "PoseAnswer",
+    "TargetPose",
+    "PoseWarning",
+    "Problem",
+    "ObjectInfo",
+    "PoseServiceError",
+    "PoseConnectionError",
+    "RetryPolicy",
+]

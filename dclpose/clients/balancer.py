@@ -32,9 +32,16 @@ class _Endpoint:
 class EndpointPool:
     """Thread-safe: many threads may call ``pose`` at once; ``stop`` (set) cuts retry waits short."""
 
-    def __init__(self, urls: list[str], api_key: str | None = None, timeout_s: float = 30.0,
-                 retry: RetryPolicy | None = None, strategy: str = "least-busy", stop: threading.Event | None = None,
-                 rng: random.Random | None = None):
+    def __init__(
+        self,
+        urls: list[str],
+        api_key: str | None = None,
+        timeout_s: float = 30.0,
+        retry: RetryPolicy | None = None,
+        strategy: str = "least-busy",
+        stop: threading.Event | None = None,
+        rng: random.Random | None = None,
+    ):
         if not urls:
             raise ValueError("EndpointPool needs at least one URL")
         if strategy not in STRATEGIES:
@@ -42,8 +49,9 @@ class EndpointPool:
         self.retry = retry or RetryPolicy()
         self.api_key, self.timeout_s = api_key, timeout_s
         single = replace(self.retry, max_attempts=1)
-        self.endpoints = [_Endpoint(u, PoseClient(u, api_key=api_key, timeout=timeout_s, retry=single))
-                          for u in dict.fromkeys(urls)]
+        self.endpoints = [
+            _Endpoint(u, PoseClient(u, api_key=api_key, timeout=timeout_s, retry=single)) for u in dict.fromkeys(urls)
+        ]
         self.strategy = strategy
         self.stop = stop or threading.Event()
         self._rng = rng or random.Random()
@@ -57,8 +65,7 @@ class EndpointPool:
     def _acquire(self) -> _Endpoint:
         with self._lock:
             now = time.monotonic()
-            up = [e for e in self.endpoints if e.down_until <= now] or \
-                [min(self.endpoints, key=lambda e: e.down_until)]
+            up = [e for e in self.endpoints if e.down_until <= now] or [min(self.endpoints, key=lambda e: e.down_until)]
             if self.strategy == "round-robin":
                 e = up[self._next % len(up)]
                 self._next += 1
@@ -81,11 +88,14 @@ class EndpointPool:
             e.failures += 1
             e.consecutive_failures += 1
             p = self.retry
-            down_s = err.retry_after_s if err.retry_after_s is not None else \
-                p.backoff_s * 2 ** (e.consecutive_failures - 1)
+            down_s = (
+                err.retry_after_s if err.retry_after_s is not None else p.backoff_s * 2 ** (e.consecutive_failures - 1)
+            )
             now = time.monotonic()
-            e.down_until = max(e.down_until, now + min(down_s, p.max_retry_after_s if err.retry_after_s is not None
-                                                       else p.max_backoff_s))
+            e.down_until = max(
+                e.down_until,
+                now + min(down_s, p.max_retry_after_s if err.retry_after_s is not None else p.max_backoff_s),
+            )
             return any(x is not e and x.down_until <= now for x in self.endpoints)
 
     def pose(self, **kwargs) -> tuple[PoseAnswer, str]:

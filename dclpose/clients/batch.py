@@ -2,10 +2,12 @@
 
 Usage:
     python -m dclpose.clients.batch --dataset data/demo --split test --url http://127.0.0.1:8080 --out out/demo
-    python -m dclpose.clients.batch --dataset data/demo --split test --engine ray --model-dir artifacts/demo --out out/demo
+    python -m dclpose.clients.batch --dataset data/demo --split test --engine ray --model-dir artifacts/demo \\
+        --out out/demo
     python -m dclpose.clients.batch --dataset data/ycbv --split test --bop19-targets --mask-dir seg/ycbv \\
         --url http://pose-a:8080 --url http://pose-b:8080 --concurrency 8 --out out/ycbv
-    python -m dclpose.clients.batch --frames captures/ --models-dir models/ --overlays out/vis --overlay-every 10 --out out/cap
+    python -m dclpose.clients.batch --frames captures/ --models-dir models/ --overlays out/vis --overlay-every 10 \\
+        --out out/cap
 
 Inputs (see clients/sources.py for the exact layouts): a BOP split with ground truth (targets
 from scene_gt.json + mask_visib, optionally test_targets_bop19.json); the same split with
@@ -48,16 +50,26 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Mapping
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 from tqdm import tqdm
 
 from dclpose.clients.balancer import STRATEGIES, EndpointPool
-from dclpose.clients.client import (PoseAnswer, PoseClient, PoseConnectionError, PoseServiceError, PoseTarget, RetryPolicy,
-                            new_request_id)
+from dclpose.clients.client import (
+    ObjectInfo,
+    PoseAnswer,
+    PoseClient,
+    PoseConnectionError,
+    PoseServiceError,
+    PoseTarget,
+    RetryPolicy,
+    new_request_id,
+)
 from dclpose.clients.journal import JournalError, ResultJournal
 from dclpose.clients.sources import MASK_NAMINGS, FrameJob, Plan, bop_plan, frames_plan, mask_dir_plan
 from dclpose.core.bop.results import PoseResult, format_row
@@ -83,6 +95,11 @@ class Outcome:
     wall_s: float = 0.0  # request time including retries
     extra: dict = field(default_factory=dict)  # more journal fields (the ray engine: engine, worker)
 
+    def failure(self) -> PoseServiceError:
+        """Returns the error of an outcome without an answer (every such outcome has one)."""
+        assert self.error is not None, f"{self.job.frame}: an outcome with neither an answer nor an error"
+        return self.error
+
 
 def estimate_frame(job: FrameJob, pool: EndpointPool, seed: int = 0) -> Outcome:
     """Sends one frame (its files' bytes, as they are on disk) and returns the outcome; never raises
@@ -94,9 +111,17 @@ def estimate_frame(job: FrameJob, pool: EndpointPool, seed: int = 0) -> Outcome:
         return Outcome(job, error=PoseServiceError(None, "input_error", str(err)), transient=True)
     t0 = time.perf_counter()
     try:
-        answer, url = pool.pose(rgb=rgb, depth=depth, K=job.K, targets=targets, depth_scale_mm=job.depth_scale_mm,
-                                seed=seed, partial=True, t_unit="mm",
-                                request_id=f"batch-{job.scene_id}-{job.im_id}-{new_request_id()[:8]}")
+        answer, url = pool.pose(
+            rgb=rgb,
+            depth=depth,
+            K=job.K,
+            targets=targets,
+            depth_scale_mm=job.depth_scale_mm,
+            seed=seed,
+            partial=True,
+            t_unit="mm",
+            request_id=f"batch-{job.scene_id}-{job.im_id}-{new_request_id()[:8]}",
+        )
     except PoseServiceError as err:
         return Outcome(job, error=err, transient=pool.retry.is_retryable(err), wall_s=time.perf_counter() - t0)
     except ValueError as err:  # the client refused the inputs before sending (e.g. a bad K)
@@ -120,24 +145,41 @@ def _score(r, how: str) -> float:
 def csv_rows(job: FrameJob, answer: PoseAnswer, score: str, time_source: str) -> list[str]:
     """Returns the BOP CSV lines of one answer: one per target with a pose."""
     t_s = image_time_s(answer, time_source)
-    return [format_row(PoseResult(job.scene_id, job.im_id, r.object_id, _score(r, score), r.R, r.t_m, t_s))
-            for r in answer.results if r.ok]
+    rows = []
+    for r in answer.results:
+        if r.ok:
+            assert r.R is not None and r.t_m is not None  # an ok result has a pose
+            rows.append(format_row(PoseResult(job.scene_id, job.im_id, r.object_id, _score(r, score), r.R, r.t_m, t_s)))
+    return rows
 
 
 def journal_record(o: Outcome, score: str, time_source: str) -> dict:
     """Returns the JSONL record of an answered image (without csv_rows: the journal adds them)."""
     job = o.job
-    rec = {"scene_id": job.scene_id, "im_id": job.im_id, "frame": job.frame,
-           "status": "ok" if o.answer is not None else "error", "url": o.url,
-           "targets": [{"obj_id": t.obj_id, "gt_idx": t.gt_idx, "mask": str(t.mask_path)} for t in job.targets]}
+    rec = {
+        "scene_id": job.scene_id,
+        "im_id": job.im_id,
+        "frame": job.frame,
+        "status": "ok" if o.answer is not None else "error",
+        "url": o.url,
+        "targets": [{"obj_id": t.obj_id, "gt_idx": t.gt_idx, "mask": str(t.mask_path)} for t in job.targets],
+    }
     if o.answer is not None:
         a = o.answer
-        rec.update(request_id=a.request_id, model_version=a.model_version, attempts=a.attempts,
-                   time_s=image_time_s(a, time_source), time_source=time_source, score=score,
-                   latency_ms=round(a.elapsed_s * 1e3, 3), wall_ms=round(o.wall_s * 1e3, 3), response=a.raw,
-                   error=None)
+        rec.update(
+            request_id=a.request_id,
+            model_version=a.model_version,
+            attempts=a.attempts,
+            time_s=image_time_s(a, time_source),
+            time_source=time_source,
+            score=score,
+            latency_ms=round(a.elapsed_s * 1e3, 3),
+            wall_ms=round(o.wall_s * 1e3, 3),
+            response=a.raw,
+            error=None,
+        )
     else:
-        e = o.error
+        e = o.failure()
         rec.update(request_id=e.request_id, attempts=e.attempts, response=None, error=e.problem.to_json())
     rec.update(o.extra)
     return rec
@@ -149,8 +191,8 @@ class Stats:
     planned: int = 0
     skipped: int = 0
     images_ok: int = 0
-    images_error: int = 0       # permanent, journaled
-    images_transient: int = 0   # not journaled: a rerun retries them
+    images_error: int = 0  # permanent, journaled
+    images_transient: int = 0  # not journaled: a rerun retries them
     targets_ok: int = 0
     targets_failed: int = 0
     failures: Counter = field(default_factory=Counter)  # error code -> count (images and targets)
@@ -164,38 +206,53 @@ class Stats:
         lat = np.asarray(self.latencies_s) * 1e3
         done = self.images_ok + self.images_error
         return {
-            "images": {"planned": self.planned, "skipped_already_done": self.skipped, "estimated": self.images_ok,
-                       "failed_permanent": self.images_error, "failed_transient": self.images_transient},
+            "images": {
+                "planned": self.planned,
+                "skipped_already_done": self.skipped,
+                "estimated": self.images_ok,
+                "failed_permanent": self.images_error,
+                "failed_transient": self.images_transient,
+            },
             "targets": {"estimated": self.targets_ok, "failed": self.targets_failed},
-            "failures_by_code": dict(self.failures), "warnings_by_code": dict(self.warnings),
-            "latency_ms": None if not len(lat) else {"mean": float(lat.mean()), "p50": float(np.median(lat)),
-                                                     "p95": float(np.percentile(lat, 95))},
+            "failures_by_code": dict(self.failures),
+            "warnings_by_code": dict(self.warnings),
+            "latency_ms": None
+            if not len(lat)
+            else {"mean": float(lat.mean()), "p50": float(np.median(lat)), "p95": float(np.percentile(lat, 95))},
             "server_total_ms_mean": float(np.mean(self.server_ms)) if self.server_ms else None,
             "wall_s": self.wall_s,
-            "throughput": {"images_per_s": done / self.wall_s if self.wall_s > 0 else None,
-                           "targets_per_s": self.targets_ok / self.wall_s if self.wall_s > 0 else None},
+            "throughput": {
+                "images_per_s": done / self.wall_s if self.wall_s > 0 else None,
+                "targets_per_s": self.targets_ok / self.wall_s if self.wall_s > 0 else None,
+            },
             "notes": self.notes,
         }
 
     def text(self) -> str:
         j = self.to_json()
         im, tg, lat = j["images"], j["targets"], j["latency_ms"]
-        lines = [f"images: {im['planned']} planned, {im['skipped_already_done']} already done, "
-                 f"{im['estimated']} estimated, {im['failed_permanent']} failed (journaled), "
-                 f"{im['failed_transient']} failed transiently (rerun to retry)",
-                 f"targets: {tg['estimated']} estimated, {tg['failed']} failed"]
+        lines = [
+            f"images: {im['planned']} planned, {im['skipped_already_done']} already done, "
+            f"{im['estimated']} estimated, {im['failed_permanent']} failed (journaled), "
+            f"{im['failed_transient']} failed transiently (rerun to retry)",
+            f"targets: {tg['estimated']} estimated, {tg['failed']} failed",
+        ]
         if self.failures:
             lines.append("failures by code: " + ", ".join(f"{k} {v}" for k, v in self.failures.most_common()))
         if self.warnings:
             lines.append("warnings by code: " + ", ".join(f"{k} {v}" for k, v in self.warnings.most_common()))
         if lat:
             srv = j["server_total_ms_mean"]
-            lines.append(f"latency: mean {lat['mean']:.1f} ms, p50 {lat['p50']:.1f} ms, p95 {lat['p95']:.1f} ms "
-                         f"(client round trip){'' if srv is None else f'; service total mean {srv:.1f} ms'}")
+            lines.append(
+                f"latency: mean {lat['mean']:.1f} ms, p50 {lat['p50']:.1f} ms, p95 {lat['p95']:.1f} ms "
+                f"(client round trip){'' if srv is None else f'; service total mean {srv:.1f} ms'}"
+            )
         tp = j["throughput"]
         if tp["images_per_s"] is not None:
-            lines.append(f"throughput: {tp['images_per_s']:.2f} images/s, {tp['targets_per_s']:.2f} targets/s "
-                         f"over {self.wall_s:.1f} s")
+            lines.append(
+                f"throughput: {tp['images_per_s']:.2f} images/s, {tp['targets_per_s']:.2f} targets/s "
+                f"over {self.wall_s:.1f} s"
+            )
         for k, v in self.notes.items():
             lines.append(f"note: {k}: {v}")
         return "\n".join(lines)
@@ -250,13 +307,15 @@ def _check_resume(plan: Plan, journal: ResultJournal, stats: Stats) -> None:
         if job is None:
             outside += 1
         elif rec.get("frame") not in (None, job.frame):
-            raise JournalError(f"{journal.jsonl_path}: image {key} was frame {rec.get('frame')!r}, the plan says "
-                               f"{job.frame!r}: the input changed since that run")
+            raise JournalError(
+                f"{journal.jsonl_path}: image {key} was frame {rec.get('frame')!r}, the plan says "
+                f"{job.frame!r}: the input changed since that run"
+            )
     if outside:
         stats.notes["journaled images outside this plan (kept)"] = outside
 
 
-def _catalogue(pool: EndpointPool) -> dict[int, object]:
+def _catalogue(pool: EndpointPool) -> dict[int, ObjectInfo]:
     """Returns object_id -> ObjectInfo from the first endpoint that answers (with the pool's retries)."""
     last: Exception | None = None
     for e in pool.endpoints:
@@ -265,7 +324,9 @@ def _catalogue(pool: EndpointPool) -> dict[int, object]:
                 return {o.object_id: o for o in c.objects()}
         except PoseServiceError as err:
             last = err
-    raise last  # type: ignore[misc]
+    if last is None:
+        raise ValueError("the endpoint pool has no URLs")
+    raise last
 
 
 def overlay_writer(cfg: BatchConfig, n_jobs: int):
@@ -276,8 +337,10 @@ def overlay_writer(cfg: BatchConfig, n_jobs: int):
 
     if cfg.models_dir is None:
         raise ValueError("--overlays needs --models-dir (or a --dataset with a models folder)")
-    return (OverlayWriter(cfg.overlays_dir, cfg.models_dir),
-            overlay_indices(n_jobs, cfg.overlay_every, cfg.overlay_sample))
+    return (
+        OverlayWriter(cfg.overlays_dir, cfg.models_dir),
+        overlay_indices(n_jobs, cfg.overlay_every, cfg.overlay_sample),
+    )
 
 
 def jobs_to_run(plan: Plan, cfg: BatchConfig, journal: ResultJournal, stats: Stats) -> list:
@@ -287,7 +350,7 @@ def jobs_to_run(plan: Plan, cfg: BatchConfig, journal: ResultJournal, stats: Sta
     _check_resume(plan, journal, stats)
     todo = [j for j in plan.jobs if j.key not in journal.done]
     stats.skipped = len(plan.jobs) - len(todo)
-    return todo if cfg.limit is None else todo[:cfg.limit]
+    return todo if cfg.limit is None else todo[: cfg.limit]
 
 
 class ServiceUnreachable(RuntimeError):
@@ -298,9 +361,10 @@ class CircuitBreaker:
     """Counts images in a row whose request failed to connect (after the retry policy gave up)."""
 
     def __init__(self, limit: int):
-        self.limit, self.run, self.last = limit, 0, None
+        self.limit, self.run = limit, 0
+        self.last: PoseConnectionError | None = None
 
-    def record(self, o: "Outcome") -> bool:
+    def record(self, o: Outcome) -> bool:
         """Returns True when the limit is reached (limit 0: never)."""
         if o.answer is None and isinstance(o.error, PoseConnectionError):
             self.run, self.last = self.run + 1, o.error
@@ -320,14 +384,19 @@ def run_batch(plan: Plan, cfg: BatchConfig, stop: threading.Event | None = None)
         todo = jobs_to_run(plan, cfg, journal, stats)
         if todo:
             catalogue = _catalogue(pool)
-            unknown = Counter(t.obj_id for j in todo for t in j.targets
-                              if t.obj_id not in catalogue or not catalogue[t.obj_id].available)
+            unknown = Counter(
+                t.obj_id
+                for j in todo
+                for t in j.targets
+                if t.obj_id not in catalogue or not catalogue[t.obj_id].available
+            )
             if unknown:
                 stats.notes["targets dropped: object unknown to or unavailable on the service"] = dict(unknown)
                 todo = [_without(j, catalogue) for j in todo]
                 todo = [j for j in todo if j.targets]
-        bar = tqdm(total=len(todo), unit="img", desc="pose", disable=not cfg.progress, dynamic_ncols=True,
-                   smoothing=0.1)
+        bar = tqdm(
+            total=len(todo), unit="img", desc="pose", disable=not cfg.progress, dynamic_ncols=True, smoothing=0.1
+        )
         limiter = RateLimiter(cfg.max_rate, stop)
         breaker, tripped = CircuitBreaker(cfg.max_consecutive_failures), False
         jobs = iter(todo)
@@ -353,8 +422,9 @@ def run_batch(plan: Plan, cfg: BatchConfig, stop: threading.Event | None = None)
                             tripped = True
                             stop.set()  # no new images; those in flight finish and are recorded
                         bar.update(1)
-                        bar.set_postfix(targets=stats.targets_ok, failed=stats.images_transient + stats.images_error,
-                                        refresh=False)
+                        bar.set_postfix(
+                            targets=stats.targets_ok, failed=stats.images_transient + stats.images_error, refresh=False
+                        )
             except BaseException:
                 stop.set()  # wakes retry waits, so the requests in flight end soon
                 raise
@@ -369,20 +439,39 @@ def run_batch(plan: Plan, cfg: BatchConfig, stop: threading.Event | None = None)
         raise ServiceUnreachable(
             f"stopped after {breaker.run} images in a row could not connect to {', '.join(cfg.urls)} "
             f"(each after {cfg.retry.max_attempts} attempts; last: {breaker.last}); "
-            f"{stats.images_ok + stats.images_error} images are journaled, rerun the same command to resume")
+            f"{stats.images_ok + stats.images_error} images are journaled, rerun the same command to resume"
+        )
     return stats
 
 
-def _without(job: FrameJob, catalogue: dict) -> FrameJob:
+class CatalogueEntry(Protocol):
+    """What ``_without`` reads of a catalogue entry: the service's ``ObjectInfo`` or the Ray
+    engine's read-only check (``export_catalogue``)."""
+
+    @property
+    def available(self) -> bool: ...
+
+
+def _without(job: FrameJob, catalogue: Mapping[int, CatalogueEntry]) -> FrameJob:
     keep = tuple(t for t in job.targets if t.obj_id in catalogue and catalogue[t.obj_id].available)
-    return FrameJob(job.index, job.scene_id, job.im_id, job.frame, job.rgb_path, job.depth_path, job.K,
-                    job.depth_scale_mm, keep, job.gt_poses)
+    return FrameJob(
+        job.index,
+        job.scene_id,
+        job.im_id,
+        job.frame,
+        job.rgb_path,
+        job.depth_path,
+        job.K,
+        job.depth_scale_mm,
+        keep,
+        job.gt_poses,
+    )
 
 
 def _record(o: Outcome, journal: ResultJournal, stats: Stats, cfg: BatchConfig, overlay, wanted: set) -> None:
     if o.answer is None and o.transient:
         stats.images_transient += 1
-        stats.failures[o.error.code] += 1
+        stats.failures[o.failure().code] += 1
         log.warning("%s: %s (not journaled; a rerun retries it)", o.job.frame, o.error)
         return
     rows = csv_rows(o.job, o.answer, cfg.score, cfg.time_source) if o.answer is not None else []
@@ -390,7 +479,7 @@ def _record(o: Outcome, journal: ResultJournal, stats: Stats, cfg: BatchConfig, 
     if o.answer is None:
         stats.images_error += 1
         stats.targets_failed += len(o.job.targets)
-        stats.failures[o.error.code] += 1
+        stats.failures[o.failure().code] += 1
         log.warning("%s: %s", o.job.frame, o.error)
         return
     stats.images_ok += 1
@@ -422,52 +511,89 @@ class _Help(argparse.RawDescriptionHelpFormatter):
     def _get_help_string(self, action):
         text = action.help or ""
         d = action.default
-        if "default" not in text and action.option_strings and d is not None and not isinstance(d, bool) \
-                and d != argparse.SUPPRESS and d != 0:
+        if (
+            "default" not in text
+            and action.option_strings
+            and d is not None
+            and not isinstance(d, bool)
+            and d != argparse.SUPPRESS
+            and d != 0
+        ):
             text += " (default: %(default)s)"
         return text
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m dclpose.clients.batch", description=__doc__,
-                                 formatter_class=_Help)
+    ap = argparse.ArgumentParser(prog="python -m dclpose.clients.batch", description=__doc__, formatter_class=_Help)
     src = ap.add_argument_group("input (a BOP split, optionally with --mask-dir; or --frames)")
     src.add_argument("--dataset", type=Path, help="BOP dataset root (holds models/ and the split folder)")
     src.add_argument("--split", default="test", help="split folder under --dataset")
     src.add_argument("--scenes", type=_ids, default=None, help="comma-separated scene ids (default: all)")
     src.add_argument("--obj-ids", type=_ids, default=None, help="comma-separated object ids (default: all)")
-    src.add_argument("--targets-file", type=Path, default=None,
-                     help="restrict to the images and objects of a BOP targets file (test_targets_bop19.json)")
+    src.add_argument(
+        "--targets-file",
+        type=Path,
+        default=None,
+        help="restrict to the images and objects of a BOP targets file (test_targets_bop19.json)",
+    )
     src.add_argument("--bop19-targets", action="store_true", help="use DATASET/test_targets_bop19.json")
-    src.add_argument("--min-visib-fract", type=float, default=None,
-                     help=f"skip ground-truth instances less visible than this (default {MIN_VISIB_FRACT}, as "
-                          "clients.evaluate; scene_gt_info.json or the masks)")
-    src.add_argument("--min-px-visib", type=int, default=None,
-                     help=f"and those with fewer visible pixels (default {MIN_PX_VISIB}, as clients.evaluate)")
-    src.add_argument("--all-targets", action="store_true",
-                     help="send every ground-truth instance, however little of it is visible")
-    src.add_argument("--mask-dir", type=Path, default=None,
-                     help="masks from a segmenter instead of the split's mask_visib (naming: --mask-naming)")
-    src.add_argument("--mask-naming", choices=MASK_NAMINGS, default="auto",
-                     help="bop: <scene>/mask_visib/<im>_<gt_idx>.png; obj: <scene>/<im>_<obj_id>_<k>.png; "
-                          "auto: bop if mask_visib folders exist")
-    src.add_argument("--frames", type=Path, default=None,
-                     help="a plain folder: rgb/<stem>.png, depth/<stem>.png|.npy, masks/<stem>_<obj_id>_<k>.png, "
-                          "camera.json")
+    src.add_argument(
+        "--min-visib-fract",
+        type=float,
+        default=None,
+        help=f"skip ground-truth instances less visible than this (default {MIN_VISIB_FRACT}, as "
+        "clients.evaluate; scene_gt_info.json or the masks)",
+    )
+    src.add_argument(
+        "--min-px-visib",
+        type=int,
+        default=None,
+        help=f"and those with fewer visible pixels (default {MIN_PX_VISIB}, as clients.evaluate)",
+    )
+    src.add_argument(
+        "--all-targets", action="store_true", help="send every ground-truth instance, however little of it is visible"
+    )
+    src.add_argument(
+        "--mask-dir",
+        type=Path,
+        default=None,
+        help="masks from a segmenter instead of the split's mask_visib (naming: --mask-naming)",
+    )
+    src.add_argument(
+        "--mask-naming",
+        choices=MASK_NAMINGS,
+        default="auto",
+        help="bop: <scene>/mask_visib/<im>_<gt_idx>.png; obj: <scene>/<im>_<obj_id>_<k>.png; "
+        "auto: bop if mask_visib folders exist",
+    )
+    src.add_argument(
+        "--frames",
+        type=Path,
+        default=None,
+        help="a plain folder: rgb/<stem>.png, depth/<stem>.png|.npy, masks/<stem>_<obj_id>_<k>.png, camera.json",
+    )
     src.add_argument("--scene-id", type=int, default=0, help="scene_id written for --frames")
 
     svc = ap.add_argument_group("service")
-    svc.add_argument("--url", action="append", default=None,
-                     help="service URL; repeat for several instances (default $POSE_URL or http://127.0.0.1:8080)")
+    svc.add_argument(
+        "--url",
+        action="append",
+        default=None,
+        help="service URL; repeat for several instances (default $POSE_URL or http://127.0.0.1:8080)",
+    )
     svc.add_argument("--balance", choices=STRATEGIES, default="least-busy", help="how requests spread over --url")
-    svc.add_argument("--api-key", default=None,
-                     help="API key (default $POSE_API_KEY); sent as Authorization: Bearer")
+    svc.add_argument("--api-key", default=None, help="API key (default $POSE_API_KEY); sent as Authorization: Bearer")
     svc.add_argument("--concurrency", type=int, default=2, help="requests in flight at once")
     svc.add_argument("--max-rate", type=float, default=0.0, help="at most this many images per second (0 = no limit)")
     svc.add_argument("--timeout", type=float, default=60.0, help="seconds per HTTP attempt")
     svc.add_argument("--max-attempts", type=int, default=6, help="HTTP attempts per image (first included)")
-    svc.add_argument("--max-consecutive-failures", type=int, default=5, metavar="N",
-                     help="stop (exit 1, resumable) after N images in a row fail to connect; 0 = never stop")
+    svc.add_argument(
+        "--max-consecutive-failures",
+        type=int,
+        default=5,
+        metavar="N",
+        help="stop (exit 1, resumable) after N images in a row fail to connect; 0 = never stop",
+    )
     svc.add_argument("--backoff", type=float, default=0.5, help="base of the exponential backoff, s")
     svc.add_argument("--max-backoff", type=float, default=10.0, help="cap of one backoff wait, s")
     svc.add_argument("--max-retry-after", type=float, default=30.0, help="cap of a server's Retry-After, s")
@@ -477,49 +603,98 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--out", type=Path, default=None, help="folder for results.csv and results.jsonl")
     out.add_argument("--csv", type=Path, default=None, help="BOP results CSV (default OUT/results.csv)")
     out.add_argument("--jsonl", type=Path, default=None, help="JSONL journal (default OUT/results.jsonl)")
-    out.add_argument("--score", choices=SCORES, default="confidence",
-                     help="the CSV score: the network's confidence, the fit score, or their product")
-    out.add_argument("--time-source", choices=TIME_SOURCES, default="server",
-                     help="the CSV time: the service's total per image, or the client's round trip")
-    out.add_argument("--no-fsync", dest="fsync", action="store_false",
-                     help="flush but do not fsync per image (faster; a power cut may lose the last images)")
-    out.add_argument("--rebuild-csv", action="store_true",
-                     help="replace a CSV that does not match the journal by the journal's rows")
+    out.add_argument(
+        "--score",
+        choices=SCORES,
+        default="confidence",
+        help="the CSV score: the network's confidence, the fit score, or their product",
+    )
+    out.add_argument(
+        "--time-source",
+        choices=TIME_SOURCES,
+        default="server",
+        help="the CSV time: the service's total per image, or the client's round trip",
+    )
+    out.add_argument(
+        "--no-fsync",
+        dest="fsync",
+        action="store_false",
+        help="flush but do not fsync per image (faster; a power cut may lose the last images)",
+    )
+    out.add_argument(
+        "--rebuild-csv", action="store_true", help="replace a CSV that does not match the journal by the journal's rows"
+    )
     out.add_argument("--summary-json", type=Path, default=None, help="also write the summary as JSON")
-    out.add_argument("--overlays", type=Path, default=None,
-                     help="folder for overlay PNGs (estimates magenta, ground truth green); without "
-                          "--overlay-every / --overlay-sample: 10 evenly spaced frames")
+    out.add_argument(
+        "--overlays",
+        type=Path,
+        default=None,
+        help="folder for overlay PNGs (estimates magenta, ground truth green); without "
+        "--overlay-every / --overlay-sample: 10 evenly spaced frames",
+    )
     out.add_argument("--overlay-every", type=int, default=0, help="draw every K-th frame of the plan (0 = none)")
     out.add_argument("--overlay-sample", type=int, default=0, help="draw N evenly spaced frames of the plan")
-    out.add_argument("--models-dir", type=Path, default=None,
-                     help="BOP models folder for overlays and --evaluate (default DATASET/models)")
-    out.add_argument("--evaluate", action="store_true",
-                     help="after the run, print the metrics table against the ground truth (clients.evaluate)")
-    out.add_argument("--eval-min-visib-fract", type=float, default=None,
-                     help="--evaluate: ground-truth instances less visible than this are not scored (default: "
-                          "the run's filter)")
+    out.add_argument(
+        "--models-dir",
+        type=Path,
+        default=None,
+        help="BOP models folder for overlays and --evaluate (default DATASET/models)",
+    )
+    out.add_argument(
+        "--evaluate",
+        action="store_true",
+        help="after the run, print the metrics table against the ground truth (clients.evaluate)",
+    )
+    out.add_argument(
+        "--eval-min-visib-fract",
+        type=float,
+        default=None,
+        help="--evaluate: ground-truth instances less visible than this are not scored (default: the run's filter)",
+    )
 
-    eng = ap.add_argument_group("engine (--engine ray: the same preprocessing and onnxruntime inference in Ray "
-                                "Data workers, no service; needs the ray extra; see clients/ray_engine.py)")
-    eng.add_argument("--engine", choices=ENGINES, default="http",
-                     help="http: send every image to the service (--url); ray: run the model itself on a "
-                          "Ray cluster (--model-dir) (default: http)")
-    eng.add_argument("--model-dir", type=Path, default=None,
-                     help="--engine ray: the exported artefact folder (manifest.json, *.onnx, features/), at the "
-                          "same path on every node")
-    eng.add_argument("--ray-address", default=None,
-                     help="--engine ray: the cluster to join: 'auto' (the one this machine belongs to) or the "
-                          "head's HOST:PORT; default: start a local Ray instance for this run")
-    eng.add_argument("--ray-workers", type=int, default=None,
-                     help="--engine ray: worker actors, each with its own onnxruntime session (default: the "
-                          "cluster's CPUs / --ray-threads)")
+    eng = ap.add_argument_group(
+        "engine (--engine ray: the same preprocessing and onnxruntime inference in Ray "
+        "Data workers, no service; needs the ray extra; see clients/ray_engine.py)"
+    )
+    eng.add_argument(
+        "--engine",
+        choices=ENGINES,
+        default="http",
+        help="http: send every image to the service (--url); ray: run the model itself on a "
+        "Ray cluster (--model-dir) (default: http)",
+    )
+    eng.add_argument(
+        "--model-dir",
+        type=Path,
+        default=None,
+        help="--engine ray: the exported artefact folder (manifest.json, *.onnx, features/), at the "
+        "same path on every node",
+    )
+    eng.add_argument(
+        "--ray-address",
+        default=None,
+        help="--engine ray: the cluster to join: 'auto' (the one this machine belongs to) or the "
+        "head's HOST:PORT; default: start a local Ray instance for this run",
+    )
+    eng.add_argument(
+        "--ray-workers",
+        type=int,
+        default=None,
+        help="--engine ray: worker actors, each with its own onnxruntime session (default: the "
+        "cluster's CPUs / --ray-threads)",
+    )
     eng.add_argument("--ray-batch-size", type=int, default=4, help="--engine ray: frames per map_batches call")
-    eng.add_argument("--ray-threads", type=int, default=1,
-                     help="--engine ray: onnxruntime threads (and CPUs reserved) per worker")
+    eng.add_argument(
+        "--ray-threads", type=int, default=1, help="--engine ray: onnxruntime threads (and CPUs reserved) per worker"
+    )
 
     run = ap.add_argument_group("run")
-    run.add_argument("--limit", type=int, default=None,
-                     help="estimate at most N images this run (0: only check and repair the outputs)")
+    run.add_argument(
+        "--limit",
+        type=int,
+        default=None,
+        help="estimate at most N images this run (0: only check and repair the outputs)",
+    )
     run.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar (tqdm, on stderr)")
     run.add_argument("--log-level", default="WARNING")
     return ap
@@ -532,8 +707,10 @@ def target_filter_from_args(args) -> TargetFilter:
         if args.min_visib_fract is not None or args.min_px_visib is not None:
             raise ValueError("--all-targets excludes --min-visib-fract and --min-px-visib")
         return TargetFilter.everything()
-    return TargetFilter(MIN_VISIB_FRACT if args.min_visib_fract is None else args.min_visib_fract,
-                        MIN_PX_VISIB if args.min_px_visib is None else args.min_px_visib)
+    return TargetFilter(
+        MIN_VISIB_FRACT if args.min_visib_fract is None else args.min_visib_fract,
+        MIN_PX_VISIB if args.min_px_visib is None else args.min_px_visib,
+    )
 
 
 def _explicit_filter(args) -> bool:
@@ -556,8 +733,9 @@ def make_plan(args) -> Plan:
     if args.mask_dir is not None:
         # obj naming has no ground truth: a filter the user asked for is an error there, the default is not
         given = flt if (_explicit_filter(args) or args.all_targets) else None
-        return mask_dir_plan(args.dataset, args.split, args.mask_dir, args.mask_naming, targets,
-                             given, args.obj_ids, args.scenes)
+        return mask_dir_plan(
+            args.dataset, args.split, args.mask_dir, args.mask_naming, targets, given, args.obj_ids, args.scenes
+        )
     return bop_plan(args.dataset, args.split, targets, flt, args.obj_ids, args.scenes)
 
 
@@ -573,16 +751,33 @@ def config_from_args(args) -> BatchConfig:
     if args.overlays is not None and not (args.overlay_every or args.overlay_sample):
         args.overlay_sample = 10
     return BatchConfig(
-        urls=urls, csv_path=args.csv or args.out / "results.csv", jsonl_path=args.jsonl or args.out / "results.jsonl",
-        api_key=args.api_key or os.environ.get("POSE_API_KEY") or None, concurrency=args.concurrency,
+        urls=urls,
+        csv_path=args.csv or args.out / "results.csv",
+        jsonl_path=args.jsonl or args.out / "results.jsonl",
+        api_key=args.api_key or os.environ.get("POSE_API_KEY") or None,
+        concurrency=args.concurrency,
         balance=args.balance,
-        retry=RetryPolicy(max_attempts=args.max_attempts, backoff_s=args.backoff, max_backoff_s=args.max_backoff,
-                          max_retry_after_s=args.max_retry_after),
-        timeout_s=args.timeout, max_rate=args.max_rate, seed=args.seed, score=args.score,
-        time_source=args.time_source, fsync=args.fsync, rebuild_csv=args.rebuild_csv, limit=args.limit,
-        progress=args.progress, overlays_dir=args.overlays, overlay_every=args.overlay_every,
-        overlay_sample=args.overlay_sample, models_dir=models,
-        max_consecutive_failures=args.max_consecutive_failures)
+        retry=RetryPolicy(
+            max_attempts=args.max_attempts,
+            backoff_s=args.backoff,
+            max_backoff_s=args.max_backoff,
+            max_retry_after_s=args.max_retry_after,
+        ),
+        timeout_s=args.timeout,
+        max_rate=args.max_rate,
+        seed=args.seed,
+        score=args.score,
+        time_source=args.time_source,
+        fsync=args.fsync,
+        rebuild_csv=args.rebuild_csv,
+        limit=args.limit,
+        progress=args.progress,
+        overlays_dir=args.overlays,
+        overlay_every=args.overlay_every,
+        overlay_sample=args.overlay_sample,
+        models_dir=models,
+        max_consecutive_failures=args.max_consecutive_failures,
+    )
 
 
 def _install_stop_handlers(stop: threading.Event) -> dict:
@@ -656,9 +851,18 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 n_points = _service_n_points(cfg) if rcfg is None else _manifest_n_points(rcfg.model_dir)
                 targets = args.dataset / "test_targets_bop19.json" if args.bop19_targets else args.targets_file
-                ev, text = run_evaluation(args.dataset, args.split, cfg.csv_path, cfg.models_dir, n_points,
-                                          targets, flt.min_visib_fract, args.obj_ids, flt.min_px_visib,
-                                          cfg.jsonl_path)
+                ev, text = run_evaluation(
+                    args.dataset,
+                    args.split,
+                    cfg.csv_path,
+                    cfg.models_dir,
+                    n_points,
+                    targets,
+                    flt.min_visib_fract,
+                    args.obj_ids,
+                    flt.min_px_visib,
+                    cfg.jsonl_path,
+                )
             except (ValueError, FileNotFoundError, KeyError) as err:
                 print(f"error: --evaluate: {error_text(err)}", file=sys.stderr)
                 return 2

@@ -44,21 +44,32 @@ import io
 import random
 import time
 import uuid
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import httpx
 import numpy as np
-from pydantic import ValidationError
+from pydantic import ValidationError, create_model
 
 from dclpose.api import models as api
 from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
 from dclpose.core.units import MM_PER_M  # noqa: F401 (also re-exported here)
 
 __all__ = [
-    "RetryPolicy", "PoseTarget", "PoseWarning", "Problem", "TargetPose", "PoseAnswer", "ObjectInfo",
-    "PoseServiceError", "PoseConnectionError", "PoseClient", "AsyncPoseClient", "new_request_id",
+    "RetryPolicy",
+    "PoseTarget",
+    "PoseWarning",
+    "Problem",
+    "TargetPose",
+    "PoseAnswer",
+    "ObjectInfo",
+    "PoseServiceError",
+    "PoseConnectionError",
+    "PoseClient",
+    "AsyncPoseClient",
+    "new_request_id",
 ]
 
 DEFAULT_TIMEOUT = httpx.Timeout(30.0, connect=5.0)
@@ -95,7 +106,7 @@ class RetryPolicy:
         if self.backoff_s < 0 or self.max_backoff_s < 0 or self.max_retry_after_s < 0:
             raise ValueError("backoff_s, max_backoff_s and max_retry_after_s must be >= 0")
 
-    def is_retryable(self, err: "PoseServiceError", idempotent: bool = True) -> bool:
+    def is_retryable(self, err: PoseServiceError, idempotent: bool = True) -> bool:
         """Returns whether err may be retried (for a non-idempotent call: only if it was not processed)."""
         if isinstance(err, PoseConnectionError):
             return idempotent or err.not_sent
@@ -108,8 +119,9 @@ class RetryPolicy:
             return wait * (1.0 + 0.1 * rng.random())
         return rng.uniform(0.0, min(self.max_backoff_s, self.backoff_s * 2 ** (retry - 1)))
 
-    def next_delay_s(self, attempt: int, err: "PoseServiceError", started: float, rng: random.Random,
-                     idempotent: bool = True) -> float | None:
+    def next_delay_s(
+        self, attempt: int, err: PoseServiceError, started: float, rng: random.Random, idempotent: bool = True
+    ) -> float | None:
         """Returns the wait before the next attempt after ``attempt`` failed with err, or None to give up."""
         if attempt >= self.max_attempts or not self.is_retryable(err, idempotent):
             return None
@@ -133,18 +145,32 @@ class Problem:
     instance: str | None = None
 
     @classmethod
-    def from_model(cls, p: api.Problem) -> "Problem":
-        return cls(status=p.status, code=p.code, title=p.title, detail=p.detail, field=p.field,
-                   request_id=p.request_id, instance=p.instance)
+    def from_model(cls, p: api.Problem) -> Problem:
+        return cls(
+            status=p.status,
+            code=p.code,
+            title=p.title,
+            detail=p.detail,
+            field=p.field,
+            request_id=p.request_id,
+            instance=p.instance,
+        )
 
     @classmethod
-    def from_json(cls, d: Mapping) -> "Problem":
+    def from_json(cls, d: Mapping) -> Problem:
         """Returns the problem of a problem+json document (pydantic ValidationError if it is not one)."""
         return cls.from_model(api.Problem.model_validate(d))
 
     def to_json(self) -> dict:
-        return {"status": self.status, "code": self.code, "title": self.title, "detail": self.detail,
-                "field": self.field, "request_id": self.request_id, "instance": self.instance}
+        return {
+            "status": self.status,
+            "code": self.code,
+            "title": self.title,
+            "detail": self.detail,
+            "field": self.field,
+            "request_id": self.request_id,
+            "instance": self.instance,
+        }
 
 
 class PoseServiceError(Exception):
@@ -155,9 +181,17 @@ class PoseServiceError(Exception):
     field, retry_after_s (from the Retry-After header), attempts (how many were made), problem.
     """
 
-    def __init__(self, status: int | None, code: str, detail: str, request_id: str | None = None,
-                 field: str | None = None, retry_after_s: float | None = None, title: str = "",
-                 attempts: int = 1):
+    def __init__(
+        self,
+        status: int | None,
+        code: str,
+        detail: str,
+        request_id: str | None = None,
+        field: str | None = None,
+        retry_after_s: float | None = None,
+        title: str = "",
+        attempts: int = 1,
+    ):
         where = f" [request {request_id}]" if request_id else ""
         super().__init__(f"{status or 'no answer'} {code}: {detail}{where}")
         self.status, self.code, self.detail, self.request_id = status, code, detail, request_id
@@ -168,7 +202,7 @@ class PoseServiceError(Exception):
         return Problem(self.status, self.code, self.title, self.detail, self.field, self.request_id)
 
     @classmethod
-    def from_response(cls, resp: httpx.Response, request_id: str | None) -> "PoseServiceError":
+    def from_response(cls, resp: httpx.Response, request_id: str | None) -> PoseServiceError:
         retry_after = parse_retry_after(resp.headers.get("retry-after"))
         rid = resp.headers.get("x-request-id") or request_id
         body = None
@@ -182,8 +216,9 @@ class PoseServiceError(Exception):
         except ValidationError:
             p = None
         if p is not None:
-            return cls(resp.status_code, p.code, p.detail or p.title, p.request_id or rid, p.field, retry_after,
-                       p.title)
+            return cls(
+                resp.status_code, p.code, p.detail or p.title, p.request_id or rid, p.field, retry_after, p.title
+            )
         text = resp.text[:300].strip() if resp.content else ""
         return cls(resp.status_code, f"http_{resp.status_code}", text or resp.reason_phrase, rid, None, retry_after)
 
@@ -197,7 +232,7 @@ class PoseConnectionError(PoseServiceError):
         self.not_sent = not_sent
 
     @classmethod
-    def from_exception(cls, exc: httpx.TransportError, request_id: str | None) -> "PoseConnectionError":
+    def from_exception(cls, exc: httpx.TransportError, request_id: str | None) -> PoseConnectionError:
         not_sent = isinstance(exc, (httpx.ConnectError, httpx.ConnectTimeout, httpx.PoolTimeout))
         code = "timeout" if isinstance(exc, httpx.TimeoutException) else "connection_error"
         return cls(code, f"{type(exc).__name__}: {exc}", request_id, not_sent)
@@ -228,7 +263,7 @@ class PoseWarning:
     message: str
 
     @classmethod
-    def from_model(cls, w: api.Warning_) -> "PoseWarning":
+    def from_model(cls, w: api.Warning_) -> PoseWarning:
         return cls(w.code, w.message)
 
 
@@ -246,9 +281,9 @@ class TargetPose:
 
     object_id: int
     mask: str
-    R: np.ndarray | None            # (3, 3)
-    t_m: np.ndarray | None          # (3,) metres, whatever t_unit was asked
-    quat_wxyz: np.ndarray | None    # (4,), w >= 0
+    R: np.ndarray | None  # (3, 3)
+    t_m: np.ndarray | None  # (3,) metres, whatever t_unit was asked
+    quat_wxyz: np.ndarray | None  # (4,), w >= 0
     confidence: float | None
     fit_score: float | None
     fit_threshold_m: float | None
@@ -261,25 +296,40 @@ class TargetPose:
         return self.error is None and self.R is not None
 
     @classmethod
-    def from_model(cls, m: api.TargetPose) -> "TargetPose":
+    def from_model(cls, m: api.TargetPose) -> TargetPose:
         to_m = 1.0 / MM_PER_M if m.t_unit == "mm" else 1.0
         thr = m.fit_threshold_mm
-        return cls(object_id=m.object_id, mask=m.mask, R=_array(m.R, (3, 3)), t_m=_array(m.t, (3,), to_m),
-                   quat_wxyz=_array(m.quat_wxyz, (4,)), confidence=m.confidence, fit_score=m.fit_score,
-                   fit_threshold_m=None if thr is None else thr / MM_PER_M, n_points=m.n_points,
-                   warnings=_warnings(m.warnings), error=None if m.error is None else Problem.from_model(m.error))
+        return cls(
+            object_id=m.object_id,
+            mask=m.mask,
+            R=_array(m.R, (3, 3)),
+            t_m=_array(m.t, (3,), to_m),
+            quat_wxyz=_array(m.quat_wxyz, (4,)),
+            confidence=m.confidence,
+            fit_score=m.fit_score,
+            fit_threshold_m=None if thr is None else thr / MM_PER_M,
+            n_points=m.n_points,
+            warnings=_warnings(m.warnings),
+            error=None if m.error is None else Problem.from_model(m.error),
+        )
 
     @classmethod
-    def from_json(cls, d: Mapping) -> "TargetPose":
+    def from_json(cls, d: Mapping) -> TargetPose:
         """Returns one result of a pose answer (pydantic ValidationError if it is not an api.TargetPose)."""
         return cls.from_model(api.TargetPose.model_validate(d))
 
 
-class _PoseBody(api.PoseResponse):
-    """``api.PoseResponse`` as the client reads it: ``timing_ms`` keeps whichever stages its producer
-    timed (the service's ``api.Timing``; the Ray engine's answers have ``read`` and no ``queue``)."""
-
-    timing_ms: dict[str, float]
+# ``api.PoseResponse`` as the client reads it: ``timing_ms`` keeps whichever stages its producer
+# timed (the service's ``api.Timing``; the Ray engine's answers have ``read`` and no ``queue``).
+# Made with create_model: a subclass that redeclares a field with another type is what pydantic
+# supports but a type checker refuses.
+_PoseBody = create_model(
+    "_PoseBody",
+    __base__=api.PoseResponse,
+    __module__=__name__,
+    __doc__="``api.PoseResponse`` as the client reads it: ``timing_ms`` keeps whichever stages its producer timed.",
+    timing_ms=(dict[str, float], ...),
+)
 
 
 @dataclass(frozen=True, eq=False)
@@ -296,12 +346,18 @@ class PoseAnswer:
     elapsed_s: float = 0.0
 
     @classmethod
-    def from_json(cls, d: Mapping, attempts: int = 1, elapsed_s: float = 0.0) -> "PoseAnswer":
+    def from_json(cls, d: Mapping, attempts: int = 1, elapsed_s: float = 0.0) -> PoseAnswer:
         """Returns the answer of a pose body (pydantic ValidationError if it is not an api.PoseResponse)."""
         m = _PoseBody.model_validate(d)
-        return cls(request_id=m.request_id, model_version=m.model_version,
-                   results=[TargetPose.from_model(r) for r in m.results], timing_ms=dict(m.timing_ms),
-                   raw=dict(d), attempts=attempts, elapsed_s=elapsed_s)
+        return cls(
+            request_id=m.request_id,
+            model_version=m.model_version,
+            results=[TargetPose.from_model(r) for r in m.results],
+            timing_ms=dict(m.timing_ms),
+            raw=dict(d),
+            attempts=attempts,
+            elapsed_s=elapsed_s,
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -323,17 +379,25 @@ class ObjectInfo:
     raw: dict = field(default_factory=dict, repr=False)
 
     @classmethod
-    def from_model(cls, m: api.ObjectInfo, raw: Mapping | None = None) -> "ObjectInfo":
-        return cls(object_id=m.object_id, diameter_m=m.diameter_mm / MM_PER_M, symmetric=m.symmetric,
-                   continuous_symmetry=m.continuous_symmetry,
-                   symmetries=None if m.symmetries is None else m.symmetries.model_dump(mode="json"),
-                   n_symmetry_transforms=m.n_symmetry_transforms, n_points=m.n_points, source=m.source,
-                   cache_status=m.cache_status, available=m.available, mesh_sha256=m.mesh_sha256,
-                   warnings=_warnings(getattr(m, "warnings", ())),
-                   raw=dict(raw) if raw is not None else m.model_dump(mode="json"))
+    def from_model(cls, m: api.ObjectInfo, raw: Mapping | None = None) -> ObjectInfo:
+        return cls(
+            object_id=m.object_id,
+            diameter_m=m.diameter_mm / MM_PER_M,
+            symmetric=m.symmetric,
+            continuous_symmetry=m.continuous_symmetry,
+            symmetries=None if m.symmetries is None else m.symmetries.model_dump(mode="json"),
+            n_symmetry_transforms=m.n_symmetry_transforms,
+            n_points=m.n_points,
+            source=m.source,
+            cache_status=m.cache_status,
+            available=m.available,
+            mesh_sha256=m.mesh_sha256,
+            warnings=_warnings(getattr(m, "warnings", ())),
+            raw=dict(raw) if raw is not None else m.model_dump(mode="json"),
+        )
 
     @classmethod
-    def from_json(cls, d: Mapping) -> "ObjectInfo":
+    def from_json(cls, d: Mapping) -> ObjectInfo:
         """Returns a catalogue entry (``api.ObjectOnboarded``: an ``api.ObjectInfo``, with its onboarding
         warnings where it has them); pydantic ValidationError if it is not one."""
         return cls.from_model(api.ObjectOnboarded.model_validate(d), d)
@@ -351,7 +415,7 @@ def _read(build, resp: httpx.Response, attempts: int = 1):
     try:
         return build(resp.json())
     except ValidationError as err:
-        first = err.errors()[0] if err.errors() else {}
+        first: dict[str, Any] = dict(err.errors()[0]) if err.errors() else {}
         where = ".".join(str(x) for x in first.get("loc", ())) or "the body"
         detail = f"the answer is not a valid {err.title}: {where}: {first.get('msg', err)}"
     except ValueError as err:  # not JSON
@@ -422,8 +486,9 @@ def _depth_part(depth, depth_scale_mm: float | None) -> tuple[str, float | None,
         raise ValueError(f"depth must be (H, W), got shape {d.shape}")
     if d.dtype == np.uint16:
         if depth_scale_mm is None:
-            raise ValueError("uint16 depth needs depth_scale_mm (millimetres per depth unit: 1.0 for mm, "
-                             "0.1 for YCB-V)")
+            raise ValueError(
+                "uint16 depth needs depth_scale_mm (millimetres per depth unit: 1.0 for mm, 0.1 for YCB-V)"
+            )
         if not depth_scale_mm > 0:
             raise ValueError(f"depth_scale_mm must be > 0, got {depth_scale_mm}")
         return "scaled", float(depth_scale_mm), ("depth.png", encode_depth(d), "image/png")
@@ -449,13 +514,25 @@ def _rgb_part(rgb, rgb_format: str) -> tuple:
     return ("rgb" + ext, encode_rgb(a, ext), kind)
 
 
-def build_frame_spec(K, depth_unit: str, targets: Sequence[api.Target], *, depth_scale_mm: float | None = None,
-                     crop_offset_xy: Sequence[float] | None = None, seed: int = 0, partial: bool = False,
-                     t_unit: str = "m") -> api.FrameSpec:
+def build_frame_spec(
+    K,
+    depth_unit: str,
+    targets: Sequence[api.Target],
+    *,
+    depth_scale_mm: float | None = None,
+    crop_offset_xy: Sequence[float] | None = None,
+    seed: int = 0,
+    partial: bool = False,
+    t_unit: str = "m",
+) -> api.FrameSpec:
     """Returns the ``request`` part of POST /v1/pose as the api model (pydantic ValidationError, a
     ValueError, for anything the contract refuses: an unknown t_unit, a negative seed, ...)."""
-    spec = {"K": _check_K(K), "depth_unit": depth_unit, "targets": list(targets),
-            "options": api.Options(t_unit=t_unit, seed=seed, partial=partial)}
+    spec = {
+        "K": _check_K(K),
+        "depth_unit": depth_unit,
+        "targets": list(targets),
+        "options": api.Options(t_unit=t_unit, seed=seed, partial=partial),
+    }
     if depth_scale_mm is not None:
         spec["depth_scale_mm"] = depth_scale_mm
     if crop_offset_xy is not None:
@@ -463,9 +540,20 @@ def build_frame_spec(K, depth_unit: str, targets: Sequence[api.Target], *, depth
     return api.FrameSpec(**spec)
 
 
-def build_pose_request(rgb, depth, K, targets: Iterable, *, depth_scale_mm: float | None = None,
-                       masks: Mapping[str, Any] | None = None, crop_offset_xy: Sequence[float] | None = None,
-                       seed: int = 0, partial: bool = False, t_unit: str = "m", rgb_format: str = ".png") -> dict:
+def build_pose_request(
+    rgb,
+    depth,
+    K,
+    targets: Iterable,
+    *,
+    depth_scale_mm: float | None = None,
+    masks: Mapping[str, Any] | None = None,
+    crop_offset_xy: Sequence[float] | None = None,
+    seed: int = 0,
+    partial: bool = False,
+    t_unit: str = "m",
+    rgb_format: str = ".png",
+) -> dict:
     """Returns the httpx ``files`` of one multipart POST /v1/pose (checks shapes and units first; the
     ``request`` part is ``build_frame_spec``'s ``api.FrameSpec``, as JSON)."""
     options = api.Options(t_unit=t_unit, seed=seed, partial=partial)  # refuses a bad option before any encoding
@@ -483,24 +571,36 @@ def build_pose_request(rgb, depth, K, targets: Iterable, *, depth_scale_mm: floa
             raise ValueError(f"a mask cannot be called {name!r}")
         if name not in mask_files:
             mask_files[name] = _png_mask(data, f"target {i}")
-        entry = {"object_id": int(t.object_id), "mask": name}
+        entry: dict[str, Any] = {"object_id": int(t.object_id), "mask": name}
         if t.bbox_xywh is not None:
             entry["bbox_xywh"] = [float(x) for x in t.bbox_xywh]
         spec_targets.append(api.Target(**entry))
     if not spec_targets:
         raise ValueError("pose needs at least one target")
-    spec = build_frame_spec(K, unit, spec_targets, depth_scale_mm=scale, crop_offset_xy=crop_offset_xy,
-                            seed=options.seed, partial=options.partial, t_unit=options.t_unit)
+    spec = build_frame_spec(
+        K,
+        unit,
+        spec_targets,
+        depth_scale_mm=scale,
+        crop_offset_xy=crop_offset_xy,
+        seed=options.seed,
+        partial=options.partial,
+        t_unit=options.t_unit,
+    )
     # exclude_unset: only what was given goes on the wire (the service applies its own defaults)
-    files = {"request": (None, spec.model_dump_json(exclude_unset=True), "application/json"),
-             "rgb": _rgb_part(rgb, rgb_format), "depth": depth_file}
+    files = {
+        "request": (None, spec.model_dump_json(exclude_unset=True), "application/json"),
+        "rgb": _rgb_part(rgb, rgb_format),
+        "depth": depth_file,
+    }
     for name, data in mask_files.items():
         files[name] = (f"{name}.png", data, "image/png")
     return files
 
 
-def _onboard_parts(mesh, mesh_unit: str, object_id: int | None, symmetries: Mapping | None,
-                   filename: str | None) -> tuple[dict, dict]:
+def _onboard_parts(
+    mesh, mesh_unit: str, object_id: int | None, symmetries: Mapping | None, filename: str | None
+) -> tuple[dict, dict]:
     if mesh_unit not in ("mm", "m"):
         raise ValueError(f"mesh_unit must be 'mm' or 'm', got {mesh_unit!r}")
     if isinstance(mesh, (str, Path)):
@@ -534,8 +634,15 @@ def _timeout(timeout) -> httpx.Timeout:
 
 # ----------------------------------------------------------------------------- clients
 class _Base:
-    def __init__(self, base_url: str, api_key: str | None, timeout, retry: RetryPolicy | None,
-                 headers: Mapping[str, str] | None, rng: random.Random | None):
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None,
+        timeout,
+        retry: RetryPolicy | None,
+        headers: Mapping[str, str] | None,
+        rng: random.Random | None,
+    ):
         self.base_url = str(base_url).rstrip("/")
         self.retry = retry or RetryPolicy()
         self._headers = _auth_headers(api_key, headers)
@@ -558,10 +665,17 @@ class PoseClient(_Base):
         transport: an httpx transport (tests), headers: extra headers for every call.
     """
 
-    def __init__(self, base_url: str, api_key: str | None = None, timeout=DEFAULT_TIMEOUT,
-                 retry: RetryPolicy | None = None, headers: Mapping[str, str] | None = None,
-                 transport: httpx.BaseTransport | None = None, rng: random.Random | None = None,
-                 sleep=time.sleep):
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None = None,
+        timeout=DEFAULT_TIMEOUT,
+        retry: RetryPolicy | None = None,
+        headers: Mapping[str, str] | None = None,
+        transport: httpx.BaseTransport | None = None,
+        rng: random.Random | None = None,
+        sleep=time.sleep,
+    ):
         super().__init__(base_url, api_key, timeout, retry, headers, rng)
         self._sleep = sleep
         self._http = httpx.Client(base_url=self.base_url, timeout=self._timeout, transport=transport)
@@ -569,14 +683,15 @@ class PoseClient(_Base):
     def close(self) -> None:
         self._http.close()
 
-    def __enter__(self) -> "PoseClient":
+    def __enter__(self) -> PoseClient:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _call(self, method: str, path: str, *, ok=(200,), idempotent: bool = True, request_id: str | None = None,
-              **kw) -> tuple[httpx.Response, int, float]:
+    def _call(
+        self, method: str, path: str, *, ok=(200,), idempotent: bool = True, request_id: str | None = None, **kw
+    ) -> tuple[httpx.Response, int, float]:
         """Returns (response, attempts, seconds of the last attempt); raises PoseServiceError."""
         rid, headers = self._prepare(request_id)
         started, attempt = time.monotonic(), 0
@@ -597,10 +712,22 @@ class PoseClient(_Base):
                 raise err
             self._sleep(delay)
 
-    def pose(self, rgb, depth, K, targets: Iterable, *, depth_scale_mm: float | None = None,
-             masks: Mapping[str, Any] | None = None, crop_offset_xy: Sequence[float] | None = None,
-             seed: int = 0, partial: bool = False, t_unit: str = "m", request_id: str | None = None,
-             rgb_format: str = ".png") -> PoseAnswer:
+    def pose(
+        self,
+        rgb,
+        depth,
+        K,
+        targets: Iterable,
+        *,
+        depth_scale_mm: float | None = None,
+        masks: Mapping[str, Any] | None = None,
+        crop_offset_xy: Sequence[float] | None = None,
+        seed: int = 0,
+        partial: bool = False,
+        t_unit: str = "m",
+        request_id: str | None = None,
+        rgb_format: str = ".png",
+    ) -> PoseAnswer:
         """Returns the poses of the targets in one RGB-D frame (``POST /v1/pose``, multipart).
 
         Args:
@@ -614,9 +741,19 @@ class PoseClient(_Base):
             partial: report a failed target in its ``error`` instead of failing the call.
             t_unit: the unit the service answers in (the client converts to metres either way).
         """
-        files = build_pose_request(rgb, depth, K, targets, depth_scale_mm=depth_scale_mm, masks=masks,
-                                   crop_offset_xy=crop_offset_xy, seed=seed, partial=partial, t_unit=t_unit,
-                                   rgb_format=rgb_format)
+        files = build_pose_request(
+            rgb,
+            depth,
+            K,
+            targets,
+            depth_scale_mm=depth_scale_mm,
+            masks=masks,
+            crop_offset_xy=crop_offset_xy,
+            seed=seed,
+            partial=partial,
+            t_unit=t_unit,
+            rgb_format=rgb_format,
+        )
         resp, attempts, elapsed = self._call("POST", "/v1/pose", files=files, request_id=request_id)
         return _read(lambda d: PoseAnswer.from_json(d, attempts, elapsed), resp, attempts)
 
@@ -630,8 +767,14 @@ class PoseClient(_Base):
         resp, _, _ = self._call("GET", f"/v1/objects/{int(object_id)}")
         return _read(ObjectInfo.from_json, resp)
 
-    def onboard(self, mesh, mesh_unit: str, object_id: int | None = None, symmetries: Mapping | None = None,
-                filename: str | None = None) -> ObjectInfo:
+    def onboard(
+        self,
+        mesh,
+        mesh_unit: str,
+        object_id: int | None = None,
+        symmetries: Mapping | None = None,
+        filename: str | None = None,
+    ) -> ObjectInfo:
         """Onboards a CAD model (``POST /v1/objects``) and returns its entry, with warnings.
 
         Args:
@@ -670,23 +813,31 @@ class PoseClient(_Base):
 class AsyncPoseClient(_Base):
     """The asyncio twin of ``PoseClient``: the same arguments, the same answers, ``await`` each call."""
 
-    def __init__(self, base_url: str, api_key: str | None = None, timeout=DEFAULT_TIMEOUT,
-                 retry: RetryPolicy | None = None, headers: Mapping[str, str] | None = None,
-                 transport: httpx.AsyncBaseTransport | None = None, rng: random.Random | None = None):
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None = None,
+        timeout=DEFAULT_TIMEOUT,
+        retry: RetryPolicy | None = None,
+        headers: Mapping[str, str] | None = None,
+        transport: httpx.AsyncBaseTransport | None = None,
+        rng: random.Random | None = None,
+    ):
         super().__init__(base_url, api_key, timeout, retry, headers, rng)
         self._http = httpx.AsyncClient(base_url=self.base_url, timeout=self._timeout, transport=transport)
 
     async def aclose(self) -> None:
         await self._http.aclose()
 
-    async def __aenter__(self) -> "AsyncPoseClient":
+    async def __aenter__(self) -> AsyncPoseClient:
         return self
 
     async def __aexit__(self, *exc) -> None:
         await self.aclose()
 
-    async def _call(self, method: str, path: str, *, ok=(200,), idempotent: bool = True,
-                    request_id: str | None = None, **kw) -> tuple[httpx.Response, int, float]:
+    async def _call(
+        self, method: str, path: str, *, ok=(200,), idempotent: bool = True, request_id: str | None = None, **kw
+    ) -> tuple[httpx.Response, int, float]:
         rid, headers = self._prepare(request_id)
         started, attempt = time.monotonic(), 0
         while True:
@@ -706,14 +857,36 @@ class AsyncPoseClient(_Base):
                 raise err
             await asyncio.sleep(delay)
 
-    async def pose(self, rgb, depth, K, targets: Iterable, *, depth_scale_mm: float | None = None,
-                   masks: Mapping[str, Any] | None = None, crop_offset_xy: Sequence[float] | None = None,
-                   seed: int = 0, partial: bool = False, t_unit: str = "m", request_id: str | None = None,
-                   rgb_format: str = ".png") -> PoseAnswer:
+    async def pose(
+        self,
+        rgb,
+        depth,
+        K,
+        targets: Iterable,
+        *,
+        depth_scale_mm: float | None = None,
+        masks: Mapping[str, Any] | None = None,
+        crop_offset_xy: Sequence[float] | None = None,
+        seed: int = 0,
+        partial: bool = False,
+        t_unit: str = "m",
+        request_id: str | None = None,
+        rgb_format: str = ".png",
+    ) -> PoseAnswer:
         """See ``PoseClient.pose``."""
-        files = build_pose_request(rgb, depth, K, targets, depth_scale_mm=depth_scale_mm, masks=masks,
-                                   crop_offset_xy=crop_offset_xy, seed=seed, partial=partial, t_unit=t_unit,
-                                   rgb_format=rgb_format)
+        files = build_pose_request(
+            rgb,
+            depth,
+            K,
+            targets,
+            depth_scale_mm=depth_scale_mm,
+            masks=masks,
+            crop_offset_xy=crop_offset_xy,
+            seed=seed,
+            partial=partial,
+            t_unit=t_unit,
+            rgb_format=rgb_format,
+        )
         resp, attempts, elapsed = await self._call("POST", "/v1/pose", files=files, request_id=request_id)
         return _read(lambda d: PoseAnswer.from_json(d, attempts, elapsed), resp, attempts)
 
@@ -725,8 +898,14 @@ class AsyncPoseClient(_Base):
         resp, _, _ = await self._call("GET", f"/v1/objects/{int(object_id)}")
         return _read(ObjectInfo.from_json, resp)
 
-    async def onboard(self, mesh, mesh_unit: str, object_id: int | None = None, symmetries: Mapping | None = None,
-                      filename: str | None = None) -> ObjectInfo:
+    async def onboard(
+        self,
+        mesh,
+        mesh_unit: str,
+        object_id: int | None = None,
+        symmetries: Mapping | None = None,
+        filename: str | None = None,
+    ) -> ObjectInfo:
         form, files = _onboard_parts(mesh, mesh_unit, object_id, symmetries, filename)
         resp, _, _ = await self._call("POST", "/v1/objects", ok=(201,), idempotent=False, data=form, files=files)
         return _read(ObjectInfo.from_json, resp)

@@ -56,8 +56,19 @@ def free_port() -> int:
 def running_service(artifacts: Path, threads: int, timeout_s: float = 120.0):
     """Starts the service in a subprocess on 127.0.0.1; yields its URL once /readyz says 200."""
     port = free_port()
-    cmd = [sys.executable, "-m", "dclpose.service", "--model-dir", str(artifacts), "--host", "127.0.0.1",
-           "--port", str(port), "--threads", str(threads)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "dclpose.service",
+        "--model-dir",
+        str(artifacts),
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--threads",
+        str(threads),
+    ]
     env = {**os.environ, "POSE_LOG_FORMAT": "text", "POSE_LOG_LEVEL": "WARNING"}
     proc = subprocess.Popen(cmd, env=env)
     url = f"http://127.0.0.1:{port}"
@@ -87,15 +98,22 @@ def running_service(artifacts: Path, threads: int, timeout_s: float = 120.0):
 def query_frame(client: httpx.Client, url: str, scene, im_id: int, targets: list) -> dict:
     """Posts one frame with its targets (multipart) and returns the JSON answer."""
     cam = scene.camera(im_id)
-    files = {"rgb": ("rgb.png", encode_rgb(scene.rgb(im_id)), "image/png"),
-             "depth": ("depth.png", encode_depth(scene.depth_raw(im_id)), "image/png")}
+    files: dict[str, tuple[str | None, bytes | str, str]] = {
+        "rgb": ("rgb.png", encode_rgb(scene.rgb(im_id)), "image/png"),
+        "depth": ("depth.png", encode_depth(scene.depth_raw(im_id)), "image/png"),
+    }
     request_targets = []
     for t in targets:
         name = f"mask_{t.gt_idx}"
         files[name] = (f"{name}.png", encode_mask(scene.mask_visib(im_id, t.gt_idx)), "image/png")
         request_targets.append({"object_id": t.obj_id, "mask": name})
-    request = {"K": cam.K.reshape(-1).tolist(), "depth_unit": "scaled", "depth_scale_mm": cam.depth_scale_mm,
-               "targets": request_targets, "options": {"t_unit": "m"}}
+    request = {
+        "K": cam.K.reshape(-1).tolist(),
+        "depth_unit": "scaled",
+        "depth_scale_mm": cam.depth_scale_mm,
+        "targets": request_targets,
+        "options": {"t_unit": "m"},
+    }
     files["request"] = (None, json.dumps(request), "application/json")
     r = client.post(f"{url}/v1/pose", files=files, timeout=30.0)
     if r.status_code != 200:
@@ -108,33 +126,46 @@ def run_queries(url: str, frames: Path, min_visib: float) -> int:
     split = BopSplit(frames, "query")
     objects = load_object_models(frames / "models", 2048)
     infos = read_models_info(frames / "models" / "models_info.json")
-    header = (f"{'im':>3} {'obj':>3} {'visib':>5} {'conf':>5} {'fit':>5} {'t err mm':>8} {'R err deg':>9} "
-              f"{'ADD(-S) mm':>10} {'<0.1d':>5} {'ms':>6}")
+    header = (
+        f"{'im':>3} {'obj':>3} {'visib':>5} {'conf':>5} {'fit':>5} {'t err mm':>8} {'R err deg':>9} "
+        f"{'ADD(-S) mm':>10} {'<0.1d':>5} {'ms':>6}"
+    )
     print(header + "\n" + "-" * len(header))
     n_ok, n_all = 0, 0
     with httpx.Client() as client:
         for scene_id in split.scene_ids():
             scene = split.scene(scene_id)
             for im_id in scene.im_ids():
-                targets = [t for t in split.targets(scene_ids=[scene_id], min_visib_fract=min_visib) if t.im_id == im_id]
+                targets = [
+                    t for t in split.targets(scene_ids=[scene_id], min_visib_fract=min_visib) if t.im_id == im_id
+                ]
                 if not targets:
                     continue
                 answer = query_frame(client, url, scene, im_id, targets)
                 ms = answer["timing_ms"]["total"]
                 for t, res in zip(targets, answer["results"]):
+                    gt, info = t.pose, t.info
+                    assert gt is not None and info is not None  # the query split has ground truth and gt info
                     obj = objects[t.obj_id]
                     R, t_m = np.asarray(res["R"]), np.asarray(res["t"])
-                    err = adds_m(R, t_m, t.pose.R, t.pose.t_m, obj.points_m) if obj.symmetric else \
-                        add_m(R, t_m, t.pose.R, t.pose.t_m, obj.points_m)
+                    err = (
+                        adds_m(R, t_m, gt.R, gt.t_m, obj.points_m)
+                        if obj.symmetric
+                        else add_m(R, t_m, gt.R, gt.t_m, obj.points_m)
+                    )
                     ok = err < 0.1 * infos[t.obj_id].diameter_m
                     n_ok += ok
                     n_all += 1
-                    print(f"{im_id:>3} {t.obj_id:>3} {t.info.visib_fract:>5.2f} {res['confidence']:>5.2f} "
-                          f"{res['fit_score']:>5.2f} {1000 * np.linalg.norm(t_m - t.pose.t_m):>8.1f} "
-                          f"{float(rotation_error_deg(R, t.pose.R)):>9.1f} {1000 * err:>10.1f} "
-                          f"{'yes' if ok else 'no':>5} {ms:>6.1f}")
-    print(f"\n{n_ok} of {n_all} targets within ADD(-S) < 0.1 d; ms = server time for the whole frame; "
-          "R err is arbitrary about a continuous symmetry axis (objects 7, 8)")
+                    print(
+                        f"{im_id:>3} {t.obj_id:>3} {info.visib_fract:>5.2f} {res['confidence']:>5.2f} "
+                        f"{res['fit_score']:>5.2f} {1000 * np.linalg.norm(t_m - gt.t_m):>8.1f} "
+                        f"{float(rotation_error_deg(R, gt.R)):>9.1f} {1000 * err:>10.1f} "
+                        f"{'yes' if ok else 'no':>5} {ms:>6.1f}"
+                    )
+    print(
+        f"\n{n_ok} of {n_all} targets within ADD(-S) < 0.1 d; ms = server time for the whole frame; "
+        "R err is arbitrary about a continuous symmetry axis (objects 7, 8)"
+    )
     return n_all
 
 

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dclpose.core.bop.results import PoseResult, read_results_csv
-from dclpose.core.bop.scene import MIN_PX_VISIB, MIN_VISIB_FRACT, BopSplit, Target, TargetFilter
+from dclpose.core.bop.scene import MIN_PX_VISIB, MIN_VISIB_FRACT, BopSplit, GtPose, Target, TargetFilter
 from dclpose.core.evaluation import add_or_adds_eval_m, pose_error_record
 from dclpose.core.metrics import PoseErrorRecord, format_markdown, summarize
 from dclpose.core.objects import ObjectModel, load_object_models
@@ -72,18 +72,29 @@ class Evaluation:
     def coverage_text(self) -> str:
         matched = self.n_gt - self.n_missed
         pct = 100.0 * matched / self.n_gt if self.n_gt else 0.0
-        lines = [f"{matched} of {self.n_gt} ground-truth targets have an estimate ({pct:.1f} %); "
-                 f"{self.n_missed} missed, {self.n_extra_estimates} estimates unmatched"]
-        for title, counts in (("not scored", self.skipped_by_reason), ("missed", self.missed_by_reason),
-                              ("estimates unmatched", self.extra_by_reason)):
+        lines = [
+            f"{matched} of {self.n_gt} ground-truth targets have an estimate ({pct:.1f} %); "
+            f"{self.n_missed} missed, {self.n_extra_estimates} estimates unmatched"
+        ]
+        for title, counts in (
+            ("not scored", self.skipped_by_reason),
+            ("missed", self.missed_by_reason),
+            ("estimates unmatched", self.extra_by_reason),
+        ):
             if counts:
                 lines.append(f"- {title}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
         return "\n".join(lines)
 
     def counts_json(self) -> dict:
-        return {"n_gt": self.n_gt, "n_missed": self.n_missed, "n_extra_estimates": self.n_extra_estimates,
-                "missed_by_obj": self.missed_by_obj, "skipped_by_reason": self.skipped_by_reason,
-                "missed_by_reason": self.missed_by_reason, "extra_by_reason": self.extra_by_reason}
+        return {
+            "n_gt": self.n_gt,
+            "n_missed": self.n_missed,
+            "n_extra_estimates": self.n_extra_estimates,
+            "missed_by_obj": self.missed_by_obj,
+            "skipped_by_reason": self.skipped_by_reason,
+            "missed_by_reason": self.missed_by_reason,
+            "extra_by_reason": self.extra_by_reason,
+        }
 
 
 def _image_width(split: BopSplit, scene_id: int, im_id: int, cache: dict) -> float:
@@ -102,21 +113,28 @@ def _image_width(split: BopSplit, scene_id: int, im_id: int, cache: dict) -> flo
     return cache[key]
 
 
-def target_filter(min_visib_fract: float | None = MIN_VISIB_FRACT,
-                  min_px_visib: int | None = MIN_PX_VISIB) -> TargetFilter:
+def target_filter(
+    min_visib_fract: float | None = MIN_VISIB_FRACT, min_px_visib: int | None = MIN_PX_VISIB
+) -> TargetFilter:
     """The shared definition of the instances that count (``dclpose.core.bop.scene.TargetFilter``)."""
     return TargetFilter(min_visib_fract, min_px_visib)
 
 
-def scored_targets(bop: BopSplit, targets_file=None, flt: TargetFilter = TargetFilter(),
-                   obj_ids=None) -> tuple[list[Target], Counter]:
+def scored_targets(
+    bop: BopSplit, targets_file=None, flt: TargetFilter = TargetFilter(), obj_ids=None
+) -> tuple[list[Target], Counter]:
     """Returns (the ground-truth instances scored, Counter of reason -> instances not scored)."""
     counted, skipped = bop.counted_targets(flt, obj_ids=obj_ids, targets_file=targets_file)
     return [t for t in counted if t.pose is not None], skipped
 
 
-def ground_truth_targets(bop: BopSplit, targets_file=None, min_visib_fract: float | None = MIN_VISIB_FRACT,
-                         obj_ids=None, min_px_visib: int | None = MIN_PX_VISIB) -> list[Target]:
+def ground_truth_targets(
+    bop: BopSplit,
+    targets_file=None,
+    min_visib_fract: float | None = MIN_VISIB_FRACT,
+    obj_ids=None,
+    min_px_visib: int | None = MIN_PX_VISIB,
+) -> list[Target]:
     """Returns the split's ground-truth instances that are scored (``TargetFilter``: the instances
     model.crops.extract_crops selects and clients.batch sends)."""
     return scored_targets(bop, targets_file, target_filter(min_visib_fract, min_px_visib), obj_ids)[0]
@@ -136,7 +154,7 @@ def journal_outcomes(jsonl: Path | None) -> dict | None:
     out: dict = {}
     for rec in records:
         sent = [int(t["obj_id"]) for t in rec.get("targets", [])]
-        results = ((rec.get("response") or {}).get("results") or [])
+        results = (rec.get("response") or {}).get("results") or []
         for k, obj in enumerate(sent):
             key = (int(rec["scene_id"]), int(rec["im_id"]), obj)
             n, refused = out.setdefault(key, (0, Counter()))
@@ -161,9 +179,21 @@ def _missed_reasons(key: tuple, n_gt: int, n_missed: int, journal: dict | None) 
     return (reasons + [NO_ESTIMATE] * n_missed)[:n_missed]
 
 
-def evaluate_results(bop: BopSplit, targets: list[Target], results: list[PoseResult],
-                     objects: dict[int, ObjectModel], journal: dict | None = None,
-                     not_scored: list[Target] | None = None) -> Evaluation:
+def _gt_pose(t: Target) -> GtPose:
+    """The ground-truth pose of an instance to score (a target read without ground truth has none)."""
+    if t.pose is None:
+        raise ValueError(f"target {t.scene_id}/{t.im_id}/obj {t.obj_id} has no ground-truth pose to score against")
+    return t.pose
+
+
+def evaluate_results(
+    bop: BopSplit,
+    targets: list[Target],
+    results: list[PoseResult],
+    objects: dict[int, ObjectModel],
+    journal: dict | None = None,
+    not_scored: list[Target] | None = None,
+) -> Evaluation:
     """Returns the metric records of ``results`` matched to the ground-truth instances ``targets``.
 
     ``journal`` (:func:`journal_outcomes`) explains the misses; ``not_scored`` (ground-truth
@@ -185,9 +215,15 @@ def evaluate_results(bop: BopSplit, targets: list[Target], results: list[PoseRes
         obj = objects.get(key[2])
         if obj is None:
             raise ValueError(f"object {key[2]} has no model; pass the models folder that has it")
-        cands = sorted(ests.get(key, []), key=lambda r: -r.score)[:len(targets)]
-        pairs = sorted(((add_or_adds_eval_m(e.R, e.t_m, t.pose.R, t.pose.t_m, obj), i, j)
-                        for i, e in enumerate(cands) for j, t in enumerate(targets)), key=lambda p: p[0])
+        cands = sorted(ests.get(key, []), key=lambda r: -r.score)[: len(targets)]
+        pairs = sorted(
+            (
+                (add_or_adds_eval_m(e.R, e.t_m, _gt_pose(t).R, _gt_pose(t).t_m, obj), i, j)
+                for i, e in enumerate(cands)
+                for j, t in enumerate(targets)
+            ),
+            key=lambda p: p[0],
+        )
         used_e, used_t = set(), set()
         cam = bop.scene(key[0]).camera(key[1])
         for _, i, j in pairs:
@@ -196,9 +232,19 @@ def evaluate_results(bop: BopSplit, targets: list[Target], results: list[PoseRes
             used_e.add(i)
             used_t.add(j)
             e, t = cands[i], targets[j]
-            out.records.append(pose_error_record(e.R, e.t_m, t.pose.R, t.pose.t_m, obj,
-                                                 None if t.info is None else t.info.visib_fract, cam.K,
-                                                 _image_width(bop, key[0], key[1], width_cache)))
+            gt = _gt_pose(t)
+            out.records.append(
+                pose_error_record(
+                    e.R,
+                    e.t_m,
+                    gt.R,
+                    gt.t_m,
+                    obj,
+                    None if t.info is None else t.info.visib_fract,
+                    cam.K,
+                    _image_width(bop, key[0], key[1], width_cache),
+                )
+            )
         missed = len(targets) - len(used_t)
         out.n_missed += missed
         if missed:
@@ -234,9 +280,18 @@ def report(ev: Evaluation, title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_evaluation(root, split: str, results_csv, models_dir=None, n_points: int = DEFAULT_N_POINTS,
-                   targets_file=None, min_visib_fract: float | None = MIN_VISIB_FRACT, obj_ids=None,
-                   min_px_visib: int | None = MIN_PX_VISIB, journal="auto") -> tuple[Evaluation, str]:
+def run_evaluation(
+    root,
+    split: str,
+    results_csv,
+    models_dir=None,
+    n_points: int = DEFAULT_N_POINTS,
+    targets_file=None,
+    min_visib_fract: float | None = MIN_VISIB_FRACT,
+    obj_ids=None,
+    min_px_visib: int | None = MIN_PX_VISIB,
+    journal="auto",
+) -> tuple[Evaluation, str]:
     """Returns (evaluation, markdown report) of a results CSV.
 
     ``journal``: the batch journal that explains misses ("auto": results.jsonl next to the CSV
@@ -267,22 +322,42 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--split", default="test", help="split folder with scene_gt.json")
     ap.add_argument("--results", type=Path, required=True, help="BOP results CSV")
     ap.add_argument("--models-dir", type=Path, default=None, help="BOP models folder (default DATASET/models)")
-    ap.add_argument("--model-dir", type=Path, default=None,
-                    help="the service's artefact folder: N_Y model points from its manifest")
-    ap.add_argument("--n-points", type=int, default=None,
-                    help=f"model points per object (default: the manifest's n_model, else {DEFAULT_N_POINTS})")
+    ap.add_argument(
+        "--model-dir", type=Path, default=None, help="the service's artefact folder: N_Y model points from its manifest"
+    )
+    ap.add_argument(
+        "--n-points",
+        type=int,
+        default=None,
+        help=f"model points per object (default: the manifest's n_model, else {DEFAULT_N_POINTS})",
+    )
     ap.add_argument("--targets-file", type=Path, default=None, help="e.g. test_targets_bop19.json")
-    ap.add_argument("--min-visib-fract", type=float, default=MIN_VISIB_FRACT,
-                    help="ground-truth instances less visible than this are not scored (as model.evaluate and "
-                         "clients.batch)")
-    ap.add_argument("--min-px-visib", type=int, default=MIN_PX_VISIB,
-                    help="nor those with fewer visible pixels (as model.evaluate and clients.batch)")
+    ap.add_argument(
+        "--min-visib-fract",
+        type=float,
+        default=MIN_VISIB_FRACT,
+        help="ground-truth instances less visible than this are not scored (as model.evaluate and clients.batch)",
+    )
+    ap.add_argument(
+        "--min-px-visib",
+        type=int,
+        default=MIN_PX_VISIB,
+        help="nor those with fewer visible pixels (as model.evaluate and clients.batch)",
+    )
     ap.add_argument("--all-targets", action="store_true", help="score every ground-truth instance (no filter)")
-    ap.add_argument("--journal", type=Path, default=None,
-                    help="the batch journal that says why targets were missed (default: results.jsonl next to "
-                         "--results, if there is one)")
-    ap.add_argument("--obj-ids", type=lambda s: [int(x) for x in s.split(",") if x], default=None,
-                    help="comma-separated object ids to score")
+    ap.add_argument(
+        "--journal",
+        type=Path,
+        default=None,
+        help="the batch journal that says why targets were missed (default: results.jsonl next to "
+        "--results, if there is one)",
+    )
+    ap.add_argument(
+        "--obj-ids",
+        type=lambda s: [int(x) for x in s.split(",") if x],
+        default=None,
+        help="comma-separated object ids to score",
+    )
     ap.add_argument("--out-json", type=Path, default=None, help="also write the table and counts as JSON")
     return ap
 
@@ -294,18 +369,36 @@ def main(argv: list[str] | None = None) -> int:
     flt = (None, None) if args.all_targets else (args.min_visib_fract, args.min_px_visib)
     try:
         n = model_points_n(args.model_dir, args.n_points)
-        ev, text = run_evaluation(args.dataset, args.split, args.results, args.models_dir, n, args.targets_file,
-                                  flt[0], args.obj_ids, flt[1], args.journal or "auto")
+        ev, text = run_evaluation(
+            args.dataset,
+            args.split,
+            args.results,
+            args.models_dir,
+            n,
+            args.targets_file,
+            flt[0],
+            args.obj_ids,
+            flt[1],
+            args.journal or "auto",
+        )
     except (ValueError, FileNotFoundError, KeyError) as err:  # bad inputs: one line, no traceback
         print(f"error: {error_text(err)}", file=sys.stderr)
         return 2
     print(text, end="")
     if args.out_json is not None:
         table = summarize(ev.records) if ev.records else None
-        args.out_json.write_text(json.dumps({
-            **ev.counts_json(), "n_model_points": n,
-            "mean": None if table is None else table.mean, "per_object": None if table is None else table.rows},
-            indent=2, default=float))
+        args.out_json.write_text(
+            json.dumps(
+                {
+                    **ev.counts_json(),
+                    "n_model_points": n,
+                    "mean": None if table is None else table.mean,
+                    "per_object": None if table is None else table.rows,
+                },
+                indent=2,
+                default=float,
+            )
+        )
     return 0 if ev.records else 1
 
 

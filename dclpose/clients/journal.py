@@ -60,7 +60,8 @@ def read_journal(path: Path, truncate: bool = False) -> list[dict]:
     if not path.is_file():
         return []
     data = path.read_bytes()
-    records, pos = [], 0
+    records: list[dict] = []
+    pos = 0
     while pos < len(data):
         end = data.find(b"\n", pos)
         line = data[pos:] if end < 0 else data[pos:end]
@@ -71,9 +72,10 @@ def read_journal(path: Path, truncate: bool = False) -> list[dict]:
             if not isinstance(rec, dict) or not {"scene_id", "im_id", "csv_rows"} <= rec.keys():
                 raise ValueError("not a journal record")
         except ValueError as err:
-            if end >= 0 and data[end + 1:].strip():
-                raise JournalError(f"{path}: line {len(records) + 1} is corrupt ({err}) and is not the last "
-                                   f"line; refusing to resume") from None
+            if end >= 0 and data[end + 1 :].strip():
+                raise JournalError(
+                    f"{path}: line {len(records) + 1} is corrupt ({err}) and is not the last line; refusing to resume"
+                ) from None
             if truncate:
                 with open(path, "r+b") as f:
                     f.truncate(pos)
@@ -126,18 +128,24 @@ class ResultJournal:
             return ""
         if want.startswith(have):  # the state a crash leaves: rows missing or half-written at the end
             with open(self.csv_path, "ab") as f:
-                f.write(want[len(have):])
+                f.write(want[len(have) :])
                 f.flush()
                 os.fsync(f.fileno())
             if have:
                 log.warning("%s: completed %d bytes of CSV rows from the journal", self.csv_path, len(want) - len(have))
             return "appended" if have else ""
         if not rebuild:
-            raise JournalError(f"{self.csv_path} does not match the journal {self.jsonl_path} (not a state a "
-                               f"crash leaves: another run's CSV?); pass the matching journal, remove the CSV, "
-                               f"or rebuild it from the journal")
-        log.warning("%s does not match the journal %s; rewriting it from the journal (%d images)",
-                    self.csv_path, self.jsonl_path, len(records))
+            raise JournalError(
+                f"{self.csv_path} does not match the journal {self.jsonl_path} (not a state a "
+                f"crash leaves: another run's CSV?); pass the matching journal, remove the CSV, "
+                f"or rebuild it from the journal"
+            )
+        log.warning(
+            "%s does not match the journal %s; rewriting it from the journal (%d images)",
+            self.csv_path,
+            self.jsonl_path,
+            len(records),
+        )
         atomic_write_text(self.csv_path, expected)
         return "rewritten"
 
@@ -165,7 +173,7 @@ class ResultJournal:
             if f is not None and not f.closed:
                 f.close()
 
-    def __enter__(self) -> "ResultJournal":
+    def __enter__(self) -> ResultJournal:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -8,14 +8,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dclpose.clients.client import TargetPose
+from dclpose.clients.sources import FrameJob
 from dclpose.core.bop.models import load_model
 from dclpose.core.draw import EST_COLOR, GT_COLOR, draw_pose
 from dclpose.core.fileio import atomic_write_bytes
 from dclpose.core.imageio import encode_rgb, read_rgb
 from dclpose.core.mesh import sample_surface
-
-from dclpose.clients.client import TargetPose
-from dclpose.clients.sources import FrameJob
 
 N_DRAW_POINTS = 20000  # dense enough for a closed outline at 640 x 480
 
@@ -75,8 +74,12 @@ class OverlayWriter:
                 rgb = draw_pose(rgb, job.K, gt.R, gt.t_m, self.points(gt.obj_id), GT_COLOR, thickness=1)
         for r in results:
             if r.ok:
-                label = f"{r.object_id}: c {r.confidence:.2f} fit {r.fit_score:.2f}" \
-                    if r.confidence is not None and r.fit_score is not None else str(r.object_id)
+                assert r.R is not None and r.t_m is not None  # an ok result has a pose
+                label = (
+                    f"{r.object_id}: c {r.confidence:.2f} fit {r.fit_score:.2f}"
+                    if r.confidence is not None and r.fit_score is not None
+                    else str(r.object_id)
+                )
                 rgb = draw_pose(rgb, job.K, r.R, r.t_m, self.points(r.object_id), EST_COLOR, label=label)
         rgb = _legend(rgb, bool(job.gt_poses))
         out = self.path(job)

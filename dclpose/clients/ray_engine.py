@@ -53,6 +53,7 @@ from collections import Counter
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -88,10 +89,10 @@ def import_ray():
 @dataclass
 class RayConfig:
     model_dir: Path
-    address: str | None = None    # None: start a local instance; "auto": join the running cluster
-    workers: int | None = None    # actors; None: the cluster's CPUs // threads
-    batch_size: int = 4           # frames per map_batches call
-    threads: int = 1              # onnxruntime intra-op threads (and CPUs reserved) per worker
+    address: str | None = None  # None: start a local instance; "auto": join the running cluster
+    workers: int | None = None  # actors; None: the cluster's CPUs // threads
+    batch_size: int = 4  # frames per map_batches call
+    threads: int = 1  # onnxruntime intra-op threads (and CPUs reserved) per worker
     pose_variant: str = "fp32"
 
 
@@ -108,40 +109,56 @@ def ray_config_from_args(args) -> RayConfig:
     read_manifest(args.model_dir)  # ArtifactError (a ValueError) now, not in every worker
     icp_mode()  # a bad POSE_ICP now, too
     import_ray()  # RayUnavailable now, before any output is opened
-    return RayConfig(Path(args.model_dir), args.ray_address, args.ray_workers, args.ray_batch_size,
-                     args.ray_threads)
+    return RayConfig(Path(args.model_dir), args.ray_address, args.ray_workers, args.ray_batch_size, args.ray_threads)
 
 
 # ----------------------------------------------------------------------------- one frame, in a worker
 def job_row(job: FrameJob) -> dict:
     """Returns what a worker needs of one frame: absolute paths (a worker's working directory is not
     the driver's), K, depth scale and targets (JSON-able)."""
-    return {"scene_id": job.scene_id, "im_id": job.im_id, "frame": job.frame, "rgb": os.path.abspath(job.rgb_path),
-            "depth": os.path.abspath(job.depth_path), "K": np.asarray(job.K, np.float64).reshape(-1).tolist(),
-            "depth_scale_mm": job.depth_scale_mm,
-            "targets": [[int(t.obj_id), os.path.abspath(t.mask_path)] for t in job.targets]}
+    return {
+        "scene_id": job.scene_id,
+        "im_id": job.im_id,
+        "frame": job.frame,
+        "rgb": os.path.abspath(job.rgb_path),
+        "depth": os.path.abspath(job.depth_path),
+        "K": np.asarray(job.K, np.float64).reshape(-1).tolist(),
+        "depth_scale_mm": job.depth_scale_mm,
+        "targets": [[int(t.obj_id), os.path.abspath(t.mask_path)] for t in job.targets],
+    }
 
 
-def _error(status: int | None, code: str, detail: str, request_id: str | None = None, field: str | None = None,
-           transient: bool = False) -> dict:
-    return {"error": {"status": status, "code": code, "detail": detail, "request_id": request_id, "field": field},
-            "transient": transient}
+def _error(
+    status: int | None,
+    code: str,
+    detail: str,
+    request_id: str | None = None,
+    field: str | None = None,
+    transient: bool = False,
+) -> dict:
+    return {
+        "error": {"status": status, "code": code, "detail": detail, "request_id": request_id, "field": field},
+        "transient": transient,
+    }
 
 
 class PoseWorkerState:
     """One worker's runtime (``dclpose.runtime``: the network and object catalogue, opened as the
     service opens them, under the service's defaults)."""
 
-    def __init__(self, model_dir, threads: int = 1, pose_variant: str = "fp32", seed: int = 0,
-                 icp: str | None = None):
+    def __init__(self, model_dir, threads: int = 1, pose_variant: str = "fp32", seed: int = 0, icp: str | None = None):
         from dclpose.runtime.config import IcpConfig, RuntimeSettings
         from dclpose.runtime.estimator import PoseRuntime
         from dclpose.runtime.loading import open_model
         from dclpose.runtime.sessions import SessionConfig
 
         base = RuntimeSettings(_env_file=None).runtime_config()  # the driver's POSE_* and the defaults
-        config = replace(base, session=SessionConfig(threads, base.session.spinning), pose_variant=pose_variant,
-                         icp=IcpConfig(icp_mode(icp)))
+        config = replace(
+            base,
+            session=SessionConfig(threads, base.session.spinning),
+            pose_variant=pose_variant,
+            icp=IcpConfig(icp_mode(icp)),
+        )
         # No models folder: features are verified (encoder, sampling, checksum), never rebuilt on a worker;
         # the folder's copy of the meshes is read for the ICP models only.
         opened = open_model(Path(model_dir), config, icp_models_dir=Path(model_dir) / "models")
@@ -165,13 +182,18 @@ class PoseWorkerState:
             rgb, depth = Path(row["rgb"]).read_bytes(), Path(row["depth"]).read_bytes()
             masks = {f"mask_{i}": Path(m).read_bytes() for i, (_, m) in enumerate(row["targets"])}
         except OSError as err:  # may appear later: not journaled, a rerun retries it
-            return {**_error(None, "input_error", str(err), rid, transient=True),
-                    "wall_s": time.perf_counter() - t_start}
+            return {
+                **_error(None, "input_error", str(err), rid, transient=True),
+                "wall_s": time.perf_counter() - t_start,
+            }
         t_read = time.perf_counter()
         npy = depth.startswith(NPY_MAGIC)
-        spec_json = {"K": [float(x) for x in row["K"]], "depth_unit": "m" if npy else "scaled",
-                     "targets": [{"object_id": int(o), "mask": f"mask_{i}"} for i, (o, _) in enumerate(row["targets"])],
-                     "options": {"t_unit": "mm", "seed": self.seed, "partial": True}}
+        spec_json: dict[str, Any] = {
+            "K": [float(x) for x in row["K"]],
+            "depth_unit": "m" if npy else "scaled",
+            "targets": [{"object_id": int(o), "mask": f"mask_{i}"} for i, (o, _) in enumerate(row["targets"])],
+            "options": {"t_unit": "mm", "seed": self.seed, "partial": True},
+        }
         if not npy:
             spec_json["depth_scale_mm"] = float(row["depth_scale_mm"])
         try:  # the frame spec the HTTP client sends, checked by the same model
@@ -192,14 +214,28 @@ class PoseWorkerState:
         for i, r in enumerate(res.results):
             if isinstance(r, TargetFailure):
                 t = spec.targets[i]
-                results.append({"object_id": t.object_id, "mask": t.mask, "t_unit": spec.options.t_unit,
-                                "error": {**r.error.to_dict(), "instance": INSTANCE, "request_id": rid}})
+                results.append(
+                    {
+                        "object_id": t.object_id,
+                        "mask": t.mask,
+                        "t_unit": spec.options.t_unit,
+                        "error": {**r.error.to_dict(), "instance": INSTANCE, "request_id": rid},
+                    }
+                )
             else:
                 results.append(r)
-        timing = {"read": (t_read - t_start) * 1e3, "decode": (t1 - t0) * 1e3, **res.timing_ms,
-                  "total": (t4 - t0) * 1e3}
-        body = {"request_id": rid, "model_version": self.runtime.model_version, "results": results,
-                "timing_ms": {k: round(v, 3) for k, v in timing.items()}}
+        timing = {
+            "read": (t_read - t_start) * 1e3,
+            "decode": (t1 - t0) * 1e3,
+            **res.timing_ms,
+            "total": (t4 - t0) * 1e3,
+        }
+        body = {
+            "request_id": rid,
+            "model_version": self.runtime.model_version,
+            "results": results,
+            "timing_ms": {k: round(v, 3) for k, v in timing.items()},
+        }
         return {"body": body, "wall_s": time.perf_counter() - t_start}
 
 
@@ -246,16 +282,18 @@ def outcome_of(job: FrameJob, res: dict) -> Outcome:
         return Outcome(job, answer=answer, url=None, wall_s=wall, extra=extra)
     e = res["error"]
     err = PoseServiceError(e.get("status"), e["code"], e.get("detail") or "", e.get("request_id"), e.get("field"))
-    return Outcome(job, error=err, transient=bool(res.get("transient")), wall_s=float(res.get("wall_s", 0.0)),
-                   extra=extra)
+    return Outcome(
+        job, error=err, transient=bool(res.get("transient")), wall_s=float(res.get("wall_s", 0.0)), extra=extra
+    )
 
 
 def export_catalogue(model_dir, models_dir=None) -> dict[int, SimpleNamespace]:
     """Returns obj_id -> (available, status) of the artefact folder's objects, checked read-only
     (against their meshes when models_dir has them)."""
     manifest = read_manifest(model_dir)
-    cache = FeatureCache(manifest.path(manifest.features_dir), manifest.encoder_sha256, None, manifest.n_model,
-                         manifest.sampling_seed)
+    cache = FeatureCache(
+        manifest.path(manifest.features_dir), manifest.encoder_sha256, None, manifest.n_model, manifest.sampling_seed
+    )
     out = {}
     for obj_id in sorted(manifest.objects):
         mesh = None
@@ -303,11 +341,16 @@ def run_ray_batch(plan: Plan, cfg: BatchConfig, rcfg: RayConfig, stop: threading
         todo = jobs_to_run(plan, cfg, journal, stats)
         if todo:
             catalogue = export_catalogue(rcfg.model_dir, cfg.models_dir)
-            unknown = Counter(t.obj_id for j in todo for t in j.targets
-                              if t.obj_id not in catalogue or not catalogue[t.obj_id].available)
+            unknown = Counter(
+                t.obj_id
+                for j in todo
+                for t in j.targets
+                if t.obj_id not in catalogue or not catalogue[t.obj_id].available
+            )
             if unknown:
-                stats.notes["targets dropped: object not in the model folder or its features do not verify"] = \
-                    dict(unknown)
+                stats.notes["targets dropped: object not in the model folder or its features do not verify"] = dict(
+                    unknown
+                )
                 todo = [_without(j, catalogue) for j in todo]
                 todo = [j for j in todo if j.targets]
         if todo and not stop.is_set():
@@ -316,8 +359,17 @@ def run_ray_batch(plan: Plan, cfg: BatchConfig, rcfg: RayConfig, stop: threading
     return stats
 
 
-def _stream(ray, todo: list[FrameJob], cfg: BatchConfig, rcfg: RayConfig, journal, stats: Stats, overlay,
-            wanted: set, stop: threading.Event) -> None:
+def _stream(
+    ray,
+    todo: list[FrameJob],
+    cfg: BatchConfig,
+    rcfg: RayConfig,
+    journal,
+    stats: Stats,
+    overlay,
+    wanted: set,
+    stop: threading.Event,
+) -> None:
     owned = _start_ray(ray, rcfg)
     try:
         ctx = ray.data.DataContext.get_current()
@@ -332,13 +384,22 @@ def _stream(ray, todo: list[FrameJob], cfg: BatchConfig, rcfg: RayConfig, journa
         items = [{"index": j.index, "job": json.dumps(job_row(j))} for j in todo]
         blocks = max(1, min(MAX_BLOCKS, math.ceil(len(items) / rcfg.batch_size)))
         ds = ray.data.from_items(items, override_num_blocks=blocks).map_batches(
-            PoseWorker, fn_constructor_kwargs={"model_dir": os.path.abspath(rcfg.model_dir),
-                                               "threads": rcfg.threads, "pose_variant": rcfg.pose_variant,
-                                               "seed": cfg.seed, "icp": icp_mode()},
-            compute=ray.data.ActorPoolStrategy(size=workers), batch_size=rcfg.batch_size, num_cpus=rcfg.threads,
-            batch_format="numpy")
-        bar = tqdm(total=len(todo), unit="img", desc="pose (ray)", disable=not cfg.progress, dynamic_ncols=True,
-                   smoothing=0.1)
+            PoseWorker,
+            fn_constructor_kwargs={
+                "model_dir": os.path.abspath(rcfg.model_dir),
+                "threads": rcfg.threads,
+                "pose_variant": rcfg.pose_variant,
+                "seed": cfg.seed,
+                "icp": icp_mode(),
+            },
+            compute=ray.data.ActorPoolStrategy(size=workers),
+            batch_size=rcfg.batch_size,
+            num_cpus=rcfg.threads,
+            batch_format="numpy",
+        )
+        bar = tqdm(
+            total=len(todo), unit="img", desc="pose (ray)", disable=not cfg.progress, dynamic_ncols=True, smoothing=0.1
+        )
         rows = iter(ds.iter_rows())
         done = 0
         try:
@@ -347,8 +408,9 @@ def _stream(ray, todo: list[FrameJob], cfg: BatchConfig, rcfg: RayConfig, journa
                 _record(outcome_of(job, json.loads(str(r["result"]))), journal, stats, cfg, overlay, wanted)
                 done += 1
                 bar.update(1)
-                bar.set_postfix(targets=stats.targets_ok, failed=stats.images_transient + stats.images_error,
-                                refresh=False)
+                bar.set_postfix(
+                    targets=stats.targets_ok, failed=stats.images_transient + stats.images_error, refresh=False
+                )
                 if stop.is_set():  # SIGINT/SIGTERM: what is journaled stays; the images in flight are redone
                     break
         except ray.exceptions.RayError as err:  # e.g. a worker that cannot load the model, a lost node

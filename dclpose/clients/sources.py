@@ -40,9 +40,9 @@ from __future__ import annotations
 import json
 import re
 from collections import defaultdict
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 
@@ -103,32 +103,64 @@ def _numbered(jobs: list[FrameJob]) -> list[FrameJob]:
         if j.key in seen:
             raise ValueError(f"two frames share (scene_id, im_id) = {j.key}")
         seen.add(j.key)
-        out.append(FrameJob(i, j.scene_id, j.im_id, j.frame, j.rgb_path, j.depth_path, j.K, j.depth_scale_mm,
-                            j.targets, j.gt_poses))
+        out.append(
+            FrameJob(
+                i, j.scene_id, j.im_id, j.frame, j.rgb_path, j.depth_path, j.K, j.depth_scale_mm, j.targets, j.gt_poses
+            )
+        )
     return out
 
 
-def bop_plan(root, split: str, targets_file=None, target_filter: TargetFilter = TargetFilter(),
-             obj_ids: Iterable[int] | None = None, scene_ids: Iterable[int] | None = None) -> Plan:
+def bop_plan(
+    root,
+    split: str,
+    targets_file=None,
+    target_filter: TargetFilter = TargetFilter(),
+    obj_ids: Iterable[int] | None = None,
+    scene_ids: Iterable[int] | None = None,
+) -> Plan:
     """Returns the frames of a BOP split with their ground-truth instances that count
     (``target_filter``; ``TargetFilter.everything()`` for all) and their mask_visib masks."""
     bop = BopSplit(root, split)
     per_image: dict[tuple[int, int], list] = defaultdict(list)
-    counted, skipped = bop.counted_targets(target_filter, obj_ids=obj_ids, targets_file=targets_file,
-                                           scene_ids=scene_ids)
+    counted, skipped = bop.counted_targets(
+        target_filter, obj_ids=obj_ids, targets_file=targets_file, scene_ids=scene_ids
+    )
     for t in counted:
         if t.gt_idx is None:
-            raise ValueError(f"scene {t.scene_id} image {t.im_id} has no ground truth, so no masks: pass "
-                             f"--mask-dir with a segmenter's masks")
+            raise ValueError(
+                f"scene {t.scene_id} image {t.im_id} has no ground truth, so no masks: pass "
+                f"--mask-dir with a segmenter's masks"
+            )
         per_image[(t.scene_id, t.im_id)].append(t)
     jobs = []
     for (sid, im), targets in per_image.items():
         sc = bop.scene(sid)
         cam = sc.camera(im)
-        jts = tuple(JobTarget(t.obj_id, sc.mask_path(im, t.gt_idx, visib=True), t.gt_idx, t.pose,
-                              None if t.info is None else t.info.visib_fract) for t in targets)
-        jobs.append(FrameJob(0, sid, im, f"{sid:06d}/{im:06d}", sc.rgb_path(im), sc.depth_path(im), cam.K,
-                             cam.depth_scale_mm, jts, tuple(sc.gt(im))))
+        jts = tuple(
+            JobTarget(
+                t.obj_id,
+                sc.mask_path(im, t.gt_idx, visib=True),
+                t.gt_idx,
+                t.pose,
+                None if t.info is None else t.info.visib_fract,
+            )
+            for t in targets
+        )
+        jobs.append(
+            FrameJob(
+                0,
+                sid,
+                im,
+                f"{sid:06d}/{im:06d}",
+                sc.rgb_path(im),
+                sc.depth_path(im),
+                cam.K,
+                cam.depth_scale_mm,
+                jts,
+                tuple(sc.gt(im)),
+            )
+        )
     return Plan(_numbered(jobs), f"bop:{Path(root) / split}", {SKIPPED_NOTE: dict(skipped)}, has_gt=True)
 
 
@@ -139,9 +171,16 @@ def _detect_naming(mask_dir: Path) -> str:
     return "obj"
 
 
-def mask_dir_plan(root, split: str, mask_dir, naming: str = "auto", targets_file=None,
-                  target_filter: TargetFilter | None = None, obj_ids: Iterable[int] | None = None,
-                  scene_ids: Iterable[int] | None = None) -> Plan:
+def mask_dir_plan(
+    root,
+    split: str,
+    mask_dir,
+    naming: str = "auto",
+    targets_file=None,
+    target_filter: TargetFilter | None = None,
+    obj_ids: Iterable[int] | None = None,
+    scene_ids: Iterable[int] | None = None,
+) -> Plan:
     """Returns the frames of a BOP split with masks from mask_dir (see the module docstring).
 
     ``target_filter``: bop naming: which ground-truth instances count (None: the default
@@ -165,14 +204,31 @@ def mask_dir_plan(root, split: str, mask_dir, naming: str = "auto", targets_file
                 else:
                     missing += 1
             if kept:
-                jobs.append(FrameJob(0, j.scene_id, j.im_id, j.frame, j.rgb_path, j.depth_path, j.K,
-                                     j.depth_scale_mm, tuple(kept), j.gt_poses))
-        return Plan(_numbered(jobs), f"bop:{Path(root) / split} masks:{mask_dir} (bop naming)",
-                    {**plan.notes, "targets_without_mask": missing}, has_gt=True)
+                jobs.append(
+                    FrameJob(
+                        0,
+                        j.scene_id,
+                        j.im_id,
+                        j.frame,
+                        j.rgb_path,
+                        j.depth_path,
+                        j.K,
+                        j.depth_scale_mm,
+                        tuple(kept),
+                        j.gt_poses,
+                    )
+                )
+        return Plan(
+            _numbered(jobs),
+            f"bop:{Path(root) / split} masks:{mask_dir} (bop naming)",
+            {**plan.notes, "targets_without_mask": missing},
+            has_gt=True,
+        )
 
     if target_filter is not None and target_filter.active:
-        raise ValueError("--min-visib-fract / --min-px-visib need ground-truth instances; masks named by "
-                         "object id have none")
+        raise ValueError(
+            "--min-visib-fract / --min-px-visib need ground-truth instances; masks named by object id have none"
+        )
     bop = BopSplit(root, split)
     objs = None if obj_ids is None else {int(o) for o in obj_ids}
     scenes = None if scene_ids is None else {int(s) for s in scene_ids}
@@ -187,7 +243,7 @@ def mask_dir_plan(root, split: str, mask_dir, naming: str = "auto", targets_file
     masks: dict[tuple[int, int], list[tuple[int, int, Path]]] = defaultdict(list)
     for sid in sorted({s for s, _ in images}):
         d = mask_dir / f"{sid:06d}"
-        for p in (sorted(d.iterdir()) if d.is_dir() else ()):
+        for p in sorted(d.iterdir()) if d.is_dir() else ():
             m = _OBJ_MASK.match(p.name)
             if m:
                 masks[(sid, int(m["im"]))].append((int(m["obj"]), int(m["k"]), p))
@@ -196,19 +252,36 @@ def mask_dir_plan(root, split: str, mask_dir, naming: str = "auto", targets_file
         if scenes is not None and sid not in scenes:
             continue
         found = masks.get((sid, im), [])
-        keep = [(o, k, p) for o, k, p in found
-                if (objs is None or o in objs) and (wanted is None or o in wanted[(sid, im)])]
+        keep = [
+            (o, k, p) for o, k, p in found if (objs is None or o in objs) and (wanted is None or o in wanted[(sid, im)])
+        ]
         outside += len(found) - len(keep)
         if not keep:
             continue
         sc = bop.scene(sid)
         cam = sc.camera(im)
         jts = tuple(JobTarget(o, p) for o, k, p in sorted(keep))
-        jobs.append(FrameJob(0, sid, im, f"{sid:06d}/{im:06d}", sc.rgb_path(im), sc.depth_path(im), cam.K,
-                             cam.depth_scale_mm, jts, tuple(sc.gt(im)) if sc.has_gt else ()))
+        jobs.append(
+            FrameJob(
+                0,
+                sid,
+                im,
+                f"{sid:06d}/{im:06d}",
+                sc.rgb_path(im),
+                sc.depth_path(im),
+                cam.K,
+                cam.depth_scale_mm,
+                jts,
+                tuple(sc.gt(im)) if sc.has_gt else (),
+            )
+        )
     has_gt = all(bop.scene(s).has_gt for s in {j.scene_id for j in jobs}) and bool(jobs)
-    return Plan(_numbered(jobs), f"bop:{Path(root) / split} masks:{mask_dir} (obj naming)",
-                {"masks_not_targeted": outside}, has_gt=has_gt)
+    return Plan(
+        _numbered(jobs),
+        f"bop:{Path(root) / split} masks:{mask_dir} (obj naming)",
+        {"masks_not_targeted": outside},
+        has_gt=has_gt,
+    )
 
 
 def _camera(entry: dict, where: str) -> tuple[np.ndarray, float | None]:

@@ -38,9 +38,7 @@ def crop_K(K: np.ndarray, x0: float, y0: float) -> np.ndarray:
     return K_crop
 
 
-def backproject_pixels(
-    u: np.ndarray, v: np.ndarray, z_m: np.ndarray, K: np.ndarray
-) -> np.ndarray:
+def backproject_pixels(u: np.ndarray, v: np.ndarray, z_m: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Returns (N, 3) camera-frame points in metres for pixel columns u, rows v and depths z_m."""
     K = check_K(K)
     x = (np.asarray(u, np.float64) - K[0, 2]) / K[0, 0] * z_m

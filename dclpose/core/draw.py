@@ -15,10 +15,11 @@ def _to_int_pixels(uv: np.ndarray) -> np.ndarray:
     return np.round(np.nan_to_num(uv, nan=-1e4)).astype(np.int32)
 
 
-def model_outline_mask(points_obj_m: np.ndarray, R: np.ndarray, t_m: np.ndarray, K: np.ndarray,
-                       shape: tuple[int, int], radius_px: int = 2) -> np.ndarray:
+def model_outline_mask(
+    points_obj_m: np.ndarray, R: np.ndarray, t_m: np.ndarray, K: np.ndarray, shape: tuple[int, int], radius_px: int = 2
+) -> np.ndarray:
     """Returns the (H, W) bool silhouette of densely sampled model points posed by (R, t)."""
-    mask = np.zeros(shape, np.uint8)
+    mask: np.ndarray = np.zeros(shape, np.uint8)
     uv = _to_int_pixels(project_points(transform_points(R, t_m, points_obj_m), K))
     ok = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < shape[1]) & (uv[:, 1] < shape[0])
     mask[uv[ok, 1], uv[ok, 0]] = 1
@@ -28,10 +29,17 @@ def model_outline_mask(points_obj_m: np.ndarray, R: np.ndarray, t_m: np.ndarray,
     return mask.astype(bool)
 
 
-def draw_pose(rgb: np.ndarray, K: np.ndarray, R: np.ndarray, t_m: np.ndarray,
-              points_obj_m: np.ndarray, color: tuple[int, int, int] = GT_COLOR,
-              axis_length_m: float | None = None, label: str | None = None,
-              thickness: int = 2) -> np.ndarray:
+def draw_pose(
+    rgb: np.ndarray,
+    K: np.ndarray,
+    R: np.ndarray,
+    t_m: np.ndarray,
+    points_obj_m: np.ndarray,
+    color: tuple[int, int, int] = GT_COLOR,
+    axis_length_m: float | None = None,
+    label: str | None = None,
+    thickness: int = 2,
+) -> np.ndarray:
     """Returns a copy of rgb with the posed model's outline, 3D box and xyz axes (red, green, blue)."""
     out = np.ascontiguousarray(rgb.copy())
     H, W = out.shape[:2]
@@ -47,9 +55,9 @@ def draw_pose(rgb: np.ndarray, K: np.ndarray, R: np.ndarray, t_m: np.ndarray,
 
     length = axis_length_m or 0.5 * float(np.max(hi - lo))
     axes = np.vstack([np.zeros(3), np.eye(3) * length])
-    a = _to_int_pixels(project_points(transform_points(R, t_m, axes), K))
+    ax = _to_int_pixels(project_points(transform_points(R, t_m, axes), K))
     for k, axis_color in enumerate([(230, 30, 30), (30, 200, 30), (40, 80, 255)]):
-        cv2.line(out, tuple(map(int, a[0])), tuple(map(int, a[k + 1])), axis_color, thickness, lineType=cv2.LINE_AA)
+        cv2.line(out, tuple(map(int, ax[0])), tuple(map(int, ax[k + 1])), axis_color, thickness, lineType=cv2.LINE_AA)
     if label:
         org = (int(np.clip(c[:, 0].min(), 0, W - 1)), int(np.clip(c[:, 1].min() - 4, 10, H - 1)))
         cv2.putText(out, label, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1, lineType=cv2.LINE_AA)

@@ -13,8 +13,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from dclpose.core.metrics import (PoseErrorRecord, add_m, adds_m, mspd_px, mssd_m, rotation_error_deg,
-                              rotation_error_sym_deg, translation_error_m)
+from dclpose.core.metrics import (
+    PoseErrorRecord,
+    add_m,
+    adds_m,
+    mspd_px,
+    mssd_m,
+    rotation_error_deg,
+    rotation_error_sym_deg,
+    translation_error_m,
+)
 from dclpose.core.objects import ObjectModel
 
 __all__ = ["pose_error_record", "add_or_adds_eval_m"]
@@ -26,8 +34,16 @@ def add_or_adds_eval_m(R_est, t_est_m, R_gt, t_gt_m, obj: ObjectModel) -> float:
     return fn(R_est, t_est_m, R_gt, t_gt_m, obj.eval_points_m)
 
 
-def pose_error_record(R_est, t_est_m, R_gt, t_gt_m, obj: ObjectModel, visib_fract: float | None = None,
-                      K: np.ndarray | None = None, image_width_px: float = 640.0) -> PoseErrorRecord:
+def pose_error_record(
+    R_est,
+    t_est_m,
+    R_gt,
+    t_gt_m,
+    obj: ObjectModel,
+    visib_fract: float | None = None,
+    K: np.ndarray | None = None,
+    image_width_px: float = 640.0,
+) -> PoseErrorRecord:
     """Returns the metric record of one estimate: ADD, ADD-S, RE (symmetry-aware and raw), TE, MSSD
     and (with K) MSPD.
 
@@ -47,10 +63,16 @@ def pose_error_record(R_est, t_est_m, R_gt, t_gt_m, obj: ObjectModel, visib_frac
     else:
         re_sym = rotation_error_sym_deg(R_est, R_gt, ev.disc_R, ev.axes)
     return PoseErrorRecord(
-        obj_id=obj.obj_id, adds_m=adds_m(R_est, t_est_m, R_gt, t_gt_m, p),
-        add_m=add_m(R_est, t_est_m, R_gt, t_gt_m, p), symmetric=obj.symmetric,
-        diameter_m=obj.diameter_m, re_deg=re_sym, re_raw_deg=float(rotation_error_deg(R_est, R_gt)),
-        te_m=float(translation_error_m(t_est_m, t_gt_m)), visib_fract=visib_fract,
+        obj_id=obj.obj_id,
+        adds_m=adds_m(R_est, t_est_m, R_gt, t_gt_m, p),
+        add_m=add_m(R_est, t_est_m, R_gt, t_gt_m, p),
+        symmetric=obj.symmetric,
+        diameter_m=obj.diameter_m,
+        re_deg=re_sym,
+        re_raw_deg=float(rotation_error_deg(R_est, R_gt)),
+        te_m=float(translation_error_m(t_est_m, t_gt_m)),
+        visib_fract=visib_fract,
         mssd_m=mssd_m(R_est, t_est_m, R_gt, t_gt_m, p, syms_R, syms_t, probe),
         mspd_px=None if K is None else mspd_px(R_est, t_est_m, R_gt, t_gt_m, p, K, syms_R, syms_t, probe),
-        image_width_px=image_width_px)
+        image_width_px=image_width_px,
+    )

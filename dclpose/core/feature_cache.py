@@ -18,9 +18,10 @@ from __future__ import annotations
 import hashlib
 import io
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable
+from typing import Any
 
 import numpy as np
 
@@ -90,8 +91,7 @@ class ObjectFeatures:
 
 
 _ARRAYS = ("points_m", "colors", "features", "syms_R", "syms_t_m")
-_SCALARS = ("obj_id", "diameter_m", "symmetric", "continuous", "mesh_sha256", "encoder_sha256",
-            "n_points", "seed")
+_SCALARS = ("obj_id", "diameter_m", "symmetric", "continuous", "mesh_sha256", "encoder_sha256", "n_points", "seed")
 
 
 def feature_path(features_dir, obj_id: int) -> Path:
@@ -112,10 +112,17 @@ def _checksum(arrays: dict, scalars: dict) -> str:
 
 def _check_entry(e: ObjectFeatures, where: str) -> None:
     n = e.points_m.shape[0] if e.points_m.ndim == 2 else -1
-    if e.points_m.shape != (n, 3) or e.colors.shape != (n, 3) or e.features.ndim != 2 \
-            or e.features.shape[0] != n or n != e.n_points:
-        raise CacheError(f"{where}: inconsistent shapes points_m {e.points_m.shape}, colors "
-                         f"{e.colors.shape}, features {e.features.shape}, n_points {e.n_points}")
+    if (
+        e.points_m.shape != (n, 3)
+        or e.colors.shape != (n, 3)
+        or e.features.ndim != 2
+        or e.features.shape[0] != n
+        or n != e.n_points
+    ):
+        raise CacheError(
+            f"{where}: inconsistent shapes points_m {e.points_m.shape}, colors "
+            f"{e.colors.shape}, features {e.features.shape}, n_points {e.n_points}"
+        )
     if e.syms_R.ndim != 3 or e.syms_R.shape[1:] != (3, 3) or e.syms_t_m.shape != (len(e.syms_R), 3):
         raise CacheError(f"{where}: bad symmetry shapes {e.syms_R.shape}, {e.syms_t_m.shape}")
     if not (np.isfinite(e.features).all() and np.isfinite(e.points_m).all()):
@@ -127,12 +134,21 @@ def _check_entry(e: ObjectFeatures, where: str) -> None:
 def _as_entry(e: ObjectFeatures) -> ObjectFeatures:
     """A copy with the canonical dtypes (float32 points / colours / features, float64 symmetries)."""
     return replace(
-        e, obj_id=int(e.obj_id), points_m=np.asarray(e.points_m, np.float32),
-        colors=np.asarray(e.colors, np.float32), features=np.asarray(e.features, np.float32),
-        diameter_m=float(e.diameter_m), syms_R=np.asarray(e.syms_R, np.float64),
-        syms_t_m=np.asarray(e.syms_t_m, np.float64), symmetric=bool(e.symmetric),
-        continuous=bool(e.continuous), mesh_sha256=str(e.mesh_sha256),
-        encoder_sha256=str(e.encoder_sha256), n_points=int(e.n_points), seed=int(e.seed))
+        e,
+        obj_id=int(e.obj_id),
+        points_m=np.asarray(e.points_m, np.float32),
+        colors=np.asarray(e.colors, np.float32),
+        features=np.asarray(e.features, np.float32),
+        diameter_m=float(e.diameter_m),
+        syms_R=np.asarray(e.syms_R, np.float64),
+        syms_t_m=np.asarray(e.syms_t_m, np.float64),
+        symmetric=bool(e.symmetric),
+        continuous=bool(e.continuous),
+        mesh_sha256=str(e.mesh_sha256),
+        encoder_sha256=str(e.encoder_sha256),
+        n_points=int(e.n_points),
+        seed=int(e.seed),
+    )
 
 
 def write_features(path, entry: ObjectFeatures) -> None:
@@ -142,8 +158,13 @@ def write_features(path, entry: ObjectFeatures) -> None:
     arrays = {k: getattr(e, k) for k in _ARRAYS}
     scalars = {k: getattr(e, k) for k in _SCALARS}
     buf = io.BytesIO()
-    np.savez(buf, **arrays, **{k: np.asarray(v) for k, v in scalars.items()},
-             entry_version=np.asarray(ENTRY_VERSION), checksum=np.asarray(_checksum(arrays, scalars)))
+    members: dict[str, Any] = {  # Any: savez's stub would match a dict of arrays against allow_pickle
+        **arrays,
+        **{k: np.asarray(v) for k, v in scalars.items()},
+        "entry_version": np.asarray(ENTRY_VERSION),
+        "checksum": np.asarray(_checksum(arrays, scalars)),
+    }
+    np.savez(buf, **members)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, buf.getvalue())
 
@@ -174,8 +195,7 @@ def read_features(path) -> ObjectFeatures:
     except (TypeError, ValueError) as err:
         raise CacheError(f"corrupt feature cache entry {path}: {err}") from None
     _check_entry(e, str(path))
-    if _checksum({k: getattr(e, k) for k in _ARRAYS}, {k: getattr(e, k) for k in _SCALARS}) \
-            != str(raw["checksum"]):
+    if _checksum({k: getattr(e, k) for k in _ARRAYS}, {k: getattr(e, k) for k in _SCALARS}) != str(raw["checksum"]):
         raise CacheError(f"corrupt feature cache entry {path}: checksum mismatch (edited file?)")
     return e
 
@@ -216,7 +236,7 @@ class FeatureCache:
     Args:
         features_dir: folder of ``obj_XXXXXX.npz`` entries (created on the first build).
         encoder_sha256: sha256 of the encoder graph; entries from another encoder are stale.
-        encode: the encoder (``Encoder``), used only to (re)build entries.
+        encode: the encoder (``Encoder``), used only to (re)build entries; None for a read-only cache.
         n_points, seed: ``sample_object_model`` parameters (manifest n_model / sampling_seed).
         fallback_dir: a writable folder for rebuilt entries where ``features_dir`` cannot be written
             (a read-only model folder: the image's ``/models/demo``, a read-only volume). Entries
@@ -225,8 +245,9 @@ class FeatureCache:
             export's own entry again (and rebuilds again if it is still stale).
     """
 
-    def __init__(self, features_dir, encoder_sha256: str, encode: Encoder, n_points: int, seed: int,
-                 fallback_dir=None):
+    def __init__(
+        self, features_dir, encoder_sha256: str, encode: Encoder | None, n_points: int, seed: int, fallback_dir=None
+    ):
         self.features_dir = Path(features_dir)
         self.fallback_dir = None if fallback_dir is None else Path(fallback_dir)
         self.rebuilt: dict[int, Path] = {}  # obj_id -> where this process wrote its rebuilt entry
@@ -238,8 +259,9 @@ class FeatureCache:
     def path(self, obj_id: int) -> Path:
         return feature_path(self.features_dir, obj_id)
 
-    def _check(self, obj_id: int, mesh_path, expected_sha256: str | None = None
-               ) -> tuple[str, ObjectFeatures | None, str]:
+    def _check(
+        self, obj_id: int, mesh_path, expected_sha256: str | None = None
+    ) -> tuple[str, ObjectFeatures | None, str]:
         """Returns (status, entry or None, a human-readable reason).
 
         ``expected_sha256`` (the manifest's hash of the exported file) is checked last: an entry that
@@ -256,21 +278,36 @@ class FeatureCache:
         if e.obj_id != int(obj_id):
             return "corrupt", None, f"{path} holds object {e.obj_id}, not {obj_id}"
         if e.encoder_sha256 != self.encoder_sha256:
-            return "stale_encoder", e, (f"{path} was encoded by {e.encoder_sha256[:12]}..., the "
-                                        f"encoder is {self.encoder_sha256[:12]}...")
+            return (
+                "stale_encoder",
+                e,
+                (f"{path} was encoded by {e.encoder_sha256[:12]}..., the encoder is {self.encoder_sha256[:12]}..."),
+            )
         if (e.n_points, e.seed) != (self.n_points, self.seed):
-            return "stale_params", e, (f"{path} has n_points={e.n_points}, seed={e.seed}; expected "
-                                       f"{self.n_points}, {self.seed}")
+            return (
+                "stale_params",
+                e,
+                (f"{path} has n_points={e.n_points}, seed={e.seed}; expected {self.n_points}, {self.seed}"),
+            )
         if mesh_path is not None:
             got = mesh_sha256(mesh_path)
             if got != e.mesh_sha256:
-                return "stale_mesh", e, (f"{path} was built from mesh {e.mesh_sha256[:12]}..., "
-                                         f"{mesh_path} is now {got[:12]}...")
+                return (
+                    "stale_mesh",
+                    e,
+                    (f"{path} was built from mesh {e.mesh_sha256[:12]}..., {mesh_path} is now {got[:12]}..."),
+                )
         if expected_sha256 is not None:
             got = sha256_file(path)
             if got != expected_sha256:
-                return "hash_mismatch", e, (f"{path} has sha256 {got[:12]}..., the manifest says "
-                                            f"{str(expected_sha256)[:12]}... (not the exported file)")
+                return (
+                    "hash_mismatch",
+                    e,
+                    (
+                        f"{path} has sha256 {got[:12]}..., the manifest says "
+                        f"{str(expected_sha256)[:12]}... (not the exported file)"
+                    ),
+                )
         return "ok", e, ""
 
     def status(self, obj_id: int, mesh_path=None, expected_sha256: str | None = None) -> str:
@@ -288,6 +325,7 @@ class FeatureCache:
         """
         status, entry, why = self._check(obj_id, mesh_path, expected_sha256)
         if status == "ok":
+            assert entry is not None  # _check returns the entry with "ok"
             return entry
         if status == "missing":
             raise MissingEntryError(why)
@@ -299,13 +337,24 @@ class FeatureCache:
         """Samples the mesh (metres), encodes it, writes the entry atomically and returns it."""
         if int(info.obj_id) != int(obj_id):
             raise ValueError(f"info is for object {info.obj_id}, not {obj_id}")
+        if self.encode is None:
+            raise RuntimeError("this feature cache is read-only (no encoder): it cannot rebuild entries")
         obj = sample_object_model(mesh_m, info, self.n_points, self.seed)
         entry = ObjectFeatures(
-            obj_id=int(obj_id), points_m=obj.points_m.astype(np.float32), colors=obj.colors,
-            features=np.zeros((self.n_points, 0), np.float32), diameter_m=obj.diameter_m,
-            syms_R=obj.syms_R, syms_t_m=obj.syms_t_m, symmetric=obj.symmetric,
-            continuous=obj.continuous, mesh_sha256=mesh_sha256, encoder_sha256=self.encoder_sha256,
-            n_points=self.n_points, seed=self.seed)
+            obj_id=int(obj_id),
+            points_m=obj.points_m.astype(np.float32),
+            colors=obj.colors,
+            features=np.zeros((self.n_points, 0), np.float32),
+            diameter_m=obj.diameter_m,
+            syms_R=obj.syms_R,
+            syms_t_m=obj.syms_t_m,
+            symmetric=obj.symmetric,
+            continuous=obj.continuous,
+            mesh_sha256=mesh_sha256,
+            encoder_sha256=self.encoder_sha256,
+            n_points=self.n_points,
+            seed=self.seed,
+        )
         pts = entry.points_norm[None]  # (1, N_Y, 3), exactly what the pose graph gets later
         feats = np.asarray(self.encode(pts, entry.colors[None].astype(np.float32)))
         if feats.ndim != 3 or feats.shape[:2] != (1, self.n_points):
@@ -322,8 +371,9 @@ class FeatureCache:
         self.rebuilt[int(obj_id)] = path
         return entry
 
-    def ensure(self, obj_id: int, mesh_path, info: ModelInfo, expected_sha256: str | None = None
-               ) -> tuple[ObjectFeatures, str]:
+    def ensure(
+        self, obj_id: int, mesh_path, info: ModelInfo, expected_sha256: str | None = None
+    ) -> tuple[ObjectFeatures, str]:
         """Returns (entry, "ok") if the cached entry is valid, else rebuilds it from the mesh file.
 
         mesh_path is a BOP PLY in millimetres. The returned tag is "ok" or "rebuilt:<reason>",
@@ -332,12 +382,15 @@ class FeatureCache:
         file is rebuilt ("rebuilt:hash_mismatch"), on every start while the manifest says otherwise.
         """
         status, entry, _ = self._check(obj_id, mesh_path, expected_sha256)
-        if status == "ok" and (
+        if status == "ok":
+            assert entry is not None  # _check returns the entry with "ok"
+            if (
                 not np.isclose(entry.diameter_m, info.diameter_m, rtol=0, atol=1e-9)
                 or entry.symmetric != bool(info.is_symmetric)
-                or entry.continuous != (len(info.symmetries_continuous) > 0)):
-            status = "stale_info"
-        if status == "ok":
-            return entry, "ok"
+                or entry.continuous != (len(info.symmetries_continuous) > 0)
+            ):
+                status = "stale_info"
+            else:
+                return entry, "ok"
         mesh_hash = mesh_sha256(mesh_path)
         return self.build(obj_id, load_mesh_m(mesh_path), info, mesh_hash), f"rebuilt:{status}"

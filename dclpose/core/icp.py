@@ -55,18 +55,32 @@ most (7 on average); a model takes 0.15-0.3 s CPU to build and 1-2.3 MB.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .mesh import triangle_areas
 
-__all__ = ["IcpModel", "IcpParams", "IcpResult", "build_icp_model", "build_icp_model_from_points",
-           "refine_pose", "REASONS"]
+__all__ = [
+    "IcpModel",
+    "IcpParams",
+    "IcpResult",
+    "build_icp_model",
+    "build_icp_model_from_points",
+    "refine_pose",
+    "REASONS",
+]
 
 #: reason codes of a result that was not applied (``IcpResult.reason``)
-REASONS = ("invalid_input", "too_few_points", "few_inliers", "moved_too_far", "rotated_too_far",
-           "residual_worse", "poor_fit")
+REASONS = (
+    "invalid_input",
+    "too_few_points",
+    "few_inliers",
+    "moved_too_far",
+    "rotated_too_far",
+    "residual_worse",
+    "poor_fit",
+)
 
 _SEED_RADIUS = 1  # cells: every model point seeds the exact nearest of the (2r+1)^3 block around it
 _CLEANUP_PASSES = 1
@@ -78,21 +92,21 @@ class IcpParams:
     """Settings of :func:`refine_pose` (lengths as fractions of the diameter or in metres)."""
 
     max_iterations: int = 10
-    trim_k: float = 4.0               # zero weight beyond trim_k x the median surface distance
-    min_trim_m: float = 1e-3          # ... but never below this (or 1 % of the diameter, the larger)
-    max_trim_fraction: float = 0.1    # ... and never above this x diameter
-    facing_cos: float = 0.3           # drop pairs whose (oriented) model normal faces away more than this
-    damping: float = 1e-3             # Levenberg damping, relative to the largest eigenvalue of the normal equations
-    null_ratio: float = 1e-3          # directions weaker than this x the strongest are not updated
+    trim_k: float = 4.0  # zero weight beyond trim_k x the median surface distance
+    min_trim_m: float = 1e-3  # ... but never below this (or 1 % of the diameter, the larger)
+    max_trim_fraction: float = 0.1  # ... and never above this x diameter
+    facing_cos: float = 0.3  # drop pairs whose (oriented) model normal faces away more than this
+    damping: float = 1e-3  # Levenberg damping, relative to the largest eigenvalue of the normal equations
+    null_ratio: float = 1e-3  # directions weaker than this x the strongest are not updated
     min_points: int = 16
     min_inlier_fraction: float = 0.3
-    max_move_fraction: float = 0.15   # of the diameter
+    max_move_fraction: float = 0.15  # of the diameter
     max_rotation_deg: float = 20.0
-    worse_tolerance_m: float = 5e-5   # the residual may grow by this much (float noise) before it counts
+    worse_tolerance_m: float = 5e-5  # the residual may grow by this much (float noise) before it counts
     max_residual_fraction: float = 0.03  # a refined median surface distance above this x diameter ...
-    max_residual_m: float = 2e-3         # ... (and above this) is no fit: the input pose is kept
+    max_residual_m: float = 2e-3  # ... (and above this) is no fit: the input pose is kept
     stop_translation_m: float = 1e-5  # stop when an update moves the points' centroid less than this ...
-    stop_rotation_rad: float = 1e-4   # ... and rotates less than this
+    stop_rotation_rad: float = 1e-4  # ... and rotates less than this
 
 
 @dataclass(frozen=True)
@@ -126,11 +140,16 @@ class IcpResult:
 
     def summary(self) -> dict:
         """Returns the JSON-able fields the service reports (rounded)."""
-        return {"applied": bool(self.applied), "reason": self.reason, "iterations": int(self.iterations),
-                "moved_mm": round(float(self.moved_mm), 4), "moved_deg": round(float(self.moved_deg), 4),
-                "inlier_fraction": _round_or_none(self.inlier_fraction),
-                "residual_before_mm": _round_or_none(self.residual_before_mm),
-                "residual_after_mm": _round_or_none(self.residual_after_mm)}
+        return {
+            "applied": bool(self.applied),
+            "reason": self.reason,
+            "iterations": int(self.iterations),
+            "moved_mm": round(float(self.moved_mm), 4),
+            "moved_deg": round(float(self.moved_deg), 4),
+            "inlier_fraction": _round_or_none(self.inlier_fraction),
+            "residual_before_mm": _round_or_none(self.residual_before_mm),
+            "residual_after_mm": _round_or_none(self.residual_after_mm),
+        }
 
 
 def _round_or_none(x: float) -> float | None:
@@ -162,12 +181,18 @@ class IcpModel:
     oriented: bool
     source: str
     build_s: float = 0.0
+    # Derived in __post_init__: the flat grid, 1 / voxel and the transposed points / normals.
+    _flat: np.ndarray = field(init=False, repr=False)
+    _inv_voxel: float = field(init=False, repr=False)
+    _PT: np.ndarray = field(init=False, repr=False)  # (3, M) for the hot loop
+    _NT: np.ndarray = field(init=False, repr=False)
+    _PT32: np.ndarray = field(init=False, repr=False)  # for ranking the candidates
 
     def __post_init__(self):
         g = self.grid
         object.__setattr__(self, "_flat", np.ascontiguousarray(g).reshape(-1))
         object.__setattr__(self, "_inv_voxel", 1.0 / float(self.voxel))
-        object.__setattr__(self, "_PT", np.ascontiguousarray(self.points.T))   # (3, M) for the hot loop
+        object.__setattr__(self, "_PT", np.ascontiguousarray(self.points.T))  # (3, M) for the hot loop
         object.__setattr__(self, "_NT", np.ascontiguousarray(self.normals.T))
         object.__setattr__(self, "_PT32", self._PT.astype(np.float32))  # for ranking the candidates
 
@@ -194,8 +219,8 @@ class IcpModel:
 
     def _nearest_T(self, qT: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """nearest() of (3, N) queries."""
-        cand = self.neighbours.take(self._cells(qT), axis=0)     # (N, K)
-        P, q = self._PT32, qT.astype(np.float32)                 # rank in float32 (half the traffic) ...
+        cand = self.neighbours.take(self._cells(qT), axis=0)  # (N, K)
+        P, q = self._PT32, qT.astype(np.float32)  # rank in float32 (half the traffic) ...
         d = P[0].take(cand) - q[0][:, None]
         d2 = d * d
         d = P[1].take(cand) - q[1][:, None]
@@ -203,7 +228,7 @@ class IcpModel:
         d = P[2].take(cand) - q[2][:, None]
         d2 += d * d
         idx = np.take_along_axis(cand, d2.argmin(axis=1)[:, None], 1)[:, 0]
-        d = self._PT.take(idx, axis=1) - qT                      # ... and measure the winner in float64
+        d = self._PT.take(idx, axis=1) - qT  # ... and measure the winner in float64
         return idx, np.einsum("ij,ij->j", d, d)
 
 
@@ -272,23 +297,23 @@ def _knn(points: np.ndarray, k: int, cell: float | None = None, reach: int = 1) 
     width = int(count.max())
     r = range(-reach, reach + 1)
     offs = np.array([(i * dims[1] + j) * dims[2] + kk for i in r for j in r for kk in r])
-    nk = key[:, None] + offs[None, :]                              # (M, (2 reach + 1)^3)
+    nk = key[:, None] + offs[None, :]  # (M, (2 reach + 1)^3)
     pos = np.minimum(np.searchsorted(uk, nk), len(uk) - 1)
     hit = uk[pos] == nk
     st = np.where(hit, start[pos], 0)
     ct = np.where(hit, count[pos], 0)
     slot = np.arange(width)
-    valid = slot[None, None, :] < ct[:, :, None]                    # (M, cells, width)
+    valid = slot[None, None, :] < ct[:, :, None]  # (M, cells, width)
     cand = order[np.where(valid, st[:, :, None] + slot[None, None, :], 0)].reshape(m, -1)
     d = p[cand] - p[:, None, :]
     d2 = np.einsum("mcd,mcd->mc", d, d)
     d2[~valid.reshape(m, -1)] = np.inf
-    d2[cand == np.arange(m)[:, None]] = -1.0                        # itself first
+    d2[cand == np.arange(m)[:, None]] = -1.0  # itself first
     kk = min(k, d2.shape[1])
     part = np.argpartition(d2, kk - 1, axis=1)[:, :kk]
     part = np.take_along_axis(part, np.argsort(np.take_along_axis(d2, part, axis=1), axis=1), axis=1)
     out = np.take_along_axis(cand, part, axis=1).astype(np.int32)
-    bad = ~np.isfinite(np.take_along_axis(d2, part, axis=1))         # fewer than k points around: pad
+    bad = ~np.isfinite(np.take_along_axis(d2, part, axis=1))  # fewer than k points around: pad
     out[bad] = np.broadcast_to(out[:, :1], out.shape)[bad]
     return out
 
@@ -298,12 +323,12 @@ def _knn_brute(p: np.ndarray, k: int, chunk: int = 1024) -> np.ndarray:
     sq = (p * p).sum(1)
     out = np.empty((m, k), np.int32)
     for s in range(0, m, chunk):
-        d2 = sq[s:s + chunk, None] + sq[None, :] - 2.0 * (p[s:s + chunk] @ p.T)
+        d2 = sq[s : s + chunk, None] + sq[None, :] - 2.0 * (p[s : s + chunk] @ p.T)
         rows = np.arange(len(d2))
         d2[rows, s + rows] = -1.0  # itself first
         part = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < m else np.tile(np.arange(m), (len(d2), 1))
         order = np.argsort(np.take_along_axis(d2, part, axis=1), axis=1)
-        out[s:s + chunk] = np.take_along_axis(part, order, axis=1)
+        out[s : s + chunk] = np.take_along_axis(part, order, axis=1)
     return out
 
 
@@ -314,7 +339,7 @@ def _nearest_grid(points: np.ndarray, origin: np.ndarray, voxel: float, shape) -
     P = np.vstack([points, np.full((1, 3), 1e6)]).astype(np.float64)  # index m: "none yet", far away
     # exact seeds: every point offers itself to the (2r+1)^3 block of cells around its own
     home = np.floor((points - origin) / voxel).astype(np.int64)
-    delta = points - (origin + (home + 0.5) * voxel)     # the point from its home cell's centre
+    delta = points - (origin + (home + 0.5) * voxel)  # the point from its home cell's centre
     strides = np.array([ny * nz, nz, 1], np.int64)
     dims = np.array(shape, np.int64)
     r = range(-_SEED_RADIUS, _SEED_RADIUS + 1)
@@ -337,8 +362,12 @@ def _nearest_grid(points: np.ndarray, origin: np.ndarray, voxel: float, shape) -
     # propagation, in float32 with the cell centres as broadcast axes (no (nx, ny, nz, 3) arrays)
     grid = grid.astype(np.int32)
     Px, Py, Pz = (np.ascontiguousarray(P[:, i], np.float32) for i in range(3))
-    C = [(origin[a] + (np.arange(shape[a]) + 0.5) * voxel).astype(np.float32).reshape(
-        [-1 if k == a else 1 for k in range(3)]) for a in range(3)]
+    C = [
+        (origin[a] + (np.arange(shape[a]) + 0.5) * voxel)
+        .astype(np.float32)
+        .reshape([-1 if k == a else 1 for k in range(3)])
+        for a in range(3)
+    ]
 
     def dist2(cx, cy, cz, idx):
         d = cx - Px.take(idx)
@@ -374,8 +403,18 @@ def _nearest_grid(points: np.ndarray, origin: np.ndarray, voxel: float, shape) -
     return grid
 
 
-def _assemble(points, normals, diameter_m: float, oriented: bool, source: str, t0: float,
-              grid_cells: int, margin_fraction: float, k_neighbours: int, knn_cell: float | None = None) -> IcpModel:
+def _assemble(
+    points,
+    normals,
+    diameter_m: float,
+    oriented: bool,
+    source: str,
+    t0: float,
+    grid_cells: int,
+    margin_fraction: float,
+    k_neighbours: int,
+    knn_cell: float | None = None,
+) -> IcpModel:
     points = np.ascontiguousarray(points, np.float64)
     normals = np.ascontiguousarray(normals, np.float64)
     if len(points) < 4:
@@ -394,13 +433,31 @@ def _assemble(points, normals, diameter_m: float, oriented: bool, source: str, t
     voxel = float(ext.max()) / grid_cells
     shape = tuple(int(x) for x in np.maximum(np.ceil(ext / voxel).astype(int), 1))
     grid = _nearest_grid(points, lo, voxel, shape)
-    return IcpModel(points=points, normals=normals, neighbours=neighbours, grid=grid, origin=lo, voxel=voxel,
-                    diameter_m=d, spacing_m=spacing, oriented=bool(oriented), source=source,
-                    build_s=time.perf_counter() - t0)
+    return IcpModel(
+        points=points,
+        normals=normals,
+        neighbours=neighbours,
+        grid=grid,
+        origin=lo,
+        voxel=voxel,
+        diameter_m=d,
+        spacing_m=spacing,
+        oriented=bool(oriented),
+        source=source,
+        build_s=time.perf_counter() - t0,
+    )
 
 
-def build_icp_model(vertices_m, faces, diameter_m: float, n_points: int = 8000, seed: int = 0,
-                    grid_cells: int = 80, margin_fraction: float = 0.1, k_neighbours: int = 8) -> IcpModel:
+def build_icp_model(
+    vertices_m,
+    faces,
+    diameter_m: float,
+    n_points: int = 8000,
+    seed: int = 0,
+    grid_cells: int = 80,
+    margin_fraction: float = 0.1,
+    k_neighbours: int = 8,
+) -> IcpModel:
     """Returns the ICP model of a triangle mesh (vertices in metres, object frame).
 
     Args:
@@ -418,12 +475,14 @@ def build_icp_model(vertices_m, faces, diameter_m: float, n_points: int = 8000, 
     if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
         raise ValueError(f"expected vertices (V, 3) and faces (F, 3), got {v.shape}, {f.shape}")
     pts, nrm, oriented, cell = _sample_with_normals(v, f, int(n_points), seed)
-    return _assemble(pts, nrm, diameter_m, oriented, "mesh", t0, grid_cells, margin_fraction, k_neighbours,
-                     knn_cell=1.5 * cell)
+    return _assemble(
+        pts, nrm, diameter_m, oriented, "mesh", t0, grid_cells, margin_fraction, k_neighbours, knn_cell=1.5 * cell
+    )
 
 
-def build_icp_model_from_points(points_m, diameter_m: float, normals=None, grid_cells: int = 80,
-                                margin_fraction: float = 0.1, k_neighbours: int = 8) -> IcpModel:
+def build_icp_model_from_points(
+    points_m, diameter_m: float, normals=None, grid_cells: int = 80, margin_fraction: float = 0.1, k_neighbours: int = 8
+) -> IcpModel:
     """Returns the ICP model of surface points alone (e.g. the feature cache's N_Y points).
 
     Normals, when not given, come from the plane of each point's k nearest neighbours (PCA); they
@@ -465,18 +524,27 @@ class _Pairs:
 
     __slots__ = ("y", "n", "r", "surf", "w", "c")
 
-    def __init__(self, model: IcpModel, xT: np.ndarray, inv_range: np.ndarray | None, R: np.ndarray,
-                 t: np.ndarray, params: IcpParams, half_spacing: float, trims: tuple[float, float],
-                 c_prev: float):
-        xr = R.T @ xT                                     # R^T x
-        y = xr - (t @ R)[:, None]                         # object frame: R^T (x - t)
+    def __init__(
+        self,
+        model: IcpModel,
+        xT: np.ndarray,
+        inv_range: np.ndarray | None,
+        R: np.ndarray,
+        t: np.ndarray,
+        params: IcpParams,
+        half_spacing: float,
+        trims: tuple[float, float],
+        c_prev: float,
+    ):
+        xr = R.T @ xT  # R^T x
+        y = xr - (t @ R)[:, None]  # object frame: R^T (x - t)
         idx, e2 = model._nearest_T(y)
         p, n = model._PT.take(idx, axis=1), model._NT.take(idx, axis=1)
-        r = np.einsum("ij,ij->j", y - p, n)               # point-to-plane
+        r = np.einsum("ij,ij->j", y - p, n)  # point-to-plane
         tang = np.sqrt(np.maximum(e2 - r * r, 0.0))
         tang -= half_spacing
         np.maximum(tang, 0.0, out=tang)
-        surf = np.sqrt(r * r + tang * tang)               # distance to the surfel
+        surf = np.sqrt(r * r + tang * tang)  # distance to the surfel
         k = len(surf) // 2
         # the trim distance: trim_k x the median, shrinking from the widest (max_trim) by at most half per
         # iteration, so the first steps see every plausible pair (a small face a few mm off included)
@@ -485,7 +553,7 @@ class _Pairs:
         u *= u
         w = 1.0 - u
         np.maximum(w, 0.0, out=w)
-        w *= w                                            # Tukey biweight, zero beyond c
+        w *= w  # Tukey biweight, zero beyond c
         if inv_range is not None:
             # the camera ray of each point in the object frame is R^T x: a seen point lies on a front face
             cos = np.einsum("ij,ij->j", n, xr) * inv_range
@@ -493,8 +561,9 @@ class _Pairs:
         self.y, self.n, self.r, self.surf, self.w, self.c = y, n, r, surf, w, c
 
 
-def _step(pairs: _Pairs, lever: float, damping: float, null_ratio: float
-          ) -> tuple[np.ndarray, np.ndarray, float] | None:
+def _step(
+    pairs: _Pairs, lever: float, damping: float, null_ratio: float
+) -> tuple[np.ndarray, np.ndarray, float] | None:
     """One damped Gauss-Newton update (dR, dt, how far the weighted centroid moved) of the object-frame
     points, y' = dR y + dt, or None if no pair has a weight.
 
@@ -512,7 +581,7 @@ def _step(pairs: _Pairs, lever: float, damping: float, null_ratio: float
     y, n = pairs.y, pairs.n
     a = y * (1.0 / lever)
     A = np.empty((6, len(w)))
-    np.multiply(a[1], n[2], out=A[0])                    # y x n, in units of length
+    np.multiply(a[1], n[2], out=A[0])  # y x n, in units of length
     A[0] -= a[2] * n[1]
     np.multiply(a[2], n[0], out=A[1])
     A[1] -= a[0] * n[2]
@@ -525,7 +594,7 @@ def _step(pairs: _Pairs, lever: float, damping: float, null_ratio: float
     top = float(vals[-1])
     if not top > 0:
         return None
-    keep = vals > null_ratio * top                        # the directions the surface constrains
+    keep = vals > null_ratio * top  # the directions the surface constrains
     g = vecs[:, keep].T @ (Aw @ pairs.r)
     x = -(vecs[:, keep] @ (g / (vals[keep] + damping * top)))
     dR = _rodrigues(x[:3] / lever)
@@ -545,13 +614,33 @@ def refine_pose(model: IcpModel, points_cam_m, R, t_m, params: IcpParams = IcpPa
     x = np.asarray(points_cam_m, np.float64).reshape(-1, 3)
     nan = float("nan")
 
-    def keep(reason: str, iterations: int = 0, inl: float = nan, before: float = nan, after: float = nan,
-             converged: bool = False) -> IcpResult:
-        return IcpResult(R0.copy(), t0.copy(), iterations, 0.0, 0.0, inl, before, after, False, reason,
-                         converged, time.perf_counter() - t_start)
+    def keep(
+        reason: str,
+        iterations: int = 0,
+        inl: float = nan,
+        before: float = nan,
+        after: float = nan,
+        converged: bool = False,
+    ) -> IcpResult:
+        return IcpResult(
+            R0.copy(),
+            t0.copy(),
+            iterations,
+            0.0,
+            0.0,
+            inl,
+            before,
+            after,
+            False,
+            reason,
+            converged,
+            time.perf_counter() - t_start,
+        )
 
-    if not (np.isfinite(R0).all() and np.isfinite(t0).all() and np.isfinite(x).all()) \
-            or abs(np.linalg.det(R0) - 1.0) > 1e-3:
+    if (
+        not (np.isfinite(R0).all() and np.isfinite(t0).all() and np.isfinite(x).all())
+        or abs(np.linalg.det(R0) - 1.0) > 1e-3
+    ):
         return keep("invalid_input")
     if len(x) < params.min_points:
         return keep("too_few_points")
@@ -580,7 +669,7 @@ def refine_pose(model: IcpModel, points_cam_m, R, t_m, params: IcpParams = IcpPa
         Rc = Rn
         pairs = _Pairs(model, xT, inv_range, Rc, tc, params, h, trims, pairs.c)
         # 3 - trace(dR) = 2 (1 - cos angle) ~ angle^2
-        if moved < params.stop_translation_m and (3.0 - np.trace(dR)) < params.stop_rotation_rad ** 2:
+        if moved < params.stop_translation_m and (3.0 - np.trace(dR)) < params.stop_rotation_rad**2:
             converged = True
             break
     # re-orthonormalise (a product of exact rotations; this only removes rounding)
@@ -605,5 +694,17 @@ def refine_pose(model: IcpModel, points_cam_m, R, t_m, params: IcpParams = IcpPa
         reason = "poor_fit"
     if reason is not None:
         return keep(reason, iterations, inliers, before * 1e3, after * 1e3, converged)
-    return IcpResult(Rc, tc, iterations, moved_mm, moved_deg, inliers, before * 1e3, after * 1e3, True, None,
-                     converged, time.perf_counter() - t_start)
+    return IcpResult(
+        Rc,
+        tc,
+        iterations,
+        moved_mm,
+        moved_deg,
+        inliers,
+        before * 1e3,
+        after * 1e3,
+        True,
+        None,
+        converged,
+        time.perf_counter() - t_start,
+    )

@@ -28,8 +28,18 @@ import threading
 import numpy as np
 
 __all__ = [
-    "read_rgb", "read_depth", "read_mask", "write_rgb", "write_depth", "write_mask",
-    "decode_rgb", "decode_depth", "decode_mask", "encode_rgb", "encode_depth", "encode_mask",
+    "read_rgb",
+    "read_depth",
+    "read_mask",
+    "write_rgb",
+    "write_depth",
+    "write_mask",
+    "decode_rgb",
+    "decode_depth",
+    "decode_mask",
+    "encode_rgb",
+    "encode_depth",
+    "encode_mask",
     "available_codecs",
 ]
 
@@ -55,8 +65,7 @@ class _PillowCodec:
 
         self.Image = Image
         Image.init()
-        self.formats = {ext: fmt for ext, fmt in Image.registered_extensions().items()
-                        if fmt in Image.SAVE}
+        self.formats = {ext: fmt for ext, fmt in Image.registered_extensions().items() if fmt in Image.SAVE}
 
     def _open(self, data: bytes):
         fmt = ["PNG"] if data[:8] == PNG_MAGIC else ["JPEG"] if data[:3] == JPEG_MAGIC else None
@@ -204,7 +213,7 @@ def _codec(name: str | None, role: str):
     if name is not None:
         if name not in _FACTORIES:
             raise ValueError(f"unknown image codec {name!r}: use one of {sorted(_FACTORIES)}")
-        order = (name,)
+        order: tuple[str, ...] = (name,)
     else:
         order = ("pillow", "cv2") if role == "decode" else ("cv2", "pillow")
     for n in order:

@@ -11,8 +11,16 @@ import numpy as np
 
 from .spatial import max_pairwise_distance
 
-__all__ = ["sample_surface", "farthest_point_sample", "mesh_diameter", "bbox_extents",
-           "triangle_areas", "edge_lengths", "subdivide_to_edge_length", "weld_vertices"]
+__all__ = [
+    "sample_surface",
+    "farthest_point_sample",
+    "mesh_diameter",
+    "bbox_extents",
+    "triangle_areas",
+    "edge_lengths",
+    "subdivide_to_edge_length",
+    "weld_vertices",
+]
 
 #: most refinement rounds of :func:`subdivide_to_edge_length` (each halves every long edge)
 MAX_SUBDIVISION_ROUNDS = 40
@@ -50,9 +58,15 @@ def _texture_lookup(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return (top * (1 - fy) + bot * fy) / scale
 
 
-def sample_surface(mesh_vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator,
-                   vertex_colors: np.ndarray | None = None, uv: np.ndarray | None = None,
-                   texture: np.ndarray | None = None):
+def sample_surface(
+    mesh_vertices: np.ndarray,
+    faces: np.ndarray,
+    n: int,
+    rng: np.random.Generator,
+    vertex_colors: np.ndarray | None = None,
+    uv: np.ndarray | None = None,
+    texture: np.ndarray | None = None,
+):
     """Samples ``n`` points uniformly (area-weighted) on a triangle mesh.
 
     Colours come from the texture at the interpolated uv when both ``uv`` and ``texture`` (HxWx3
@@ -76,8 +90,8 @@ def sample_surface(mesh_vertices: np.ndarray, faces: np.ndarray, n: int, rng: np
     face_idx = np.minimum(np.searchsorted(cdf, rng.random(n), side="right"), len(f) - 1)
     r1 = np.sqrt(rng.random(n))
     r2 = rng.random(n)
-    bary = np.stack([1.0 - r1, r1 * (1.0 - r2), r1 * r2], axis=1)        # (n, 3)
-    tri = f[face_idx]                                                     # (n, 3)
+    bary = np.stack([1.0 - r1, r1 * (1.0 - r2), r1 * r2], axis=1)  # (n, 3)
+    tri = f[face_idx]  # (n, 3)
     points = np.einsum("nk,nkd->nd", bary, v[tri])
 
     if uv is not None and texture is not None:
@@ -142,45 +156,54 @@ def _split_long_edges(v: np.ndarray, f: np.ndarray, attrs: list, max_edge: float
     ``max_edge`` is split at its midpoint (one new vertex per edge, shared by the faces on both
     sides) and each face is re-triangulated by how many of its edges were split (1 -> 2, 2 -> 3,
     3 -> 4 triangles, winding kept). Returns (v, f, attrs, n_split)."""
-    corner_a, corner_b = f, np.roll(f, -1, axis=1)                       # (F, 3): edge k = (f_k, f_k+1)
+    corner_a, corner_b = f, np.roll(f, -1, axis=1)  # (F, 3): edge k = (f_k, f_k+1)
     lo, hi = np.minimum(corner_a, corner_b), np.maximum(corner_a, corner_b)
     length = np.linalg.norm(v[corner_b] - v[corner_a], axis=2)
     longest = np.argmax(length, axis=1)
     marked = length[np.arange(len(f)), longest] > max_edge
     if not marked.any():
         return v, f, attrs, 0
-    keys = lo * len(v) + hi                                               # (F, 3) edge ids
+    keys = lo * len(v) + hi  # (F, 3) edge ids
     uniq = np.unique(keys[marked, longest[marked]])
     pos = np.minimum(np.searchsorted(uniq, keys), len(uniq) - 1)
-    too_long = uniq[pos] == keys                  # split here, or by the face on the other side
+    too_long = uniq[pos] == keys  # split here, or by the face on the other side
     a, b = uniq // len(v), uniq % len(v)
-    new_v = 0.5 * (v[a] + v[b])                                          # exact for linear attributes
+    new_v = 0.5 * (v[a] + v[b])  # exact for linear attributes
     attrs = [np.concatenate([x, 0.5 * (x[a] + x[b])]) for x in attrs]
-    mid = np.where(too_long, len(v) + pos, -1)                           # midpoint of edge k, or -1
+    mid = np.where(too_long, len(v) + pos, -1)  # midpoint of edge k, or -1
     v = np.concatenate([v, new_v])
 
     out = [f[~too_long.any(axis=1)]]
     n_split = too_long.sum(axis=1)
     for k in range(3):  # rotate each face so its split edges come first: edge 0, then edge 1
-        i, j, l = f[:, k], f[:, (k + 1) % 3], f[:, (k + 2) % 3]
+        i, j, l_ = f[:, k], f[:, (k + 1) % 3], f[:, (k + 2) % 3]
         m0, m1 = mid[:, k], mid[:, (k + 1) % 3]
         one = (n_split == 1) & (m0 >= 0)
-        out.append(np.stack([np.stack([i[one], m0[one], l[one]], 1),
-                             np.stack([m0[one], j[one], l[one]], 1)], 1).reshape(-1, 3))
+        out.append(
+            np.stack([np.stack([i[one], m0[one], l_[one]], 1), np.stack([m0[one], j[one], l_[one]], 1)], 1).reshape(
+                -1, 3
+            )
+        )
         two = (n_split == 2) & (m0 >= 0) & (m1 >= 0)
-        ii, jj, ll, a0, a1 = i[two], j[two], l[two], m0[two], m1[two]
+        ii, jj, ll, a0, a1 = i[two], j[two], l_[two], m0[two], m1[two]
         # corner triangle at j, then the quad (i, m0, m1, l) cut along its shorter diagonal
         short = np.linalg.norm(v[a1] - v[ii], axis=1) <= np.linalg.norm(v[ll] - v[a0], axis=1)
-        quad = np.where(short[:, None, None],
-                        np.stack([np.stack([ii, a0, a1], 1), np.stack([ii, a1, ll], 1)], 1),
-                        np.stack([np.stack([ii, a0, ll], 1), np.stack([a0, a1, ll], 1)], 1))
+        quad = np.where(
+            short[:, None, None],
+            np.stack([np.stack([ii, a0, a1], 1), np.stack([ii, a1, ll], 1)], 1),
+            np.stack([np.stack([ii, a0, ll], 1), np.stack([a0, a1, ll], 1)], 1),
+        )
         out.append(np.stack([a0, jj, a1], 1))
         out.append(quad.reshape(-1, 3))
     three = n_split == 3
-    i, j, l = f[three, 0], f[three, 1], f[three, 2]
+    i, j, l_ = f[three, 0], f[three, 1], f[three, 2]
     m0, m1, m2 = mid[three, 0], mid[three, 1], mid[three, 2]
-    out.append(np.stack([np.stack([i, m0, m2], 1), np.stack([m0, j, m1], 1),
-                         np.stack([m2, m1, l], 1), np.stack([m0, m1, m2], 1)], 1).reshape(-1, 3))
+    out.append(
+        np.stack(
+            [np.stack([i, m0, m2], 1), np.stack([m0, j, m1], 1), np.stack([m2, m1, l_], 1), np.stack([m0, m1, m2], 1)],
+            1,
+        ).reshape(-1, 3)
+    )
     return v, np.concatenate(out), attrs, len(uniq)
 
 
@@ -192,11 +215,11 @@ class _Builder:
         self.n = len(v)
         cap = max(16, 2 * len(v))
         self.v = np.empty((cap, 3))
-        self.v[:self.n] = v
+        self.v[: self.n] = v
         self.attrs = []
         for a in attrs:
             store = np.empty((cap,) + a.shape[1:])
-            store[:self.n] = a
+            store[: self.n] = a
             self.attrs.append(store)
 
     def add(self, points: np.ndarray, attr_values: list) -> np.ndarray:
@@ -206,14 +229,14 @@ class _Builder:
             cap = 2 * (self.n + k)
             self.v = np.concatenate([self.v, np.empty((cap - len(self.v), 3))])
             self.attrs = [np.concatenate([a, np.empty((cap - len(a),) + a.shape[1:])]) for a in self.attrs]
-        self.v[self.n:self.n + k] = points
+        self.v[self.n : self.n + k] = points
         for store, a in zip(self.attrs, attr_values):
-            store[self.n:self.n + k] = a
+            store[self.n : self.n + k] = a
         self.n += k
         return np.arange(self.n - k, self.n)
 
     def arrays(self):
-        return self.v[:self.n].copy(), [a[:self.n].copy() for a in self.attrs]
+        return self.v[: self.n].copy(), [a[: self.n].copy() for a in self.attrs]
 
 
 def _edge_chains(v: np.ndarray, f: np.ndarray, attrs: list, step: float, out: _Builder) -> dict:
@@ -250,8 +273,9 @@ def _zip_rows(upper: list, lower: list, v: np.ndarray) -> list:
     tris, i, j = [], 0, 0
     while i < len(upper) - 1 or j < len(lower) - 1:
         down = i == len(upper) - 1 or (
-            j < len(lower) - 1 and np.sum((v[upper[i]] - v[lower[j + 1]]) ** 2)
-            <= np.sum((v[upper[i + 1]] - v[lower[j]]) ** 2))
+            j < len(lower) - 1
+            and np.sum((v[upper[i]] - v[lower[j + 1]]) ** 2) <= np.sum((v[upper[i + 1]] - v[lower[j]]) ** 2)
+        )
         if down:
             tris.append((upper[i], lower[j], lower[j + 1]))
             j += 1
@@ -271,7 +295,7 @@ def _fill_face(corners, chains: dict, step: float, out: _Builder) -> list:
     c = [int(x) for x in corners]
     v = out.v
     lengths = [np.linalg.norm(v[c[(k + 1) % 3]] - v[c[k]]) for k in range(3)]
-    k = (int(np.argmin(lengths)) + 2) % 3            # the corner opposite the shortest edge
+    k = (int(np.argmin(lengths)) + 2) % 3  # the corner opposite the shortest edge
     p0, p1, p2 = c[k], c[(k + 1) % 3], c[(k + 2) % 3]
     s1, s2, base = chains[(p0, p1)], chains[(p0, p2)], chains[(p1, p2)]
     n1, n2 = len(s1) - 1, len(s2) - 1
@@ -291,8 +315,9 @@ def _fill_face(corners, chains: dict, step: float, out: _Builder) -> list:
     return tris
 
 
-def subdivide_to_edge_length(vertices: np.ndarray, faces: np.ndarray, max_edge: float,
-                             vertex_attributes: dict | None = None):
+def subdivide_to_edge_length(
+    vertices: np.ndarray, faces: np.ndarray, max_edge: float, vertex_attributes: dict | None = None
+):
     """Re-triangulates every face with near-uniform points so no edge is longer than ``max_edge``.
 
     Each edge is cut into ceil(length / max_edge) equal parts (the points shared by the faces on
@@ -318,7 +343,8 @@ def subdivide_to_edge_length(vertices: np.ndarray, faces: np.ndarray, max_edge: 
     f = np.asarray(faces, np.int64)
     if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
         raise ValueError(f"expected vertices (V, 3) and faces (F, 3), got {v.shape}, {f.shape}")
-    names = list(vertex_attributes or {})
+    vertex_attributes = vertex_attributes or {}
+    names = list(vertex_attributes)
     attrs = [np.asarray(vertex_attributes[n], np.float64) for n in names]
     for n, x in zip(names, attrs):
         if len(x) != len(v):
@@ -345,15 +371,15 @@ def weld_vertices(vertices: np.ndarray, faces: np.ndarray, vertex_attributes: di
     duplicate before it keeps its position in the order.
     """
     v = np.asarray(vertices, np.float64)
-    names = list(vertex_attributes or {})
+    vertex_attributes = vertex_attributes or {}
+    names = list(vertex_attributes)
     attrs = [np.asarray(vertex_attributes[n]) for n in names]
     key = np.concatenate([v] + [np.asarray(a, np.float64).reshape(len(v), -1) for a in attrs], axis=1)
     _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
     inverse = inverse.reshape(-1)
-    order = np.argsort(first, kind="stable")           # unique rows in order of first occurrence
+    order = np.argsort(first, kind="stable")  # unique rows in order of first occurrence
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
     index = rank[inverse]
     keep = first[order]
-    return (v[keep], index[np.asarray(faces, np.int64)], {n: a[keep] for n, a in zip(names, attrs)},
-            index)
+    return (v[keep], index[np.asarray(faces, np.int64)], {n: a[keep] for n, a in zip(names, attrs)}, index)

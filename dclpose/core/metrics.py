@@ -17,8 +17,8 @@ sorted distances (:func:`auc_adds`). MSSD / MSPD recalls use BOP 2019's threshol
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import Iterable, Mapping, Optional, Union
 
 import numpy as np
 
@@ -41,8 +41,7 @@ def _fixed(x, shapes: tuple, name: str) -> np.ndarray:
     """``x`` as float64 if its shape is one of ``shapes``; else ValueError naming the shape."""
     a = np.asarray(x, dtype=np.float64)
     if a.shape not in shapes:
-        raise ValueError(f"{name} must have shape {' or '.join(map(str, shapes))}, "
-                         f"got shape {a.shape}")
+        raise ValueError(f"{name} must have shape {' or '.join(map(str, shapes))}, got shape {a.shape}")
     return a
 
 
@@ -56,8 +55,12 @@ def _points(points, name: str) -> np.ndarray:
 def _pose_pair(R_est, t_est, R_gt, t_gt):
     """Checked (R_est, t_est, R_gt, t_gt) with R (3, 3) and t reshaped to (3,)."""
     rs, ts = ((3, 3),), ((3,), (3, 1))
-    return (_fixed(R_est, rs, "R_est"), _fixed(t_est, ts, "t_est").reshape(3),
-            _fixed(R_gt, rs, "R_gt"), _fixed(t_gt, ts, "t_gt").reshape(3))
+    return (
+        _fixed(R_est, rs, "R_est"),
+        _fixed(t_est, ts, "t_est").reshape(3),
+        _fixed(R_gt, rs, "R_gt"),
+        _fixed(t_gt, ts, "t_gt").reshape(3),
+    )
 
 
 def _errors_1d(values, name: str) -> np.ndarray:
@@ -142,7 +145,7 @@ def auc_adds(distances_m, max_threshold_m: float = 0.1) -> float:
     return float(100.0 * np.mean(np.clip(m - d, 0.0, m)) / m)
 
 
-def rotation_error_deg(R_est, R_gt) -> Union[float, np.ndarray]:
+def rotation_error_deg(R_est, R_gt) -> float | np.ndarray:
     """Return the geodesic rotation error in degrees, in [0, 180] (batched over (..., 3, 3)):
     bop_toolkit's ``re``, blind to symmetries (:func:`rotation_error_sym_deg` is not)."""
     err = geodesic_angle_deg(R_est, R_gt)
@@ -158,10 +161,8 @@ def _geodesic_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     """Geodesic angle (degrees) between (..., 3, 3) rotations, atan2 form (accurate near 0 and
     180: sin from the skew part of R_a^T R_b, cos from its trace)."""
     M = np.swapaxes(R_a, -1, -2) @ R_b
-    skew = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0],
-                     M[..., 1, 0] - M[..., 0, 1]], axis=-1)
-    return np.degrees(np.arctan2(0.5 * np.linalg.norm(skew, axis=-1),
-                                 0.5 * (np.trace(M, axis1=-2, axis2=-1) - 1.0)))
+    skew = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], axis=-1)
+    return np.degrees(np.arctan2(0.5 * np.linalg.norm(skew, axis=-1), 0.5 * (np.trace(M, axis1=-2, axis2=-1) - 1.0)))
 
 
 def rotation_error_sym_deg(R_est, R_gt, syms_R=None, axes=None) -> float:
@@ -190,12 +191,12 @@ def rotation_error_sym_deg(R_est, R_gt, syms_R=None, axes=None) -> float:
     if len(ax) == 0:
         return float(_geodesic_deg(R_est, R_gt @ sr).min())
     ax = ax / np.linalg.norm(ax, axis=1, keepdims=True)
-    true_axes = ax @ R_gt.T                                               # (C, 3): R_gt a
+    true_axes = ax @ R_gt.T  # (C, 3): R_gt a
     est_axes = np.einsum("ij,sjk,ck->sci", R_est, np.swapaxes(sr, 1, 2), ax)  # (S, C, 3): R_est S^T a
     return float(_angle_between_deg(est_axes, true_axes[None]).min())
 
 
-def translation_error_m(t_est, t_gt) -> Union[float, np.ndarray]:
+def translation_error_m(t_est, t_gt) -> float | np.ndarray:
     """Return ||t_est - t_gt|| in metres; t given as (3,), (3, 1) or batched (..., 3)."""
     a, b = np.asarray(t_est, np.float64), np.asarray(t_gt, np.float64)
     a, b = (x.reshape(3) if x.shape == (3, 1) else x for x in (a, b))
@@ -254,8 +255,24 @@ def probe_indices(points_m) -> np.ndarray:
             return np.sort(ConvexHull(pts).vertices).astype(np.int64)
         except (QhullError, ValueError):  # flat or degenerate point sets
             pass
-    dirs = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0], [1, 0, 1], [1, 0, -1],
-                     [0, 1, 1], [0, 1, -1], [1, 1, 1], [1, 1, -1], [1, -1, 1], [1, -1, -1]], np.float64)
+    dirs = np.array(
+        [
+            [1, 0, 0],
+            [0, 1, 0],
+            [0, 0, 1],
+            [1, 1, 0],
+            [1, -1, 0],
+            [1, 0, 1],
+            [1, 0, -1],
+            [0, 1, 1],
+            [0, 1, -1],
+            [1, 1, 1],
+            [1, 1, -1],
+            [1, -1, 1],
+            [1, -1, -1],
+        ],
+        np.float64,
+    )
     proj = pts @ dirs.T
     extremes = np.concatenate([proj.argmin(axis=0), proj.argmax(axis=0)])
     even = np.linspace(0, len(pts) - 1, min(len(pts), _PROBE_POINTS)).astype(np.int64)
@@ -267,21 +284,20 @@ def _sym_maxima(R_sym, t_sym, pts, est, proj) -> np.ndarray:
     chunk = max(1, _CHUNK_POINTS // len(pts))
     out = np.empty(len(R_sym))
     for i in range(0, len(R_sym), chunk):
-        Rc = R_sym[i:i + chunk]
+        Rc = R_sym[i : i + chunk]
         # one matrix product for the chunk: columns 3s .. 3s+2 of W are R_s^T, so row n of
         # pts @ W holds (R_s p_n) for every s
         W = np.swapaxes(Rc, 1, 2).transpose(1, 0, 2).reshape(3, 3 * len(Rc))
-        gt = proj((pts @ W).reshape(len(pts), len(Rc), 3) + t_sym[i:i + chunk])  # (N, s, D)
+        gt = proj((pts @ W).reshape(len(pts), len(Rc), 3) + t_sym[i : i + chunk])  # (N, s, D)
         d = gt - est[:, None, :]
         sq = d[..., 0] * d[..., 0]
         for k in range(1, d.shape[-1]):
             sq += d[..., k] * d[..., k]
-        out[i:i + chunk] = np.sqrt(sq.max(axis=0))  # sqrt is monotone: the max of the norms
+        out[i : i + chunk] = np.sqrt(sq.max(axis=0))  # sqrt is monotone: the max of the norms
     return out
 
 
-def _max_over_points_min_over_syms(R_est, t_est, R_gt, t_gt, points_m, syms_R, syms_t, proj,
-                                   probe_idx=None):
+def _max_over_points_min_over_syms(R_est, t_est, R_gt, t_gt, points_m, syms_R, syms_t, proj, probe_idx=None):
     """min over symmetries S of max_p ||proj(pose_est p) - proj(pose_gt S p)|| (bop_toolkit's
     loop), computed exactly by branch and bound: a maximum over a subset of the points is a lower
     bound of the maximum over all of them. The symmetries are bounded over a few probe points,
@@ -302,14 +318,15 @@ def _max_over_points_min_over_syms(R_est, t_est, R_gt, t_gt, points_m, syms_R, s
 
     def maxima(sel, level):
         idx = levels[level]
-        return _sym_maxima(R_sym[sel], t_sym[sel], pts if idx is None else pts[idx],
-                           est if idx is None else est[idx], proj)
+        return _sym_maxima(
+            R_sym[sel], t_sym[sel], pts if idx is None else pts[idx], est if idx is None else est[idx], proj
+        )
 
     bound = maxima(np.arange(len(sr)), 0)
     order = np.argsort(bound, kind="stable")
     best, start, size = np.inf, 0, 1
     while start < len(order) and bound[order[start]] < best:
-        sel = order[start:start + size]
+        sel = order[start : start + size]
         for level in (1, 2):
             sel = sel[bound[sel] < best]
             if not len(sel):
@@ -336,12 +353,10 @@ def mssd_m(R_est, t_est, R_gt, t_gt, points_m, syms_R=None, syms_t=None, probe_i
         probe_idx: indices of points_m for the lower bounds (None: :func:`probe_indices`; pass
             them precomputed when scoring many poses of one object).
     """
-    return _max_over_points_min_over_syms(
-        R_est, t_est, R_gt, t_gt, points_m, syms_R, syms_t, lambda x: x, probe_idx)
+    return _max_over_points_min_over_syms(R_est, t_est, R_gt, t_gt, points_m, syms_R, syms_t, lambda x: x, probe_idx)
 
 
-def mspd_px(R_est, t_est, R_gt, t_gt, points_m, K, syms_R=None, syms_t=None,
-            probe_idx=None) -> float:
+def mspd_px(R_est, t_est, R_gt, t_gt, points_m, K, syms_R=None, syms_t=None, probe_idx=None) -> float:
     """Return MSPD in pixels: min over symmetries of the max 2D projection distance (BOP 2019).
 
     e = min_{S in syms} max_p ||pi(K, R_est p + t_est) - pi(K, R_gt (R_S p + t_S) + t_gt)||,
@@ -355,8 +370,7 @@ def mspd_px(R_est, t_est, R_gt, t_gt, points_m, K, syms_R=None, syms_t=None,
         uvw = x @ Km.T
         return uvw[..., :2] / uvw[..., 2:3]
 
-    return _max_over_points_min_over_syms(
-        R_est, t_est, R_gt, t_gt, points_m, syms_R, syms_t, project, probe_idx)
+    return _max_over_points_min_over_syms(R_est, t_est, R_gt, t_gt, points_m, syms_R, syms_t, project, probe_idx)
 
 
 def _mean_recall(errors, errors_name, scale, scale_name, thresholds_at_scale_1) -> float:
@@ -367,8 +381,7 @@ def _mean_recall(errors, errors_name, scale, scale_name, thresholds_at_scale_1) 
     e = _errors_1d(errors, errors_name)
     a = np.asarray(scale, dtype=np.float64)
     if a.shape not in ((), e.shape):
-        raise ValueError(f"{scale_name} must be a scalar or have shape {e.shape}, "
-                         f"got shape {a.shape}")
+        raise ValueError(f"{scale_name} must be a scalar or have shape {e.shape}, got shape {a.shape}")
     if not np.all(a > 0):
         raise ValueError(f"{scale_name} must be positive, got {scale!r}")
     thresholds = thresholds_at_scale_1[:, None] * np.broadcast_to(a, e.shape)[None, :]
@@ -382,8 +395,7 @@ def mssd_recall(errors_m, diameters_m) -> float:
     errors_m: (N,) MSSD errors in metres (a missed target: ``inf``); diameters_m: scalar or
     (N,) object diameters in metres.
     """
-    return _mean_recall(errors_m, "errors_m", diameters_m, "diameters_m",
-                        MSSD_THRESHOLD_FRACTIONS)
+    return _mean_recall(errors_m, "errors_m", diameters_m, "diameters_m", MSSD_THRESHOLD_FRACTIONS)
 
 
 def mspd_recall(errors_px, image_width_px) -> float:
@@ -393,8 +405,13 @@ def mspd_recall(errors_px, image_width_px) -> float:
     errors_px: (N,) MSPD errors in pixels (a missed target: ``inf``); image_width_px: scalar
     or (N,) image widths in pixels.
     """
-    return _mean_recall(errors_px, "errors_px", np.asarray(image_width_px, float) / 640.0,
-                        "image_width_px / 640", MSPD_THRESHOLDS_PX_AT_640)
+    return _mean_recall(
+        errors_px,
+        "errors_px",
+        np.asarray(image_width_px, float) / 640.0,
+        "image_width_px / 640",
+        MSPD_THRESHOLDS_PX_AT_640,
+    )
 
 
 @dataclass
@@ -406,18 +423,18 @@ class PoseErrorRecord:
     (bop_toolkit's ``re``), where the producer recorded it.
     """
 
-    obj_id: Union[int, str]
-    adds_m: float          # ADD-S, metres
-    add_m: float           # ADD, metres
-    symmetric: bool        # use ADD-S for "ADD(-S)"
-    diameter_m: float      # object diameter, metres
-    re_deg: float          # rotation error, degrees, symmetry-aware
-    te_m: float            # translation error, metres
-    mssd_m: Optional[float] = None
-    mspd_px: Optional[float] = None
+    obj_id: int | str
+    adds_m: float  # ADD-S, metres
+    add_m: float  # ADD, metres
+    symmetric: bool  # use ADD-S for "ADD(-S)"
+    diameter_m: float  # object diameter, metres
+    re_deg: float  # rotation error, degrees, symmetry-aware
+    te_m: float  # translation error, metres
+    mssd_m: float | None = None
+    mspd_px: float | None = None
     image_width_px: float = 640.0  # for the MSPD thresholds
-    visib_fract: Optional[float] = None
-    re_raw_deg: Optional[float] = None  # raw geodesic rotation error, degrees
+    visib_fract: float | None = None
+    re_raw_deg: float | None = None  # raw geodesic rotation error, degrees
 
     @property
     def add_or_adds_m(self) -> float:
@@ -428,10 +445,15 @@ class PoseErrorRecord:
 #: Column key -> markdown header (with units), in display order. "RE sym.": the rotation error
 #: is symmetry-aware (``PoseErrorRecord.re_deg``), not bop_toolkit's raw ``re``.
 HEADERS = {
-    "obj_id": "object", "n": "n", "adds_auc": "ADD-S AUC (%, 0-10 cm)",
-    "adds_lt_2cm": "ADD-S < 2 cm (%)", "add_s_lt_0_1d": "ADD(-S) < 0.1 d (%)",
-    "re_mean_deg": "RE sym. mean (deg)", "re_median_deg": "RE sym. median (deg)",
-    "te_mean_mm": "TE mean (mm)", "mssd_recall": "MSSD recall (%)",
+    "obj_id": "object",
+    "n": "n",
+    "adds_auc": "ADD-S AUC (%, 0-10 cm)",
+    "adds_lt_2cm": "ADD-S < 2 cm (%)",
+    "add_s_lt_0_1d": "ADD(-S) < 0.1 d (%)",
+    "re_mean_deg": "RE sym. mean (deg)",
+    "re_median_deg": "RE sym. median (deg)",
+    "te_mean_mm": "TE mean (mm)",
+    "mssd_recall": "MSSD recall (%)",
     "mspd_recall": "MSPD recall (%)",
 }
 
@@ -471,17 +493,14 @@ def _object_row(obj_id, recs: list, columns: list) -> dict:
     }
     if "mssd_recall" in columns:
         ok = [r for r in recs if r.mssd_m is not None]
-        row["mssd_recall"] = mssd_recall([r.mssd_m for r in ok], [r.diameter_m for r in ok]) \
-            if ok else None
+        row["mssd_recall"] = mssd_recall([r.mssd_m for r in ok], [r.diameter_m for r in ok]) if ok else None
     if "mspd_recall" in columns:
         ok = [r for r in recs if r.mspd_px is not None]
-        row["mspd_recall"] = mspd_recall([r.mspd_px for r in ok],
-                                         [r.image_width_px for r in ok]) if ok else None
+        row["mspd_recall"] = mspd_recall([r.mspd_px for r in ok], [r.image_width_px for r in ok]) if ok else None
     return row
 
 
-def summarize(records: Iterable[Union[PoseErrorRecord, Mapping]],
-              min_visib_fract: Optional[float] = None) -> SummaryTable:
+def summarize(records: Iterable[PoseErrorRecord | Mapping], min_visib_fract: float | None = None) -> SummaryTable:
     """Return a :class:`SummaryTable` of per-object metrics plus a 'mean over objects' row.
 
     Columns: n, ADD-S AUC (%; YCB-Video's as DenseFusion reports it: thresholds 0 .. 0.1 m,
@@ -500,8 +519,11 @@ def summarize(records: Iterable[Union[PoseErrorRecord, Mapping]],
         recs = [r for r in recs if r.visib_fract is None or r.visib_fract >= min_visib_fract]
     if not recs:
         raise ValueError("summarize needs at least one record, got 0")
-    absent = {k for k, f in (("mssd_recall", "mssd_m"), ("mspd_recall", "mspd_px"))
-              if all(getattr(r, f) is None for r in recs)}
+    absent = {
+        k
+        for k, f in (("mssd_recall", "mssd_m"), ("mspd_recall", "mspd_px"))
+        if all(getattr(r, f) is None for r in recs)
+    }
     columns = [c for c in HEADERS if c not in absent]
     by_obj: dict = {}
     for r in recs:
@@ -517,8 +539,11 @@ def summarize(records: Iterable[Union[PoseErrorRecord, Mapping]],
 
 def format_markdown(table: SummaryTable, digits: int = 2) -> str:
     """Return ``table`` as a GitHub markdown table whose headers carry the units."""
-    lines = ["| " + " | ".join(HEADERS[c] for c in table.columns) + " |",
-             "|" + "|".join("---" if c == "obj_id" else "---:" for c in table.columns) + "|"]
+    lines = [
+        "| " + " | ".join(HEADERS[c] for c in table.columns) + " |",
+        "|" + "|".join("---" if c == "obj_id" else "---:" for c in table.columns) + "|",
+    ]
+
     def cell(v):
         return "-" if v is None else f"{v:.{digits}f}" if isinstance(v, float) else str(v)
 

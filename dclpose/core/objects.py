@@ -59,8 +59,13 @@ def make_eval_model(vertices_m: np.ndarray, info: ModelInfo) -> EvalModel:
     syms_R, syms_t = info.symmetry_transformations()  # bop_toolkit's default step (1 % of d)
     disc = np.asarray(info.symmetries_discrete, np.float64).reshape(-1, 4, 4)[:, :3, :3]
     axes = np.array([a / np.linalg.norm(a) for a, _ in info.symmetries_continuous]).reshape(-1, 3)
-    return EvalModel(points_m=pts, syms_R=np.asarray(syms_R), syms_t_m=np.asarray(syms_t),
-                     disc_R=np.concatenate([np.eye(3)[None], disc]), axes=axes)
+    return EvalModel(
+        points_m=pts,
+        syms_R=np.asarray(syms_R),
+        syms_t_m=np.asarray(syms_t),
+        disc_R=np.concatenate([np.eye(3)[None], disc]),
+        axes=axes,
+    )
 
 
 @dataclass(frozen=True)
@@ -102,8 +107,14 @@ def _texture(mesh: Mesh) -> np.ndarray | None:
     return read_rgb(mesh.texture_file)
 
 
-def sample_object_model(mesh_m: Mesh, info: ModelInfo, n_points: int, seed: int = 0,
-                        max_symmetries: int = 64, eval_vertices_m: np.ndarray | None = None) -> ObjectModel:
+def sample_object_model(
+    mesh_m: Mesh,
+    info: ModelInfo,
+    n_points: int,
+    seed: int = 0,
+    max_symmetries: int = 64,
+    eval_vertices_m: np.ndarray | None = None,
+) -> ObjectModel:
     """Returns the object's N_Y points (farthest-point subsample of a dense surface sample).
 
     Continuous symmetries are discretised so the transform set has at most max_symmetries
@@ -111,18 +122,32 @@ def sample_object_model(mesh_m: Mesh, info: ModelInfo, n_points: int, seed: int 
     mesh's vertices (or ``eval_vertices_m``, e.g. a ``models_eval`` file's) for the metrics.
     """
     rng = np.random.default_rng(seed)
-    dense, colors = sample_surface(mesh_m.vertices, mesh_m.faces, n_points * DENSE_SAMPLES_PER_POINT, rng,
-                                   vertex_colors=mesh_m.colors, uv=mesh_m.uv, texture=_texture(mesh_m))
+    dense, colors = sample_surface(
+        mesh_m.vertices,
+        mesh_m.faces,
+        n_points * DENSE_SAMPLES_PER_POINT,
+        rng,
+        vertex_colors=mesh_m.colors,
+        uv=mesh_m.uv,
+        texture=_texture(mesh_m),
+    )
     idx = farthest_point_sample(dense, n_points, rng)
     n_disc = 1 + len(info.symmetries_discrete)
     steps = max(1, max_symmetries // n_disc)
-    syms_R, syms_t = info.symmetry_transformations(2 * np.pi / steps) if info.is_symmetric else (
-        np.eye(3)[None], np.zeros((1, 3)))
+    syms_R, syms_t = (
+        info.symmetry_transformations(2 * np.pi / steps) if info.is_symmetric else (np.eye(3)[None], np.zeros((1, 3)))
+    )
     return ObjectModel(
-        obj_id=info.obj_id, points_m=dense[idx], colors=colors[idx].astype(np.float32),
-        diameter_m=float(info.diameter_m), syms_R=np.asarray(syms_R), syms_t_m=np.asarray(syms_t),
-        symmetric=bool(info.is_symmetric), continuous=len(info.symmetries_continuous) > 0,
-        eval_model=make_eval_model(mesh_m.vertices if eval_vertices_m is None else eval_vertices_m, info))
+        obj_id=info.obj_id,
+        points_m=dense[idx],
+        colors=colors[idx].astype(np.float32),
+        diameter_m=float(info.diameter_m),
+        syms_R=np.asarray(syms_R),
+        syms_t_m=np.asarray(syms_t),
+        symmetric=bool(info.is_symmetric),
+        continuous=len(info.symmetries_continuous) > 0,
+        eval_model=make_eval_model(mesh_m.vertices if eval_vertices_m is None else eval_vertices_m, info),
+    )
 
 
 def eval_models_dir(models_dir: Path) -> Path:
@@ -133,9 +158,9 @@ def eval_models_dir(models_dir: Path) -> Path:
     return sibling if models_dir.name == "models" and sibling.is_dir() else models_dir
 
 
-def load_object_models(models_dir: Path, n_points: int, seed: int = 0,
-                       obj_ids: list[int] | None = None,
-                       eval_dir: Path | None = None) -> dict[int, ObjectModel]:
+def load_object_models(
+    models_dir: Path, n_points: int, seed: int = 0, obj_ids: list[int] | None = None, eval_dir: Path | None = None
+) -> dict[int, ObjectModel]:
     """Returns obj_id -> ObjectModel for every object (or the given ones) of a BOP models folder.
 
     The network's points are sampled from ``models_dir``; the metrics' vertices (``eval_model``)
@@ -149,7 +174,7 @@ def load_object_models(models_dir: Path, n_points: int, seed: int = 0,
     if missing:
         raise ValueError(f"objects {missing} are not in {models_dir / 'models_info.json'}")
     auto = eval_dir is None
-    eval_dir = eval_models_dir(models_dir) if auto else Path(eval_dir)
+    eval_dir = eval_models_dir(models_dir) if eval_dir is None else Path(eval_dir)
     out = {}
     for i in ids:
         mesh = load_model(models_dir, i)

@@ -21,31 +21,42 @@ import numpy as np
 __all__ = ["Mesh", "read_ply", "write_ply"]
 
 _TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-    "int64": "i8", "uint64": "u8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+    "int64": "i8",
+    "uint64": "u8",
 }
-_STRUCT = {"i1": "b", "u1": "B", "i2": "h", "u2": "H", "i4": "i", "u4": "I",
-           "f4": "f", "f8": "d", "i8": "q", "u8": "Q"}
+_STRUCT = {"i1": "b", "u1": "B", "i2": "h", "u2": "H", "i4": "i", "u4": "I", "f4": "f", "f8": "d", "i8": "q", "u8": "Q"}
 _UV_NAMES = [("texture_u", "texture_v"), ("s", "t"), ("u", "v"), ("texture_s", "texture_t")]
-_RGB_NAMES = [("red", "green", "blue"), ("r", "g", "b"),
-              ("diffuse_red", "diffuse_green", "diffuse_blue")]
+_RGB_NAMES = [("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue")]
 
 
 @dataclass
 class Mesh:
     """A triangle mesh. ``vertices`` are in the file's units (BOP: mm) unless stated otherwise."""
 
-    vertices: np.ndarray                 # (V, 3) float64
-    faces: np.ndarray                    # (F, 3) int64
-    normals: np.ndarray | None = None    # (V, 3) float64
-    colors: np.ndarray | None = None     # (V, 3) uint8 RGB
-    uv: np.ndarray | None = None         # (V, 2) float64 (u, v), v pointing up (OBJ/PLY)
-    texture_file: str | None = None      # absolute path of the texture image
+    vertices: np.ndarray  # (V, 3) float64
+    faces: np.ndarray  # (F, 3) int64
+    normals: np.ndarray | None = None  # (V, 3) float64
+    colors: np.ndarray | None = None  # (V, 3) uint8 RGB
+    uv: np.ndarray | None = None  # (V, 2) float64 (u, v), v pointing up (OBJ/PLY)
+    texture_file: str | None = None  # absolute path of the texture image
 
-    def scaled(self, factor: float) -> "Mesh":
+    def scaled(self, factor: float) -> Mesh:
         """A copy with vertices multiplied by ``factor`` (e.g. 1e-3 for mm -> m)."""
         return replace(self, vertices=self.vertices * factor)
 
@@ -53,8 +64,8 @@ class Mesh:
 @dataclass
 class _Prop:
     name: str
-    dtype: str                  # numpy code without byte order, e.g. "f4"
-    count_dtype: str | None     # set for list properties
+    dtype: str  # numpy code without byte order, e.g. "f4"
+    count_dtype: str | None  # set for list properties
 
 
 @dataclass
@@ -69,7 +80,7 @@ class _Fmt(ValueError):
 
 
 MAX_ELEMENT_COUNT = 2**31 - 1  # records of one element
-MAX_LIST_LENGTH = 1 << 16      # entries of one list property in one record (e.g. a polygon's vertices)
+MAX_LIST_LENGTH = 1 << 16  # entries of one list property in one record (e.g. a polygon's vertices)
 
 
 def _list_length(c, el: _Element) -> int:
@@ -99,14 +110,13 @@ def _parse_header(data: bytes):
         if key == "end_header":
             break
         if key == "comment":
-            comments.append(line[len("comment"):].strip())
+            comments.append(line[len("comment") :].strip())
         elif key == "format":
             if len(words) < 2 or words[1] not in ("ascii", "binary_little_endian", "binary_big_endian"):
                 raise _Fmt(f"unknown format line {line!r}")
             fmt = words[1]
         elif key == "element":
-            if len(words) != 3 or not (words[2].isascii() and words[2].isdigit()) \
-                    or int(words[2]) > MAX_ELEMENT_COUNT:
+            if len(words) != 3 or not (words[2].isascii() and words[2].isdigit()) or int(words[2]) > MAX_ELEMENT_COUNT:
                 raise _Fmt(f"bad element line {line!r} (the count must be an integer in 0..{MAX_ELEMENT_COUNT})")
             elements.append(_Element(words[1], int(words[2]), []))
         elif key == "property":
@@ -140,8 +150,10 @@ def _read_binary(data: bytes, pos: int, el: _Element, bo: str):
         cols = {p.name: arr[f"p{i}"] for i, p in enumerate(el.props)}
         return cols, pos + n * dt.itemsize
     if n == 0:
-        return {p.name: ((np.zeros(0, np.int64), np.zeros(0, p.dtype)) if p.count_dtype
-                         else np.zeros(0, p.dtype)) for p in el.props}, pos
+        return {
+            p.name: ((np.zeros(0, np.int64), np.zeros(0, p.dtype)) if p.count_dtype else np.zeros(0, p.dtype))
+            for p in el.props
+        }, pos
     fast = _read_binary_constant_lists(data, pos, el, bo)
     return fast if fast is not None else _read_binary_slow(data, pos, el, bo)
 
@@ -212,13 +224,16 @@ def _read_ascii(values: np.ndarray, cur: int, el: _Element):
         k = len(props)
         if cur + n * k > len(values):
             raise _Fmt(f"file truncated in element '{el.name}'")
-        block = values[cur:cur + n * k].reshape(n, k)
+        block = values[cur : cur + n * k].reshape(n, k)
         return {p.name: block[:, i].astype(p.dtype) for i, p in enumerate(props)}, cur + n * k
     if n == 0:
-        return {p.name: ((np.zeros(0, np.int64), np.zeros(0, p.dtype)) if p.count_dtype
-                         else np.zeros(0, p.dtype)) for p in props}, cur
+        return {
+            p.name: ((np.zeros(0, np.int64), np.zeros(0, p.dtype)) if p.count_dtype else np.zeros(0, p.dtype))
+            for p in props
+        }, cur
     # Fast path: the list lengths of the first record hold for all records.
-    layout, off = [], cur
+    layout: list[tuple[int, int | None]] = []
+    off = cur
     for p in props:
         if p.count_dtype:
             if off >= len(values):
@@ -231,18 +246,20 @@ def _read_ascii(values: np.ndarray, cur: int, el: _Element):
             off += 1
     rec = off - cur
     if cur + n * rec <= len(values):
-        block = values[cur:cur + n * rec].reshape(n, rec)
+        block = values[cur : cur + n * rec].reshape(n, rec)
         if all(c is None or np.all(block[:, o] == c) for o, c in layout):
-            cols = {}
-            for p, (o, c) in zip(props, layout):
-                if c is None:
+            cols: dict[str, np.ndarray | tuple[np.ndarray, np.ndarray]] = {}
+            for p, (o, length) in zip(props, layout):
+                if length is None:
                     cols[p.name] = block[:, o].astype(p.dtype)
                 else:
-                    cols[p.name] = (np.full(n, c, np.int64),
-                                    block[:, o + 1:o + 1 + c].reshape(-1).astype(p.dtype))
+                    cols[p.name] = (
+                        np.full(n, length, np.int64),
+                        block[:, o + 1 : o + 1 + length].reshape(-1).astype(p.dtype),
+                    )
             return cols, cur + n * rec
-    vals = {p.name: [] for p in props}
-    counts = {p.name: [] for p in props if p.count_dtype}
+    vals: dict[str, list[np.ndarray]] = {p.name: [] for p in props}
+    counts: dict[str, list[int]] = {p.name: [] for p in props if p.count_dtype}
     for _ in range(n):
         for p in props:
             if cur >= len(values):
@@ -251,7 +268,7 @@ def _read_ascii(values: np.ndarray, cur: int, el: _Element):
                 c = _list_length(values[cur], el)
                 if cur + 1 + c > len(values):
                     raise _Fmt(f"file truncated in element '{el.name}'")
-                vals[p.name].append(values[cur + 1:cur + 1 + c])
+                vals[p.name].append(values[cur + 1 : cur + 1 + c])
                 counts[p.name].append(c)
                 cur += 1 + c
             else:
@@ -356,8 +373,17 @@ def _decode(data: bytes, path: Path) -> Mesh:
 
 
 # ----------------------------------------------------------------------------- writing
-def write_ply(path, vertices, faces, normals=None, colors=None, uv=None, texture_file=None,
-              binary: bool = True, float_type: str = "float") -> None:
+def write_ply(
+    path,
+    vertices,
+    faces,
+    normals=None,
+    colors=None,
+    uv=None,
+    texture_file=None,
+    binary: bool = True,
+    float_type: str = "float",
+) -> None:
     """Writes a triangle mesh. ``float_type`` is "float" (BOP's choice) or "double".
 
     ``texture_file`` is written as ``comment TextureFile <name>``; an absolute path is stored

@@ -83,8 +83,7 @@ def _check_images(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray) -> None:
     if rgb.shape[:2] != depth.shape or mask.shape != depth.shape:
         raise PreprocessError(
             "shape_mismatch",
-            f"rgb {rgb.shape[:2]}, depth {depth.shape} and mask {mask.shape} must have the "
-            "same height and width",
+            f"rgb {rgb.shape[:2]}, depth {depth.shape} and mask {mask.shape} must have the same height and width",
         )
     if depth.dtype not in DEPTH_DTYPES:
         raise PreprocessError(
@@ -111,9 +110,7 @@ def depth_to_metres(depth: np.ndarray, depth_scale_mm: float) -> np.ndarray:
                 f"depth has {int(bad.sum())} NaN or infinite values; encode missing depth as 0",
             )
         if (depth_m < 0).any():
-            raise PreprocessError(
-                "invalid_depth", f"depth has {int((depth_m < 0).sum())} negative values"
-            )
+            raise PreprocessError("invalid_depth", f"depth has {int((depth_m < 0).sum())} negative values")
     return depth_m
 
 
@@ -173,14 +170,15 @@ def preprocess_crop(
         keep = dist <= outlier_radius_factor * diameter_m
         n_dropped = int((~keep).sum())
         if n_dropped > 0.1 * len(points):
-            warnings.append(PreprocessWarning("depth_outliers", f"{n_dropped} of {len(points)} points dropped as depth outliers"))
+            warnings.append(
+                PreprocessWarning("depth_outliers", f"{n_dropped} of {len(points)} points dropped as depth outliers")
+            )
         points, pixels_vu = points[keep], pixels_vu[keep]
     n_valid = len(points)
     if n_valid < min_valid_points:
         raise PreprocessError(
             "too_few_points",
-            f"only {n_valid} masked pixels have valid depth ({n_mask} masked); "
-            f"at least {min_valid_points} are needed",
+            f"only {n_valid} masked pixels have valid depth ({n_mask} masked); at least {min_valid_points} are needed",
         )
 
     rng = np.random.default_rng(seed)

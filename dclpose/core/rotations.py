@@ -34,7 +34,7 @@ _EPS = 1e-12
 def _as_array(x, tail: tuple[int, ...], name: str) -> np.ndarray:
     """Return ``x`` as float64 with trailing shape ``tail``; raise ValueError otherwise."""
     a = np.asarray(x, dtype=np.float64)
-    if a.ndim < len(tail) or a.shape[a.ndim - len(tail):] != tail:
+    if a.ndim < len(tail) or a.shape[a.ndim - len(tail) :] != tail:
         want = "(..., " + ", ".join(str(d) for d in tail) + ")"
         raise ValueError(f"{name} must have shape {want}, got shape {a.shape}")
     return a
@@ -60,9 +60,15 @@ def quat_wxyz_to_matrix(quat_wxyz) -> np.ndarray:
     w, x, y, z = np.moveaxis(q / norm, -1, 0)
     r = np.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
         ],
         axis=-1,
     )
@@ -151,9 +157,7 @@ def matrix_to_axis_angle(R) -> np.ndarray:
     safe_s = np.where(small, 1.0, s)
     safe_w = np.where(small, w, 1.0)  # w ~ 1 where s is small
     # For small s (w ~ 1): 2 atan2(s, w) / s = (2 / w) (1 - s^2 / (3 w^2) + ...).
-    factor = np.where(
-        small, 2.0 / safe_w * (1.0 - s**2 / (3.0 * safe_w**2)), 2.0 * np.arctan2(s, w) / safe_s
-    )
+    factor = np.where(small, 2.0 / safe_w * (1.0 - s**2 / (3.0 * safe_w**2)), 2.0 * np.arctan2(s, w) / safe_s)
     return factor * xyz
 
 

@@ -26,6 +26,7 @@ __all__ = ["nearest_distances", "max_pairwise_distance", "DiameterBudgetExceeded
 class DiameterBudgetExceeded(ValueError):
     """max_pairwise_distance needed more CPU time than its ``max_cpu_s`` budget."""
 
+
 #: elements of the (rows x N) block of squared distances computed at once (8 MB of float64)
 CHUNK_ELEMENTS = 1 << 20
 #: largest number of point pairs compared by brute force in one branch-and-bound leaf
@@ -63,7 +64,7 @@ def nearest_distances(query, points, chunk_elements: int = CHUNK_ELEMENTS) -> np
     out = np.empty(len(q), np.float64)
     rows = max(1, int(chunk_elements) // len(p))
     for s in range(0, len(q), rows):
-        out[s:s + rows] = _sq_dists(q[s:s + rows], p).min(axis=1)
+        out[s : s + rows] = _sq_dists(q[s : s + rows], p).min(axis=1)
     return np.sqrt(out)
 
 
@@ -76,9 +77,9 @@ def nearest_other_distances(points, chunk_elements: int = CHUNK_ELEMENTS) -> np.
     out = np.empty(len(p), np.float64)
     rows = max(1, int(chunk_elements) // len(p))
     for s in range(0, len(p), rows):
-        d2 = _sq_dists(p[s:s + rows], p)
+        d2 = _sq_dists(p[s : s + rows], p)
         d2[np.arange(len(d2)), np.arange(s, s + len(d2))] = np.inf
-        out[s:s + rows] = d2.min(axis=1)
+        out[s : s + rows] = d2.min(axis=1)
     return np.sqrt(out)
 
 
@@ -116,8 +117,21 @@ def _lower_bound_sq(p: np.ndarray) -> float:
     dim = p.shape[1]
     dirs = [np.eye(dim)]
     if dim == 3:
-        s = np.array([[1, 1, 0], [1, -1, 0], [1, 0, 1], [1, 0, -1], [0, 1, 1], [0, 1, -1],
-                      [1, 1, 1], [1, 1, -1], [1, -1, 1], [1, -1, -1]], np.float64)
+        s = np.array(
+            [
+                [1, 1, 0],
+                [1, -1, 0],
+                [1, 0, 1],
+                [1, 0, -1],
+                [0, 1, 1],
+                [0, 1, -1],
+                [1, 1, 1],
+                [1, 1, -1],
+                [1, -1, 1],
+                [1, -1, -1],
+            ],
+            np.float64,
+        )
         dirs.append(s)
     proj = p @ np.concatenate(dirs).T
     cand = np.unique(np.concatenate([proj.argmin(axis=0), proj.argmax(axis=0)]))
@@ -126,7 +140,7 @@ def _lower_bound_sq(p: np.ndarray) -> float:
     best = float(d2.max())
     a = int(cand[i])
     for _ in range(4):  # sweep: the farthest point from a, then from that one, ...
-        row = _sq_dists(p[a:a + 1], p)[0]
+        row = _sq_dists(p[a : a + 1], p)[0]
         b = int(np.argmax(row))
         if float(row[b]) <= best:
             break
@@ -184,8 +198,9 @@ def max_pairwise_distance(points, max_cpu_s: float | None = None) -> float:
     t_end = None if max_cpu_s is None else time.thread_time() + max_cpu_s
     while stack:
         if t_end is not None and time.thread_time() > t_end:
-            raise DiameterBudgetExceeded(f"the exact diameter of these {n_points} points needs more than "
-                                         f"{max_cpu_s:g} CPU seconds")
+            raise DiameterBudgetExceeded(
+                f"the exact diameter of these {n_points} points needs more than {max_cpu_s:g} CPU seconds"
+            )
         a, b = stack.pop()
         if _box_gap_sq(a[1], a[2], b[1], b[2]) <= best:
             continue  # no pair here is farther than the best one found

@@ -32,9 +32,12 @@ def axis_angle_matrix(axis, angle_rad: float) -> np.ndarray:
     return np.eye(3) + math.sin(angle_rad) * k + (1.0 - math.cos(angle_rad)) * (k @ k)
 
 
-def continuous_steps(max_sym_disc_step_rad: float | None = None, diameter_m: float | None = None,
-                     max_disc_error_m: float | None = None,
-                     max_sym_disc_step: float = DEFAULT_MAX_SYM_DISC_STEP) -> int:
+def continuous_steps(
+    max_sym_disc_step_rad: float | None = None,
+    diameter_m: float | None = None,
+    max_disc_error_m: float | None = None,
+    max_sym_disc_step: float = DEFAULT_MAX_SYM_DISC_STEP,
+) -> int:
     """Number of samples over 2 pi for one continuous symmetry.
 
     - ``max_sym_disc_step_rad``: the largest angle between consecutive samples.
@@ -65,37 +68,42 @@ def _continuous_items(symmetries_continuous_m):
         yield np.asarray(axis, np.float64).reshape(3), np.asarray(offset, np.float64).reshape(3)
 
 
-def symmetry_transformations(symmetries_discrete_m=None, symmetries_continuous_m=None,
-                             max_sym_disc_step_rad: float | None = None, *,
-                             diameter_m: float | None = None,
-                             max_disc_error_m: float | None = None,
-                             max_sym_disc_step: float = DEFAULT_MAX_SYM_DISC_STEP):
+def symmetry_transformations(
+    symmetries_discrete_m=None,
+    symmetries_continuous_m=None,
+    max_sym_disc_step_rad: float | None = None,
+    *,
+    diameter_m: float | None = None,
+    max_disc_error_m: float | None = None,
+    max_sym_disc_step: float = DEFAULT_MAX_SYM_DISC_STEP,
+):
     """All symmetry transformations as ``(R (S, 3, 3), t (S, 3))`` in metres.
 
     ``symmetries_discrete_m``: (K, 4, 4) or (K, 16) row-major transforms, translation in metres.
     ``symmetries_continuous_m``: iterable of ``(axis (3,), offset_m (3,))`` or dicts
     ``{"axis": ..., "offset": ...}`` in metres. The sampling step: see ``continuous_steps``.
     """
-    disc_R, disc_t = [np.eye(3)], [np.zeros(3)]
+    disc_R_list, disc_t_list = [np.eye(3)], [np.zeros(3)]
     if symmetries_discrete_m is not None:
         d = np.asarray(symmetries_discrete_m, np.float64)
         if d.size:
             d = d.reshape(-1, 4, 4)
-            disc_R += list(d[:, :3, :3])
-            disc_t += list(d[:, :3, 3])
-    disc_R, disc_t = np.stack(disc_R), np.stack(disc_t)
+            disc_R_list += list(d[:, :3, :3])
+            disc_t_list += list(d[:, :3, 3])
+    disc_R, disc_t = np.stack(disc_R_list), np.stack(disc_t_list)
 
     cont = list(_continuous_items(symmetries_continuous_m))
     if not cont:
         return disc_R, disc_t
     n = continuous_steps(max_sym_disc_step_rad, diameter_m, max_disc_error_m, max_sym_disc_step)
-    cont_R, cont_t = [], []
+    cont_R_list: list[np.ndarray] = []
+    cont_t_list: list[np.ndarray] = []
     for axis, offset in cont:
         for i in range(n):
             r = axis_angle_matrix(axis, i * 2.0 * math.pi / n)
-            cont_R.append(r)
-            cont_t.append(offset - r @ offset)   # rotation about the axis through ``offset``
-    cont_R, cont_t = np.stack(cont_R), np.stack(cont_t)
+            cont_R_list.append(r)
+            cont_t_list.append(offset - r @ offset)  # rotation about the axis through ``offset``
+    cont_R, cont_t = np.stack(cont_R_list), np.stack(cont_t_list)
     # For every discrete d (outer) and continuous c (inner): R = Rc Rd, t = Rc td + tc.
     R = np.einsum("cij,djk->dcik", cont_R, disc_R).reshape(-1, 3, 3)
     t = (np.einsum("cij,dj->dci", cont_R, disc_t) + cont_t[None]).reshape(-1, 3)

@@ -9,8 +9,13 @@ Names are imported lazily, so ``dclpose.export.runtime`` (numpy + onnxruntime on
 
 from importlib import import_module
 
-_LAZY = {"export_artifacts": "dclpose.export.pipeline", "check_parity": "dclpose.export.parity", "ParityError": "dclpose.export.parity",
-         "ParityReport": "dclpose.export.parity", "Tolerances": "dclpose.export.parity"}
+_LAZY = {
+    "export_artifacts": "dclpose.export.pipeline",
+    "check_parity": "dclpose.export.parity",
+    "ParityError": "dclpose.export.parity",
+    "ParityReport": "dclpose.export.parity",
+    "Tolerances": "dclpose.export.parity",
+}
 
 __all__ = list(_LAZY)
 

@@ -73,8 +73,10 @@ class PoseGraph(nn.Module):
 def check_exportable(net: DCLNet) -> None:
     """Raises ValueError for configurations without an ONNX form (the SVD least-squares head)."""
     if net.cfg.pose_head != "direct":
-        raise ValueError(f"pose_head={net.cfg.pose_head!r} uses an SVD, which has no ONNX operator; "
-                         "only pose_head='direct' networks can be exported")
+        raise ValueError(
+            f"pose_head={net.cfg.pose_head!r} uses an SVD, which has no ONNX operator; "
+            "only pose_head='direct' networks can be exported"
+        )
 
 
 def fold_batchnorm(net: DCLNet) -> DCLNet:
@@ -84,6 +86,7 @@ def fold_batchnorm(net: DCLNet) -> DCLNet:
     for seq in [m for m in net.modules() if isinstance(m, nn.Sequential)]:
         for i in range(len(seq) - 1):
             a, b = seq[i], seq[i + 1]
+            fused: nn.Module
             if isinstance(a, nn.Linear) and isinstance(b, nn.BatchNorm1d):
                 fused = fuse_linear_bn_eval(a, b)  # the BN normalises a's last (channel) axis
             elif isinstance(a, nn.Conv3d) and isinstance(b, nn.BatchNorm3d):
@@ -105,9 +108,13 @@ def _example(net: DCLNet, batch: int, seed: int = 0) -> dict[str, torch.Tensor]:
     cm = torch.rand(batch, cfg.n_model, 3, generator=g)
     with torch.no_grad():
         mf = net.encode_model(pm, cm)
-    return {"points_obs": torch.rand(batch, cfg.n_obs, 3, generator=g) - 0.5,
-            "colors_obs": torch.rand(batch, cfg.n_obs, 3, generator=g),
-            "model_features": mf, "points_model": pm, "colors_model": cm}
+    return {
+        "points_obs": torch.rand(batch, cfg.n_obs, 3, generator=g) - 0.5,
+        "colors_obs": torch.rand(batch, cfg.n_obs, 3, generator=g),
+        "model_features": mf,
+        "points_model": pm,
+        "colors_model": cm,
+    }
 
 
 def _export(module: nn.Module, args: tuple, path: Path, inputs, outputs, opset: int, dynamic: bool) -> None:
@@ -118,16 +125,27 @@ def _export(module: nn.Module, args: tuple, path: Path, inputs, outputs, opset: 
         warnings.simplefilter("ignore", (FutureWarning, UserWarning, DeprecationWarning))
         logging.getLogger("torch.onnx").setLevel(logging.ERROR)
         with torch.no_grad():
-            prog = torch.onnx.export(module, args, input_names=list(inputs), output_names=list(outputs),
-                                     opset_version=opset, dynamo=True, dynamic_shapes=shapes,
-                                     optimize=True, verbose=False)
+            prog = torch.onnx.export(
+                module,
+                args,
+                input_names=list(inputs),
+                output_names=list(outputs),
+                opset_version=opset,
+                dynamo=True,
+                dynamic_shapes=shapes,
+                optimize=True,
+                verbose=False,
+            )
     module.eval()  # the exporter may restore the wrapper's (training) mode recursively
+    assert prog is not None  # dynamo=True returns the ONNXProgram (None is the legacy exporter's)
     prog.save(str(path), external_data=False)
     model = onnx.load(str(path))
     got = [i.name for i in model.graph.input]
     if got != list(inputs) or [o.name for o in model.graph.output] != list(outputs):
-        raise RuntimeError(f"{path.name}: exported inputs {got} / outputs "
-                           f"{[o.name for o in model.graph.output]}, expected {inputs} / {outputs}")
+        raise RuntimeError(
+            f"{path.name}: exported inputs {got} / outputs "
+            f"{[o.name for o in model.graph.output]}, expected {inputs} / {outputs}"
+        )
 
 
 def export_encoder(net: DCLNet, path, opset: int = DEFAULT_OPSET, dynamic_batch: bool = True) -> Path:
@@ -135,8 +153,15 @@ def export_encoder(net: DCLNet, path, opset: int = DEFAULT_OPSET, dynamic_batch:
     path = Path(path)
     folded = fold_batchnorm(net)
     ex = _example(folded, 2 if dynamic_batch else 1)
-    _export(EncoderGraph(folded), (ex["points_model"], ex["colors_model"]), path,
-            ENCODER_INPUTS, ENCODER_OUTPUTS, opset, dynamic_batch)
+    _export(
+        EncoderGraph(folded),
+        (ex["points_model"], ex["colors_model"]),
+        path,
+        ENCODER_INPUTS,
+        ENCODER_OUTPUTS,
+        opset,
+        dynamic_batch,
+    )
     return path
 
 
@@ -149,8 +174,7 @@ def export_pose(net: DCLNet, path, opset: int = DEFAULT_OPSET, dynamic_batch: bo
     path = Path(path)
     folded = fold_batchnorm(net)
     ex = _example(folded, 2 if dynamic_batch else 1)
-    _export(PoseGraph(folded), tuple(ex[k] for k in POSE_INPUTS), path, POSE_INPUTS, POSE_OUTPUTS,
-            opset, dynamic_batch)
+    _export(PoseGraph(folded), tuple(ex[k] for k in POSE_INPUTS), path, POSE_INPUTS, POSE_OUTPUTS, opset, dynamic_batch)
     return path
 
 
@@ -170,6 +194,10 @@ def check_onnx(path) -> dict:
         return [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim]
 
     opset = next(o.version for o in model.opset_import if o.domain in ("", "ai.onnx"))
-    return {"opset": opset, "nodes": len(model.graph.node), "op_counts": dict(sorted(counts.items())),
-            "inputs": {v.name: shape(v) for v in model.graph.input},
-            "outputs": {v.name: shape(v) for v in model.graph.output}}
+    return {
+        "opset": opset,
+        "nodes": len(model.graph.node),
+        "op_counts": dict(sorted(counts.items())),
+        "inputs": {v.name: shape(v) for v in model.graph.input},
+        "outputs": {v.name: shape(v) for v in model.graph.output},
+    }

@@ -14,16 +14,17 @@ at each batch size. Tolerances (``Tolerances``): R within 0.01 deg (geodesic), t
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
+from dclpose.core.rotations import random_rotations
 from dclpose.export.runtime import export_network
 from dclpose.model.network import DCLNet
-from dclpose.core.rotations import random_rotations
 
 
 class ParityError(AssertionError):
@@ -56,8 +57,14 @@ class ParityReport:
         return not self.failures
 
     def to_dict(self) -> dict:
-        return {"graph": self.graph, "passed": self.passed, "diameter_m": self.diameter_m,
-                "tolerances": asdict(self.tolerances), "rows": self.rows, "failures": self.failures}
+        return {
+            "graph": self.graph,
+            "passed": self.passed,
+            "diameter_m": self.diameter_m,
+            "tolerances": asdict(self.tolerances),
+            "rows": self.rows,
+            "failures": self.failures,
+        }
 
     def format_table(self) -> str:
         """Returns a fixed-width table, one row per (case, batch), failing cells marked with '!'."""
@@ -68,8 +75,11 @@ class ParityReport:
         for r in self.rows:
             cells = "".join(f"{r[c]:>16.2e}{'!' if c in tol and r[c] > tol[c] else ' '}" for c in cols)
             lines.append(f"{r['case']:<8}{r['batch']:>6}{cells}")
-        lines.append("tolerances: " + ", ".join(f"{k} {v:g}" for k, v in tol.items())
-                     + f"  ->  {'PASS' if self.passed else 'FAIL'}")
+        lines.append(
+            "tolerances: "
+            + ", ".join(f"{k} {v:g}" for k, v in tol.items())
+            + f"  ->  {'PASS' if self.passed else 'FAIL'}"
+        )
         return "\n".join(lines)
 
     def raise_if_failed(self) -> None:
@@ -95,8 +105,14 @@ def _box_cloud(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray
     return p.astype(np.float32), c.astype(np.float32)
 
 
-def make_inputs(case: str, batch: int, n_obs: int, n_model: int, seed: int = 0,
-                model_clouds: Sequence[tuple[np.ndarray, np.ndarray]] | None = None) -> dict[str, np.ndarray]:
+def make_inputs(
+    case: str,
+    batch: int,
+    n_obs: int,
+    n_model: int,
+    seed: int = 0,
+    model_clouds: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+) -> dict[str, np.ndarray]:
     """Returns float32 network inputs {points_obs, colors_obs, points_model, colors_model} for a case.
 
     Args:
@@ -106,13 +122,17 @@ def make_inputs(case: str, batch: int, n_obs: int, n_model: int, seed: int = 0,
     rng = np.random.default_rng([seed, batch, 0 if case == "fixed" else 1])
     if case == "random":
         u = lambda n, lo: (rng.random((batch, n, 3)) + lo).astype(np.float32)  # noqa: E731
-        return {"points_obs": u(n_obs, -0.5), "colors_obs": u(n_obs, 0.0),
-                "points_model": u(n_model, -0.5), "colors_model": u(n_model, 0.0)}
+        return {
+            "points_obs": u(n_obs, -0.5),
+            "colors_obs": u(n_obs, 0.0),
+            "points_model": u(n_model, -0.5),
+            "colors_model": u(n_model, 0.0),
+        }
     if case != "fixed":
         raise ValueError(f"case must be 'fixed' or 'random', got {case!r}")
     clouds = list(model_clouds) if model_clouds else [_box_cloud(n_model, rng)]
     Rs = random_rotations(batch, rng)
-    out = {k: [] for k in ("points_obs", "colors_obs", "points_model", "colors_model")}
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("points_obs", "colors_obs", "points_model", "colors_model")}
     for b in range(batch):
         pm, cm = clouds[b % len(clouds)]
         if pm.shape != (n_model, 3):
@@ -134,14 +154,35 @@ def _torch_outputs(net: DCLNet, x: dict[str, np.ndarray]) -> dict[str, np.ndarra
         mf = net.encode_model(t["points_model"], t["colors_model"])
         out = net.forward_with_model_features(t["points_obs"], t["colors_obs"], mf, t["points_model"])
     conf = out["conf_obs"] if out["conf_obs"] is not None else torch.ones_like(t["points_obs"][..., 0])
-    return {"model_features": mf.numpy(), "R": out["R"].numpy(), "t_norm": out["t_norm"].numpy(),
-            "conf_obs": conf.numpy(), "pose_confidence": out["pose_confidence"].numpy()}
+    return {
+        "model_features": mf.numpy(),
+        "R": _tensor(out, "R").numpy(),
+        "t_norm": _tensor(out, "t_norm").numpy(),
+        "conf_obs": conf.numpy(),
+        "pose_confidence": _tensor(out, "pose_confidence").numpy(),
+    }
 
 
-def check_parity(net: DCLNet, encoder_path, pose_path, *, diameter_m: float = 0.15,
-                 batches: Sequence[int] = (1, 8), cases: Sequence[str] = ("fixed", "random"),
-                 model_clouds=None, tolerances: Tolerances = Tolerances(), threads: int = 1,
-                 seed: int = 0) -> ParityReport:
+def _tensor(out: dict[str, torch.Tensor | None], key: str) -> torch.Tensor:
+    """``out[key]``, an output the network always has (only the confidences may be None)."""
+    v = out[key]
+    assert v is not None, key
+    return v
+
+
+def check_parity(
+    net: DCLNet,
+    encoder_path,
+    pose_path,
+    *,
+    diameter_m: float = 0.15,
+    batches: Sequence[int] = (1, 8),
+    cases: Sequence[str] = ("fixed", "random"),
+    model_clouds=None,
+    tolerances: Tolerances = Tolerances(),
+    threads: int = 1,
+    seed: int = 0,
+) -> ParityReport:
     """Returns the parity report of (encoder_path -> pose_path) against the torch network.
 
     Args:
@@ -162,11 +203,15 @@ def check_parity(net: DCLNet, encoder_path, pose_path, *, diameter_m: float = 0.
             ref = _torch_outputs(net, x)
             feats = network.encode(x["points_model"], x["colors_model"])
             got = network.pose(x["points_obs"], x["colors_obs"], feats, x["points_model"])
-            row = {
-                "case": case, "batch": batch,
+            row: dict[str, Any] = {
+                "case": case,
+                "batch": batch,
                 "R_deg": float(rotation_error_deg(got["R"], ref["R"]).max()),
-                "t_mm": float(np.linalg.norm(got["t_norm"].astype(np.float64) - ref["t_norm"], axis=-1).max()
-                              * diameter_m * 1000.0),
+                "t_mm": float(
+                    np.linalg.norm(got["t_norm"].astype(np.float64) - ref["t_norm"], axis=-1).max()
+                    * diameter_m
+                    * 1000.0
+                ),
                 "conf_obs": float(np.abs(got["conf_obs"] - ref["conf_obs"]).max()),
                 "pose_confidence": float(np.abs(got["pose_confidence"] - ref["pose_confidence"]).max()),
                 "features": float(np.abs(feats - ref["model_features"]).max()),
@@ -177,5 +222,4 @@ def check_parity(net: DCLNet, encoder_path, pose_path, *, diameter_m: float = 0.
                 if not row[k] <= limit:
                     failures.append(f"{case} batch {batch}: {k} error {row[k]:.3g} > {limit:g}")
             rows.append(row)
-    return ParityReport(rows, tolerances, float(diameter_m), graph=Path(pose_path).name,
-                        failures=failures)
+    return ParityReport(rows, tolerances, float(diameter_m), graph=Path(pose_path).name, failures=failures)

@@ -18,17 +18,17 @@ import os
 import platform
 import shutil
 import subprocess
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
+from dclpose.core.artifacts import FORMAT_VERSION, Manifest, read_manifest, sha256_file, verify_files, write_manifest
+from dclpose.core.bop.models import load_model, model_path, read_models_info, write_models_info
+from dclpose.core.feature_cache import FeatureCache, feature_path, mesh_sha256
 from dclpose.export.graphs import DEFAULT_OPSET, check_exportable, check_onnx, export_encoder, export_pose
 from dclpose.export.parity import ParityError, Tolerances, check_parity
 from dclpose.export.runtime import export_network
 from dclpose.model.checkpoint import load_model_checkpoint
 from dclpose.model.config import DCLConfig
-from dclpose.core.artifacts import FORMAT_VERSION, Manifest, read_manifest, sha256_file, write_manifest, verify_files
-from dclpose.core.bop.models import load_model, model_path, read_models_info, write_models_info
-from dclpose.core.feature_cache import FeatureCache, feature_path, mesh_sha256
 
 log = logging.getLogger(__name__)
 
@@ -130,8 +130,15 @@ def export_artifacts(
     net, cfg, ckpt = load_model_checkpoint(checkpoint)
     check_exportable(net)
     name = name or preset_name(cfg, ckpt)
-    log.info("checkpoint %s: %s config, N_X=%d, N_Y=%d, grid %d^3, %d refinement steps",
-             checkpoint, name, cfg.n_obs, cfg.n_model, cfg.grid, net.refine_iters)
+    log.info(
+        "checkpoint %s: %s config, N_X=%d, N_Y=%d, grid %d^3, %d refinement steps",
+        checkpoint,
+        name,
+        cfg.n_obs,
+        cfg.n_model,
+        cfg.grid,
+        net.refine_iters,
+    )
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     staging = out_dir.with_name(f".{out_dir.name}.staging-{os.getpid()}")
@@ -140,8 +147,12 @@ def export_artifacts(
     try:
         log.info("exporting %s (opset %d, dynamo)", ENCODER_FILE, opset)
         export_encoder(net, staging / ENCODER_FILE, opset)
-        log.info("exporting %s (opset %d, dynamo, %s batch)", POSE_FILE, opset,
-                 "dynamic" if pose_batch_dynamic else "fixed 1")
+        log.info(
+            "exporting %s (opset %d, dynamo, %s batch)",
+            POSE_FILE,
+            opset,
+            "dynamic" if pose_batch_dynamic else "fixed 1",
+        )
         export_pose(net, staging / POSE_FILE, opset, dynamic_batch=pose_batch_dynamic)
         graphs = {}
         for rel in (ENCODER_FILE, POSE_FILE):
@@ -149,28 +160,42 @@ def export_artifacts(
             log.info("onnx full check passed: %s (%d nodes)", rel, graphs[rel]["nodes"])
 
         encoder_sha = sha256_file(staging / ENCODER_FILE)
-        network = export_network(staging / ENCODER_FILE, staging / POSE_FILE, cfg.n_obs, cfg.n_model,
-                                 net.model_feature_dim, threads)  # the features: what the service would build
+        network = export_network(
+            staging / ENCODER_FILE, staging / POSE_FILE, cfg.n_obs, cfg.n_model, net.model_feature_dim, threads
+        )  # the features: what the service would build
         cache = FeatureCache(staging / FEATURES_DIR, encoder_sha, network.encode, cfg.n_model, sampling_seed)
         objects, entries = {}, []
         for k, oid in enumerate(ids):
             mesh_file = model_path(models_dir, oid)
             entry = cache.build(oid, load_model(models_dir, oid), infos[oid], mesh_sha256(mesh_file))
             rel = f"{FEATURES_DIR}/{feature_path('', oid).name}"
-            objects[oid] = {"file": rel, "sha256": sha256_file(staging / rel), "mesh_sha256": entry.mesh_sha256,
-                            "diameter_m": entry.diameter_m}
+            objects[oid] = {
+                "file": rel,
+                "sha256": sha256_file(staging / rel),
+                "mesh_sha256": entry.mesh_sha256,
+                "diameter_m": entry.diameter_m,
+            }
             entries.append(entry)
-            log.info("features %d/%d: object %d (%.0f mm) -> %s", k + 1, len(ids), oid,
-                     entry.diameter_m * 1000, rel)
+            log.info("features %d/%d: object %d (%.0f mm) -> %s", k + 1, len(ids), oid, entry.diameter_m * 1000, rel)
 
         _copy_models(models_dir, staging / MODELS_DIR, ids)
-        models_info = {"file": f"{MODELS_DIR}/models_info.json",
-                       "sha256": sha256_file(staging / MODELS_DIR / "models_info.json")}
+        models_info = {
+            "file": f"{MODELS_DIR}/models_info.json",
+            "sha256": sha256_file(staging / MODELS_DIR / "models_info.json"),
+        }
         batches = tuple(parity_batches) if pose_batch_dynamic else (1,)
         clouds = [(e.points_norm, e.colors) for e in entries[:8]]
         diameter = max(e.diameter_m for e in entries)
-        report = check_parity(net, staging / ENCODER_FILE, staging / POSE_FILE, diameter_m=diameter,
-                              batches=batches, model_clouds=clouds, tolerances=tolerances, threads=threads)
+        report = check_parity(
+            net,
+            staging / ENCODER_FILE,
+            staging / POSE_FILE,
+            diameter_m=diameter,
+            batches=batches,
+            model_clouds=clouds,
+            tolerances=tolerances,
+            threads=threads,
+        )
         log.info("%s", report.format_table())
         if strict_parity:
             report.raise_if_failed()
@@ -182,16 +207,26 @@ def export_artifacts(
             from dclpose.export.quantize import bop_calibration, quantize_pose, synthetic_calibration
 
             if calibration_data is not None:
-                calib = bop_calibration(calibration_data[0], calibration_data[1], entries, cfg.n_obs,
-                                        calibration_samples)
+                calib = bop_calibration(
+                    calibration_data[0], calibration_data[1], entries, cfg.n_obs, calibration_samples
+                )
             else:
                 calib = synthetic_calibration(entries, cfg.n_obs, calibration_samples)
             log.info("int8 (%s): calibrating on %d samples", int8, len(calib))
-            info = quantize_pose(staging / POSE_FILE, staging / POSE_INT8_FILE, calib, mode=int8,
-                                 coverage=int8_coverage)
+            info = quantize_pose(
+                staging / POSE_FILE, staging / POSE_INT8_FILE, calib, mode=int8, coverage=int8_coverage
+            )
             graphs[POSE_INT8_FILE] = check_onnx(staging / POSE_INT8_FILE)
-            q_report = check_parity(net, staging / ENCODER_FILE, staging / POSE_INT8_FILE, diameter_m=diameter,
-                                    batches=batches, model_clouds=clouds, tolerances=tolerances, threads=threads)
+            q_report = check_parity(
+                net,
+                staging / ENCODER_FILE,
+                staging / POSE_INT8_FILE,
+                diameter_m=diameter,
+                batches=batches,
+                model_clouds=clouds,
+                tolerances=tolerances,
+                threads=threads,
+            )
             log.info("%s", q_report.format_table())
             extra_parity["int8"] = q_report.to_dict()
             pose_files["int8"] = POSE_INT8_FILE
@@ -199,24 +234,48 @@ def export_artifacts(
 
         files = {rel: sha256_file(staging / rel) for rel in [ENCODER_FILE, *pose_files.values()]}
         manifest = Manifest(
-            root=staging, format_version=FORMAT_VERSION,
+            root=staging,
+            format_version=FORMAT_VERSION,
             model_version=f"dclnet-{name}-{files[POSE_FILE][:12]}",
-            config=cfg.to_dict(), n_obs=cfg.n_obs, n_model=cfg.n_model,
-            model_feature_dim=net.model_feature_dim, grid=cfg.grid, opset=opset,
-            color_mean=tuple(cfg.color_mean), color_std=tuple(cfg.color_std),
-            encoder_file=ENCODER_FILE, pose_files=pose_files, features_dir=FEATURES_DIR,
-            sampling_seed=int(sampling_seed), files=files, objects=objects, models_info=models_info,
+            config=cfg.to_dict(),
+            n_obs=cfg.n_obs,
+            n_model=cfg.n_model,
+            model_feature_dim=net.model_feature_dim,
+            grid=cfg.grid,
+            opset=opset,
+            color_mean=tuple(cfg.color_mean),
+            color_std=tuple(cfg.color_std),
+            encoder_file=ENCODER_FILE,
+            pose_files=pose_files,
+            features_dir=FEATURES_DIR,
+            sampling_seed=int(sampling_seed),
+            files=files,
+            objects=objects,
+            models_info=models_info,
             extra={
                 "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-                "git_commit": git_commit(), "versions": package_versions(),
-                "exporter": {"torch.onnx.export": "dynamo", "opset": opset, "batchnorm_folded": True,
-                             "pose_batch_dynamic": bool(pose_batch_dynamic)},
-                "checkpoint": {"path": str(checkpoint), "sha256": sha256_file(checkpoint),
-                               "step": (ckpt.get("schedule") or {}).get("step")},
+                "git_commit": git_commit(),
+                "versions": package_versions(),
+                "exporter": {
+                    "torch.onnx.export": "dynamo",
+                    "opset": opset,
+                    "batchnorm_folded": True,
+                    "pose_batch_dynamic": bool(pose_batch_dynamic),
+                },
+                "checkpoint": {
+                    "path": str(checkpoint),
+                    "sha256": sha256_file(checkpoint),
+                    "step": (ckpt.get("schedule") or {}).get("step"),
+                },
                 "refine_iters": int(net.refine_iters),
-                "graphs": graphs, "parity": extra_parity, "int8": quant,
-                "units": {"points": "metres / diameter_m (observed: minus their centroid)",
-                          "t": "t_m = centre_m + diameter_m * t_norm", "colors": "RGB in [0, 1]"},
+                "graphs": graphs,
+                "parity": extra_parity,
+                "int8": quant,
+                "units": {
+                    "points": "metres / diameter_m (observed: minus their centroid)",
+                    "t": "t_m = centre_m + diameter_m * t_norm",
+                    "colors": "RGB in [0, 1]",
+                },
             },
         )
         write_manifest(staging, manifest)

@@ -1,6 +1,6 @@
 """Static int8 (QDQ) quantisation of pose.onnx, calibrated on synthetic or BOP crops.
 
-Two variants (DESIGN.md: a full QDQ pass of a 16^3 prototype gained nothing, the many small Q/DQ
+Two variants (measured on a 16^3 prototype before this export: a full QDQ pass gained nothing, the many small Q/DQ
 pairs ate the int8 speed-up):
 
 - ``mode="full"``: every operator type onnxruntime can quantise, QDQ format;
@@ -20,19 +20,18 @@ Calibration inputs (batch 1, the pose graph's inputs by name):
 from __future__ import annotations
 
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import onnx
-from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
-                                      quantize_static)
+from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
+from dclpose.core.feature_cache import ObjectFeatures
 from dclpose.export.flops import node_flops
 from dclpose.export.parity import make_inputs
-from dclpose.core.feature_cache import ObjectFeatures
 
 MODES = ("full", "largest")
 LARGE_OPS = ("MatMul", "Gemm", "Conv")
@@ -56,26 +55,33 @@ class _Reader(CalibrationDataReader):
         return next(self._it, None)
 
 
-def synthetic_calibration(entries: Sequence[ObjectFeatures], n_obs: int, n_samples: int = 64,
-                          seed: int = 0) -> list[dict[str, np.ndarray]]:
+def synthetic_calibration(
+    entries: Sequence[ObjectFeatures], n_obs: int, n_samples: int = 64, seed: int = 0
+) -> list[dict[str, np.ndarray]]:
     """Returns n_samples batch-1 pose inputs from the objects' cached points and features."""
     if not entries:
         raise ValueError("synthetic calibration needs at least one object")
     out = []
     for i in range(n_samples):
         e = entries[i % len(entries)]
-        x = make_inputs("fixed", 1, n_obs, e.n_points, seed=seed * 100003 + i,
-                        model_clouds=[(e.points_norm, e.colors)])
-        out.append({"points_obs": x["points_obs"], "colors_obs": x["colors_obs"],
-                    "model_features": e.features[None], "points_model": x["points_model"]})
+        x = make_inputs("fixed", 1, n_obs, e.n_points, seed=seed * 100003 + i, model_clouds=[(e.points_norm, e.colors)])
+        out.append(
+            {
+                "points_obs": x["points_obs"],
+                "colors_obs": x["colors_obs"],
+                "model_features": e.features[None],
+                "points_model": x["points_model"],
+            }
+        )
     return out
 
 
-def bop_calibration(root, split: str, entries: Sequence[ObjectFeatures], n_obs: int, n_samples: int = 64,
-                    seed: int = 0) -> list[dict[str, np.ndarray]]:
+def bop_calibration(
+    root, split: str, entries: Sequence[ObjectFeatures], n_obs: int, n_samples: int = 64, seed: int = 0
+) -> list[dict[str, np.ndarray]]:
     """Returns up to n_samples batch-1 pose inputs from real crops of a BOP split (evenly spaced)."""
-    from dclpose.model.crops import extract_crops  # export-side only: reads the BOP split
     from dclpose.core.preprocess import PreprocessError, preprocess_crop
+    from dclpose.model.crops import extract_crops  # export-side only: reads the BOP split
 
     by_id = {e.obj_id: e for e in entries}
     crops = extract_crops(Path(root), split, obj_ids=sorted(by_id), progress=False)
@@ -86,12 +92,27 @@ def bop_calibration(root, split: str, entries: Sequence[ObjectFeatures], n_obs: 
     for k, i in enumerate(pick):
         c, e = crops[i], by_id[crops[i].obj_id]
         try:
-            obs = preprocess_crop(c.rgb, c.depth, c.depth_scale_mm, c.mask_visib, c.K, e.diameter_m, n_obs,
-                                  crop_offset_xy=c.offset_xy, seed=seed + k)
+            obs = preprocess_crop(
+                c.rgb,
+                c.depth,
+                c.depth_scale_mm,
+                c.mask_visib,
+                c.K,
+                e.diameter_m,
+                n_obs,
+                crop_offset_xy=c.offset_xy,
+                seed=seed + k,
+            )
         except PreprocessError:
             continue
-        out.append({"points_obs": obs.points_norm[None], "colors_obs": obs.colors[None],
-                    "model_features": e.features[None], "points_model": e.points_norm[None]})
+        out.append(
+            {
+                "points_obs": obs.points_norm[None],
+                "colors_obs": obs.colors[None],
+                "model_features": e.features[None],
+                "points_model": e.points_norm[None],
+            }
+        )
     return out
 
 
@@ -109,8 +130,9 @@ def select_largest_nodes(model: onnx.ModelProto, coverage: float) -> tuple[list[
     return names, acc / total
 
 
-def quantize_pose(fp32_path, out_path, calibration: Sequence[dict[str, np.ndarray]], mode: str = "largest",
-                  coverage: float = 0.8) -> QuantizeInfo:
+def quantize_pose(
+    fp32_path, out_path, calibration: Sequence[dict[str, np.ndarray]], mode: str = "largest", coverage: float = 0.8
+) -> QuantizeInfo:
     """Writes a static-QDQ int8 copy of a pose graph and returns what was quantised.
 
     Args:
@@ -136,12 +158,19 @@ def quantize_pose(fp32_path, out_path, calibration: Sequence[dict[str, np.ndarra
         else:
             nodes, fraction, op_types = None, 1.0, None
         quantize_static(
-            str(pre), str(out_path), _Reader(calibration, names), quant_format=QuantFormat.QDQ,
-            op_types_to_quantize=op_types, nodes_to_quantize=nodes, per_channel=True,
-            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+            str(pre),
+            str(out_path),
+            _Reader(calibration, names),
+            quant_format=QuantFormat.QDQ,
+            op_types_to_quantize=op_types,
+            nodes_to_quantize=nodes,
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
             calibrate_method=CalibrationMethod.MinMax,
             extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
         )
     n_sel = len(nodes) if nodes is not None else len(counted)
-    return QuantizeInfo(mode, n_sel, float(fraction), len(calibration), fp32_path.stat().st_size,
-                        out_path.stat().st_size)
+    return QuantizeInfo(
+        mode, n_sel, float(fraction), len(calibration), fp32_path.stat().st_size, out_path.stat().st_size
+    )

@@ -18,12 +18,20 @@ from dclpose.runtime.network import OrtNetwork
 from dclpose.runtime.sessions import SessionConfig, build_session
 
 
-def export_network(encoder_path, pose_path, n_obs: int, n_model: int, feature_dim: int, threads: int = 1,
-                   model_version: str = "export") -> OrtNetwork:
+def export_network(
+    encoder_path, pose_path, n_obs: int, n_model: int, feature_dim: int, threads: int = 1, model_version: str = "export"
+) -> OrtNetwork:
     """Returns an OrtNetwork of an encoder and a pose graph that are not (yet) an artefact folder:
     `threads` intra-op threads (explicit: onnxruntime's default counts the host's cores)."""
-    return OrtNetwork(Path(encoder_path), Path(pose_path), model_version, n_obs, n_model, feature_dim,
-                      SessionConfig(threads=int(threads)))
+    return OrtNetwork(
+        Path(encoder_path),
+        Path(pose_path),
+        model_version,
+        n_obs,
+        n_model,
+        feature_dim,
+        SessionConfig(threads=int(threads)),
+    )
 
 
 def ort_session(path, threads: int = 1) -> ort.InferenceSession:

@@ -15,6 +15,7 @@ stride 2 and padding 1 centres output voxel k on input voxel 2k, so stage-s voxe
 Export: the scatter is ``scatter_add`` (ONNX ScatterElements with reduction="add", opset >= 16);
 the gather is ``index_select`` (Gather).
 """
+
 from __future__ import annotations
 
 import torch
@@ -46,7 +47,7 @@ def voxelize_mean(points: torch.Tensor, feats: torch.Tensor, grid: int, half_ext
     B, N, C = feats.shape
     lin = voxel_index(points, grid, half_extent)  # (B, N)
     idx = lin.unsqueeze(1).expand(B, C, N)  # (B, C, N)
-    sums = feats.new_zeros(B, C, grid ** 3).scatter_add(2, idx, feats.transpose(1, 2))  # (B, C, G^3)
+    sums = feats.new_zeros(B, C, grid**3).scatter_add(2, idx, feats.transpose(1, 2))  # (B, C, G^3)
     count = torch.clamp(sums[:, :1], min=1.0)  # (B, 1, G^3)
     return (sums / count).reshape(B, C, grid, grid, grid)
 
@@ -69,18 +70,21 @@ def devoxelize_trilinear(
     frac = u - i0  # (B, N, 3) in [0, 1]
     i0 = i0.long()
     base = (i0[..., 0] * g + i0[..., 1]) * g + i0[..., 2]  # (B, N)
-    base = base + (torch.arange(B, device=points.device) * (g ** 3)).unsqueeze(1)  # rows of the flat volume
+    base = base + (torch.arange(B, device=points.device) * (g**3)).unsqueeze(1)  # rows of the flat volume
     w = [(1.0 - frac[..., a], frac[..., a]) for a in range(3)]  # per axis: weights of corner 0 / 1
     idx = torch.stack([base + ((dx * g + dy) * g + dz) for dx, dy, dz in _CORNERS], dim=-1)  # (B, N, 8)
     weights = torch.stack([w[0][dx] * w[1][dy] * w[2][dz] for dx, dy, dz in _CORNERS], dim=-1)  # (B, N, 8)
 
-    flat = volume.reshape(B, C, g ** 3).transpose(1, 2).reshape(-1, C)  # (B g^3, C)
+    flat = volume.reshape(B, C, g**3).transpose(1, 2).reshape(-1, C)  # (B g^3, C)
     corners = torch.index_select(flat, 0, idx.reshape(-1)).reshape(B, N, 8, C)  # (B, N, 8, C)
     return (corners * weights.unsqueeze(-1)).sum(dim=2)  # (B, N, C)
 
 
 class VoxelBackbone(nn.Module):
     """Point-wise features (B, N, C_out) of one coordinate system; C_out = cfg.backbone_out_channels."""
+
+    color_mean: torch.Tensor  # buffers, registered in __init__
+    color_std: torch.Tensor
 
     def __init__(self, cfg: DCLConfig) -> None:
         super().__init__()
@@ -117,5 +121,5 @@ class VoxelBackbone(nn.Module):
         out = [self.point_mlp(feats7[..., 1:])]  # (B, N, C_pt)
         for s, stage in enumerate(self.stages):
             x = stage(x)  # (B, C_s, G / 2^s, G / 2^s, G / 2^s)
-            out.append(devoxelize_trilinear(x, points, self.half_extent, self.grid, 2 ** s))  # (B, N, C_s)
+            out.append(devoxelize_trilinear(x, points, self.half_extent, self.grid, 2**s))  # (B, N, C_s)
         return torch.cat(out, dim=-1)  # (B, N, C_out)

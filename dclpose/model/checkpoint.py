@@ -22,8 +22,9 @@ Files are written atomically: a crash mid-write leaves the previous checkpoint.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 
@@ -33,10 +34,16 @@ from dclpose.model.network import DCLNet
 FORMAT_VERSION = 2
 
 
-def save_checkpoint(path: str | Path, model: torch.nn.Module | Mapping[str, torch.Tensor], cfg: DCLConfig, *,
-                    train: TrainConfig | None = None, schedule: Mapping[str, Any] | None = None,
-                    optimizer: torch.optim.Optimizer | Mapping[str, Any] | None = None,
-                    half: bool = False) -> Path:
+def save_checkpoint(
+    path: str | Path,
+    model: torch.nn.Module | Mapping[str, torch.Tensor],
+    cfg: DCLConfig,
+    *,
+    train: TrainConfig | None = None,
+    schedule: Mapping[str, Any] | None = None,
+    optimizer: torch.optim.Optimizer | Mapping[str, Any] | None = None,
+    half: bool = False,
+) -> Path:
     """Writes a checkpoint atomically and returns its path.
 
     Args:
@@ -51,9 +58,13 @@ def save_checkpoint(path: str | Path, model: torch.nn.Module | Mapping[str, torc
     state = module.state_dict() if isinstance(module, torch.nn.Module) else dict(module)
     if half:
         state = {k: (v.half() if v.is_floating_point() else v) for k, v in state.items()}
-    ckpt: dict[str, Any] = {"format": FORMAT_VERSION, "config": cfg.to_dict(), "model": state,
-                            "train": None if train is None else train.to_dict(),
-                            "schedule": dict(schedule or {})}
+    ckpt: dict[str, Any] = {
+        "format": FORMAT_VERSION,
+        "config": cfg.to_dict(),
+        "model": state,
+        "train": None if train is None else train.to_dict(),
+        "schedule": dict(schedule or {}),
+    }
     if optimizer is not None:
         ckpt["optimizer"] = optimizer.state_dict() if hasattr(optimizer, "state_dict") else dict(optimizer)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -120,8 +131,9 @@ def model_from_checkpoint(ckpt: Mapping[str, Any], pose_head: str | None = None)
     return net.eval(), cfg
 
 
-def load_model_checkpoint(path: str | Path, map_location="cpu", pose_head: str | None = None
-                          ) -> tuple[DCLNet, DCLConfig, dict[str, Any]]:
+def load_model_checkpoint(
+    path: str | Path, map_location="cpu", pose_head: str | None = None
+) -> tuple[DCLNet, DCLConfig, dict[str, Any]]:
     """Returns (network in eval mode, its config, the ``load_checkpoint`` dict); ``pose_head`` as in
     ``model_from_checkpoint``."""
     ckpt = load_checkpoint(path, map_location)
@@ -129,5 +141,11 @@ def load_model_checkpoint(path: str | Path, map_location="cpu", pose_head: str |
     return net, cfg, ckpt
 
 
-__all__ = ["FORMAT_VERSION", "save_checkpoint", "load_checkpoint", "load_model_checkpoint", "model_from_checkpoint",
-           "train_config"]
+__all__ = [
+    "FORMAT_VERSION",
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_model_checkpoint",
+    "model_from_checkpoint",
+    "train_config",
+]

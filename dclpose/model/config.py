@@ -13,6 +13,7 @@ training counterpart: every option that shapes a run, saved in the checkpoint to
 Units: all geometry is in the *normalised* frame, metres divided by the object diameter
 (``scale_m``), so ``voxel_half_extent`` = 0.75 spans 1.5 diameters around the observed centroid.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -107,32 +108,51 @@ class DCLConfig:
 
     # ----------------------------------------------------------------- presets
     @classmethod
-    def tiny(cls, **overrides: Any) -> "DCLConfig":
+    def tiny(cls, **overrides: Any) -> DCLConfig:
         """Unit-test size: 64 points, 8^3 grid, two stages."""
-        base = dict(
-            n_obs=64, n_model=64, grid=8, voxel_channels=(8, 16), convs_per_stage=1,
-            point_channels=(16,), disengage_hidden=32, pose_dim=32, match_dim=16,
-            decoder_channels=(32,), conf_channels=(32,), fuse_channels=(64, 64),
-            head_channels=(32,), refine_channels=(64, 64),
+        base: dict[str, Any] = dict(
+            n_obs=64,
+            n_model=64,
+            grid=8,
+            voxel_channels=(8, 16),
+            convs_per_stage=1,
+            point_channels=(16,),
+            disengage_hidden=32,
+            pose_dim=32,
+            match_dim=16,
+            decoder_channels=(32,),
+            conf_channels=(32,),
+            fuse_channels=(64, 64),
+            head_channels=(32,),
+            refine_channels=(64, 64),
         )
         base.update(overrides)
         return cls(**base)
 
     @classmethod
-    def demo(cls, **overrides: Any) -> "DCLConfig":
+    def demo(cls, **overrides: Any) -> DCLConfig:
         """Trainable on 2 CPU cores: 512 points, 16^3 grid, ~3 M parameters."""
-        base = dict(n_obs=512, n_model=512)
+        base: dict[str, Any] = dict(n_obs=512, n_model=512)
         base.update(overrides)
         return cls(**base)
 
     @classmethod
-    def paper(cls, **overrides: Any) -> "DCLConfig":
+    def paper(cls, **overrides: Any) -> DCLConfig:
         """Paper-like sizes: 1024 points, 32^3 grid, 4 stages, D_p = 256, D_m = 64."""
-        base = dict(
-            n_obs=1024, n_model=1024, grid=32, voxel_channels=(32, 64, 128, 256),
-            point_channels=(64, 64), disengage_hidden=256, pose_dim=256, match_dim=64,
-            decoder_channels=(256, 128), conf_channels=(128, 128), fuse_channels=(512, 512, 1024),
-            head_channels=(512, 128), refine_channels=(512, 512, 1024),
+        base: dict[str, Any] = dict(
+            n_obs=1024,
+            n_model=1024,
+            grid=32,
+            voxel_channels=(32, 64, 128, 256),
+            point_channels=(64, 64),
+            disengage_hidden=256,
+            pose_dim=256,
+            match_dim=64,
+            decoder_channels=(256, 128),
+            conf_channels=(128, 128),
+            fuse_channels=(512, 512, 1024),
+            head_channels=(512, 128),
+            refine_channels=(512, 512, 1024),
         )
         base.update(overrides)
         return cls(**base)
@@ -147,13 +167,13 @@ class DCLConfig:
         return out
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "DCLConfig":
+    def from_dict(cls, d: dict[str, Any]) -> DCLConfig:
         """Inverse of ``to_dict``; unknown keys raise ``ValueError``."""
         names = {f.name: f for f in dataclasses.fields(cls)}
         unknown = set(d) - set(names)
         if unknown:
             raise ValueError(f"unknown DCLConfig keys: {sorted(unknown)}")
-        kwargs = {}
+        kwargs: dict[str, Any] = {}
         for k, v in d.items():
             kwargs[k] = tuple(v) if isinstance(getattr(cls, k), tuple) and isinstance(v, list) else v
         return cls(**kwargs)
@@ -217,11 +237,12 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (tuples become lists)."""
-        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
-                for f in dataclasses.fields(self)}
+        return {
+            f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v for f in dataclasses.fields(self)
+        }
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         """Inverse of ``to_dict``; unknown keys raise ``ValueError``, missing ones take the defaults."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
@@ -230,7 +251,7 @@ class TrainConfig:
         return cls(**{k: _coerce(k, v) for k, v in d.items()})
 
     @classmethod
-    def from_legacy_args(cls, args: dict[str, Any]) -> "TrainConfig":
+    def from_legacy_args(cls, args: dict[str, Any]) -> TrainConfig:
         """Returns the TrainConfig of a checkpoint written before it existed, from its ``args`` (the
         argparse namespace of the run's last invocation). Options older runs lacked take the values
         those runs used: ``augment`` "classic", ``val_masks`` "exact"."""
@@ -244,7 +265,7 @@ class TrainConfig:
             d["overrides"] = args["set"] or ()
         return cls.from_dict(d)
 
-    def resume_with(self, given: dict[str, Any]) -> "TrainConfig":
+    def resume_with(self, given: dict[str, Any]) -> TrainConfig:
         """Returns the config a resumed run trains with: this one, changed where ``given`` (the
         options given on the resuming command line, as TrainConfig fields) may change it.
 
@@ -253,8 +274,11 @@ class TrainConfig:
         every other option given with a value that differs from the run's.
         """
         given = {k: _coerce(k, v) for k, v in given.items()}
-        conflicts = [f"{k}={v!r} (the run has {getattr(self, k)!r})" for k, v in given.items()
-                     if k not in self.RESUMABLE and not _same(k, getattr(self, k), v)]
+        conflicts = [
+            f"{k}={v!r} (the run has {getattr(self, k)!r})"
+            for k, v in given.items()
+            if k not in self.RESUMABLE and not _same(k, getattr(self, k), v)
+        ]
         if conflicts:
             raise ValueError("a resumed run keeps its training config; these differ: " + ", ".join(conflicts))
         changes = {k: v for k, v in given.items() if k in self.RESUMABLE}

@@ -25,10 +25,10 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from dclpose.model.crops import Crop
 from dclpose.core.objects import ObjectModel
 from dclpose.core.preprocess import PreprocessError, normalise_model_points, normalise_translation, preprocess_crop
 from dclpose.core.rotations import axis_angle_to_matrix
+from dclpose.model.crops import Crop
 from dclpose.synth.masks import MaskNoise, corrupt_mask
 from dclpose.synth.noise import DepthNoise, apply_depth_noise, jitter_colors
 
@@ -49,17 +49,17 @@ class Augment:
     rotate_deg: float = 15.0
 
     @staticmethod
-    def none() -> "Augment":
+    def none() -> Augment:
         return Augment(p_erode=0, p_occlude=0, color_jitter=0, p_depth_noise=0, rotate_deg=0)
 
     @staticmethod
-    def realistic() -> "Augment":
+    def realistic() -> Augment:
         """What the demo model is trained with: segmenter-like masks on 70 % of the samples (the
         rest keep the exact or eroded mask), sensor depth noise on half of them."""
         return Augment(p_mask_noise=0.7, depth_noise=DepthNoise.sensor())
 
     @staticmethod
-    def masks_only() -> "Augment":
+    def masks_only() -> Augment:
         """Segmenter-like masks on every sample and nothing else (validation that looks like use)."""
         return Augment(p_erode=0, p_mask_noise=1.0, p_occlude=0, color_jitter=0, p_depth_noise=0, rotate_deg=0)
 
@@ -73,15 +73,24 @@ def _symmetry_set(obj: ObjectModel, s_max: int) -> tuple[np.ndarray, np.ndarray]
     if len(R) > s_max:
         raise ValueError(f"object {obj.obj_id} has {len(R)} discrete symmetries > s_max={s_max}")
     pad = s_max - len(R)
-    return (np.concatenate([R, np.tile(np.eye(3), (pad, 1, 1))]).astype(np.float32),
-            np.concatenate([t, np.zeros((pad, 3))]).astype(np.float32))
+    return (
+        np.concatenate([R, np.tile(np.eye(3), (pad, 1, 1))]).astype(np.float32),
+        np.concatenate([t, np.zeros((pad, 3))]).astype(np.float32),
+    )
 
 
 class PoseDataset(Dataset):
     """Crops -> dicts of float32 tensors in the network's normalised units."""
 
-    def __init__(self, crops: list[Crop], objects: dict[int, ObjectModel], n_obs: int,
-                 augment: Augment | None = None, seed: int = 0, min_valid_points: int = 32):
+    def __init__(
+        self,
+        crops: list[Crop],
+        objects: dict[int, ObjectModel],
+        n_obs: int,
+        augment: Augment | None = None,
+        seed: int = 0,
+        min_valid_points: int = 32,
+    ):
         self.crops = [c for c in crops if c.obj_id in objects]
         self.objects, self.n_obs = objects, n_obs
         self.augment = augment or Augment.none()
@@ -115,7 +124,7 @@ class PoseDataset(Dataset):
                 y0 = int(rng.integers(ys.min(), ys.max() + 1))
                 x0 = int(rng.integers(xs.min(), xs.max() + 1))
                 mask = mask.copy()
-                mask[y0:y0 + h, x0:x0 + w] = False
+                mask[y0 : y0 + h, x0 : x0 + w] = False
         if a.color_jitter > 0:
             rgb = jitter_colors(rgb, a.color_jitter, rng)
         if a.p_depth_noise > 0 and rng.random() < a.p_depth_noise:
@@ -129,9 +138,18 @@ class PoseDataset(Dataset):
         else:
             rgb, mask = crop.rgb, crop.mask_visib
             depth_m = crop.depth.astype(np.float64) * (crop.depth_scale_mm / 1000.0)
-        return preprocess_crop(rgb, depth_m, 1000.0, mask, crop.K, obj.diameter_m, self.n_obs,
-                               crop_offset_xy=crop.offset_xy, seed=int(rng.integers(2**31)),
-                               min_valid_points=self.min_valid_points)
+        return preprocess_crop(
+            rgb,
+            depth_m,
+            1000.0,
+            mask,
+            crop.K,
+            obj.diameter_m,
+            self.n_obs,
+            crop_offset_xy=crop.offset_xy,
+            seed=int(rng.integers(2**31)),
+            min_valid_points=self.min_valid_points,
+        )
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         crop = self.crops[index]
@@ -152,10 +170,17 @@ class PoseDataset(Dataset):
         R_sym, t_sym = self.syms[crop.obj_id]
         f32 = lambda a: torch.as_tensor(np.asarray(a, np.float32))  # noqa: E731
         return {
-            "points_obs": f32(points), "colors_obs": f32(obs.colors),
-            "points_model": f32(self.model_norm[crop.obj_id]), "colors_model": f32(obj.colors),
-            "R_gt": f32(R), "t_gt_norm": f32(t_norm),
-            "centre_m": torch.as_tensor(obs.centre_m), "scale_m": torch.tensor(obs.scale_m, dtype=torch.float64),
-            "sym_continuous": torch.tensor(obj.continuous), "R_sym": f32(R_sym), "t_sym_norm": f32(t_sym),
-            "obj_id": torch.tensor(crop.obj_id), "index": torch.tensor(index),
+            "points_obs": f32(points),
+            "colors_obs": f32(obs.colors),
+            "points_model": f32(self.model_norm[crop.obj_id]),
+            "colors_model": f32(obj.colors),
+            "R_gt": f32(R),
+            "t_gt_norm": f32(t_norm),
+            "centre_m": torch.as_tensor(obs.centre_m),
+            "scale_m": torch.tensor(obs.scale_m, dtype=torch.float64),
+            "sym_continuous": torch.tensor(obj.continuous),
+            "R_sym": f32(R_sym),
+            "t_sym_norm": f32(t_sym),
+            "obj_id": torch.tensor(crop.obj_id),
+            "index": torch.tensor(index),
         }

@@ -1,7 +1,8 @@
 """Evaluate a DCL-Net checkpoint on a BOP split: per-object tables, visibility breakdown, BOP CSV.
 
 Usage:
-    python -m dclpose.model.evaluate --checkpoint runs/demo/best.pt --data data/demo --split test --out runs/demo/eval_test
+    python -m dclpose.model.evaluate --checkpoint runs/demo/best.pt --data data/demo --split test \\
+        --out runs/demo/eval_test
 
 Writes into --out: metrics.md (tables with units), metrics.json (the same numbers and the
 settings), results.csv (BOP results format: scene_id,im_id,obj_id,score,R,t,time). Every metric
@@ -24,13 +25,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dclpose.model.checkpoint import load_model_checkpoint
-from dclpose.model.crops import load_or_build_crops
-from dclpose.model.dataset import PoseDataset
-from dclpose.model.predict import IcpEval, build_icp_models, evaluate_dataset
 from dclpose.core.bop.results import PoseResult, write_results_csv
 from dclpose.core.metrics import format_markdown, summarize
 from dclpose.core.objects import load_object_models
+from dclpose.model.checkpoint import load_model_checkpoint
+from dclpose.model.crops import load_or_build_crops
+from dclpose.model.dataset import PoseDataset
+from dclpose.model.predict import IcpEval, PosePredictor, build_icp_models, evaluate_dataset
 
 VISIB_BUCKETS = ((0.0, 0.3), (0.3, 0.6), (0.6, 0.9), (0.9, 1.01))
 
@@ -53,14 +54,35 @@ def bop_results(preds: list[dict]) -> list[PoseResult]:
     for p in preds:
         key = (p["scene_id"], p["im_id"])
         per_image[key] = per_image.get(key, 0.0) + p["time_s"]
-    return [PoseResult(scene_id=p["scene_id"], im_id=p["im_id"], obj_id=p["obj_id"], score=p["score"],
-                       R=p["R"], t_m=p["t_m"], time_s=per_image[(p["scene_id"], p["im_id"])]) for p in preds]
+    return [
+        PoseResult(
+            scene_id=p["scene_id"],
+            im_id=p["im_id"],
+            obj_id=p["obj_id"],
+            score=p["score"],
+            R=p["R"],
+            t_m=p["t_m"],
+            time_s=per_image[(p["scene_id"], p["im_id"])],
+        )
+        for p in preds
+    ]
 
 
-def evaluate_checkpoint(checkpoint: Path | None, data: Path, split: str, refine_iters: int | None = None,
-                        max_samples: int | None = None, bf16: bool = False, min_visib_fract: float = 0.1,
-                        artifacts: Path | None = None, variant: str = "fp32", threads: int = 1,
-                        pose_head: str | None = None, icp: bool = False, icp_iterations: int | None = None):
+def evaluate_checkpoint(
+    checkpoint: Path | None,
+    data: Path,
+    split: str,
+    refine_iters: int | None = None,
+    max_samples: int | None = None,
+    bf16: bool = False,
+    min_visib_fract: float = 0.1,
+    artifacts: Path | None = None,
+    variant: str = "fp32",
+    threads: int = 1,
+    pose_head: str | None = None,
+    icp: bool = False,
+    icp_iterations: int | None = None,
+):
     """Returns (summary dict, records, predictions) of a checkpoint (torch) or artefacts (onnxruntime).
 
     With icp, the records and predictions are network + ICP and the summary has ``icp`` (what it
@@ -70,12 +92,15 @@ def evaluate_checkpoint(checkpoint: Path | None, data: Path, split: str, refine_
         from dclpose.model.config import DCLConfig
         from dclpose.model.predict import OnnxPosePredictor
 
-        net = OnnxPosePredictor(artifacts, variant, threads)
-        cfg = DCLConfig.from_dict(net.manifest.config)
-        net.refine_iters = int(net.manifest.extra.get("refine_iters", cfg.refine_iters))
-        checkpoint = f"{artifacts} ({variant}, onnxruntime)"
+        onnx_net = OnnxPosePredictor(artifacts, variant, threads)  # its refine_iters: the manifest's
+        cfg = DCLConfig.from_dict(onnx_net.manifest.config)
+        net: PosePredictor = onnx_net
+        source = f"{artifacts} ({variant}, onnxruntime)"
     else:
+        if checkpoint is None:
+            raise ValueError("evaluate_checkpoint needs a checkpoint or artifacts")
         net, cfg, _ = load_model_checkpoint(checkpoint, pose_head=pose_head)
+        source = str(checkpoint)
     if refine_iters is not None and artifacts is None:
         if refine_iters > cfg.refine_iters:
             raise ValueError(f"the checkpoint has {cfg.refine_iters} refinement iterations, asked for {refine_iters}")
@@ -93,20 +118,34 @@ def evaluate_checkpoint(checkpoint: Path | None, data: Path, split: str, refine_
         icp_eval = IcpEval(models, params)
         build_s = time.perf_counter() - t_b
     t0 = time.perf_counter()
-    records, preds = evaluate_dataset(net, dataset, objects, max_samples=max_samples, autocast_bf16=bf16,
-                                      icp=icp_eval)
+    records, preds = evaluate_dataset(net, dataset, objects, max_samples=max_samples, autocast_bf16=bf16, icp=icp_eval)
     table = summarize(records)
-    cd = {k: float(np.mean([p[k] for p in preds if k in p])) for k in ("cd_obs_in_object_m", "cd_model_in_camera_m")
-          if any(k in p for p in preds)}
-    summary = {"checkpoint": str(checkpoint), "split": split, "n_targets": len(records),
-               "refine_iters": net.refine_iters, "bf16": bf16, "seconds": round(time.perf_counter() - t0, 1),
-               "mean": table.mean, "per_object": table.rows, "by_visibility": visibility_breakdown(records),
-               "chamfer_mean_m": cd, "model_config": cfg.to_dict()}
+    cd = {
+        k: float(np.mean([p[k] for p in preds if k in p]))
+        for k in ("cd_obs_in_object_m", "cd_model_in_camera_m")
+        if any(k in p for p in preds)
+    }
+    summary = {
+        "checkpoint": source,
+        "split": split,
+        "n_targets": len(records),
+        "refine_iters": net.refine_iters,
+        "bf16": bf16,
+        "seconds": round(time.perf_counter() - t0, 1),
+        "mean": table.mean,
+        "per_object": table.rows,
+        "by_visibility": visibility_breakdown(records),
+        "chamfer_mean_m": cd,
+        "model_config": cfg.to_dict(),
+    }
     if icp_eval is not None:
         net_table = summarize(icp_eval.records_net)
         summary["icp"] = {**icp_eval.summary(), "models_build_s": round(build_s, 2)}
-        summary["network_only"] = {"mean": net_table.mean, "per_object": net_table.rows,
-                                   "by_visibility": visibility_breakdown(icp_eval.records_net)}
+        summary["network_only"] = {
+            "mean": net_table.mean,
+            "per_object": net_table.rows,
+            "by_visibility": visibility_breakdown(icp_eval.records_net),
+        }
     return summary, records, preds
 
 
@@ -116,34 +155,56 @@ def write_outputs(out: Path, summary: dict, records: list, preds: list) -> None:
     vis = table.__class__(columns=table.columns, rows=summary["by_visibility"], mean=table.mean)
     cd = summary["chamfer_mean_m"]
     icp = summary.get("icp")
-    md = [f"# {summary['checkpoint']} on `{summary['split']}` ({summary['n_targets']} targets, "
-          f"{summary['refine_iters']} refinement iterations{', then ICP' if icp else ''})", "",
-          format_markdown(table), "",
-          "## By visibility (visib_fract buckets; mean over objects, last row all)", "", format_markdown(vis), ""]
+    md = [
+        f"# {summary['checkpoint']} on `{summary['split']}` ({summary['n_targets']} targets, "
+        f"{summary['refine_iters']} refinement iterations{', then ICP' if icp else ''})",
+        "",
+        format_markdown(table),
+        "",
+        "## By visibility (visib_fract buckets; mean over objects, last row all)",
+        "",
+        format_markdown(vis),
+        "",
+    ]
     if icp:
         net = summary["network_only"]
         net_table = table.__class__(columns=table.columns, rows=net["per_object"], mean=net["mean"])
         reasons = ", ".join(f"{k} {v}" for k, v in sorted(icp["not_applied"].items())) or "none"
-        md += ["## The network alone, same targets (before ICP)", "", format_markdown(net_table), "",
-               "## ICP (dclpose.core.icp.refine_pose, as served)", "",
-               f"applied to {icp['applied']} of {icp['targets']} targets ({100 * icp['applied_fraction']:.1f} %); "
-               f"not applied: {reasons}; applied ones moved {icp['moved_mm_mean']:.2f} mm / "
-               f"{icp['moved_deg_mean']:.2f} deg on average; {icp['iterations_mean']:.1f} iterations; "
-               f"{icp['ms_median']:.2f} ms median, {icp['ms_mean']:.2f} ms mean per target "
-               f"(included in `time`); models built in {icp['models_build_s']:.1f} s.", ""]
+        md += [
+            "## The network alone, same targets (before ICP)",
+            "",
+            format_markdown(net_table),
+            "",
+            "## ICP (dclpose.core.icp.refine_pose, as served)",
+            "",
+            f"applied to {icp['applied']} of {icp['targets']} targets ({100 * icp['applied_fraction']:.1f} %); "
+            f"not applied: {reasons}; applied ones moved {icp['moved_mm_mean']:.2f} mm / "
+            f"{icp['moved_deg_mean']:.2f} deg on average; {icp['iterations_mean']:.1f} iterations; "
+            f"{icp['ms_median']:.2f} ms median, {icp['ms_mean']:.2f} ms mean per target "
+            f"(included in `time`); models built in {icp['models_build_s']:.1f} s.",
+            "",
+        ]
     if cd:
-        md += ["## Reconstructions (Chamfer distance, mean over targets)", "",
-               "| P~Xo vs GT (mm) | P~Yc vs GT (mm) |", "|---:|---:|",
-               f"| {1000 * cd.get('cd_obs_in_object_m', float('nan')):.2f} | "
-               f"{1000 * cd.get('cd_model_in_camera_m', float('nan')):.2f} |", ""]
+        md += [
+            "## Reconstructions (Chamfer distance, mean over targets)",
+            "",
+            "| P~Xo vs GT (mm) | P~Yc vs GT (mm) |",
+            "|---:|---:|",
+            f"| {1000 * cd.get('cd_obs_in_object_m', float('nan')):.2f} | "
+            f"{1000 * cd.get('cd_model_in_camera_m', float('nan')):.2f} |",
+            "",
+        ]
     (out / "metrics.md").write_text("\n".join(md))
     (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=float))
     write_results_csv(out / "results.csv", bop_results(preds))
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="python -m dclpose.model.evaluate", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m dclpose.model.evaluate",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", type=Path, help="a torch checkpoint (evaluated in torch)")
     src.add_argument("--artifacts", type=Path, help="an exported artefact folder (evaluated in onnxruntime)")
@@ -154,22 +215,38 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--refine-iters", type=int, default=None, help="use fewer refinement iterations than trained")
     ap.add_argument("--max-samples", type=int, default=None, help="evaluate an evenly spaced subset")
     ap.add_argument("--min-visib-fract", type=float, default=0.1, help="skip targets less visible than this")
-    ap.add_argument("--pose-head", choices=("direct", "lsq"), default=None,
-                    help="replace the trained pose head: lsq = confidence-weighted Kabsch on the network's own "
-                         "FDA correspondences (torch only; default: the checkpoint's head)")
+    ap.add_argument(
+        "--pose-head",
+        choices=("direct", "lsq"),
+        default=None,
+        help="replace the trained pose head: lsq = confidence-weighted Kabsch on the network's own "
+        "FDA correspondences (torch only; default: the checkpoint's head)",
+    )
     ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast (torch only)")
-    ap.add_argument("--icp", action="store_true",
-                    help="refine every pose with the service's ICP (dclpose.core.icp) and report both")
+    ap.add_argument(
+        "--icp", action="store_true", help="refine every pose with the service's ICP (dclpose.core.icp) and report both"
+    )
     ap.add_argument("--icp-iterations", type=int, default=None, help="ICP iteration budget (default: the service's)")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (default: all usable)")
     args = ap.parse_args(argv)
     if args.pose_head and args.artifacts:
         ap.error("--pose-head needs --checkpoint (the lsq head has no ONNX export)")
     torch.set_num_threads(args.threads or len(os.sched_getaffinity(0)))
-    summary, records, preds = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.refine_iters,
-                                                  args.max_samples, args.bf16, args.min_visib_fract,
-                                                  args.artifacts, args.variant, args.threads or 1, args.pose_head,
-                                                  args.icp, args.icp_iterations)
+    summary, records, preds = evaluate_checkpoint(
+        args.checkpoint,
+        args.data,
+        args.split,
+        args.refine_iters,
+        args.max_samples,
+        args.bf16,
+        args.min_visib_fract,
+        args.artifacts,
+        args.variant,
+        args.threads or 1,
+        args.pose_head,
+        args.icp,
+        args.icp_iterations,
+    )
     write_outputs(args.out, summary, records, preds)
     print((args.out / "metrics.md").read_text())
 

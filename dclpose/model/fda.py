@@ -17,9 +17,8 @@ the C2C attention is its own matmul with a last-axis softmax (no softmax over a 
 ``split_query`` / ``split_key`` and ``align`` are separate so the model-side half can be cached per
 object (``DCLNet.encode_model``).
 """
-from __future__ import annotations
 
-from typing import Optional
+from __future__ import annotations
 
 import torch
 from torch import nn
@@ -41,7 +40,7 @@ class Disengage(nn.Module):
         self.pose = PointMLP(in_channels, (h, cfg.pose_dim)) if pose else None
         self.match = PointMLP(in_channels, (h, cfg.match_dim)) if match else None
 
-    def forward(self, feats: torch.Tensor) -> tuple[Optional[torch.Tensor], Optional[torch.Tensor]]:
+    def forward(self, feats: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         pose = self.pose(feats) if self.pose is not None else None  # (B, N, D_p)
         match = self.match(feats) if self.match is not None else None  # (B, N, D_m)
         return pose, match
@@ -97,6 +96,10 @@ class FDA(nn.Module):
         k_pose, k_match = self.split_key(key_feats)
         aligned_pose, aligned_match, points, attn = self.align(q_match, k_pose, k_match)
         return {
-            "pose": q_pose, "match": q_match, "aligned_pose": aligned_pose,
-            "aligned_match": aligned_match, "points": points, "attention": attn,
+            "pose": q_pose,
+            "match": q_match,
+            "aligned_pose": aligned_pose,
+            "aligned_match": aligned_match,
+            "points": points,
+            "attention": attn,
         }

@@ -10,6 +10,7 @@ Conventions (the same as ``dclpose.core``):
 - Everything here is exportable to ONNX (no ``torch.linalg``, no SVD): only elementwise ops,
   reductions and matmuls.
 """
+
 from __future__ import annotations
 
 import torch

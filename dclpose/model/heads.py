@@ -17,9 +17,10 @@ The paper prints R_k = dR_k R_{k-1}; that residual would live in the camera fram
 refiner never sees (its inputs are object-frame points), and it contradicts the t update. The
 official refiner composes as above (``R_cur @ dR``), and so does this one.
 """
+
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -32,7 +33,7 @@ from .layers import PointMLP
 _IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 
 
-def weighted_sum(feats: torch.Tensor, weights: Optional[torch.Tensor]) -> torch.Tensor:
+def weighted_sum(feats: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
     """sum_i w_i feats_i (B, C) from feats (B, N, C) and weights (B, N) summing to 1; mean if None."""
     if weights is None:
         return feats.mean(dim=1)
@@ -79,7 +80,7 @@ class DirectPoseHead(nn.Module):
         self.fuse = nn.ModuleList(PointMLP(2 * cfg.pose_dim, cfg.fuse_channels) for _ in range(n_halves))
         self.regress = PoseRegressor(cfg.fuse_channels[-1], cfg)
 
-    def forward(self, pose_pairs: Sequence[torch.Tensor], weights: Optional[torch.Tensor]):
+    def forward(self, pose_pairs: Sequence[torch.Tensor], weights: torch.Tensor | None):
         """Args: pose_pairs, one (B, N_h, 2 D_p) per half; weights (B, sum N_h) summing to 1, or
         None for the uniform mean (no confidence)."""
         fused = torch.cat([mlp(p) for mlp, p in zip(self.fuse, pose_pairs)], dim=1)  # (B, N_rows, D_f)
@@ -98,7 +99,7 @@ class Refiner(nn.Module):
         self,
         points_obs: torch.Tensor,
         feats: torch.Tensor,
-        weights: Optional[torch.Tensor],
+        weights: torch.Tensor | None,
         R: torch.Tensor,
         t: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:

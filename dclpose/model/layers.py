@@ -1,7 +1,8 @@
 """Small building blocks shared by the DCL-Net modules: per-point MLPs on (B, N, C) tensors."""
+
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import nn

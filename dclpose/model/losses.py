@@ -28,9 +28,8 @@ itself, padded by repeating the identity): the GT candidates are (R* R_s, R* t_s
 L_refine take the minimum over the candidates, and the reconstruction terms use the candidate
 nearest (in ADD) to the head's pose.
 """
-from __future__ import annotations
 
-from typing import Optional
+from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
@@ -90,8 +89,11 @@ def pose_distance(R, t, R_c, t_c, points, sym_continuous=None):
     B, S = R_c.shape[:2]
     Y = points.unsqueeze(1).expand(B, S, -1, -1).reshape(B * S, -1, 3)
     add = add_distance(
-        R.unsqueeze(1).expand(B, S, 3, 3).reshape(B * S, 3, 3), t.unsqueeze(1).expand(B, S, 3).reshape(B * S, 3),
-        R_c.reshape(B * S, 3, 3), t_c.reshape(B * S, 3), Y,
+        R.unsqueeze(1).expand(B, S, 3, 3).reshape(B * S, 3, 3),
+        t.unsqueeze(1).expand(B, S, 3).reshape(B * S, 3),
+        R_c.reshape(B * S, 3, 3),
+        t_c.reshape(B * S, 3),
+        Y,
     ).view(B, S)
     dist, best = add.min(dim=1)  # (B,), (B,)
     if sym_continuous is not None and bool(sym_continuous.any()):
@@ -108,10 +110,10 @@ def dcl_loss(
     R_gt: torch.Tensor,
     t_gt_norm: torch.Tensor,
     cfg: DCLConfig,
-    sym_continuous: Optional[torch.Tensor] = None,
-    R_sym: Optional[torch.Tensor] = None,
-    t_sym_norm: Optional[torch.Tensor] = None,
-    scale_m: Optional[torch.Tensor] = None,
+    sym_continuous: torch.Tensor | None = None,
+    R_sym: torch.Tensor | None = None,
+    t_sym_norm: torch.Tensor | None = None,
+    scale_m: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Loss terms (scalars) of one batch; ``loss`` is the weighted total to back-propagate.
 
@@ -188,8 +190,11 @@ def dcl_loss(
         dist_final = dists[-1]
 
     terms["loss"] = (
-        cfg.w_p2p * terms["p2p"] + cfg.w_c2c * terms["c2c"] + cfg.w_pose * terms["pose"]
-        + cfg.w_conf * terms["conf"] + cfg.w_refine * terms["refine"]
+        cfg.w_p2p * terms["p2p"]
+        + cfg.w_c2c * terms["c2c"]
+        + cfg.w_pose * terms["pose"]
+        + cfg.w_conf * terms["conf"]
+        + cfg.w_refine * terms["refine"]
     )
     if scale_m is not None:
         terms["pose_m"] = (dist_head * scale_m).mean().detach()

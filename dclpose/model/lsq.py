@@ -6,15 +6,14 @@ it uses ``torch.linalg.svd``, which has **no ONNX operator**, so a ``pose_head="
 cannot be exported. Gradients flow through the SVD (they are unstable when singular values
 coincide, e.g. for degenerate or symmetric correspondence sets).
 """
-from __future__ import annotations
 
-from typing import Optional
+from __future__ import annotations
 
 import torch
 
 
 def weighted_kabsch(
-    src: torch.Tensor, dst: torch.Tensor, weights: Optional[torch.Tensor] = None, eps: float = 1e-12
+    src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor | None = None, eps: float = 1e-12
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """R (B, 3, 3), t (B, 3) minimising sum_i w_i ||R src_i + t - dst_i||^2, det R = +1.
 

@@ -14,9 +14,8 @@ Model-feature layout (channels of ``encode_model``'s output, in order; ``model_f
 P2P key pose (D_p) and key match (D_m) features, then C2C query pose (D_p, direct head only) and
 query match (D_m); with fda="none" the model's pose (D_p) and match (D_m, with confidence).
 """
-from __future__ import annotations
 
-from typing import Optional
+from __future__ import annotations
 
 import torch
 from torch import nn
@@ -28,7 +27,7 @@ from .heads import ConfidenceHead, DirectPoseHead, Refiner
 from .lsq import weighted_kabsch
 
 
-def _check_points(name: str, x: torch.Tensor, B: Optional[int] = None, N: Optional[int] = None) -> None:
+def _check_points(name: str, x: torch.Tensor, B: int | None = None, N: int | None = None) -> None:
     if torch.jit.is_tracing():  # shapes are traced values during export; checked eagerly
         return
     if x.ndim != 3 or x.shape[-1] != 3 or (B is not None and x.shape[0] != B) or (N is not None and x.shape[1] != N):
@@ -37,6 +36,8 @@ def _check_points(name: str, x: torch.Tensor, B: Optional[int] = None, N: Option
 
 class DCLNet(nn.Module):
     """DCL-Net for one configuration (``DCLConfig``), ablation switches included."""
+
+    n_folded_batchnorms: int  # set only on the copies dclpose.export.graphs.fold_batchnorm returns
 
     def __init__(self, cfg: DCLConfig) -> None:
         super().__init__()
@@ -48,6 +49,8 @@ class DCLNet(nn.Module):
         # P2P: query = observation, key = model. C2C: query = model, key = observation.
         self.p2p = FDA(C, C, cfg, with_query_pose=direct) if cfg.has_p2p else None
         self.c2c = FDA(C, C, cfg, with_query_pose=direct) if cfg.has_c2c else None
+        self.split_obs: Disengage | None
+        self.split_model: Disengage | None
         if cfg.fda == "none":  # baseline: disengaged features paired with the other set's mean
             self.split_obs = Disengage(C, cfg, pose=True, match=cfg.use_confidence)
             self.split_model = Disengage(C, cfg, pose=True, match=cfg.use_confidence)
@@ -107,7 +110,7 @@ class DCLNet(nn.Module):
         colors_obs: torch.Tensor,
         model_features: torch.Tensor,
         points_model: torch.Tensor,
-    ) -> dict[str, Optional[torch.Tensor]]:
+    ) -> dict[str, torch.Tensor | None]:
         """Pose from an observation and cached model features.
 
         Args:
@@ -144,7 +147,7 @@ class DCLNet(nn.Module):
         src: list[torch.Tensor] = []  # object-frame ends of the correspondences (lsq head)
         dst: list[torch.Tensor] = []  # camera-frame ends
         p_xo = p_yc = None
-        refine_feats: Optional[torch.Tensor] = None  # (B, N_X, D_p)
+        refine_feats: torch.Tensor | None = None  # (B, N_X, D_p)
 
         if self.p2p is not None:  # P2P-FDA: observation -> object frame
             xc_pose, xc_match = self.p2p.split_query(f_obs)  # (B, N_X, D_p) or None, (B, N_X, D_m)
@@ -173,6 +176,7 @@ class DCLNet(nn.Module):
                 torch.cat([x_pose.mean(dim=1, keepdim=True).expand(-1, N_Y, -1), y_pose], dim=-1),
             ]
             if x_match is not None:
+                assert y_match is not None, "the model features lack 'match' (built with use_confidence=False?)"
                 match_pairs += [
                     torch.cat([x_match, y_match.mean(dim=1, keepdim=True).expand(-1, N_X, -1)], dim=-1),
                     torch.cat([x_match.mean(dim=1, keepdim=True).expand(-1, N_Y, -1), y_match], dim=-1),
@@ -192,7 +196,7 @@ class DCLNet(nn.Module):
             halves.append(conf_model)
         if halves:
             conf = torch.cat(halves, dim=1)  # (B, N_rows)
-            weights: Optional[torch.Tensor] = torch.softmax(conf, dim=-1)
+            weights: torch.Tensor | None = torch.softmax(conf, dim=-1)
             pose_conf = conf.mean(dim=1)  # (B,)
         else:
             weights = None
@@ -207,6 +211,7 @@ class DCLNet(nn.Module):
         if self.refiner is not None and self.refine_iters > 0:
             w_obs = torch.softmax(conf_obs, dim=-1) if conf_obs is not None else None  # (B, N_X)
             feats = refine_feats
+            assert feats is not None  # set by the P2P, C2C or no-FDA branch: one of them always runs
             if self.cfg.refine_detach:
                 feats = feats.detach()
                 w_obs = w_obs.detach() if w_obs is not None else None
@@ -236,7 +241,7 @@ class DCLNet(nn.Module):
         colors_obs: torch.Tensor,
         points_model: torch.Tensor,
         colors_model: torch.Tensor,
-    ) -> dict[str, Optional[torch.Tensor]]:
+    ) -> dict[str, torch.Tensor | None]:
         """``forward_with_model_features(points_obs, colors_obs, encode_model(...), points_model)``.
 
         Shapes and units as in ``encode_model`` and ``forward_with_model_features``.

@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -18,6 +19,16 @@ from dclpose.core.evaluation import pose_error_record
 from dclpose.core.icp import IcpModel, IcpParams, refine_pose
 from dclpose.core.metrics import chamfer_distance_m
 from dclpose.core.objects import ObjectModel
+
+
+class PosePredictor(Protocol):
+    """What ``evaluate_dataset`` / ``predict_batch`` run: the torch ``DCLNet`` (called on a collated
+    batch's tensors) or an ``OnnxPosePredictor`` (called on the batch itself, the exported graph).
+    Both say how many refinement iterations their poses include."""
+
+    refine_iters: int
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any: ...
 
 
 @dataclass
@@ -39,7 +50,8 @@ class IcpEval:
         applied = [r for r in res if r.applied]
         ms = [r.seconds * 1e3 for r in res]
         return {
-            "targets": len(res), "applied": len(applied),
+            "targets": len(res),
+            "applied": len(applied),
             "applied_fraction": len(applied) / len(res) if res else float("nan"),
             "not_applied": dict(Counter(r.reason for r in res if not r.applied)),
             "moved_mm_mean": float(np.mean([r.moved_mm for r in applied])) if applied else float("nan"),
@@ -76,16 +88,25 @@ class OnnxPosePredictor:
     def __init__(self, artifacts_dir, variant: str = "fp32", threads: int = 1):
         from dclpose.core.artifacts import ArtifactError, read_manifest, verify_files
         from dclpose.core.feature_cache import feature_path, read_features
+        from dclpose.model.config import DCLConfig
         from dclpose.runtime.network import OrtNetwork
         from dclpose.runtime.sessions import SessionConfig
 
         self.manifest = m = read_manifest(artifacts_dir)
+        # the refinement iterations the exported pose graph runs (fixed at export)
+        self.refine_iters: int = int(m.extra.get("refine_iters", DCLConfig.from_dict(m.config).refine_iters))
         verify_files(m)
         if variant not in m.pose_files:
             raise ArtifactError(f"pose variant {variant!r} is not in {m.root} (has {sorted(m.pose_files)})")
-        self.network = OrtNetwork(m.path(m.encoder_file), m.path(m.pose_files[variant]),
-                                  m.model_version + ("" if variant == "fp32" else f"-{variant}"), m.n_obs,
-                                  m.n_model, m.model_feature_dim, SessionConfig(threads=int(threads)))
+        self.network = OrtNetwork(
+            m.path(m.encoder_file),
+            m.path(m.pose_files[variant]),
+            m.model_version + ("" if variant == "fp32" else f"-{variant}"),
+            m.n_obs,
+            m.n_model,
+            m.model_feature_dim,
+            SessionConfig(threads=int(threads)),
+        )
         feats_dir = m.path(m.features_dir)
         self.features = {oid: read_features(feature_path(feats_dir, oid)) for oid in m.objects}
 
@@ -94,12 +115,15 @@ class OnnxPosePredictor:
         missing = sorted(set(ids) - set(self.features))
         if missing:
             raise KeyError(f"objects {missing} are not in the artefacts")
-        return self.network.pose(batch["points_obs"].numpy(), batch["colors_obs"].numpy(),
-                                 np.stack([self.features[i].features for i in ids]),
-                                 np.stack([self.features[i].points_norm for i in ids]))
+        return self.network.pose(
+            batch["points_obs"].numpy(),
+            batch["colors_obs"].numpy(),
+            np.stack([self.features[i].features for i in ids]),
+            np.stack([self.features[i].points_norm for i in ids]),
+        )
 
 
-def predict_batch(net, batch: dict, autocast_bf16: bool = False) -> dict[str, np.ndarray]:
+def predict_batch(net: PosePredictor, batch: dict, autocast_bf16: bool = False) -> dict[str, np.ndarray]:
     """Returns R (B, 3, 3), t_m (B, 3) and pose_conf (B,) for a collated batch of PoseDataset samples.
 
     `net` is a torch DCLNet or an OnnxPosePredictor (the exported graph).
@@ -109,20 +133,28 @@ def predict_batch(net, batch: dict, autocast_bf16: bool = False) -> dict[str, np
     else:
         with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast_bf16):
             out = net(batch["points_obs"], batch["colors_obs"], batch["points_model"], batch["colors_model"])
-    recon = {k: (None if out.get(k) is None else out[k].float().numpy())
-             for k in ("points_obs_in_object", "points_model_in_camera")}
+    recon = {
+        k: (None if out.get(k) is None else out[k].float().numpy())
+        for k in ("points_obs_in_object", "points_model_in_camera")
+    }
     R = out["R"].double().numpy()
     t_norm = out["t_norm"].double().numpy()
     scale = batch["scale_m"].numpy()[:, None]
     t_m = batch["centre_m"].numpy() + scale * t_norm
-    conf = out.get("pose_confidence")
-    conf = conf.float().numpy() if conf is not None else np.full(len(R), np.nan)
+    conf_t = out.get("pose_confidence")
+    conf = conf_t.float().numpy() if conf_t is not None else np.full(len(R), np.nan)
     return {"R": R, "t_m": t_m, "pose_conf": conf, **recon}
 
 
-def evaluate_dataset(net: torch.nn.Module, dataset, objects: dict[int, ObjectModel], batch_size: int = 16,
-                     max_samples: int | None = None, autocast_bf16: bool = False,
-                     icp: IcpEval | None = None) -> tuple[list, list]:
+def evaluate_dataset(
+    net: PosePredictor,
+    dataset,
+    objects: dict[int, ObjectModel],
+    batch_size: int = 16,
+    max_samples: int | None = None,
+    autocast_bf16: bool = False,
+    icp: IcpEval | None = None,
+) -> tuple[list, list]:
     """Returns (records, predictions) over a PoseDataset without augmentation.
 
     The ground truth compared against is the crop's own (R, t in metres), not the normalised
@@ -133,7 +165,11 @@ def evaluate_dataset(net: torch.nn.Module, dataset, objects: dict[int, ObjectMod
     """
     if isinstance(net, torch.nn.Module):
         net.eval()
-    indices = range(len(dataset)) if max_samples is None else np.linspace(0, len(dataset) - 1, min(max_samples, len(dataset))).astype(int)
+    indices = (
+        range(len(dataset))
+        if max_samples is None
+        else np.linspace(0, len(dataset) - 1, min(max_samples, len(dataset))).astype(int)
+    )
     subset = torch.utils.data.Subset(dataset, list(indices))
     records, preds = [], []
     for batch in DataLoader(subset, batch_size=batch_size, shuffle=False):
@@ -145,18 +181,28 @@ def evaluate_dataset(net: torch.nn.Module, dataset, objects: dict[int, ObjectMod
             obj = objects[crop.obj_id]
             R_k, t_k, dt_k = out["R"][k], out["t_m"][k], dt
             if icp is not None:
-                icp.records_net.append(pose_error_record(R_k, t_k, crop.R, crop.t_m, obj, crop.visib_fract,
-                                                         crop.K, crop.image_wh[0]))
-                obs_cam = batch["points_obs"][k].double().numpy() * float(batch["scale_m"][k]) \
-                    + batch["centre_m"][k].numpy()
+                icp.records_net.append(
+                    pose_error_record(R_k, t_k, crop.R, crop.t_m, obj, crop.visib_fract, crop.K, crop.image_wh[0])
+                )
+                obs_cam = (
+                    batch["points_obs"][k].double().numpy() * float(batch["scale_m"][k]) + batch["centre_m"][k].numpy()
+                )
                 res = refine_pose(icp.models[crop.obj_id], obs_cam, R_k, t_k, icp.params)
                 icp.results.append(res)
                 R_k, t_k, dt_k = res.R, res.t, dt + res.seconds
-            records.append(pose_error_record(R_k, t_k, crop.R, crop.t_m, obj, crop.visib_fract,
-                                        crop.K, crop.image_wh[0]))
-            pred = {"scene_id": crop.scene_id, "im_id": crop.im_id, "gt_idx": crop.gt_idx,
-                    "obj_id": crop.obj_id, "R": R_k, "t_m": t_k,
-                    "score": float(out["pose_conf"][k]), "time_s": dt_k}
+            records.append(
+                pose_error_record(R_k, t_k, crop.R, crop.t_m, obj, crop.visib_fract, crop.K, crop.image_wh[0])
+            )
+            pred = {
+                "scene_id": crop.scene_id,
+                "im_id": crop.im_id,
+                "gt_idx": crop.gt_idx,
+                "obj_id": crop.obj_id,
+                "R": R_k,
+                "t_m": t_k,
+                "score": float(out["pose_conf"][k]),
+                "time_s": dt_k,
+            }
             if icp is not None:
                 pred["icp"] = icp.results[-1].summary()
             pred.update(_reconstruction_errors(out, k, batch, crop, obj))

@@ -1,7 +1,8 @@
 """Package a training checkpoint for the repository: fp16 weights, the config and how it was made.
 
 Usage:
-    python -m dclpose.model.release --checkpoint runs/demo/best.pt --out checkpoints/demo --command "python -m dclpose.model.train ..."
+    python -m dclpose.model.release --checkpoint runs/demo/best.pt --out checkpoints/demo \\
+        --command "python -m dclpose.model.train ..."
 
 Writes <out>/model.pt (a ``dclpose.model.checkpoint`` without the optimiser: fp16 weights, the model
 and training configs, the schedule; ``load_model_checkpoint`` reads it back in fp32) and
@@ -25,12 +26,24 @@ def release(checkpoint: Path, out: Path, command: str | None = None) -> Path:
     """Writes the fp16 release of a checkpoint into `out`; returns the model file's path."""
     ckpt = load_checkpoint(checkpoint)
     out.mkdir(parents=True, exist_ok=True)
-    path = save_checkpoint(out / "model.pt", ckpt["model"], DCLConfig.from_dict(ckpt["config"]),
-                           train=train_config(ckpt), schedule=ckpt["schedule"], half=True)
-    card = {"source_checkpoint": str(checkpoint), "config": ckpt["config"],
-            "parameters": int(sum(v.numel() for v in ckpt["model"].values() if v.is_floating_point())),
-            "schedule": ckpt["schedule"], "train": ckpt["train"],
-            "command": command, "weights": "float16", "sha256": sha256_file(path)}
+    path = save_checkpoint(
+        out / "model.pt",
+        ckpt["model"],
+        DCLConfig.from_dict(ckpt["config"]),
+        train=train_config(ckpt),
+        schedule=ckpt["schedule"],
+        half=True,
+    )
+    card = {
+        "source_checkpoint": str(checkpoint),
+        "config": ckpt["config"],
+        "parameters": int(sum(v.numel() for v in ckpt["model"].values() if v.is_floating_point())),
+        "schedule": ckpt["schedule"],
+        "train": ckpt["train"],
+        "command": command,
+        "weights": "float16",
+        "sha256": sha256_file(path),
+    }
     (out / "model_card.json").write_text(json.dumps(card, indent=2, default=str))
     return path
 

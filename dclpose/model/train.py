@@ -31,19 +31,24 @@ from pathlib import Path
 
 import torch
 import torch.distributed as dist
-from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
+from torch.utils.data import DataLoader, DistributedSampler, RandomSampler, Sampler
 from tqdm import tqdm
 
-from dclpose.model.checkpoint import FORMAT_VERSION, load_checkpoint, save_checkpoint, train_config
-from dclpose.model.checkpoint import load_model_checkpoint  # noqa: F401  (re-exported: older importers)
+from dclpose.core.metrics import summarize
+from dclpose.core.objects import load_object_models
+from dclpose.model.checkpoint import (
+    FORMAT_VERSION,
+    load_checkpoint,
+    load_model_checkpoint,  # noqa: F401  (re-exported: older importers)
+    save_checkpoint,
+    train_config,
+)
 from dclpose.model.config import DCLConfig, TrainConfig
 from dclpose.model.crops import load_or_build_crops
 from dclpose.model.dataset import Augment, PoseDataset
 from dclpose.model.losses import dcl_loss
 from dclpose.model.network import DCLNet
 from dclpose.model.predict import evaluate_dataset
-from dclpose.core.metrics import summarize
-from dclpose.core.objects import load_object_models
 
 # Set by tests/test_train_ddp.py only: each rank writes its final weights there as rank<r>.pt.
 RANK_STATE_ENV = "DCLPOSE_TRAIN_RANK_STATE_DIR"
@@ -114,9 +119,12 @@ def plot_curve(log_path: Path, png_path: Path) -> None:
 def _parser(defaults: bool = True) -> argparse.ArgumentParser:
     """The CLI; ``defaults=False`` leaves out every option not given (what a resume was asked to change)."""
     d = TrainConfig()
-    ap = argparse.ArgumentParser(prog="python -m dclpose.model.train", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-                                 argument_default=None if defaults else argparse.SUPPRESS)
+    ap = argparse.ArgumentParser(
+        prog="python -m dclpose.model.train",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        argument_default=None if defaults else argparse.SUPPRESS,
+    )
 
     def opt(*flags, default=None, **kw):
         ap.add_argument(*flags, **kw, **({"default": default} if defaults else {}))
@@ -133,8 +141,12 @@ def _parser(defaults: bool = True) -> argparse.ArgumentParser:
     opt("--lr", type=float, default=d.lr, help="Adam learning rate (the official code's)")
     opt("--warmup-steps", type=int, default=d.warmup_steps, help="linear warm-up before the cosine decay")
     opt("--epochs", type=float, default=d.epochs, help="schedule length in epochs")
-    opt("--max-minutes", type=float, default=None,
-        help="stop this session after this wall time (the schedule still spans --epochs)")
+    opt(
+        "--max-minutes",
+        type=float,
+        default=None,
+        help="stop this session after this wall time (the schedule still spans --epochs)",
+    )
     opt("--max-steps", type=int, default=d.max_steps, help="schedule length in steps (overrides --epochs)")
     opt("--bf16", action="store_true", default=False, help="bfloat16 autocast (AMX on these CPUs)")
     opt("--threads", type=int, default=None, help="torch intra-op threads (default: usable CPUs / processes)")
@@ -142,11 +154,19 @@ def _parser(defaults: bool = True) -> argparse.ArgumentParser:
     opt("--val-every", type=int, default=d.val_every, help="steps between validations (and last.pt writes)")
     opt("--seed", type=int, default=d.seed)
     opt("--no-augment", action="store_true", default=False, help="the same as --augment none")
-    opt("--augment", choices=("realistic", "classic", "none"), default=d.augment,
+    opt(
+        "--augment",
+        choices=("realistic", "classic", "none"),
+        default=d.augment,
         help="realistic: segmenter-like masks + sensor depth noise (the demo model's); "
-             "classic: erosion and occlusion only (the first demo model's)")
-    opt("--val-masks", choices=("exact", "segmenter"), default=d.val_masks,
-        help="validation masks: exact, or corrupted like a segmenter's (what best.pt is chosen on)")
+        "classic: erosion and occlusion only (the first demo model's)",
+    )
+    opt(
+        "--val-masks",
+        choices=("exact", "segmenter"),
+        default=d.val_masks,
+        help="validation masks: exact, or corrupted like a segmenter's (what best.pt is chosen on)",
+    )
     opt("--init", type=Path, default=None, help="start from this checkpoint's weights (not its schedule)")
     return ap
 
@@ -207,21 +227,31 @@ def main(argv: list[str] | None = None) -> None:
     objects = load_object_models(data / "models", cfg.n_model, seed=0)
     if world > 1 and not is_main:
         dist.barrier()  # rank 0 builds missing crop caches first, the others read them
-    train_crops = [c for split in train.train_split.split(",") if split.strip()
-                   for c in load_or_build_crops(data, split.strip(), progress=is_main)]
+    train_crops = [
+        c
+        for split in train.train_split.split(",")
+        if split.strip()
+        for c in load_or_build_crops(data, split.strip(), progress=is_main)
+    ]
     augment = {"none": None, "classic": Augment(), "realistic": Augment.realistic()}[train.augment]
     train_set = PoseDataset(train_crops, objects, cfg.n_obs, augment, seed=train.seed)
     val_set = None
     if train.val_split and (data / train.val_split).is_dir():
-        val_set = PoseDataset(load_or_build_crops(data, train.val_split, progress=is_main), objects, cfg.n_obs,
-                              Augment.masks_only() if train.val_masks == "segmenter" else None, seed=123)
+        val_set = PoseDataset(
+            load_or_build_crops(data, train.val_split, progress=is_main),
+            objects,
+            cfg.n_obs,
+            Augment.masks_only() if train.val_masks == "segmenter" else None,
+            seed=123,
+        )
     if world > 1 and is_main:
         dist.barrier()
 
     net = DCLNet(cfg)
     if train.init is not None and ckpt is None:
-        net.load_state_dict({k: (v.float() if v.is_floating_point() else v)
-                             for k, v in load_checkpoint(train.init)["model"].items()})
+        net.load_state_dict(
+            {k: (v.float() if v.is_floating_point() else v) for k, v in load_checkpoint(train.init)["model"].items()}
+        )
     if ckpt is not None:
         net.load_state_dict(ckpt["model"])
     # DDP broadcasts rank 0's parameters and buffers here, so every rank starts from the same weights.
@@ -231,8 +261,9 @@ def main(argv: list[str] | None = None) -> None:
     per_rank = math.ceil(len(train_set) / world)
     steps_per_epoch = per_rank // train.batch_size
     if steps_per_epoch < 1:
-        raise SystemExit(f"{len(train_set)} training targets over {world} process(es) fill no batch of "
-                         f"{train.batch_size}")
+        raise SystemExit(
+            f"{len(train_set)} training targets over {world} process(es) fill no batch of {train.batch_size}"
+        )
     total_steps = train.max_steps if train.max_steps is not None else int(train.epochs * steps_per_epoch)
     step, samples, best, elapsed_before = 0, 0, -1.0, 0.0
     if ckpt is not None:
@@ -241,26 +272,63 @@ def main(argv: list[str] | None = None) -> None:
         step, samples, best = sched["step"], sched["samples"], sched["best"]
         elapsed_before = sched["elapsed_s"]
     if is_main:
-        session = {"out": str(out), "resume": args.resume, "threads": args.threads, "log_every": args.log_every,
-                   "max_minutes": args.max_minutes, "world_size": world, "started_at_step": step}
-        (out / "config.json").write_text(json.dumps({"format": FORMAT_VERSION, "model": cfg.to_dict(),
-                                                     "train": train.to_dict(), "session": session}, indent=2))
-        print(f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters, {len(train_set)} training targets, "
-              f"{world} process(es), {steps_per_epoch} steps/epoch, {total_steps} steps scheduled, "
-              f"starting at step {step}")
+        session = {
+            "out": str(out),
+            "resume": args.resume,
+            "threads": args.threads,
+            "log_every": args.log_every,
+            "max_minutes": args.max_minutes,
+            "world_size": world,
+            "started_at_step": step,
+        }
+        (out / "config.json").write_text(
+            json.dumps(
+                {"format": FORMAT_VERSION, "model": cfg.to_dict(), "train": train.to_dict(), "session": session},
+                indent=2,
+            )
+        )
+        print(
+            f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters, {len(train_set)} training targets, "
+            f"{world} process(es), {steps_per_epoch} steps/epoch, {total_steps} steps scheduled, "
+            f"starting at step {step}"
+        )
 
     log_path = out / "log.csv"
-    fields = ["kind", "step", "epoch", "samples", "elapsed_s", "lr", "samples_per_s", *LOSS_KEYS,
-              "val_auc", "val_adds_2cm", "val_add_01d", "val_re_median_deg", "val_te_mean_mm"]
+    fields = [
+        "kind",
+        "step",
+        "epoch",
+        "samples",
+        "elapsed_s",
+        "lr",
+        "samples_per_s",
+        *LOSS_KEYS,
+        "val_auc",
+        "val_adds_2cm",
+        "val_add_01d",
+        "val_re_median_deg",
+        "val_te_mean_mm",
+    ]
     new_log = not log_path.exists() or ckpt is None
     log_file = open(log_path, "w" if new_log else "a", newline="") if is_main else None
-    writer = csv.DictWriter(log_file, fieldnames=fields) if is_main else None
-    if is_main and new_log:
+    writer = csv.DictWriter(log_file, fieldnames=fields) if log_file is not None else None
+    if writer is not None and new_log:
         writer.writeheader()
 
+    def log_row(row: dict) -> None:
+        """Appends a row to log.csv (only the main process logs)."""
+        assert writer is not None and log_file is not None
+        writer.writerow(row)
+        log_file.flush()
+
     def schedule_state() -> dict:
-        return {"step": step, "samples": samples, "best": best, "world_size": world,
-                "elapsed_s": elapsed_before + time.perf_counter() - t_start}
+        return {
+            "step": step,
+            "samples": samples,
+            "best": best,
+            "world_size": world,
+            "elapsed_s": elapsed_before + time.perf_counter() - t_start,
+        }
 
     def checkpoint(name: str) -> None:
         save_checkpoint(out / name, model, cfg, train=train, schedule=schedule_state(), optimizer=opt)
@@ -270,15 +338,23 @@ def main(argv: list[str] | None = None) -> None:
         records, _ = evaluate_dataset(net, val_set, objects, max_samples=train.val_samples, autocast_bf16=train.bf16)
         net.train()
         mean = summarize(records).mean
-        row = {"kind": "val", "step": step, "epoch": round(step / steps_per_epoch, 3), "samples": samples,
-               "elapsed_s": round(elapsed_before + time.perf_counter() - t_start, 1),
-               "val_auc": round(mean["adds_auc"], 2), "val_adds_2cm": round(mean["adds_lt_2cm"], 2),
-               "val_add_01d": round(mean["add_s_lt_0_1d"], 2),
-               "val_re_median_deg": round(mean["re_median_deg"], 2), "val_te_mean_mm": round(mean["te_mean_mm"], 2)}
-        writer.writerow(row)
-        log_file.flush()
-        tqdm.write(f"step {step}: val ADD(-S)<0.1d {row['val_add_01d']}%  AUC {row['val_auc']}  "
-                   f"RE median {row['val_re_median_deg']} deg  TE {row['val_te_mean_mm']} mm")
+        row = {
+            "kind": "val",
+            "step": step,
+            "epoch": round(step / steps_per_epoch, 3),
+            "samples": samples,
+            "elapsed_s": round(elapsed_before + time.perf_counter() - t_start, 1),
+            "val_auc": round(mean["adds_auc"], 2),
+            "val_adds_2cm": round(mean["adds_lt_2cm"], 2),
+            "val_add_01d": round(mean["add_s_lt_0_1d"], 2),
+            "val_re_median_deg": round(mean["re_median_deg"], 2),
+            "val_te_mean_mm": round(mean["te_mean_mm"], 2),
+        }
+        log_row(row)
+        tqdm.write(
+            f"step {step}: val ADD(-S)<0.1d {row['val_add_01d']}%  AUC {row['val_auc']}  "
+            f"RE median {row['val_re_median_deg']} deg  TE {row['val_te_mean_mm']} mm"
+        )
         if row["val_add_01d"] > best:
             best = row["val_add_01d"]
             checkpoint("best.pt")
@@ -308,6 +384,7 @@ def main(argv: list[str] | None = None) -> None:
     while step < total_steps and not stop:
         epoch = step // steps_per_epoch
         train_set.set_epoch(epoch)
+        sampler: Sampler[int]
         if world > 1:
             sampler = DistributedSampler(train_set, world, rank, shuffle=True, seed=train.seed)
             sampler.set_epoch(epoch)
@@ -320,10 +397,21 @@ def main(argv: list[str] | None = None) -> None:
                 group["lr"] = lr
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=train.bf16):
                 out_net = model(batch["points_obs"], batch["colors_obs"], batch["points_model"], batch["colors_model"])
-            out_net = {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in out_net.items()}
-            terms = dcl_loss(out_net, batch["points_obs"], batch["points_model"], batch["R_gt"], batch["t_gt_norm"], cfg,
-                             sym_continuous=batch["sym_continuous"], R_sym=batch["R_sym"],
-                             t_sym_norm=batch["t_sym_norm"], scale_m=batch["scale_m"].float())
+            out_net = {
+                k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in out_net.items()
+            }
+            terms = dcl_loss(
+                out_net,
+                batch["points_obs"],
+                batch["points_model"],
+                batch["R_gt"],
+                batch["t_gt_norm"],
+                cfg,
+                sym_continuous=batch["sym_continuous"],
+                R_sym=batch["R_sym"],
+                t_sym_norm=batch["t_sym_norm"],
+                scale_m=batch["scale_m"].float(),
+            )
             if not torch.isfinite(terms["loss"]):
                 raise FloatingPointError(f"non-finite loss at step {step}: { {k: float(v) for k, v in terms.items()} }")
             opt.zero_grad(set_to_none=True)
@@ -338,14 +426,22 @@ def main(argv: list[str] | None = None) -> None:
             bar.update(1)
             if is_main and step % args.log_every == 0:
                 now = time.perf_counter()
-                row = {"kind": "train", "step": step, "epoch": round(step / steps_per_epoch, 3), "samples": samples,
-                       "elapsed_s": round(elapsed_before + now - t_start, 1), "lr": f"{lr:.2e}",
-                       "samples_per_s": round(n_acc * train.batch_size * world / (now - t_log), 2),
-                       **{k: f"{acc[k] / n_acc:.5f}" for k in LOSS_KEYS}}
-                writer.writerow(row)
-                log_file.flush()
-                bar.set_postfix(loss=f"{acc['loss'] / n_acc:.4f}", pose_mm=f"{1000 * acc['final_pose_m'] / n_acc:.1f}",
-                                sps=row["samples_per_s"])
+                row = {
+                    "kind": "train",
+                    "step": step,
+                    "epoch": round(step / steps_per_epoch, 3),
+                    "samples": samples,
+                    "elapsed_s": round(elapsed_before + now - t_start, 1),
+                    "lr": f"{lr:.2e}",
+                    "samples_per_s": round(n_acc * train.batch_size * world / (now - t_log), 2),
+                    **{k: f"{acc[k] / n_acc:.5f}" for k in LOSS_KEYS},
+                }
+                log_row(row)
+                bar.set_postfix(
+                    loss=f"{acc['loss'] / n_acc:.4f}",
+                    pose_mm=f"{1000 * acc['final_pose_m'] / n_acc:.1f}",
+                    sps=row["samples_per_s"],
+                )
                 acc = {k: 0.0 for k in LOSS_KEYS}
                 n_acc, t_log = 0, now
             if is_main and step % train.val_every == 0:

@@ -59,6 +59,12 @@ class CatalogEntry:
     def available(self) -> bool:
         return self.features is not None
 
+    def require_features(self) -> ObjectFeatures:
+        """Returns the features of an available entry (callers check ``available`` first)."""
+        if self.features is None:
+            raise ValueError(f"object {self.obj_id} is unavailable ({self.cache_status})")
+        return self.features
+
     def icp_model(self) -> IcpModel | None:
         """Returns the object's ICP model (None if unavailable), built on the first call and kept."""
         if self.features is None:
@@ -73,22 +79,36 @@ class CatalogEntry:
         return model
 
     def _build_icp(self) -> IcpModel:
-        f = self.features
+        f = self.require_features()
         mesh = self.mesh_path
         if mesh is not None and Path(mesh).is_file():
             try:
                 if mesh_sha256(mesh) == f.mesh_sha256:
                     m = load_mesh_m(mesh)
                     model = build_icp_model(m.vertices, m.faces, self.diameter_m)
-                    log.info("object %d: ICP model from its mesh, %d points, %.1f MB, %.0f ms", self.obj_id,
-                             len(model.points), model.nbytes / 1e6, model.build_s * 1e3,
-                             extra={"obj_id": self.obj_id})
+                    log.info(
+                        "object %d: ICP model from its mesh, %d points, %.1f MB, %.0f ms",
+                        self.obj_id,
+                        len(model.points),
+                        model.nbytes / 1e6,
+                        model.build_s * 1e3,
+                        extra={"obj_id": self.obj_id},
+                    )
                     return model
-                log.warning("object %d: %s is not the mesh its features were made from: ICP uses the cached "
-                            "points", self.obj_id, mesh, extra={"obj_id": self.obj_id})
+                log.warning(
+                    "object %d: %s is not the mesh its features were made from: ICP uses the cached points",
+                    self.obj_id,
+                    mesh,
+                    extra={"obj_id": self.obj_id},
+                )
             except (OSError, ValueError) as e:
-                log.warning("object %d: no ICP model from %s (%s): ICP uses the cached points", self.obj_id,
-                            mesh, e, extra={"obj_id": self.obj_id})
+                log.warning(
+                    "object %d: no ICP model from %s (%s): ICP uses the cached points",
+                    self.obj_id,
+                    mesh,
+                    e,
+                    extra={"obj_id": self.obj_id},
+                )
         return build_icp_model_from_points(f.points_m, self.diameter_m)
 
     def fit_threshold_m(self) -> float:
@@ -105,16 +125,21 @@ class CatalogEntry:
                 s = s.copy()
                 s[:3, 3] *= MM_PER_M
                 disc.append([round(float(x), 9) for x in s.reshape(-1)])
-            cont = [{"axis": [float(a) for a in np.asarray(axis).reshape(3)],
-                     "offset_mm": [round(float(o) * MM_PER_M, 9) for o in np.asarray(off).reshape(3)]}
-                    for axis, off in self.info.symmetries_continuous]
+            cont = [
+                {
+                    "axis": [float(a) for a in np.asarray(axis).reshape(3)],
+                    "offset_mm": [round(float(o) * MM_PER_M, 9) for o in np.asarray(off).reshape(3)],
+                }
+                for axis, off in self.info.symmetries_continuous
+            ]
             symmetries = {"discrete": disc, "continuous": cont}
         return {
             "object_id": self.obj_id,
             "diameter_mm": round(self.diameter_m * MM_PER_M, 6),
             "symmetric": bool(f.symmetric) if f is not None else bool(self.info and self.info.is_symmetric),
-            "continuous_symmetry": bool(f.continuous) if f is not None else bool(
-                self.info and self.info.symmetries_continuous),
+            "continuous_symmetry": bool(f.continuous)
+            if f is not None
+            else bool(self.info and self.info.symmetries_continuous),
             "symmetries": symmetries,
             "n_symmetry_transforms": 0 if f is None else int(len(f.syms_R)),
             "n_points": 0 if f is None else int(f.n_points),
@@ -151,16 +176,22 @@ class ObjectCatalog:
         """Returns the entry; PoseError unknown_object if there is none."""
         e = self._entries.get(int(obj_id))
         if e is None:
-            raise PoseError("unknown_object", f"object {obj_id} is not in the catalogue "
-                               f"(known: {self.ids()}); onboard it with POST /v1/objects", field_name)
+            raise PoseError(
+                "unknown_object",
+                f"object {obj_id} is not in the catalogue (known: {self.ids()}); onboard it with POST /v1/objects",
+                field_name,
+            )
         return e
 
     def usable(self, obj_id: int, field_name: str | None = None) -> CatalogEntry:
         """Returns an available entry; PoseError unknown_object / object_unavailable otherwise."""
         e = self.get(obj_id, field_name)
         if not e.available:
-            raise PoseError("object_unavailable", f"object {obj_id} has no usable feature cache "
-                               f"({e.cache_status}): {e.detail}", field_name)
+            raise PoseError(
+                "object_unavailable",
+                f"object {obj_id} has no usable feature cache ({e.cache_status}): {e.detail}",
+                field_name,
+            )
         return e
 
     def add(self, entry: CatalogEntry, replace: bool = False) -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, cast
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -66,43 +66,71 @@ class RuntimeSettings(BaseSettings):
 
     model_dir: Path | None = Field(None, description="artefact folder: manifest.json, *.onnx, features/")
     models_dir: Path | None = Field(
-        None, description="BOP models folder of the exported objects (models_info.json + PLYs in mm): "
-                          "verifies their mesh hashes and rebuilds stale features; default <model_dir>/models "
-                          "if present, else features are verified without their meshes")
-    cache_dir: Path | None = Field(None, description="writable folder for rebuilt feature-cache entries when the "
-                                   "model folder's features/ is read-only (POSE_CACHE_DIR)")
-    threads: int = Field(_D.session.threads, ge=0,
-                         description="onnxruntime intra-op threads; 0 = the CPUs this process may use")
-    ort_spinning: bool = Field(_D.session.spinning, description="onnxruntime intra-op threads busy-wait between "
-                               "calls (off by default: on 2 cores spinning threads slow decoding and preprocessing, "
-                               "p50 at concurrency 1 was 69 ms with it and 44 ms without, docs/BENCHMARKS.md)")
-    pose_variant: Literal["fp32", "int8"] = Field(_D.pose_variant, description="which pose graph of the "
-                                                  "artefact folder runs: fp32, or the int8-quantised one if exported")
-    max_image_pixels: int = Field(_D.max_image_pixels, ge=1, description="width x height limit of any image "
-                                  "(default 4096 x 3072, the largest colour mode of common RGB-D cameras, e.g. Azure Kinect)")
-    max_decoded_mb: float = Field(_D.max_decoded_bytes / MIB, gt=0, le=65536, description="per request: the "
-                                  "decoded rgb + depth + masks (from the image headers, before decoding) and each "
-                                  "target's preprocessing working set (120 bytes per pixel of its mask's box) must "
-                                  "fit; else 422 image_too_large")
+        None,
+        description="BOP models folder of the exported objects (models_info.json + PLYs in mm): "
+        "verifies their mesh hashes and rebuilds stale features; default <model_dir>/models "
+        "if present, else features are verified without their meshes",
+    )
+    cache_dir: Path | None = Field(
+        None,
+        description="writable folder for rebuilt feature-cache entries when the "
+        "model folder's features/ is read-only (POSE_CACHE_DIR)",
+    )
+    threads: int = Field(
+        _D.session.threads, ge=0, description="onnxruntime intra-op threads; 0 = the CPUs this process may use"
+    )
+    ort_spinning: bool = Field(
+        _D.session.spinning,
+        description="onnxruntime intra-op threads busy-wait between "
+        "calls (off by default: on 2 cores spinning threads slow decoding and preprocessing, "
+        "p50 at concurrency 1 was 69 ms with it and 44 ms without, docs/BENCHMARKS.md)",
+    )
+    pose_variant: Literal["fp32", "int8"] = Field(
+        cast(Literal["fp32", "int8"], _D.pose_variant),  # RuntimeConfig keeps it as a plain str
+        description="which pose graph of the artefact folder runs: fp32, or the int8-quantised one if exported",
+    )
+    max_image_pixels: int = Field(
+        _D.max_image_pixels,
+        ge=1,
+        description="width x height limit of any image "
+        "(default 4096 x 3072, the largest colour mode of common RGB-D cameras, e.g. Azure Kinect)",
+    )
+    max_decoded_mb: float = Field(
+        _D.max_decoded_bytes / MIB,
+        gt=0,
+        le=65536,
+        description="per request: the "
+        "decoded rgb + depth + masks (from the image headers, before decoding) and each "
+        "target's preprocessing working set (120 bytes per pixel of its mask's box) must "
+        "fit; else 422 image_too_large",
+    )
     max_targets: int = Field(_D.max_targets, ge=1, description="targets per pose request")
     icp: Literal["auto", "on", "off"] = Field(
-        _D.icp.mode, description="ICP refinement after the network (dclpose.core.icp): 'on' every target (against "
-                                 "the object's mesh where known, else its cached points), 'auto' only objects with a "
-                                 "mesh and only where the fit score does not drop, 'off' the network's pose")
-    min_fit_score: float = Field(_D.limits.min_fit_score, ge=0, le=1, description="below this a 'low_fit' "
-                                 "warning is added")
-    depth_range_m: tuple[float, float] = Field(_D.limits.depth_range_m, description="median target depth "
-                                               "outside -> warning")
-    border_px: int = Field(_D.limits.border_px, ge=0, description="a mask this close to the image edge is "
-                           "reported as truncated")
+        cast(Literal["auto", "on", "off"], _D.icp.mode),  # IcpConfig keeps it as a plain str
+        description="ICP refinement after the network (dclpose.core.icp): 'on' every target (against "
+        "the object's mesh where known, else its cached points), 'auto' only objects with a "
+        "mesh and only where the fit score does not drop, 'off' the network's pose",
+    )
+    min_fit_score: float = Field(
+        _D.limits.min_fit_score, ge=0, le=1, description="below this a 'low_fit' warning is added"
+    )
+    depth_range_m: tuple[float, float] = Field(
+        _D.limits.depth_range_m, description="median target depth outside -> warning"
+    )
+    border_px: int = Field(
+        _D.limits.border_px, ge=0, description="a mask this close to the image edge is reported as truncated"
+    )
 
     def runtime_config(self) -> RuntimeConfig:
         return RuntimeConfig(
-            session=SessionConfig(self.threads, self.ort_spinning), pose_variant=self.pose_variant,
-            max_image_pixels=self.max_image_pixels, max_decoded_bytes=int(self.max_decoded_mb * MIB),
+            session=SessionConfig(self.threads, self.ort_spinning),
+            pose_variant=self.pose_variant,
+            max_image_pixels=self.max_image_pixels,
+            max_decoded_bytes=int(self.max_decoded_mb * MIB),
             max_targets=self.max_targets,
-            limits=WarningLimits(self.min_fit_score, tuple(self.depth_range_m), self.border_px),
-            icp=IcpConfig(self.icp))
+            limits=WarningLimits(self.min_fit_score, self.depth_range_m, self.border_px),
+            icp=IcpConfig(self.icp),
+        )
 
     @property
     def models_path(self) -> Path | None:

@@ -41,10 +41,15 @@ CODES: dict[str, str] = {
 
 # dclpose.core.preprocess.PreprocessError.kind -> code
 PREPROCESS_KINDS = {
-    "shape_mismatch": "shape_mismatch", "empty_crop": "empty_crop", "bad_dtype": "bad_dtype",
-    "bad_depth_scale": "bad_depth_scale", "invalid_depth": "invalid_depth",
-    "invalid_intrinsics": "bad_intrinsics", "empty_mask": "empty_mask",
-    "too_few_points": "too_few_points", "bad_argument": "bad_argument",
+    "shape_mismatch": "shape_mismatch",
+    "empty_crop": "empty_crop",
+    "bad_dtype": "bad_dtype",
+    "bad_depth_scale": "bad_depth_scale",
+    "invalid_depth": "invalid_depth",
+    "invalid_intrinsics": "bad_intrinsics",
+    "empty_mask": "empty_mask",
+    "too_few_points": "too_few_points",
+    "bad_argument": "bad_argument",
 }
 
 
@@ -54,8 +59,7 @@ class PoseError(Exception):
 
     codes: dict[str, str] = CODES
 
-    def __init__(self, kind: str, detail: str, field: str | None = None,
-                 headers: dict[str, str] | None = None):
+    def __init__(self, kind: str, detail: str, field: str | None = None, headers: dict[str, str] | None = None):
         if kind not in self.codes:
             raise KeyError(f"unknown error code {kind!r}")
         super().__init__(detail)

@@ -67,8 +67,11 @@ class PoseRuntime:
     def check_targets(self, spec: FrameSpec) -> None:
         """Checks what needs no image: the target count and object ids (before decoding anything)."""
         if len(spec.targets) > self.config.max_targets:
-            raise PoseError("validation_error", f"{len(spec.targets)} targets is over the limit of "
-                            f"{self.config.max_targets}", "targets")
+            raise PoseError(
+                "validation_error",
+                f"{len(spec.targets)} targets is over the limit of {self.config.max_targets}",
+                "targets",
+            )
         for i, t in enumerate(spec.targets):
             self.catalog.usable(t.object_id, f"targets[{i}].object_id")
 
@@ -92,8 +95,17 @@ class PoseRuntime:
         for i, t in enumerate(spec.targets):
             entry = self.catalog.usable(t.object_id, f"targets[{i}].object_id")
             try:
-                out.append(prepare_target(frame, i, entry, self.network.n_obs, spec.options.seed,
-                                          self.config.limits, self.config.max_decoded_bytes))
+                out.append(
+                    prepare_target(
+                        frame,
+                        i,
+                        entry,
+                        self.network.n_obs,
+                        spec.options.seed,
+                        self.config.limits,
+                        self.config.max_decoded_bytes,
+                    )
+                )
             except PoseError as err:
                 if not spec.options.partial:
                     raise
@@ -104,8 +116,9 @@ class PoseRuntime:
         """Returns the pose graph's outputs of each prepared target (one or more graph calls)."""
         return run_network(self.network, batch) if batch else []
 
-    def finish_all(self, frame: Frame, prepared: list[Prepared | TargetFailure],
-                   outputs: dict[int, dict]) -> list[dict | TargetFailure]:
+    def finish_all(
+        self, frame: Frame, prepared: list[Prepared | TargetFailure], outputs: dict[int, dict]
+    ) -> list[dict | TargetFailure]:
         """Returns each target's TargetPose body (outputs: the graph's output by target index)."""
         spec = frame.spec
         results: list[dict | TargetFailure] = []
@@ -113,8 +126,11 @@ class PoseRuntime:
             if isinstance(p, TargetFailure):
                 results.append(p)
                 continue
-            results.append(finish_target(p, outputs[i], spec.options.t_unit, spec.targets[i].mask,
-                                         self.config.limits, self.config.icp))
+            results.append(
+                finish_target(
+                    p, outputs[i], spec.options.t_unit, spec.targets[i].mask, self.config.limits, self.config.icp
+                )
+            )
         return results
 
     def estimate_frame(self, frame: Frame) -> FrameResult:
@@ -128,5 +144,6 @@ class PoseRuntime:
         t2 = time.perf_counter()
         results = self.finish_all(frame, prepared, outputs)
         t3 = time.perf_counter()
-        return FrameResult(results, {"preprocess": (t1 - t0) * 1e3, "inference": (t2 - t1) * 1e3,
-                                     "postprocess": (t3 - t2) * 1e3})
+        return FrameResult(
+            results, {"preprocess": (t1 - t0) * 1e3, "inference": (t2 - t1) * 1e3, "postprocess": (t3 - t2) * 1e3}
+        )

@@ -19,10 +19,10 @@ import numpy as np
 from numpy.lib import format as npy_format
 from pydantic import ValidationError
 
+from dclpose.api.models import FrameSpec, JsonPoseRequest
 from dclpose.core.camera import check_K
 from dclpose.core.imageio import decode_depth, decode_mask, decode_rgb
 from dclpose.runtime.errors import PoseError, field_path
-from dclpose.api.models import FrameSpec, JsonPoseRequest
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC = b"\xff\xd8\xff"
@@ -73,8 +73,11 @@ def load_json(raw: str | bytes, field: str | None, what: str):
     try:
         return json.loads(data, object_pairs_hook=_no_duplicates)
     except _DuplicateKey as e:
-        raise PoseError("validation_error", f"{what} has the key {e.args[0]!r} more than once in one "
-                           "object; each key must appear once", field) from None
+        raise PoseError(
+            "validation_error",
+            f"{what} has the key {e.args[0]!r} more than once in one object; each key must appear once",
+            field,
+        ) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise PoseError("validation_error", f"{what} is not valid JSON: {e}", field) from None
     except RecursionError:  # the depth scan should have caught it
@@ -123,11 +126,11 @@ def _jpeg_size(data: bytes) -> tuple[int, int, int]:
         if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
             i += 1 if marker == 0xFF else 2
             continue
-        (length,) = struct.unpack(">H", data[i + 2:i + 4])
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
         if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
             if i + 9 > len(data):
                 break
-            bits, h, w = struct.unpack(">BHH", data[i + 4:i + 9])
+            bits, h, w = struct.unpack(">BHH", data[i + 4 : i + 9])
             return w, h, bits
         i += 2 + length
     raise ValueError("no JPEG frame header")
@@ -155,8 +158,9 @@ def sniff(data: bytes, field: str) -> ImageHeader:
 
 def _check_pixels(h: ImageHeader, field: str, max_pixels: int) -> None:
     if h.width * h.height > max_pixels:
-        raise PoseError("image_too_large", f"{field} is {h.width}x{h.height}, over the limit of "
-                           f"{max_pixels} pixels", field)
+        raise PoseError(
+            "image_too_large", f"{field} is {h.width}x{h.height}, over the limit of {max_pixels} pixels", field
+        )
     if h.format != "npy" and (h.width == 0 or h.height == 0):
         raise PoseError("corrupt_image", f"{field} has zero size {h.width}x{h.height}", field)
 
@@ -179,8 +183,9 @@ def decode_mask_part(data: bytes, max_pixels: int, field: str) -> np.ndarray:
     """Returns an (H, W) bool mask from PNG bytes (non-zero = object)."""
     h = sniff(data, field)
     if h.format != "png":
-        raise PoseError("bad_dtype", f"{field} must be a PNG (lossless); JPEG edges would leak into "
-                           f"the mask, got {h.format}", field)
+        raise PoseError(
+            "bad_dtype", f"{field} must be a PNG (lossless); JPEG edges would leak into the mask, got {h.format}", field
+        )
     _check_pixels(h, field, max_pixels)
     try:
         return decode_mask(data)
@@ -193,18 +198,29 @@ def decode_depth_part(data: bytes, depth_unit: str, max_pixels: int, field: str 
     h = sniff(data, field)
     if depth_unit == "scaled":
         if h.format != "png" or h.bit_depth != 16 or h.colour_type != PNG_GREY:
-            got = (f"a {h.bit_depth}-bit {h.format.upper()} (colour type {h.colour_type})"
-                   if h.format == "png" else f"a {h.format} file")
-            raise PoseError("bad_depth_dtype", f"depth_unit 'scaled' needs a single-channel 16-bit PNG, got "
-                               f"{got}; 8-bit depth is refused (almost always an image read by mistake)", field)
+            got = (
+                f"a {h.bit_depth}-bit {h.format.upper()} (colour type {h.colour_type})"
+                if h.format == "png"
+                else f"a {h.format} file"
+            )
+            raise PoseError(
+                "bad_depth_dtype",
+                f"depth_unit 'scaled' needs a single-channel 16-bit PNG, got "
+                f"{got}; 8-bit depth is refused (almost always an image read by mistake)",
+                field,
+            )
         _check_pixels(h, field, max_pixels)
         try:
             return decode_depth(data)
         except ValueError:
             raise PoseError("corrupt_image", f"{field}: could not decode the 16-bit PNG", field) from None
     if h.format != "npy":
-        raise PoseError("bad_depth_dtype", f"depth_unit 'm' needs a float32 .npy in metres, got a "
-                           f"{h.format.upper()} (send 16-bit PNGs with depth_unit 'scaled')", field)
+        raise PoseError(
+            "bad_depth_dtype",
+            f"depth_unit 'm' needs a float32 .npy in metres, got a "
+            f"{h.format.upper()} (send 16-bit PNGs with depth_unit 'scaled')",
+            field,
+        )
     shape, dtype, offset = _npy_header(data, field)  # checked before anything is allocated
     if dtype not in (np.float32, np.float64):
         raise PoseError("bad_depth_dtype", f"{field}: the .npy must hold float32 metres, got {dtype}", field)
@@ -212,11 +228,17 @@ def decode_depth_part(data: bytes, depth_unit: str, max_pixels: int, field: str 
         raise PoseError("shape_mismatch", f"{field}: the .npy must be (H, W), got {shape}", field)
     size = shape[0] * shape[1]
     if size > max_pixels:
-        raise PoseError("image_too_large", f"{field} is {shape[1]}x{shape[0]} ({size} pixels), over the "
-                           f"limit of {max_pixels} pixels", field)
+        raise PoseError(
+            "image_too_large",
+            f"{field} is {shape[1]}x{shape[0]} ({size} pixels), over the limit of {max_pixels} pixels",
+            field,
+        )
     if len(data) - offset < size * dtype.itemsize:
-        raise PoseError("corrupt_image", f"{field}: the .npy is truncated ({len(data) - offset} data bytes "
-                           f"for shape {shape})", field)
+        raise PoseError(
+            "corrupt_image",
+            f"{field}: the .npy is truncated ({len(data) - offset} data bytes for shape {shape})",
+            field,
+        )
     try:
         arr = np.load(io.BytesIO(data), allow_pickle=False)
     except (ValueError, OSError, EOFError) as e:
@@ -287,23 +309,37 @@ def parse_json_request(body: bytes) -> tuple[FrameSpec, bytes, bytes, dict[str, 
 def check_units(spec: FrameSpec) -> float:
     """Returns the depth scale in mm per unit; PoseError missing_units / validation_error."""
     if spec.depth_unit is None:
-        raise PoseError("missing_units", "depth_unit is required: 'scaled' (uint16 PNG with depth_scale_mm) "
-                           "or 'm' (float32 .npy in metres); it is never guessed", "depth_unit")
+        raise PoseError(
+            "missing_units",
+            "depth_unit is required: 'scaled' (uint16 PNG with depth_scale_mm) "
+            "or 'm' (float32 .npy in metres); it is never guessed",
+            "depth_unit",
+        )
     if spec.depth_unit == "scaled":
         if spec.depth_scale_mm is None:
-            raise PoseError("missing_units", "depth_unit 'scaled' needs depth_scale_mm (millimetres per "
-                               "depth unit: 1.0 for mm PNGs, 0.1 for YCB-V)", "depth_scale_mm")
+            raise PoseError(
+                "missing_units",
+                "depth_unit 'scaled' needs depth_scale_mm (millimetres per depth unit: 1.0 for mm PNGs, 0.1 for YCB-V)",
+                "depth_scale_mm",
+            )
         lo, hi = DEPTH_SCALE_RANGE_MM
         if not (np.isfinite(spec.depth_scale_mm) and spec.depth_scale_mm > 0):
-            raise PoseError("bad_depth_scale", f"depth_scale_mm must be > 0, got {spec.depth_scale_mm}",
-                               "depth_scale_mm")
+            raise PoseError(
+                "bad_depth_scale", f"depth_scale_mm must be > 0, got {spec.depth_scale_mm}", "depth_scale_mm"
+            )
         if not lo <= spec.depth_scale_mm <= hi:
-            raise PoseError("bad_depth_scale", f"depth_scale_mm must be in [{lo:g}, {hi:g}] mm per depth unit, "
-                               f"got {spec.depth_scale_mm:g}", "depth_scale_mm")
+            raise PoseError(
+                "bad_depth_scale",
+                f"depth_scale_mm must be in [{lo:g}, {hi:g}] mm per depth unit, got {spec.depth_scale_mm:g}",
+                "depth_scale_mm",
+            )
         return float(spec.depth_scale_mm)
     if spec.depth_scale_mm is not None and spec.depth_scale_mm != 1000.0:
-        raise PoseError("validation_error", "depth_scale_mm applies to depth_unit 'scaled' only; "
-                           "'m' depth is in metres", "depth_scale_mm")
+        raise PoseError(
+            "validation_error",
+            "depth_scale_mm applies to depth_unit 'scaled' only; 'm' depth is in metres",
+            "depth_scale_mm",
+        )
     return 1000.0
 
 
@@ -314,11 +350,13 @@ def check_intrinsics(spec: FrameSpec) -> np.ndarray:
         raise PoseError("bad_intrinsics", str(e), "K") from None
     lo, hi = FOCAL_RANGE_PX
     if not (lo <= K[0, 0] <= hi and lo <= K[1, 1] <= hi):
-        raise PoseError("bad_intrinsics", f"K focal lengths must be in [{lo:g}, {hi:g}] px, got "
-                           f"fx={K[0, 0]:g}, fy={K[1, 1]:g}", "K")
+        raise PoseError(
+            "bad_intrinsics", f"K focal lengths must be in [{lo:g}, {hi:g}] px, got fx={K[0, 0]:g}, fy={K[1, 1]:g}", "K"
+        )
     if not (abs(K[0, 2]) <= hi and abs(K[1, 2]) <= hi):
-        raise PoseError("bad_intrinsics", f"K's principal point must be within {hi:g} px, got "
-                           f"cx={K[0, 2]:g}, cy={K[1, 2]:g}", "K")
+        raise PoseError(
+            "bad_intrinsics", f"K's principal point must be within {hi:g} px, got cx={K[0, 2]:g}, cy={K[1, 2]:g}", "K"
+        )
     return K
 
 
@@ -326,15 +364,21 @@ def check_crop_offset(spec: FrameSpec, width: int | None = None, height: int | N
     """Refuses a non-finite crop offset, one over MAX_COORD_PX, or a crop outside any plausible image."""
     off = spec.crop_offset_xy
     if not np.isfinite(off).all():
-        raise PoseError("validation_error", f"crop_offset_xy must be finite, got {list(off)}",
-                           "crop_offset_xy")
+        raise PoseError("validation_error", f"crop_offset_xy must be finite, got {list(off)}", "crop_offset_xy")
     if max(abs(off[0]), abs(off[1])) > MAX_COORD_PX:
-        raise PoseError("bad_argument", f"crop_offset_xy must be within +-{MAX_COORD_PX:g} px, got "
-                           f"{list(off)}", "crop_offset_xy")
-    if width is not None and height is not None and not (
-            off[0] + width > 0 and off[0] < MAX_COORD_PX and off[1] + height > 0 and off[1] < MAX_COORD_PX):
-        raise PoseError("bad_argument", f"a {width}x{height} crop at {list(off)} lies outside the "
-                           f"full image (0..{MAX_COORD_PX:g} px)", "crop_offset_xy")
+        raise PoseError(
+            "bad_argument", f"crop_offset_xy must be within +-{MAX_COORD_PX:g} px, got {list(off)}", "crop_offset_xy"
+        )
+    if (
+        width is not None
+        and height is not None
+        and not (off[0] + width > 0 and off[0] < MAX_COORD_PX and off[1] + height > 0 and off[1] < MAX_COORD_PX)
+    ):
+        raise PoseError(
+            "bad_argument",
+            f"a {width}x{height} crop at {list(off)} lies outside the full image (0..{MAX_COORD_PX:g} px)",
+            "crop_offset_xy",
+        )
 
 
 MIB = 1024 * 1024
@@ -353,8 +397,14 @@ def _header_size(data: bytes, field: str) -> tuple[int, int]:
     return shape[1], shape[0]
 
 
-def decoded_bytes(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes], max_pixels: int,
-                  max_decoded_bytes: int | None = None) -> tuple[int, int]:
+def decoded_bytes(
+    spec: FrameSpec,
+    rgb: bytes,
+    depth: bytes,
+    masks: dict[str, bytes],
+    max_pixels: int,
+    max_decoded_bytes: int | None = None,
+) -> tuple[int, int]:
     """Returns (bytes the decoded frame will hold: rgb + depth + every mask a target uses, pixels per
     image), read from the image headers alone, before anything is decoded.
 
@@ -367,27 +417,42 @@ def decoded_bytes(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, by
         sizes[field] = _header_size(masks[name], field)
     for field, (w, h) in sizes.items():
         if w * h > max_pixels:
-            raise PoseError("image_too_large", f"{field} is {w}x{h} ({w * h} pixels), over the limit of "
-                               f"{max_pixels} pixels (POSE_MAX_IMAGE_PIXELS)", field)
+            raise PoseError(
+                "image_too_large",
+                f"{field} is {w}x{h} ({w * h} pixels), over the limit of {max_pixels} pixels (POSE_MAX_IMAGE_PIXELS)",
+                field,
+            )
     w, h = sizes["rgb"]
     for field, size in sizes.items():
         if size != (w, h):
-            raise PoseError("shape_mismatch", f"{field} is {size[0]}x{size[1]}, rgb is {w}x{h}; every "
-                               "image and mask must have the same size", field)
+            raise PoseError(
+                "shape_mismatch",
+                f"{field} is {size[0]}x{size[1]}, rgb is {w}x{h}; every image and mask must have the same size",
+                field,
+            )
     px = w * h
     depth_px = DEPTH_NPY_BYTES_PX if depth.startswith(NPY_MAGIC) else DEPTH_PNG_BYTES_PX
     total = px * (RGB_BYTES_PX + depth_px + MASK_BYTES_PX * len(used))
     if max_decoded_bytes is not None and total > max_decoded_bytes:
         raise PoseError(
-            "image_too_large", f"the decoded frame would hold {total / MIB:.1f} MiB ({w}x{h}: rgb "
+            "image_too_large",
+            f"the decoded frame would hold {total / MIB:.1f} MiB ({w}x{h}: rgb "
             f"{px * RGB_BYTES_PX / MIB:.1f} + depth {px * depth_px / MIB:.1f} + {len(used)} masks x "
             f"{px * MASK_BYTES_PX / MIB:.1f} MiB), over the per-request limit of {max_decoded_bytes / MIB:g} MiB "
-            "(POSE_MAX_DECODED_MB): send smaller crops (with crop_offset_xy) or fewer masks per request", "body")
+            "(POSE_MAX_DECODED_MB): send smaller crops (with crop_offset_xy) or fewer masks per request",
+            "body",
+        )
     return total, px
 
 
-def check_frame(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes], max_pixels: int,
-                max_decoded_bytes: int | None = None) -> tuple[int, int]:
+def check_frame(
+    spec: FrameSpec,
+    rgb: bytes,
+    depth: bytes,
+    masks: dict[str, bytes],
+    max_pixels: int,
+    max_decoded_bytes: int | None = None,
+) -> tuple[int, int]:
     """Checks everything that needs no decoding (units, K, crop offset, mask references, image sizes
     from their headers); returns :func:`decoded_bytes`."""
     check_units(spec)
@@ -395,23 +460,37 @@ def check_frame(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, byte
     check_crop_offset(spec)
     for i, t in enumerate(spec.targets):
         if t.mask not in masks:
-            raise PoseError("missing_part", f"targets[{i}].mask names {t.mask!r}, but no such mask was "
-                               f"sent (have {sorted(masks)})", f"targets[{i}].mask")
+            raise PoseError(
+                "missing_part",
+                f"targets[{i}].mask names {t.mask!r}, but no such mask was sent (have {sorted(masks)})",
+                f"targets[{i}].mask",
+            )
     return decoded_bytes(spec, rgb, depth, masks, max_pixels, max_decoded_bytes)
 
 
-def decode_frame(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes], max_pixels: int,
-                 max_decoded_bytes: int | None = None) -> Frame:
+def decode_frame(
+    spec: FrameSpec,
+    rgb: bytes,
+    depth: bytes,
+    masks: dict[str, bytes],
+    max_pixels: int,
+    max_decoded_bytes: int | None = None,
+) -> Frame:
     """Returns the decoded frame after checking units, K, part references and sizes (from the
     headers, before decoding: :func:`decoded_bytes`)."""
     check_frame(spec, rgb, depth, masks, max_pixels, max_decoded_bytes)
     scale = check_units(spec)
+    assert spec.depth_unit is not None  # check_units raised missing_units otherwise
     K = check_intrinsics(spec)
     rgb_img = decode_rgb_part(rgb, max_pixels)
     depth_img = decode_depth_part(depth, spec.depth_unit, max_pixels)
     if depth_img.shape != rgb_img.shape[:2]:
-        raise PoseError("shape_mismatch", f"depth is {depth_img.shape[1]}x{depth_img.shape[0]}, rgb is "
-                           f"{rgb_img.shape[1]}x{rgb_img.shape[0]}; they must match", "depth")
+        raise PoseError(
+            "shape_mismatch",
+            f"depth is {depth_img.shape[1]}x{depth_img.shape[0]}, rgb is "
+            f"{rgb_img.shape[1]}x{rgb_img.shape[0]}; they must match",
+            "depth",
+        )
     check_crop_offset(spec, depth_img.shape[1], depth_img.shape[0])
     decoded = {}
     used = {t.mask for t in spec.targets}
@@ -419,7 +498,10 @@ def decode_frame(spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, byt
         field = next(f"targets[{i}].mask" for i, t in enumerate(spec.targets) if t.mask == name)
         m = decode_mask_part(masks[name], max_pixels, field)
         if m.shape != depth_img.shape:
-            raise PoseError("shape_mismatch", f"mask {name!r} is {m.shape[1]}x{m.shape[0]}, the images are "
-                               f"{depth_img.shape[1]}x{depth_img.shape[0]}", field)
+            raise PoseError(
+                "shape_mismatch",
+                f"mask {name!r} is {m.shape[1]}x{m.shape[0]}, the images are {depth_img.shape[1]}x{depth_img.shape[0]}",
+                field,
+            )
         decoded[name] = m
     return Frame(rgb_img, depth_img, scale, decoded, K, spec, float_depth_problem(depth_img))

@@ -29,8 +29,15 @@ def load_network(manifest: Manifest, variant: str = "fp32", session: SessionConf
     if variant not in manifest.pose_files:
         raise ArtifactError(f"pose variant {variant!r} is not in {manifest.root} (has {sorted(manifest.pose_files)})")
     version = manifest.model_version + ("" if variant == "fp32" else f"-{variant}")
-    return OrtNetwork(manifest.path(manifest.encoder_file), manifest.path(manifest.pose_files[variant]),
-                      version, manifest.n_obs, manifest.n_model, manifest.model_feature_dim, session)
+    return OrtNetwork(
+        manifest.path(manifest.encoder_file),
+        manifest.path(manifest.pose_files[variant]),
+        version,
+        manifest.n_obs,
+        manifest.n_model,
+        manifest.model_feature_dim,
+        session,
+    )
 
 
 def load_export_objects(manifest: Manifest, cache: FeatureCache, models_dir, icp_models_dir=None) -> list[CatalogEntry]:
@@ -51,18 +58,30 @@ def load_export_objects(manifest: Manifest, cache: FeatureCache, models_dir, icp
         mesh = None if info is None else model_path(models_dir, obj_id)
         try:
             expected = meta["sha256"]  # the exported file's: a rewritten or swapped entry is not served
-            if mesh is not None and mesh.is_file():
+            if info is not None and mesh is not None and mesh.is_file():
                 feats, tag = cache.ensure(obj_id, mesh, info, expected)
             else:  # encoder, sampling, checksum and the manifest's sha256 verified
                 feats, tag = cache.get(obj_id, expected_sha256=expected), "ok"
             if feats.features.shape != (manifest.n_model, manifest.model_feature_dim):
-                raise CacheError(f"features of object {obj_id} have shape {feats.features.shape}, the graphs "
-                                 f"take ({manifest.n_model}, {manifest.model_feature_dim})")
+                raise CacheError(
+                    f"features of object {obj_id} have shape {feats.features.shape}, the graphs "
+                    f"take ({manifest.n_model}, {manifest.model_feature_dim})"
+                )
         except CacheError as e:
-            status = (e.reason if isinstance(e, StaleCacheError)
-                      else "missing" if isinstance(e, MissingEntryError) else "corrupt")
-            log.error("object %d unavailable: feature cache %s: %s", obj_id, status, e,
-                      extra={"obj_id": obj_id, "cache": status})
+            status = (
+                e.reason
+                if isinstance(e, StaleCacheError)
+                else "missing"
+                if isinstance(e, MissingEntryError)
+                else "corrupt"
+            )
+            log.error(
+                "object %d unavailable: feature cache %s: %s",
+                obj_id,
+                status,
+                e,
+                extra={"obj_id": obj_id, "cache": status},
+            )
             out.append(CatalogEntry(obj_id, "export", status, None, float(meta["diameter_m"]), info, str(e)))
             continue
         except (OSError, ValueError) as e:  # a rebuild that could not read the mesh or write the entry
@@ -71,8 +90,13 @@ def load_export_objects(manifest: Manifest, cache: FeatureCache, models_dir, icp
             continue
         if tag != "ok":
             where = cache.rebuilt.get(obj_id)
-            log.warning("object %d: feature cache %s%s", obj_id, tag, f" (written to {where})" if where else "",
-                        extra={"obj_id": obj_id, "cache": tag})
+            log.warning(
+                "object %d: feature cache %s%s",
+                obj_id,
+                tag,
+                f" (written to {where})" if where else "",
+                extra={"obj_id": obj_id, "cache": tag},
+            )
         icp_mesh = mesh if mesh is not None and mesh.is_file() else None
         if icp_mesh is None and icp_models_dir is not None and model_path(icp_models_dir, obj_id).is_file():
             icp_mesh = model_path(icp_models_dir, obj_id)
@@ -91,9 +115,12 @@ def verified_models_dir(manifest: Manifest, models_dir):
         log.error("%s: the models folder is ignored; features are verified against the manifest only", e)
         return None
     if state == "unverified":
-        log.warning("%s has no models_info hash (an export from before it was added): %s is used "
-                    "unverified; re-export to cover it", manifest.root / "manifest.json",
-                    models_dir / "models_info.json")
+        log.warning(
+            "%s has no models_info hash (an export from before it was added): %s is used "
+            "unverified; re-export to cover it",
+            manifest.root / "manifest.json",
+            models_dir / "models_info.json",
+        )
     return models_dir
 
 
@@ -107,9 +134,14 @@ class OpenedModel:
     onboarding: OnboardStore | None
 
 
-def open_model(model_dir: Path, config: RuntimeConfig = RuntimeConfig(), models_dir: Path | None = None,
-               cache_dir: Path | None = None, onboard_dir: Path | None = None,
-               icp_models_dir: Path | None = None) -> OpenedModel:
+def open_model(
+    model_dir: Path,
+    config: RuntimeConfig = RuntimeConfig(),
+    models_dir: Path | None = None,
+    cache_dir: Path | None = None,
+    onboard_dir: Path | None = None,
+    icp_models_dir: Path | None = None,
+) -> OpenedModel:
     """Opens `model_dir`: verifies its files, opens the sessions, loads every exported object's
     features (verified against `models_dir`'s meshes where given, rebuilt into `cache_dir` when
     stale and the folder is read-only) and the onboarded objects of `onboard_dir` (None: no
@@ -120,14 +152,23 @@ def open_model(model_dir: Path, config: RuntimeConfig = RuntimeConfig(), models_
     manifest = read_manifest(model_dir)
     verify_files(manifest)
     network = load_network(manifest, config.pose_variant, config.session)
-    cache = FeatureCache(manifest.path(manifest.features_dir), manifest.encoder_sha256, network.encode,
-                         manifest.n_model, manifest.sampling_seed,
-                         fallback_dir=None if cache_dir is None else Path(cache_dir) / "features")
+    cache = FeatureCache(
+        manifest.path(manifest.features_dir),
+        manifest.encoder_sha256,
+        network.encode,
+        manifest.n_model,
+        manifest.sampling_seed,
+        fallback_dir=None if cache_dir is None else Path(cache_dir) / "features",
+    )
     entries = load_export_objects(manifest, cache, verified_models_dir(manifest, models_dir), icp_models_dir)
     onboarding = None
     if onboard_dir is not None:
         root = Path(onboard_dir)
-        onboarding = OnboardStore(root, FeatureCache(root / "features", manifest.encoder_sha256, network.encode,
-                                                     manifest.n_model, manifest.sampling_seed))
+        onboarding = OnboardStore(
+            root,
+            FeatureCache(
+                root / "features", manifest.encoder_sha256, network.encode, manifest.n_model, manifest.sampling_seed
+            ),
+        )
         entries += [e for e in onboarding.load() if e.obj_id not in {x.obj_id for x in entries}]
     return OpenedModel(manifest, network, ObjectCatalog(entries), onboarding)

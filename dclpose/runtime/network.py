@@ -1,8 +1,9 @@
 """The two ONNX graphs behind one small interface, ``PoseNetwork`` (route tests use a fake).
 
 One onnxruntime session per graph per process (``dclpose.runtime.sessions.build_session``), with
-explicit thread counts: onnxruntime's default counts the host's cores, not the container's. Inputs are fed by the names each session declares, so a
-pose graph that does not read ``points_model`` (the direct head) is not given it.
+explicit thread counts: onnxruntime's default counts the host's cores, not the container's. Inputs
+are fed by the names each session declares, so a pose graph that does not read ``points_model``
+(the direct head) is not given it.
 """
 
 from __future__ import annotations
@@ -33,8 +34,9 @@ class PoseNetwork(Protocol):
 
     def encode(self, points_model: np.ndarray, colors_model: np.ndarray) -> np.ndarray: ...
 
-    def pose(self, points_obs: np.ndarray, colors_obs: np.ndarray, model_features: np.ndarray,
-             points_model: np.ndarray) -> dict[str, np.ndarray]: ...
+    def pose(
+        self, points_obs: np.ndarray, colors_obs: np.ndarray, model_features: np.ndarray, points_model: np.ndarray
+    ) -> dict[str, np.ndarray]: ...
 
 
 def _static_batch(session: ort.InferenceSession) -> int | None:
@@ -46,8 +48,16 @@ def _static_batch(session: ort.InferenceSession) -> int | None:
 class OrtNetwork:
     """The object encoder and the pose graph of one artefact folder."""
 
-    def __init__(self, encoder_path: Path, pose_path: Path, model_version: str, n_obs: int,
-                 n_model: int, feature_dim: int, session: SessionConfig = SessionConfig()):
+    def __init__(
+        self,
+        encoder_path: Path,
+        pose_path: Path,
+        model_version: str,
+        n_obs: int,
+        n_model: int,
+        feature_dim: int,
+        session: SessionConfig = SessionConfig(),
+    ):
         self.encoder = build_session(encoder_path, session)
         self.pose_session = build_session(pose_path, session)
         self.model_version = model_version
@@ -68,20 +78,27 @@ class OrtNetwork:
 
     def encode(self, points_model: np.ndarray, colors_model: np.ndarray) -> np.ndarray:
         """Returns (B, N_Y, C) model features of (B, N_Y, 3) normalised points and [0, 1] colours."""
-        feeds = {"points_model": np.ascontiguousarray(points_model, np.float32),
-                 "colors_model": np.ascontiguousarray(colors_model, np.float32)}
+        feeds = {
+            "points_model": np.ascontiguousarray(points_model, np.float32),
+            "colors_model": np.ascontiguousarray(colors_model, np.float32),
+        }
         return self.encoder.run(["model_features"], {k: feeds[k] for k in self.encoder_inputs})[0]
 
-    def pose(self, points_obs: np.ndarray, colors_obs: np.ndarray, model_features: np.ndarray,
-             points_model: np.ndarray) -> dict[str, np.ndarray]:
+    def pose(
+        self, points_obs: np.ndarray, colors_obs: np.ndarray, model_features: np.ndarray, points_model: np.ndarray
+    ) -> dict[str, np.ndarray]:
         """Returns R (B, 3, 3), t_norm (B, 3), conf_obs (B, N_X), pose_confidence (B,).
 
         Args:
             points_obs: (B, N_X, 3) preprocess_crop's points_norm; colors_obs (B, N_X, 3) in [0, 1].
             model_features: (B, N_Y, C) cached features; points_model (B, N_Y, 3) normalised.
         """
-        feeds = {"points_obs": points_obs, "colors_obs": colors_obs, "model_features": model_features,
-                 "points_model": points_model}
+        feeds = {
+            "points_obs": points_obs,
+            "colors_obs": colors_obs,
+            "model_features": model_features,
+            "points_model": points_model,
+        }
         feeds = {k: np.ascontiguousarray(feeds[k], np.float32) for k in self.pose_inputs}
         out = self.pose_session.run(list(POSE_OUTPUTS), feeds)
         return dict(zip(POSE_OUTPUTS, out))

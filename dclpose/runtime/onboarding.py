@@ -24,15 +24,15 @@ from pathlib import Path
 
 import numpy as np
 
+from dclpose.api.models import SymmetrySpec
 from dclpose.core.bop.models import MM_PER_M, ModelInfo, model_path, read_models_info, write_models_info
 from dclpose.core.feature_cache import FeatureCache, load_mesh_m, mesh_sha256
 from dclpose.core.mesh import bbox_extents, mesh_diameter, triangle_areas
-from dclpose.core.spatial import DiameterBudgetExceeded
 from dclpose.core.obj import parse_obj
 from dclpose.core.ply import Mesh, read_ply, write_ply
+from dclpose.core.spatial import DiameterBudgetExceeded
 from dclpose.runtime.catalog import CatalogEntry, ObjectCatalog
 from dclpose.runtime.errors import PoseError
-from dclpose.api.models import SymmetrySpec
 
 log = logging.getLogger(__name__)
 
@@ -41,8 +41,11 @@ DIAMETER_RANGE_M = (0.001, 10.0)
 #: CPU seconds the exact diameter may take (a 30k-vertex tessellated sphere: ~4 s; a 300k ring: ~1 s)
 DIAMETER_CPU_S = 20.0
 MAX_VERTICES = 500_000  # the exact diameter of a finely tessellated sphere grows ~n^1.8 (100k: ~36 s)
-UNSEEN_WARNING = {"code": "unseen_object", "message": "the network was not trained on this object: "
-                  "expect lower accuracy than on the objects it was trained on"}
+UNSEEN_WARNING = {
+    "code": "unseen_object",
+    "message": "the network was not trained on this object: "
+    "expect lower accuracy than on the objects it was trained on",
+}
 
 
 def parse_mesh(data: bytes, filename: str | None) -> Mesh:
@@ -73,10 +76,16 @@ def _symmetry_info(obj_id: int, diameter_m: float, lo_m, size_m, spec: SymmetryS
             raise PoseError("validation_error", "a discrete symmetry is 16 finite numbers (4x4 row-major)", field)
         T = T.reshape(4, 4)
         R = T[:3, :3]
-        if not (np.allclose(R @ R.T, np.eye(3), atol=1e-4) and np.isclose(np.linalg.det(R), 1.0, atol=1e-4)
-                and np.allclose(T[3], (0, 0, 0, 1))):
-            raise PoseError("validation_error", "a discrete symmetry must be a rigid transform "
-                               "(orthonormal R, det +1, last row 0 0 0 1)", field)
+        if not (
+            np.allclose(R @ R.T, np.eye(3), atol=1e-4)
+            and np.isclose(np.linalg.det(R), 1.0, atol=1e-4)
+            and np.allclose(T[3], (0, 0, 0, 1))
+        ):
+            raise PoseError(
+                "validation_error",
+                "a discrete symmetry must be a rigid transform (orthonormal R, det +1, last row 0 0 0 1)",
+                field,
+            )
         T = T.copy()
         T[:3, 3] *= to_m
         disc.append(T)
@@ -87,13 +96,20 @@ def _symmetry_info(obj_id: int, diameter_m: float, lo_m, size_m, spec: SymmetryS
             axis = np.asarray(c["axis"], np.float64).reshape(3)
             offset = np.asarray(c.get("offset", (0, 0, 0)), np.float64).reshape(3) * to_m
         except (KeyError, TypeError, ValueError):
-            raise PoseError("validation_error", "a continuous symmetry is {axis: [x, y, z], offset: [x, y, z]}",
-                               field) from None
+            raise PoseError(
+                "validation_error", "a continuous symmetry is {axis: [x, y, z], offset: [x, y, z]}", field
+            ) from None
         if not (np.isfinite(axis).all() and np.isfinite(offset).all() and np.linalg.norm(axis) > 0):
             raise PoseError("validation_error", "the axis must be finite and non-zero", field)
         cont.append((axis / np.linalg.norm(axis), offset))
-    return ModelInfo(obj_id=obj_id, diameter_m=diameter_m, min_m=np.asarray(lo_m), size_m=np.asarray(size_m),
-                     symmetries_discrete=np.asarray(disc).reshape(-1, 4, 4), symmetries_continuous=cont)
+    return ModelInfo(
+        obj_id=obj_id,
+        diameter_m=diameter_m,
+        min_m=np.asarray(lo_m),
+        size_m=np.asarray(size_m),
+        symmetries_discrete=np.asarray(disc).reshape(-1, 4, 4),
+        symmetries_continuous=cont,
+    )
 
 
 def check_mesh_m(mesh_m: Mesh, unit: str) -> tuple[float, list[dict]]:
@@ -108,22 +124,35 @@ def check_mesh_m(mesh_m: Mesh, unit: str) -> tuple[float, list[dict]]:
     try:
         d = mesh_diameter(v, DIAMETER_CPU_S)
     except DiameterBudgetExceeded:
-        raise PoseError("bad_mesh", f"the mesh's exact diameter needs more than {DIAMETER_CPU_S:g} CPU seconds "
-                           f"({len(v)} vertices, nearly all on its convex hull, e.g. a finely tessellated "
-                           "sphere): decimate it", "mesh") from None
+        raise PoseError(
+            "bad_mesh",
+            f"the mesh's exact diameter needs more than {DIAMETER_CPU_S:g} CPU seconds "
+            f"({len(v)} vertices, nearly all on its convex hull, e.g. a finely tessellated "
+            "sphere): decimate it",
+            "mesh",
+        ) from None
     lo, hi = DIAMETER_RANGE_M
     if not lo <= d <= hi:
-        hint = " (is mesh_unit 'm' for a mesh in millimetres?)" if d > hi else \
-            " (is mesh_unit 'mm' for a mesh in metres?)"
-        raise PoseError("bad_mesh", f"the mesh's diameter is {d:.6g} m with mesh_unit {unit!r}, outside "
-                           f"{lo * 1e3:g} mm - {hi:g} m{hint}", "mesh_unit")
+        hint = (
+            " (is mesh_unit 'm' for a mesh in millimetres?)" if d > hi else " (is mesh_unit 'mm' for a mesh in metres?)"
+        )
+        raise PoseError(
+            "bad_mesh",
+            f"the mesh's diameter is {d:.6g} m with mesh_unit {unit!r}, outside {lo * 1e3:g} mm - {hi:g} m{hint}",
+            "mesh_unit",
+        )
     warnings = [dict(UNSEEN_WARNING)]
     lo_m, size_m = bbox_extents(v)
     centre = lo_m + size_m / 2
     if np.linalg.norm(centre) > 0.1 * d:
-        warnings.append({"code": "mesh_off_centre", "message": f"the mesh's bounding-box centre is "
-                         f"{np.linalg.norm(centre) * 1e3:.1f} mm from its origin; the network expects models "
-                         "centred on the origin (BOP convention), so accuracy may suffer"})
+        warnings.append(
+            {
+                "code": "mesh_off_centre",
+                "message": f"the mesh's bounding-box centre is "
+                f"{np.linalg.norm(centre) * 1e3:.1f} mm from its origin; the network expects models "
+                "centred on the origin (BOP convention), so accuracy may suffer",
+            }
+        )
     return d, warnings
 
 
@@ -146,7 +175,7 @@ class OnboardStore:
 
     def load(self) -> list[CatalogEntry]:
         """Returns the onboarded objects, each verified (and rebuilt if stale) against its mesh."""
-        out = []
+        out: list[CatalogEntry] = []
         try:
             infos = self._infos()
         except ValueError as e:
@@ -161,13 +190,21 @@ class OnboardStore:
                 out.append(CatalogEntry(obj_id, "onboarded", "error", None, info.diameter_m, info, str(e)))
                 continue
             if tag != "ok":
-                log.warning("onboarded object %d: feature cache %s", obj_id, tag,
-                            extra={"obj_id": obj_id, "cache": tag})
+                log.warning(
+                    "onboarded object %d: feature cache %s", obj_id, tag, extra={"obj_id": obj_id, "cache": tag}
+                )
             out.append(CatalogEntry(obj_id, "onboarded", tag, feats, feats.diameter_m, info, mesh_path=mesh))
         return out
 
-    def onboard(self, catalog: ObjectCatalog, mesh_bytes: bytes, filename: str | None, mesh_unit: str,
-                obj_id: int | None, symmetries: SymmetrySpec) -> tuple[CatalogEntry, list[dict]]:
+    def onboard(
+        self,
+        catalog: ObjectCatalog,
+        mesh_bytes: bytes,
+        filename: str | None,
+        mesh_unit: str,
+        obj_id: int | None,
+        symmetries: SymmetrySpec,
+    ) -> tuple[CatalogEntry, list[dict]]:
         """Adds one object to the folder and the catalogue; returns (entry, warnings). Blocking."""
         mesh = parse_mesh(mesh_bytes, filename)
         to_m = UNIT_TO_M[mesh_unit]
@@ -177,8 +214,9 @@ class OnboardStore:
             if obj_id is None:
                 obj_id = max(catalog.next_id(), max(self._infos(), default=0) + 1)
             if obj_id in catalog:
-                raise PoseError("object_exists", f"object {obj_id} already exists; choose another object_id",
-                                   "object_id")
+                raise PoseError(
+                    "object_exists", f"object {obj_id} already exists; choose another object_id", "object_id"
+                )
             lo_m, size_m = bbox_extents(mesh_m.vertices)
             info = _symmetry_info(obj_id, diameter_m, lo_m, size_m, symmetries, to_m)
             try:
@@ -199,6 +237,11 @@ class OnboardStore:
             if self.on_entry is not None:
                 self.on_entry(entry)
             catalog.add(entry)
-        log.info("onboarded object %d (diameter %.1f mm, %d vertices)", obj_id, diameter_m * 1e3,
-                 len(mesh_m.vertices), extra={"obj_id": obj_id})
+        log.info(
+            "onboarded object %d (diameter %.1f mm, %d vertices)",
+            obj_id,
+            diameter_m * 1e3,
+            len(mesh_m.vertices),
+            extra={"obj_id": obj_id},
+        )
         return entry, warnings

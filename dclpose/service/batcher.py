@@ -79,9 +79,15 @@ class MicroBatcher:
         on_batch: called (batch_size, inference_s, queue_waits_s) after each batch (metrics).
     """
 
-    def __init__(self, run_batch: Callable[[list], Sequence], max_batch: int = 1, max_delay_s: float = 0.0,
-                 queue_limit: int = 64, on_batch: Callable[[int, float, list[float]], None] | None = None,
-                 name: str = "pose-batcher"):
+    def __init__(
+        self,
+        run_batch: Callable[[list], Sequence],
+        max_batch: int = 1,
+        max_delay_s: float = 0.0,
+        queue_limit: int = 64,
+        on_batch: Callable[[int, float, list[float]], None] | None = None,
+        name: str = "pose-batcher",
+    ):
         if max_batch < 1 or queue_limit < 1 or max_delay_s < 0:
             raise ValueError("need max_batch >= 1, queue_limit >= 1, max_delay_s >= 0")
         self.run_batch, self.max_batch, self.max_delay_s = run_batch, max_batch, max_delay_s
@@ -149,7 +155,7 @@ class MicroBatcher:
                     if remaining <= 0:
                         break
                     self._cond.wait(remaining)
-                batch = []
+                batch: list[_Job] = []
                 while self._pending and len(batch) < self.max_batch:
                     job = self._pending.popleft()
                     if not job.future.cancelled():

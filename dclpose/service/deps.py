@@ -53,6 +53,10 @@ def require_api_key(request: Request, settings: SettingsDep) -> None:
         return
     key = _presented_key(request)
     if key is None or not any(hmac.compare_digest(key.encode(), k.encode()) for k in settings.api_keys):
-        raise ProblemError("unauthorized", "send a valid key as 'Authorization: Bearer <key>' or 'X-API-Key'"
-                           if key is None else "the API key is not valid",
-                           headers={"WWW-Authenticate": 'Bearer realm="pose"'})
+        raise ProblemError(
+            "unauthorized",
+            "send a valid key as 'Authorization: Bearer <key>' or 'X-API-Key'"
+            if key is None
+            else "the API key is not valid",
+            headers={"WWW-Authenticate": 'Bearer realm="pose"'},
+        )

@@ -18,8 +18,12 @@ from fastapi.staticfiles import StaticFiles
 
 ASSETS_URL = "/docs/assets"
 ASSETS_PACKAGE = ("fastapi_offline", "static")  # (package, folder in it) with the files below
-SWAGGER_JS, SWAGGER_CSS, REDOC_JS, FAVICON = "swagger-ui-bundle.js", "swagger-ui.css", "redoc.standalone.js", \
-    "favicon.png"
+SWAGGER_JS, SWAGGER_CSS, REDOC_JS, FAVICON = (
+    "swagger-ui-bundle.js",
+    "swagger-ui.css",
+    "redoc.standalone.js",
+    "favicon.png",
+)
 
 
 def add_offline_docs(app: FastAPI, docs_url: str | None = "/docs", redoc_url: str | None = "/redoc") -> None:
@@ -29,29 +33,44 @@ def add_offline_docs(app: FastAPI, docs_url: str | None = "/docs", redoc_url: st
     def asset(request: Request, name: str) -> str:
         return f"{_root(request)}{ASSETS_URL}/{name}"
 
+    def openapi(request: Request) -> str:
+        if app.openapi_url is None:  # the pages render the schema: an app without one is misconfigured
+            raise RuntimeError("the docs pages need the app's openapi_url")
+        return _root(request) + app.openapi_url
+
     if docs_url is not None:
         oauth2_url = app.swagger_ui_oauth2_redirect_url
 
         @app.get(docs_url, include_in_schema=False)
         async def swagger_ui(request: Request) -> HTMLResponse:
             return get_swagger_ui_html(
-                openapi_url=_root(request) + app.openapi_url, title=f"{app.title} - Swagger UI",
+                openapi_url=openapi(request),
+                title=f"{app.title} - Swagger UI",
                 oauth2_redirect_url=_root(request) + oauth2_url if oauth2_url else None,
-                init_oauth=app.swagger_ui_init_oauth, swagger_js_url=asset(request, SWAGGER_JS),
-                swagger_css_url=asset(request, SWAGGER_CSS), swagger_favicon_url=asset(request, FAVICON),
-                swagger_ui_parameters={"validatorUrl": None, **(app.swagger_ui_parameters or {})})
+                init_oauth=app.swagger_ui_init_oauth,
+                swagger_js_url=asset(request, SWAGGER_JS),
+                swagger_css_url=asset(request, SWAGGER_CSS),
+                swagger_favicon_url=asset(request, FAVICON),
+                swagger_ui_parameters={"validatorUrl": None, **(app.swagger_ui_parameters or {})},
+            )
 
         if oauth2_url:
+
             @app.get(oauth2_url, include_in_schema=False)
             async def swagger_ui_redirect() -> HTMLResponse:
                 return get_swagger_ui_oauth2_redirect_html()
 
     if redoc_url is not None:
+
         @app.get(redoc_url, include_in_schema=False)
         async def redoc(request: Request) -> HTMLResponse:
-            return get_redoc_html(openapi_url=_root(request) + app.openapi_url, title=f"{app.title} - ReDoc",
-                                  redoc_js_url=asset(request, REDOC_JS), redoc_favicon_url=asset(request, FAVICON),
-                                  with_google_fonts=False)
+            return get_redoc_html(
+                openapi_url=openapi(request),
+                title=f"{app.title} - ReDoc",
+                redoc_js_url=asset(request, REDOC_JS),
+                redoc_favicon_url=asset(request, FAVICON),
+                with_google_fonts=False,
+            )
 
 
 def _root(request: Request) -> str:

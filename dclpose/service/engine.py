@@ -77,23 +77,41 @@ class EngineConfig:
     pose_variant: str = _R.pose_variant
 
     def runtime_config(self) -> RuntimeConfig:
-        return RuntimeConfig(session=self.session, pose_variant=self.pose_variant,
-                             max_image_pixels=self.max_image_pixels, max_decoded_bytes=self.max_decoded_bytes,
-                             max_targets=self.max_targets, limits=self.limits, icp=self.icp)
+        return RuntimeConfig(
+            session=self.session,
+            pose_variant=self.pose_variant,
+            max_image_pixels=self.max_image_pixels,
+            max_decoded_bytes=self.max_decoded_bytes,
+            max_targets=self.max_targets,
+            limits=self.limits,
+            icp=self.icp,
+        )
 
 
 class Engine:
     """Everything a request needs once the model is loaded."""
 
-    def __init__(self, network: PoseNetwork, catalog: ObjectCatalog, config: EngineConfig,
-                 metrics: Metrics | None = None, onboarding=None, info: dict | None = None):
+    def __init__(
+        self,
+        network: PoseNetwork,
+        catalog: ObjectCatalog,
+        config: EngineConfig,
+        metrics: Metrics | None = None,
+        onboarding=None,
+        info: dict | None = None,
+    ):
         self.runtime = PoseRuntime(network, catalog, config.runtime_config())
         self.config = config
         self.metrics = metrics or Metrics()
         self.onboarding = onboarding  # service.onboarding.OnboardStore or None
         self.info = info or {}
-        self.batcher = MicroBatcher(self._run_batch, config.max_batch, config.max_queue_delay_ms / 1e3,
-                                    config.queue_limit, on_batch=self._observe_batch)
+        self.batcher = MicroBatcher(
+            self._run_batch,
+            config.max_batch,
+            config.max_queue_delay_ms / 1e3,
+            config.queue_limit,
+            on_batch=self._observe_batch,
+        )
         if onboarding is not None:
             onboarding.on_entry = self.runtime.prepare_entry  # onboarded objects get their ICP model at once
         self.icp_build_s = self.runtime.warm_icp()
@@ -158,10 +176,12 @@ class Engine:
                     await asyncio.wait_for(cond.wait_for(fits), c.memory_wait_s)
                 except asyncio.TimeoutError:
                     raise ProblemError(
-                        "memory_busy", f"this request needs {nbytes / 2**20:.0f} MiB and "
+                        "memory_busy",
+                        f"this request needs {nbytes / 2**20:.0f} MiB and "
                         f"{self.memory_in_use / 2**20:.0f} of {c.memory_pool_bytes / 2**20:.0f} MiB are held by "
                         f"requests in progress (POSE_MEMORY_POOL_MB); retry shortly",
-                        headers={"Retry-After": "1"}) from None
+                        headers={"Retry-After": "1"},
+                    ) from None
             self.memory_in_use += nbytes
         try:
             yield
@@ -178,9 +198,12 @@ class Engine:
         check and the increment); ProblemError onboarding_busy (503, Retry-After) when all are taken."""
         limit = self.config.max_concurrent_onboarding
         if self.onboarding_in_progress >= limit:
-            raise ProblemError("onboarding_busy", f"{self.onboarding_in_progress} onboarding(s) in progress "
-                               f"(POSE_MAX_CONCURRENT_ONBOARDING={limit}); retry shortly",
-                               headers={"Retry-After": "5"})
+            raise ProblemError(
+                "onboarding_busy",
+                f"{self.onboarding_in_progress} onboarding(s) in progress "
+                f"(POSE_MAX_CONCURRENT_ONBOARDING={limit}); retry shortly",
+                headers={"Retry-After": "5"},
+            )
         self.onboarding_in_progress += 1
         try:
             yield
@@ -200,9 +223,11 @@ class Engine:
         try:
             outcomes = await self.batcher.submit(jobs)
         except QueueFull as err:
-            raise ProblemError("queue_full", f"{err.waiting} targets are waiting (limit "
-                               f"{self.config.queue_limit}); retry in {err.retry_after_s} s",
-                               headers={"Retry-After": str(err.retry_after_s)}) from None
+            raise ProblemError(
+                "queue_full",
+                f"{err.waiting} targets are waiting (limit {self.config.queue_limit}); retry in {err.retry_after_s} s",
+                headers={"Retry-After": str(err.retry_after_s)},
+            ) from None
         except BatcherStopped as err:
             raise ProblemError("not_ready", str(err), headers={"Retry-After": "5"}) from None
         finally:
@@ -216,8 +241,14 @@ class Engine:
                 if isinstance(r, TargetFailure):
                     t, e = spec.targets[i], r.error
                     self.metrics.targets.inc(outcome=e.kind)
-                    results.append({"object_id": t.object_id, "mask": t.mask, "t_unit": spec.options.t_unit,
-                                    "error": problem_body(e.kind, e.detail, instance, request_id, e.field)})
+                    results.append(
+                        {
+                            "object_id": t.object_id,
+                            "mask": t.mask,
+                            "t_unit": spec.options.t_unit,
+                            "error": problem_body(e.kind, e.detail, instance, request_id, e.field),
+                        }
+                    )
                 else:
                     self.metrics.targets.inc(outcome="ok")
                     results.append(r)

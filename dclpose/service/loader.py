@@ -24,11 +24,20 @@ def engine_config(settings: Settings) -> EngineConfig:
     service's scheduling knobs."""
     rc = settings.runtime_config()
     return EngineConfig(
-        max_batch=settings.max_batch, max_queue_delay_ms=settings.max_queue_delay_ms,
-        queue_limit=settings.queue_limit, memory_pool_bytes=int(settings.memory_pool_mb * 2**20),
-        memory_wait_s=settings.memory_wait_s, max_concurrent_onboarding=settings.max_concurrent_onboarding,
-        max_image_pixels=rc.max_image_pixels, max_targets=rc.max_targets, max_decoded_bytes=rc.max_decoded_bytes,
-        limits=rc.limits, icp=rc.icp, session=rc.session, pose_variant=rc.pose_variant)
+        max_batch=settings.max_batch,
+        max_queue_delay_ms=settings.max_queue_delay_ms,
+        queue_limit=settings.queue_limit,
+        memory_pool_bytes=int(settings.memory_pool_mb * 2**20),
+        memory_wait_s=settings.memory_wait_s,
+        max_concurrent_onboarding=settings.max_concurrent_onboarding,
+        max_image_pixels=rc.max_image_pixels,
+        max_targets=rc.max_targets,
+        max_decoded_bytes=rc.max_decoded_bytes,
+        limits=rc.limits,
+        icp=rc.icp,
+        session=rc.session,
+        pose_variant=rc.pose_variant,
+    )
 
 
 def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
@@ -37,17 +46,32 @@ def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
     if settings.model_dir is None:
         raise ArtifactError("no model folder: set POSE_MODEL_DIR or pass --model-dir")
     config = engine_config(settings)
-    opened = open_model(settings.model_dir, config.runtime_config(), settings.models_path, settings.cache_dir,
-                        settings.onboard_path)
+    opened = open_model(
+        settings.model_dir, config.runtime_config(), settings.models_path, settings.cache_dir, settings.onboard_path
+    )
     network = opened.network
     warm_s = network.warm_up((1, settings.max_batch))
     threads = config.session.intra_op_threads
-    engine = Engine(network, opened.catalog, config, metrics, opened.onboarding,
-                    info={"pose_variant": settings.pose_variant, "threads": threads, "icp": settings.icp})
+    engine = Engine(
+        network,
+        opened.catalog,
+        config,
+        metrics,
+        opened.onboarding,
+        info={"pose_variant": settings.pose_variant, "threads": threads, "icp": settings.icp},
+    )
     entries = opened.catalog.entries()
     n_ok = sum(e.available for e in entries)
-    log.info("loaded %s: %d/%d objects usable, %d threads, warm-up %.0f ms, ICP %s (models built in %.0f ms), "
-             "%.1f s in all", network.model_version, n_ok, len(entries), threads, warm_s * 1e3, settings.icp,
-             engine.icp_build_s * 1e3, time.perf_counter() - t0,
-             extra={"model_version": network.model_version, "objects": n_ok, "threads": threads})
+    log.info(
+        "loaded %s: %d/%d objects usable, %d threads, warm-up %.0f ms, ICP %s (models built in %.0f ms), %.1f s in all",
+        network.model_version,
+        n_ok,
+        len(entries),
+        threads,
+        warm_s * 1e3,
+        settings.icp,
+        engine.icp_build_s * 1e3,
+        time.perf_counter() - t0,
+        extra={"model_version": network.model_version, "objects": n_ok, "threads": threads},
+    )
     return engine

@@ -16,8 +16,9 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.routing import Match
+from starlette.routing import Match, Route
 
+from dclpose.api.models import FrameSpec, JsonPoseRequest, Problem, SymmetrySpec
 from dclpose.service.deps import require_api_key
 from dclpose.service.docs_ui import add_offline_docs
 from dclpose.service.loader import load_engine
@@ -25,17 +26,30 @@ from dclpose.service.metrics import Metrics
 from dclpose.service.middleware import ServiceMiddleware
 from dclpose.service.problems import MEDIA_TYPE, PoseError, field_path, problem_body
 from dclpose.service.routes import health, metrics, objects, pose
-from dclpose.api.models import FrameSpec, JsonPoseRequest, Problem, SymmetrySpec
 from dclpose.service.settings import Settings, get_settings
 
 log = logging.getLogger("service")
 
-HTTP_KINDS = {400: "bad_request", 401: "unauthorized", 404: "not_found", 405: "method_not_allowed",
-              408: "request_timeout", 413: "payload_too_large", 415: "unsupported_media_type", 422: "validation_error"}
+HTTP_KINDS = {
+    400: "bad_request",
+    401: "unauthorized",
+    404: "not_found",
+    405: "method_not_allowed",
+    408: "request_timeout",
+    413: "payload_too_large",
+    415: "unsupported_media_type",
+    422: "validation_error",
+}
 
 
-def _problem_response(request: Request, kind: str, detail: str, field: str | None = None,
-                      headers: dict | None = None, status: int | None = None) -> JSONResponse:
+def _problem_response(
+    request: Request,
+    kind: str,
+    detail: str,
+    field: str | None = None,
+    headers: dict | None = None,
+    status: int | None = None,
+) -> JSONResponse:
     request.app.state.metrics.errors.inc(type=kind)
     rid = getattr(request.state, "request_id", None)
     body = problem_body(kind, detail, request.url.path, rid, field, status)
@@ -75,7 +89,7 @@ def _allowed_methods(request: Request) -> list[str]:
     return sorted(methods | {"OPTIONS"}) if methods else []
 
 
-async def _on_http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+async def _on_http(request: Request, exc: StarletteHTTPException) -> Response:
     headers = dict(getattr(exc, "headers", None) or {})
     if exc.status_code == 405:
         allowed = _allowed_methods(request)
@@ -121,21 +135,27 @@ async def lifespan(app: FastAPI):
 
 
 SECURITY_SCHEMES = {
-    "bearerAuth": {"type": "http", "scheme": "bearer",
-                   "description": "one of POSE_API_KEYS as `Authorization: Bearer <key>`"},
-    "apiKeyHeader": {"type": "apiKey", "in": "header", "name": "X-API-Key",
-                     "description": "one of POSE_API_KEYS as `X-API-Key: <key>`"},
+    "bearerAuth": {
+        "type": "http",
+        "scheme": "bearer",
+        "description": "one of POSE_API_KEYS as `Authorization: Bearer <key>`",
+    },
+    "apiKeyHeader": {
+        "type": "apiKey",
+        "in": "header",
+        "name": "X-API-Key",
+        "description": "one of POSE_API_KEYS as `X-API-Key: <key>`",
+    },
 }
 # either scheme; {} = none, for instances without POSE_API_KEYS (the default: open)
-API_KEY_SECURITY = [{"bearerAuth": []}, {"apiKeyHeader": []}, {}]
+API_KEY_SECURITY: list[dict[str, list[str]]] = [{"bearerAuth": []}, {"apiKeyHeader": []}, {}]
 
 
 def _openapi(app: FastAPI):
     def build() -> dict:
         if app.openapi_schema:
             return app.openapi_schema
-        schema = get_openapi(title=app.title, version=app.version, description=app.description,
-                             routes=app.routes)
+        schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
         comps = schema.setdefault("components", {}).setdefault("schemas", {})
         for model in (FrameSpec, JsonPoseRequest, SymmetrySpec, Problem):
             s = model.model_json_schema(ref_template="#/components/schemas/{model}")
@@ -153,12 +173,15 @@ def _openapi(app: FastAPI):
             if not any(d.dependency is require_api_key for d in router.dependencies):
                 continue
             for route in router.routes:
-                for method in getattr(route, "methods", set()) - {"HEAD"}:
+                if not isinstance(route, Route):  # (APIRoute is one) mounts and websockets have no methods
+                    continue
+                for method in (route.methods or set()) - {"HEAD"}:
                     op = schema["paths"].get(route.path_format, {}).get(method.lower())
                     if op is not None:
                         op["security"] = API_KEY_SECURITY
         app.openapi_schema = schema
         return schema
+
     return build
 
 
@@ -166,23 +189,32 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """Returns the service app; the model loads when the app's lifespan starts."""
     settings = settings or get_settings()
     app = FastAPI(
-        title="DCL-Net 6D pose service", version="1.0.0", lifespan=lifespan,
-        docs_url=None, redoc_url=None,  # add_offline_docs: /docs and /redoc without a CDN
+        title="DCL-Net 6D pose service",
+        version="1.0.0",
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,  # add_offline_docs: /docs and /redoc without a CDN
         description="6D object pose from RGB-D with DCL-Net on onnxruntime. Poses map object -> camera "
-                    "(X_cam = R X_obj + t); every unit is named in the request and echoed in the answer. "
-                    "Errors are RFC 9457 application/problem+json with a stable `code`.",
+        "(X_cam = R X_obj + t); every unit is named in the request and echoed in the answer. "
+        "Errors are RFC 9457 application/problem+json with a stable `code`.",
     )
     app.state.settings = settings
     app.state.metrics = Metrics()
     app.state.engine = None
     app.state.load_error = None
-    app.add_exception_handler(PoseError, _on_problem)
-    app.add_exception_handler(RequestValidationError, _on_validation)
-    app.add_exception_handler(StarletteHTTPException, _on_http)
-    app.add_middleware(ServiceMiddleware, metrics=app.state.metrics, max_body_bytes=settings.max_upload_bytes,
-                       request_timeout_s=settings.request_timeout_s)
+    # FastAPI.exception_handler(cls)(handler) is add_exception_handler: Starlette types its handler
+    # as taking any Exception, so a handler of one exception class only type-checks this way.
+    app.exception_handler(PoseError)(_on_problem)
+    app.exception_handler(RequestValidationError)(_on_validation)
+    app.exception_handler(StarletteHTTPException)(_on_http)
+    app.add_middleware(
+        ServiceMiddleware,
+        metrics=app.state.metrics,
+        max_body_bytes=settings.max_upload_bytes,
+        request_timeout_s=settings.request_timeout_s,
+    )
     for router in ROUTERS:  # pose and objects (/v1/...) are behind the API key
         app.include_router(router)
     add_offline_docs(app)  # like FastAPI's /docs and /redoc (no API key), assets served here
-    app.openapi = _openapi(app)
+    app.openapi = _openapi(app)  # type: ignore[method-assign]  # FastAPI's documented override of the schema
     return app

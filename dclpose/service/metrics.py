@@ -22,7 +22,7 @@ from prometheus_client import CollectorRegistry, generate_latest
 try:  # the type of what generate_latest writes (prometheus_client's own ASGI/WSGI apps send it with it)
     from prometheus_client.exposition import CONTENT_TYPE_PLAIN_0_0_4 as CONTENT_TYPE
 except ImportError:  # older releases: CONTENT_TYPE_LATEST was that same text format 0.0.4
-    from prometheus_client import CONTENT_TYPE_LATEST as CONTENT_TYPE
+    from prometheus_client import CONTENT_TYPE_LATEST as CONTENT_TYPE  # noqa: F401 (re-exported: routes/metrics.py)
 
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
@@ -36,8 +36,15 @@ class _Family:
 
     _kind: type = prometheus_client.metrics.MetricWrapperBase
 
-    def __init__(self, name: str, help_text: str, labelnames: Sequence[str] = (), *,
-                 registry: CollectorRegistry | None = None, **options) -> None:
+    def __init__(
+        self,
+        name: str,
+        help_text: str,
+        labelnames: Sequence[str] = (),
+        *,
+        registry: CollectorRegistry | None = None,
+        **options,
+    ) -> None:
         self.name, self.help, self.labelnames = name, help_text, tuple(labelnames)
         self.registry = CollectorRegistry() if registry is None else registry
         self._metric = self._kind(name, help_text, labelnames=self.labelnames, registry=self.registry, **options)
@@ -88,8 +95,15 @@ class Gauge(_Family):
 class Histogram(_Family):
     _kind = prometheus_client.Histogram
 
-    def __init__(self, name: str, help_text: str, buckets: Sequence[float], labelnames: Sequence[str] = (), *,
-                 registry: CollectorRegistry | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        help_text: str,
+        buckets: Sequence[float],
+        labelnames: Sequence[str] = (),
+        *,
+        registry: CollectorRegistry | None = None,
+    ) -> None:
         super().__init__(name, help_text, labelnames, registry=registry, buckets=tuple(buckets))
         self.buckets = tuple(sorted(float(b) for b in buckets))
 
@@ -105,16 +119,23 @@ class Metrics:
 
     def __init__(self) -> None:
         self.registry = r = CollectorRegistry()
-        self.requests = Counter("pose_http_requests_total", "HTTP requests by route, method and status",
-                                ("route", "method", "status"), registry=r)
-        self.latency = Histogram("pose_http_request_duration_seconds", "HTTP request latency",
-                                 LATENCY_BUCKETS_S, ("route",), registry=r)
+        self.requests = Counter(
+            "pose_http_requests_total",
+            "HTTP requests by route, method and status",
+            ("route", "method", "status"),
+            registry=r,
+        )
+        self.latency = Histogram(
+            "pose_http_request_duration_seconds", "HTTP request latency", LATENCY_BUCKETS_S, ("route",), registry=r
+        )
         self.errors = Counter("pose_errors_total", "Problem responses by type", ("type",), registry=r)
         self.batch_size = Histogram("pose_batch_size", "Targets per onnxruntime call", BATCH_BUCKETS, registry=r)
-        self.queue_wait = Histogram("pose_queue_wait_seconds", "Time a target waited for its batch",
-                                    LATENCY_BUCKETS_S, registry=r)
-        self.inference = Histogram("pose_inference_seconds", "onnxruntime time per batch", LATENCY_BUCKETS_S,
-                                   registry=r)
+        self.queue_wait = Histogram(
+            "pose_queue_wait_seconds", "Time a target waited for its batch", LATENCY_BUCKETS_S, registry=r
+        )
+        self.inference = Histogram(
+            "pose_inference_seconds", "onnxruntime time per batch", LATENCY_BUCKETS_S, registry=r
+        )
         self.queue_depth = Gauge("pose_queue_depth", "Targets waiting for inference", registry=r)
         self.targets = Counter("pose_targets_total", "Pose targets answered by outcome", ("outcome",), registry=r)
         self.ready = Gauge("pose_ready", "1 when the model is loaded and warmed", registry=r)

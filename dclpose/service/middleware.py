@@ -35,8 +35,11 @@ class PayloadTooLarge(ProblemError):
 
 class RequestTimeout(ProblemError):
     def __init__(self, timeout_s: float, received: int):
-        super().__init__("request_timeout", f"the request body did not arrive within {timeout_s:g} s "
-                         f"({received} bytes received)", headers={"Connection": "close"})
+        super().__init__(
+            "request_timeout",
+            f"the request body did not arrive within {timeout_s:g} s ({received} bytes received)",
+            headers={"Connection": "close"},
+        )
 
 
 def _header(scope, name: bytes) -> str | None:
@@ -96,10 +99,18 @@ class ServiceMiddleware:
 
         try:
             length = _header(scope, b"content-length")
-            if scope["method"] in BODY_LIMITED_METHODS and length is not None and length.isdigit() \
-                    and int(length) > limit:
-                await self._problem(send_wrapper, scope, rid, PayloadTooLarge(
-                    limit, f"Content-Length {length} is over the limit of {limit} bytes"))
+            if (
+                scope["method"] in BODY_LIMITED_METHODS
+                and length is not None
+                and length.isdigit()
+                and int(length) > limit
+            ):
+                await self._problem(
+                    send_wrapper,
+                    scope,
+                    rid,
+                    PayloadTooLarge(limit, f"Content-Length {length} is over the limit of {limit} bytes"),
+                )
             else:
                 await self.app(scope, receive_wrapper, send_wrapper)
         except Exception as exc:  # noqa: BLE001 - the last resort: no input may escape as a bare 500
@@ -116,9 +127,20 @@ class ServiceMiddleware:
             route_path = getattr(route, "path", None) or "unmatched"
             self.metrics.requests.inc(route=route_path, method=scope["method"], status=str(status["code"]))
             self.metrics.latency.observe(dt, route=route_path)
-            log.info("%s %s %d %.1f ms", scope["method"], scope["path"], status["code"], dt * 1e3,
-                     extra={"method": scope["method"], "path": scope["path"], "status": status["code"],
-                            "duration_ms": round(dt * 1e3, 2), "request_id": rid})
+            log.info(
+                "%s %s %d %.1f ms",
+                scope["method"],
+                scope["path"],
+                status["code"],
+                dt * 1e3,
+                extra={
+                    "method": scope["method"],
+                    "path": scope["path"],
+                    "status": status["code"],
+                    "duration_ms": round(dt * 1e3, 2),
+                    "request_id": rid,
+                },
+            )
             request_id_var.reset(token)
 
     async def _problem(self, send, scope, rid: str, err: PoseError) -> None:

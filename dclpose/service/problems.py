@@ -29,12 +29,25 @@ class ProblemKind:
 
 #: HTTP status of every runtime error code (dclpose.runtime.errors.CODES, titles from there)
 RUNTIME_STATUS: dict[str, int] = {
-    "validation_error": 422, "missing_units": 422, "missing_part": 422,
-    "corrupt_image": 422, "bad_depth_dtype": 422, "bad_dtype": 422, "image_too_large": 422,
-    "shape_mismatch": 422, "empty_crop": 422,
-    "bad_intrinsics": 422, "bad_depth_scale": 422, "invalid_depth": 422, "empty_mask": 422,
-    "too_few_points": 422, "bad_argument": 422,
-    "unknown_object": 404, "object_exists": 409, "object_unavailable": 503, "bad_mesh": 422,
+    "validation_error": 422,
+    "missing_units": 422,
+    "missing_part": 422,
+    "corrupt_image": 422,
+    "bad_depth_dtype": 422,
+    "bad_dtype": 422,
+    "image_too_large": 422,
+    "shape_mismatch": 422,
+    "empty_crop": 422,
+    "bad_intrinsics": 422,
+    "bad_depth_scale": 422,
+    "invalid_depth": 422,
+    "empty_mask": 422,
+    "too_few_points": 422,
+    "bad_argument": 422,
+    "unknown_object": 404,
+    "object_exists": 409,
+    "object_unavailable": 503,
+    "bad_mesh": 422,
     "onboarding_unavailable": 503,
     "internal_error": 500,
 }
@@ -77,12 +90,20 @@ def status_of(err: PoseError) -> int:
     return PROBLEMS[err.kind].status
 
 
-def problem_body(kind: str, detail: str, instance: str, request_id: str | None,
-                 field: str | None = None, status: int | None = None) -> dict:
+def problem_body(
+    kind: str, detail: str, instance: str, request_id: str | None, field: str | None = None, status: int | None = None
+) -> dict:
     """Returns the problem+json document of one failure."""
     p = PROBLEMS[kind]
-    body = {"type": TYPE_PREFIX + kind, "code": kind, "title": p.title, "status": status or p.status,
-            "detail": detail, "instance": instance, "request_id": request_id}
+    body = {
+        "type": TYPE_PREFIX + kind,
+        "code": kind,
+        "title": p.title,
+        "status": status or p.status,
+        "detail": detail,
+        "instance": instance,
+        "request_id": request_id,
+    }
     if field is not None:
         body["field"] = field
     return body

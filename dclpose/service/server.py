@@ -13,6 +13,7 @@ above that many connections + requests in progress.
 from __future__ import annotations
 
 import asyncio
+from typing import Any
 
 import h11
 import uvicorn
@@ -26,7 +27,7 @@ class TimedH11Protocol(H11Protocol):
 
     header_timeout_s: float = 10.0
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self._header_timer: asyncio.TimerHandle | None = None
 
@@ -43,15 +44,16 @@ class TimedH11Protocol(H11Protocol):
         self._header_timer = None
         if self.transport.is_closing() or self.conn.their_state is not h11.IDLE:
             return  # the headers arrived (the body is the middleware's to time)
-        self.logger.info("closing a connection whose request headers did not arrive within %.1f s",
-                         self.header_timeout_s)
+        self.logger.info(
+            "closing a connection whose request headers did not arrive within %.1f s", self.header_timeout_s
+        )
         try:
             self.conn.send(h11.ConnectionClosed())
         except h11.LocalProtocolError:
             pass
         self.transport.close()
 
-    def connection_made(self, transport) -> None:  # type: ignore[override]
+    def connection_made(self, transport) -> None:
         super().connection_made(transport)
         self._arm_header_timer()
 
@@ -77,8 +79,15 @@ def timed_protocol(header_timeout_s: float) -> type[TimedH11Protocol]:
 
 def uvicorn_config(app, settings: Settings, host: str = "127.0.0.1", port: int = 8080, **extra) -> uvicorn.Config:
     """Returns the uvicorn Config of the service with the slow-client bounds of ``settings``."""
-    kw = dict(host=host, port=port, log_config=None, access_log=False, timeout_graceful_shutdown=10,
-              http=timed_protocol(settings.header_timeout_s), timeout_keep_alive=settings.keep_alive_s,
-              limit_concurrency=settings.limit_concurrency or None)
+    kw: dict[str, Any] = dict(
+        host=host,
+        port=port,
+        log_config=None,
+        access_log=False,
+        timeout_graceful_shutdown=10,
+        http=timed_protocol(settings.header_timeout_s),
+        timeout_keep_alive=settings.keep_alive_s,
+        limit_concurrency=settings.limit_concurrency or None,
+    )
     kw.update(extra)
     return uvicorn.Config(app, **kw)

@@ -33,31 +33,59 @@ class Settings(RuntimeSettings):
     port: int = Field(8080, ge=0, le=65535, description="TCP port to listen on")
 
     onboard_dir: Path | None = Field(
-        None, description="where onboarded objects (mesh + features) are kept; default <model_dir>/onboarded")
+        None, description="where onboarded objects (mesh + features) are kept; default <model_dir>/onboarded"
+    )
     max_batch: int = Field(_E.max_batch, ge=1, le=256, description="targets per onnxruntime call")
-    max_queue_delay_ms: float = Field(_E.max_queue_delay_ms, ge=0, le=1000, description="longest wait for a batch to fill")
+    max_queue_delay_ms: float = Field(
+        _E.max_queue_delay_ms, ge=0, le=1000, description="longest wait for a batch to fill"
+    )
     queue_limit: int = Field(_E.queue_limit, ge=1, description="targets waiting beyond this answer 503 queue_full")
     max_upload_bytes: int = Field(32 * 1024 * 1024, ge=1024, description="request body limit (413 above)")
-    memory_pool_mb: float = Field(_E.memory_pool_bytes / 2**20, gt=0, le=65536, description="all pose requests in flight together: "
-                                  "each reserves its decoded bytes + its largest possible preprocessing working set "
-                                  "before decoding; a request that does not fit waits (memory_wait_s), then 503 memory_busy")
+    memory_pool_mb: float = Field(
+        _E.memory_pool_bytes / 2**20,
+        gt=0,
+        le=65536,
+        description="all pose requests in flight together: "
+        "each reserves its decoded bytes + its largest possible preprocessing working set "
+        "before decoding; a request that does not fit waits (memory_wait_s), then 503 memory_busy",
+    )
     memory_wait_s: float = Field(_E.memory_wait_s, ge=0, le=3600, description="longest wait for room in memory_pool_mb")
-    max_concurrent_onboarding: int = Field(_E.max_concurrent_onboarding, ge=1, le=64, description="onboardings (mesh check, sampling, "
-                                           "encoding) at once; more answer 503 onboarding_busy with Retry-After")
+    max_concurrent_onboarding: int = Field(
+        _E.max_concurrent_onboarding,
+        ge=1,
+        le=64,
+        description="onboardings (mesh check, sampling, "
+        "encoding) at once; more answer 503 onboarding_busy with Retry-After",
+    )
     api_keys: Annotated[list[str], NoDecode] = Field(
-        default_factory=list, description="accepted keys (Authorization: Bearer or X-API-Key); empty = open")
+        default_factory=list, description="accepted keys (Authorization: Bearer or X-API-Key); empty = open"
+    )
     # slow or stuck clients (service.server, service.middleware)
-    header_timeout_s: float = Field(10.0, gt=0, le=3600, description="a connection whose request line and headers "
-                                    "have not all arrived this long after it opened (or after its last answer) is closed")
-    request_timeout_s: float = Field(60.0, gt=0, le=3600, description="the whole request body must arrive within "
-                                     "this time of the headers; else 408 request_timeout and the connection is closed")
+    header_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        le=3600,
+        description="a connection whose request line and headers "
+        "have not all arrived this long after it opened (or after its last answer) is closed",
+    )
+    request_timeout_s: float = Field(
+        60.0,
+        gt=0,
+        le=3600,
+        description="the whole request body must arrive within "
+        "this time of the headers; else 408 request_timeout and the connection is closed",
+    )
     keep_alive_s: float = Field(5.0, gt=0, le=3600, description="an idle keep-alive connection is closed after this")
-    limit_concurrency: int = Field(256, ge=0, description="open connections + requests in progress above which "
-                                   "uvicorn answers 503 at once; 0 = unlimited")
+    limit_concurrency: int = Field(
+        256,
+        ge=0,
+        description="open connections + requests in progress above which uvicorn answers 503 at once; 0 = unlimited",
+    )
     log_format: Literal["json", "text"] = "json"
     log_level: str = "INFO"
     load_in_background: bool = Field(
-        True, description="answer /livez while loading; /readyz is 503 until loaded and warmed")
+        True, description="answer /livez while loading; /readyz is 503 until loaded and warmed"
+    )
 
     @field_validator("api_keys", mode="before")
     @classmethod

@@ -79,9 +79,17 @@ def _render_one(job: tuple[str, int, int]) -> tuple[int, float]:
     return n, time.perf_counter() - t0
 
 
-def generate(out: Path, split: str, n_scenes: int, cfg: SceneConfig, seed: int = 0,
-             workers: int | None = None, obj_ids: list[int] | None = None,
-             first_scene: int = 0, progress: bool = True) -> dict:
+def generate(
+    out: Path,
+    split: str,
+    n_scenes: int,
+    cfg: SceneConfig,
+    seed: int = 0,
+    workers: int | None = None,
+    obj_ids: list[int] | None = None,
+    first_scene: int = 0,
+    progress: bool = True,
+) -> dict:
     """Renders scenes first_scene .. first_scene + n_scenes - 1 of a split; returns a summary.
 
     Complete scenes (with scene_gt_info.json) are skipped.
@@ -94,14 +102,23 @@ def generate(out: Path, split: str, n_scenes: int, cfg: SceneConfig, seed: int =
         write_demo_models(out, objects)
     ids = [o.obj_id for o in objects]
     (out / split).mkdir(parents=True, exist_ok=True)
-    settings = {"split": split, "seed": seed, "n_scenes": n_scenes, "first_scene": first_scene,
-                "obj_ids": ids, "config": asdict(cfg)}
+    settings = {
+        "split": split,
+        "seed": seed,
+        "n_scenes": n_scenes,
+        "first_scene": first_scene,
+        "obj_ids": ids,
+        "config": asdict(cfg),
+    }
     (out / split / "generation.json").write_text(json.dumps(settings, indent=2, default=str))
     if cfg.camera_variety is None:  # one camera for the dataset; a variety split has K per image only
         _write_camera_json(out, cfg)
 
-    todo = [(split, s, seed) for s in range(first_scene, first_scene + n_scenes)
-            if not (out / split / f"{s:06d}" / "scene_gt_info.json").exists()]
+    todo = [
+        (split, s, seed)
+        for s in range(first_scene, first_scene + n_scenes)
+        if not (out / split / f"{s:06d}" / "scene_gt_info.json").exists()
+    ]
     n_frames_todo = len(todo) * cfg.frames_per_scene
     workers = workers or min(len(os.sched_getaffinity(0)), max(1, len(todo)))
     t0 = time.perf_counter()
@@ -118,8 +135,14 @@ def generate(out: Path, split: str, n_scenes: int, cfg: SceneConfig, seed: int =
                 bar.update(n)
     bar.close()
     elapsed = time.perf_counter() - t0
-    summary = {"split": split, "scenes_rendered": len(todo), "scenes_skipped": n_scenes - len(todo),
-               "frames_rendered": n_frames_todo, "seconds": round(elapsed, 1), "workers": workers}
+    summary = {
+        "split": split,
+        "scenes_rendered": len(todo),
+        "scenes_skipped": n_scenes - len(todo),
+        "frames_rendered": n_frames_todo,
+        "seconds": round(elapsed, 1),
+        "workers": workers,
+    }
     scene_dirs = [out / split / f"{s:06d}" for s in range(first_scene, first_scene + n_scenes)]
     stats = {}
     if cfg.mask_noise is not None:
@@ -150,21 +173,31 @@ def mask_noise_stats(scene_dirs: list[Path], min_visib_fract: float = 0.1, min_p
                 given = scene.mask_visib(im_id, gt_idx)
                 true = read_mask(d / "mask_visib_gt" / f"{im_id:06d}_{gt_idx:06d}.png")
                 inter = int((given & true).sum())
-                rows.append((info.visib_fract >= min_visib_fract and info.px_count_visib >= min_px_visib,
-                             bleed_fraction(given, true), 1.0 - inter / int(true.sum()),
-                             inter / int((given | true).sum()), int((given & ~true).sum()), int(given.sum())))
-    out = {}
+                rows.append(
+                    (
+                        info.visib_fract >= min_visib_fract and info.px_count_visib >= min_px_visib,
+                        bleed_fraction(given, true),
+                        1.0 - inter / int(true.sum()),
+                        inter / int((given | true).sum()),
+                        int((given & ~true).sum()),
+                        int(given.sum()),
+                    )
+                )
+    out: dict[str, dict[str, float]] = {}
     for name, sel in (("all_visible", [r for r in rows]), ("scored", [r for r in rows if r[0]])):
         if not sel:
             out[name] = {"masks": 0}
             continue
         a = np.array([r[1:] for r in sel], np.float64)
-        out[name] = {"masks": len(sel), "bleed_fraction_mean": round(float(a[:, 0].mean()), 4),
-                     "bleed_fraction_median": round(float(np.median(a[:, 0])), 4),
-                     "bleed_fraction_pixels": round(float(a[:, 3].sum() / max(a[:, 4].sum(), 1)), 4),
-                     "missed_fraction_mean": round(float(a[:, 1].mean()), 4),
-                     "iou_mean": round(float(a[:, 2].mean()), 4),
-                     "masks_changed": round(float((a[:, 2] < 1.0).mean()), 4)}
+        out[name] = {
+            "masks": len(sel),
+            "bleed_fraction_mean": round(float(a[:, 0].mean()), 4),
+            "bleed_fraction_median": round(float(np.median(a[:, 0])), 4),
+            "bleed_fraction_pixels": round(float(a[:, 3].sum() / max(a[:, 4].sum(), 1)), 4),
+            "missed_fraction_mean": round(float(a[:, 1].mean()), 4),
+            "iou_mean": round(float(a[:, 2].mean()), 4),
+            "masks_changed": round(float((a[:, 2] < 1.0).mean()), 4),
+        }
     return out
 
 
@@ -181,18 +214,27 @@ def camera_stats(scene_dirs: list[Path]) -> dict:
             f.append(K[0, 0])
             dcx.append(K[0, 2] - W / 2.0)
             dcy.append(K[1, 2] - (H / 2.0 - 1.0))
-    return {"images_by_size": dict(sorted(sizes.items())),
-            "fx_px": [round(float(min(f)), 1), round(float(max(f)), 1)],
-            "cx_shift_px": [round(float(min(dcx)), 1), round(float(max(dcx)), 1)],
-            "cy_shift_px": [round(float(min(dcy)), 1), round(float(max(dcy)), 1)]}
+    return {
+        "images_by_size": dict(sorted(sizes.items())),
+        "fx_px": [round(float(min(f)), 1), round(float(max(f)), 1)],
+        "cx_shift_px": [round(float(min(dcx)), 1), round(float(max(dcx)), 1)],
+        "cy_shift_px": [round(float(min(dcy)), 1), round(float(max(dcy)), 1)],
+    }
 
 
 def _write_camera_json(out: Path, cfg: SceneConfig) -> None:
     from dclpose.synth.render import PinholeCamera
 
     K = PinholeCamera(cfg.width, cfg.height, cfg.fov_v_deg, np.eye(3), np.zeros(3)).K
-    cam = {"cx": K[0, 2], "cy": K[1, 2], "fx": K[0, 0], "fy": K[1, 1],
-           "width": cfg.width, "height": cfg.height, "depth_scale": cfg.depth_scale_mm}
+    cam = {
+        "cx": K[0, 2],
+        "cy": K[1, 2],
+        "fx": K[0, 0],
+        "fy": K[1, 1],
+        "width": cfg.width,
+        "height": cfg.height,
+        "depth_scale": cfg.depth_scale_mm,
+    }
     text = json.dumps(cam, indent=2)
     path = out / "camera.json"
     if not path.is_file() or path.read_text() != text:  # leave an identical file alone
@@ -200,8 +242,11 @@ def _write_camera_json(out: Path, cfg: SceneConfig) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m dclpose.synth.cli", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m dclpose.synth.cli",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     ap.add_argument("--out", type=Path, required=True, help="dataset root (BOP layout)")
     ap.add_argument("--split", default="train", help="split folder name, e.g. train or test")
     ap.add_argument("--scenes", type=int, default=10, help="number of scenes to render")
@@ -212,28 +257,56 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--fov", type=float, default=43.6, help="vertical field of view, degrees")
     ap.add_argument("--objects", type=int, nargs="+", default=None, help="object ids to use (default: all 8)")
     ap.add_argument("--objects-per-scene", type=int, nargs=2, default=(3, 6), metavar=("MIN", "MAX"))
-    ap.add_argument("--distractors", type=int, nargs=2, default=(0, 4), metavar=("MIN", "MAX"),
-                    help="unannotated clutter primitives per scene")
-    ap.add_argument("--depth-noise", nargs="?", const="basic", default="none", choices=sorted(DEPTH_NOISE),
-                    help="basic (also the bare flag): axial noise and edge dropouts; sensor: also lateral "
-                         "jitter, holes on dark/specular spots, dropout blobs and disparity quantisation")
-    ap.add_argument("--mask-noise", action="store_true",
-                    help="mask_visib/ gets segmenter-like masks (synth.masks.MaskNoise.segmenter(): erosion, bleed all "
-                         "round, on one side and onto touching objects, holes; ~6 %% of mask pixels off the "
-                         "object at 640x480); the exact ones go to mask_visib_gt/")
-    ap.add_argument("--mask-bleed-px", type=int, default=MaskNoise.segmenter().max_bleed_px,
-                    help="with --mask-noise: the largest dilation / smear radius, px (blobs up to twice it)")
-    ap.add_argument("--camera-variety", action="store_true",
-                    help="per scene: vertical FOV 40-70 deg, 640x480 or 1280x720, principal point off centre "
-                         "(up to 5 %% of the size), camera distance 0.3-1.5 m; overrides --width/--height/--fov")
-    ap.add_argument("--camera-per-frame", action="store_true",
-                    help="with --camera-variety: draw the camera per frame instead of per scene")
+    ap.add_argument(
+        "--distractors",
+        type=int,
+        nargs=2,
+        default=(0, 4),
+        metavar=("MIN", "MAX"),
+        help="unannotated clutter primitives per scene",
+    )
+    ap.add_argument(
+        "--depth-noise",
+        nargs="?",
+        const="basic",
+        default="none",
+        choices=sorted(DEPTH_NOISE),
+        help="basic (also the bare flag): axial noise and edge dropouts; sensor: also lateral "
+        "jitter, holes on dark/specular spots, dropout blobs and disparity quantisation",
+    )
+    ap.add_argument(
+        "--mask-noise",
+        action="store_true",
+        help="mask_visib/ gets segmenter-like masks (synth.masks.MaskNoise.segmenter(): erosion, bleed all "
+        "round, on one side and onto touching objects, holes; ~6 %% of mask pixels off the "
+        "object at 640x480); the exact ones go to mask_visib_gt/",
+    )
+    ap.add_argument(
+        "--mask-bleed-px",
+        type=int,
+        default=MaskNoise.segmenter().max_bleed_px,
+        help="with --mask-noise: the largest dilation / smear radius, px (blobs up to twice it)",
+    )
+    ap.add_argument(
+        "--camera-variety",
+        action="store_true",
+        help="per scene: vertical FOV 40-70 deg, 640x480 or 1280x720, principal point off centre "
+        "(up to 5 %% of the size), camera distance 0.3-1.5 m; overrides --width/--height/--fov",
+    )
+    ap.add_argument(
+        "--camera-per-frame",
+        action="store_true",
+        help="with --camera-variety: draw the camera per frame instead of per scene",
+    )
     ap.add_argument("--color-jitter", type=float, default=0.0, help="brightness/contrast/tint jitter strength, 0 = off")
     ap.add_argument("--seed", type=int, default=0, help="base seed")
     ap.add_argument("--workers", type=int, default=None, help="processes (default: usable CPUs)")
-    ap.add_argument("--models-only", action="store_true",
-                    help="only (re)write models/ and models_sim/ of --out (the objects of its models_info.json, "
-                         "or --objects), render nothing")
+    ap.add_argument(
+        "--models-only",
+        action="store_true",
+        help="only (re)write models/ and models_sim/ of --out (the objects of its models_info.json, "
+        "or --objects), render nothing",
+    )
     return ap
 
 
@@ -248,17 +321,29 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit("--scenes and --frames-per-scene must be >= 1")
     if args.width < 16 or args.height < 16:
         raise SystemExit("--width and --height must be >= 16 px")
-    cfg = replace(SceneConfig(), width=args.width, height=args.height, fov_v_deg=args.fov,
-                  frames_per_scene=args.frames_per_scene,
-                  objects_per_scene=tuple(args.objects_per_scene),
-                  distractors_per_scene=tuple(args.distractors),
-                  depth_noise=DEPTH_NOISE[args.depth_noise],
-                  color_jitter=args.color_jitter,
-                  mask_noise=(replace(MaskNoise.segmenter(), max_bleed_px=args.mask_bleed_px)
-                              if args.mask_noise else None),
-                  camera_variety=CameraVariety(per_frame=args.camera_per_frame) if args.camera_variety else None)
-    summary = generate(args.out, args.split, args.scenes, cfg, seed=args.seed, workers=args.workers,
-                       obj_ids=args.objects, first_scene=args.first_scene)
+    cfg = replace(
+        SceneConfig(),
+        width=args.width,
+        height=args.height,
+        fov_v_deg=args.fov,
+        frames_per_scene=args.frames_per_scene,
+        objects_per_scene=tuple(args.objects_per_scene),
+        distractors_per_scene=tuple(args.distractors),
+        depth_noise=DEPTH_NOISE[args.depth_noise],
+        color_jitter=args.color_jitter,
+        mask_noise=(replace(MaskNoise.segmenter(), max_bleed_px=args.mask_bleed_px) if args.mask_noise else None),
+        camera_variety=CameraVariety(per_frame=args.camera_per_frame) if args.camera_variety else None,
+    )
+    summary = generate(
+        args.out,
+        args.split,
+        args.scenes,
+        cfg,
+        seed=args.seed,
+        workers=args.workers,
+        obj_ids=args.objects,
+        first_scene=args.first_scene,
+    )
     print(json.dumps(summary))
 
 

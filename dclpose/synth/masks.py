@@ -68,7 +68,7 @@ class MaskNoise:
                 raise ValueError(f"MaskNoise.{name} must be >= 0, got {getattr(self, name)}")
 
     @staticmethod
-    def segmenter() -> "MaskNoise":
+    def segmenter() -> MaskNoise:
         """The test_masks split's model, tuned to the issue's measurement: on the demo test frames
         (640 x 480) about 6 % of a mask's pixels are off the object on average (median ~4 %).
 
@@ -77,11 +77,20 @@ class MaskNoise:
         surroundings and 30 % a blob of a touching object (radius up to 16 px), 20 % holes.
         MaskNoise() (the trainer's default) dilates up to 8 px and averages about 12 %.
         """
-        return MaskNoise(p_erode=0.5, max_erode_px=3, p_dilate=0.5, max_dilate_px=2, p_side_bleed=0.4,
-                         p_blob=0.2, max_bleed_px=8, p_holes=0.2, p_neighbour=0.3)
+        return MaskNoise(
+            p_erode=0.5,
+            max_erode_px=3,
+            p_dilate=0.5,
+            max_dilate_px=2,
+            p_side_bleed=0.4,
+            p_blob=0.2,
+            max_bleed_px=8,
+            p_holes=0.2,
+            p_neighbour=0.3,
+        )
 
     @staticmethod
-    def off() -> "MaskNoise":
+    def off() -> MaskNoise:
         return MaskNoise(p_erode=0, p_dilate=0, p_side_bleed=0, p_blob=0, p_holes=0, p_neighbour=0)
 
 
@@ -112,13 +121,14 @@ def side_bleed(mask: np.ndarray, length_px: int, angle_rad: float) -> np.ndarray
     dx, dy = np.cos(angle_rad), np.sin(angle_rad)
     for s in range(1, length_px + 1):
         ox, oy = int(round(s * dx)), int(round(s * dy))
-        src = mask[max(0, -oy):H - max(0, oy), max(0, -ox):W - max(0, ox)]
-        out[max(0, oy):H - max(0, -oy), max(0, ox):W - max(0, -ox)] |= src
+        src = mask[max(0, -oy) : H - max(0, oy), max(0, -ox) : W - max(0, ox)]
+        out[max(0, oy) : H - max(0, -oy), max(0, ox) : W - max(0, -ox)] |= src
     return out
 
 
-def _ellipse_at(shape: tuple[int, int], xs: np.ndarray, ys: np.ndarray, radius_px: int,
-                rng: np.random.Generator) -> np.ndarray:
+def _ellipse_at(
+    shape: tuple[int, int], xs: np.ndarray, ys: np.ndarray, radius_px: int, rng: np.random.Generator
+) -> np.ndarray:
     """A filled random ellipse (axes 1..radius_px, random angle) centred on one of the pixels (xs, ys)."""
     i = int(rng.integers(len(xs)))
     axes = (int(rng.integers(1, radius_px + 1)), int(rng.integers(1, radius_px + 1)))
@@ -137,8 +147,9 @@ def attach_blob(mask: np.ndarray, radius_px: int, rng: np.random.Generator) -> n
     return out | _ellipse_at(mask.shape, xs, ys, radius_px, rng)
 
 
-def attach_neighbour_blob(mask: np.ndarray, neighbour: np.ndarray, radius_px: int,
-                          rng: np.random.Generator) -> np.ndarray:
+def attach_neighbour_blob(
+    mask: np.ndarray, neighbour: np.ndarray, radius_px: int, rng: np.random.Generator
+) -> np.ndarray:
     """The mask with an ellipse of `neighbour`'s pixels attached where the two meet.
 
     The ellipse is centred on a neighbour pixel within 2 px of the mask and keeps only neighbour
@@ -166,9 +177,13 @@ def punch_holes(mask: np.ndarray, n_holes: int, max_radius_px: int, rng: np.rand
     return out & ~holes.astype(bool)
 
 
-def corrupt_mask(mask: np.ndarray, noise: MaskNoise, rng: np.random.Generator,
-                 allowed: np.ndarray | None = None,
-                 neighbours: list[np.ndarray] | None = None) -> np.ndarray:
+def corrupt_mask(
+    mask: np.ndarray,
+    noise: MaskNoise,
+    rng: np.random.Generator,
+    allowed: np.ndarray | None = None,
+    neighbours: list[np.ndarray] | None = None,
+) -> np.ndarray:
     """Returns a segmenter-like copy of mask (bool (H, W)), each error drawn with its probability.
 
     allowed: optional (H, W) bool map of pixels the mask may bleed onto (e.g. pixels with valid

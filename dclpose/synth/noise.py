@@ -56,14 +56,21 @@ class DepthNoise:
     disparity_step_m2: float = 0.0
 
     @staticmethod
-    def sensor() -> "DepthNoise":
+    def sensor() -> DepthNoise:
         """A depth camera's noise: axial + lateral jitter, edge/dark/specular holes, blobs, quantisation.
 
         disparity_step_m2 = z-step / z^2 (1/m), the step of 1/z: 0.0017 gives 0.4 mm steps at
         0.5 m and 2.4 mm at 1.2 m, about a RealSense D415 at 1/8-pixel subpixel resolution.
         """
-        return DepthNoise(lateral_jitter_px=0.7, dark_below=25, bright_above=250, dark_dropout=0.5,
-                          blob_dropouts=3, max_blob_px=6, disparity_step_m2=0.0017)
+        return DepthNoise(
+            lateral_jitter_px=0.7,
+            dark_below=25,
+            bright_above=250,
+            dark_dropout=0.5,
+            blob_dropouts=3,
+            max_blob_px=6,
+            disparity_step_m2=0.0017,
+        )
 
 
 def axial_sigma_m(z_m: np.ndarray, noise: DepthNoise) -> np.ndarray:
@@ -106,7 +113,7 @@ def patchy_subset(region: np.ndarray, fraction: float, rng: np.random.Generator,
     coarse = rng.normal(size=(H // cell_px + 2, W // cell_px + 2)).astype(np.float32)
     field = cv2.resize(coarse, (W + 2 * cell_px, H + 2 * cell_px), interpolation=cv2.INTER_LINEAR)
     ox, oy = int(rng.integers(cell_px)), int(rng.integers(cell_px))
-    field = field[oy:oy + H, ox:ox + W]
+    field = field[oy : oy + H, ox : ox + W]
     return region & (field < np.quantile(field[region], fraction))
 
 
@@ -133,8 +140,9 @@ def _blob_holes(shape: tuple[int, int], n: int, max_px: int, rng: np.random.Gene
     return holes.astype(bool)
 
 
-def apply_depth_noise(depth_m: np.ndarray, noise: DepthNoise, rng: np.random.Generator,
-                      rgb: np.ndarray | None = None) -> np.ndarray:
+def apply_depth_noise(
+    depth_m: np.ndarray, noise: DepthNoise, rng: np.random.Generator, rgb: np.ndarray | None = None
+) -> np.ndarray:
     """Returns a noisy copy of depth_m (metres, 0 = missing).
 
     Axial noise, edge and random dropouts; with the sensor settings also lateral jitter, holes where

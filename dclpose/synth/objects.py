@@ -65,8 +65,15 @@ DEMO_OBJECTS: tuple[DemoObject, ...] = (
     DemoObject(5, "jenga", "jenga/jenga.obj", 0.15, (0.85, 0.7, 0.45), symmetry="box"),
     DemoObject(6, "bunny", "bunny.obj", 0.14, (0.75, 0.75, 0.7)),
     DemoObject(7, "can", "cylinder", 0.12, (0.8, 0.1, 0.15), symmetry="continuous_z"),
-    DemoObject(8, "torus", "torus/torus_textured.obj", 0.2, (0.3, 0.7, 0.3),
-               axis_to_z=(np.pi / 2, 0.0, 0.0), symmetry="continuous_z"),
+    DemoObject(
+        8,
+        "torus",
+        "torus/torus_textured.obj",
+        0.2,
+        (0.3, 0.7, 0.3),
+        axis_to_z=(np.pi / 2, 0.0, 0.0),
+        symmetry="continuous_z",
+    ),
 )
 
 # jenga's source cube is scaled per axis to a real block (15 x 5 x 3 cm) before the uniform size.
@@ -77,6 +84,8 @@ def _load_source(obj: DemoObject) -> trimesh.Trimesh:
     if obj.source == "cylinder":
         return trimesh.creation.cylinder(radius=0.033, height=0.12, sections=64)
     mesh = trimesh.load(DATA / obj.source, force="mesh", process=False)
+    if not isinstance(mesh, trimesh.Trimesh):  # force="mesh" concatenates a scene into one Trimesh
+        raise TypeError(f"{obj.source} did not load as one mesh (got {type(mesh).__name__})")
     if obj.name in _ANISOTROPIC:
         mesh.apply_scale(_ANISOTROPIC[obj.name])
     if obj.color_rgb is not None:  # uniform colour: drop any texture so OBJ and PLY agree
@@ -95,7 +104,9 @@ def prepare_mesh(obj: DemoObject) -> trimesh.Trimesh:
     mesh.apply_scale(obj.size_m / float(np.max(hi - lo)))
     if obj.color_rgb is not None:
         rgba = np.array([*obj.color_rgb, 1.0]) * 255
-        mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile(rgba, (len(mesh.vertices), 1)).astype(np.uint8))
+        mesh.visual = trimesh.visual.ColorVisuals(
+            mesh, vertex_colors=np.tile(rgba, (len(mesh.vertices), 1)).astype(np.uint8)
+        )
     return mesh
 
 
@@ -104,6 +115,8 @@ def vertex_colors_rgb(mesh: trimesh.Trimesh) -> np.ndarray:
     visual = mesh.visual
     if isinstance(visual, trimesh.visual.TextureVisuals):
         return np.asarray(visual.to_color().vertex_colors)[:, :3].astype(np.uint8)
+    if visual is None:
+        raise ValueError("the mesh has no visual (colours or texture)")
     return np.asarray(visual.vertex_colors)[:, :3].astype(np.uint8)
 
 
@@ -116,8 +129,9 @@ def dense_model(mesh: trimesh.Trimesh, max_edge_m: float = MODEL_MAX_EDGE_M):
     position and colour (copies at texture seams and split-normal corners) are merged; normals
     are the area-weighted face normals of the new mesh (trimesh's vertex normals).
     """
-    v, f, attrs = subdivide_to_edge_length(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces),
-                                           max_edge_m, {"colors": vertex_colors_rgb(mesh)})
+    v, f, attrs = subdivide_to_edge_length(
+        np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces), max_edge_m, {"colors": vertex_colors_rgb(mesh)}
+    )
     colors = np.clip(np.round(attrs["colors"]), 0, 255).astype(np.uint8)
     v, f, attrs, _ = weld_vertices(v, f, {"colors": colors})
     normals = np.asarray(trimesh.Trimesh(v, f, process=False).vertex_normals)
@@ -126,6 +140,7 @@ def dense_model(mesh: trimesh.Trimesh, max_edge_m: float = MODEL_MAX_EDGE_M):
 
 def symmetries_mm(obj: DemoObject) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
     """Returns (discrete 4x4 transforms in mm, continuous (axis, offset_mm)) as BOP declares them."""
+
     def rot(axis: int) -> np.ndarray:
         T = np.eye(4)
         T[:3, :3] = np.diag([-1.0 if i != axis else 1.0 for i in range(3)])
@@ -148,8 +163,9 @@ def symmetries_mm(obj: DemoObject) -> tuple[list[np.ndarray], list[tuple[np.ndar
     return [], []
 
 
-def write_demo_models(dataset_root: Path, objects: tuple[DemoObject, ...] = DEMO_OBJECTS,
-                      max_edge_m: float = MODEL_MAX_EDGE_M) -> dict[int, Path]:
+def write_demo_models(
+    dataset_root: Path, objects: tuple[DemoObject, ...] = DEMO_OBJECTS, max_edge_m: float = MODEL_MAX_EDGE_M
+) -> dict[int, Path]:
     """Writes models/ (dense BOP PLY in mm + models_info.json) and models_sim/ (per object the
     OBJ in metres pybullet renders and the same mesh as a PLY in mm, ``obj_X/obj_X.ply``).
 
@@ -170,12 +186,16 @@ def write_demo_models(dataset_root: Path, objects: tuple[DemoObject, ...] = DEMO
         vertices_m = np.asarray(mesh.vertices, np.float64)
         sim_path = sim_dir / f"obj_{obj.obj_id:06d}" / f"obj_{obj.obj_id:06d}.obj"
         sim_path.parent.mkdir(exist_ok=True)
-        write_ply(sim_path.with_suffix(".ply"), vertices_m * 1000.0, np.asarray(mesh.faces),
-                  normals=np.asarray(mesh.vertex_normals), colors=vertex_colors_rgb(mesh))
+        write_ply(
+            sim_path.with_suffix(".ply"),
+            vertices_m * 1000.0,
+            np.asarray(mesh.faces),
+            normals=np.asarray(mesh.vertex_normals),
+            colors=vertex_colors_rgb(mesh),
+        )
         mesh.export(sim_path, include_texture=True)
         dense_v, dense_f, dense_n, dense_c = dense_model(mesh, max_edge_m)
-        write_ply(models_dir / f"obj_{obj.obj_id:06d}.ply", dense_v * 1000.0, dense_f, normals=dense_n,
-                  colors=dense_c)
+        write_ply(models_dir / f"obj_{obj.obj_id:06d}.ply", dense_v * 1000.0, dense_f, normals=dense_n, colors=dense_c)
         sim_paths[obj.obj_id] = sim_path
         lo, hi = vertices_m.min(0), vertices_m.max(0)
         disc, cont = symmetries_mm(obj)
@@ -215,6 +235,8 @@ def rewrite_models(dataset_root: Path, obj_ids: list[int] | None = None) -> dict
     write_demo_models(Path(dataset_root), objects)
     from dclpose.core.bop.models import load_model
 
-    return {"models_written": [o.obj_id for o in objects], "max_edge_mm": MODEL_MAX_EDGE_M * 1000.0,
-            "vertices": {o.obj_id: len(load_model(Path(dataset_root) / "models", o.obj_id).vertices)
-                         for o in objects}}
+    return {
+        "models_written": [o.obj_id for o in objects],
+        "max_edge_mm": MODEL_MAX_EDGE_M * 1000.0,
+        "vertices": {o.obj_id: len(load_model(Path(dataset_root) / "models", o.obj_id).vertices) for o in objects},
+    }

@@ -34,8 +34,9 @@ def render_gt_overlay(dataset: Path, split: str, scene_id: int, im_id: int, n_po
         mesh = load_model(Path(dataset) / "models", gt.obj_id)
         points, _ = sample_surface(mesh.vertices, mesh.faces, n_points, rng)
         sym = " (sym)" if infos[gt.obj_id].is_symmetric else ""
-        rgb = draw_pose(rgb, cam.K, gt.R, gt.t_m, points, GT_COLOR,
-                        label=f"obj {gt.obj_id}{sym} visib {visib.get(gt_idx, 1.0):.2f}")
+        rgb = draw_pose(
+            rgb, cam.K, gt.R, gt.t_m, points, GT_COLOR, label=f"obj {gt.obj_id}{sym} visib {visib.get(gt_idx, 1.0):.2f}"
+        )
     return rgb
 
 

@@ -57,11 +57,9 @@ class PinholeCamera:
         """Returns the (3, 3) intrinsics matching pybullet's projection."""
         f = self.focal_px
         sx, sy = self.pp_shift_px
-        return np.array(
-            [[f, 0.0, self.width / 2.0 + sx], [0.0, f, self.height / 2.0 - 1.0 + sy], [0.0, 0.0, 1.0]]
-        )
+        return np.array([[f, 0.0, self.width / 2.0 + sx], [0.0, f, self.height / 2.0 - 1.0 + sy], [0.0, 0.0, 1.0]])
 
-    def render_window(self) -> tuple["PinholeCamera", int, int]:
+    def render_window(self) -> tuple[PinholeCamera, int, int]:
         """Returns (centred camera to render, x0, y0): crop [y0:y0+H, x0:x0+W] of its image is this one's.
 
         The larger camera keeps the focal length; its principal point is (Wb/2, Hb/2 - 1), so the
@@ -84,12 +82,10 @@ class PinholeCamera:
 
     def projection_matrix_gl(self) -> list[float]:
         """Returns pybullet's 16-float projection matrix for this camera."""
-        return p.computeProjectionMatrixFOV(
-            self.fov_v_deg, self.width / self.height, self.near_m, self.far_m
-        )
+        return p.computeProjectionMatrixFOV(self.fov_v_deg, self.width / self.height, self.near_m, self.far_m)
 
 
-def look_at(eye_m: np.ndarray, target_m: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)):
+def look_at(eye_m: np.ndarray, target_m: np.ndarray, up: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 1.0)):
     """Returns (R_w2c, t_w2c_m) of an OpenCV camera at eye looking at target (z forward, y down)."""
     eye_m, target_m, up = (np.asarray(a, np.float64) for a in (eye_m, target_m, up))
     z = target_m - eye_m
@@ -121,7 +117,7 @@ def render(camera: PinholeCamera, light: Light, client: int) -> tuple[np.ndarray
     big, x0, y0 = camera.render_window()
     if big is not camera:
         rgb, depth_m, seg = render(big, light, client)
-        win = np.s_[y0:y0 + camera.height, x0:x0 + camera.width]
+        win = np.s_[y0 : y0 + camera.height, x0 : x0 + camera.width]
         return rgb[win].copy(), depth_m[win].copy(), seg[win].copy()
     _, _, rgba, zbuf, seg = p.getCameraImage(
         camera.width,

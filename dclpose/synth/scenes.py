@@ -169,11 +169,18 @@ class SceneBuilder:
         obj_ids = rng.choice(sorted(self.sim_meshes), size=min(n_obj, len(self.sim_meshes)), replace=False)
         for k, obj_id in enumerate(sorted(int(o) for o in obj_ids)):
             sim = self.sim_meshes[obj_id]
-            vis = p.createVisualShape(p.GEOM_MESH, fileName=str(sim.obj_path), rgbaColor=list(sim.rgba),
-                                      physicsClientId=c)
+            vis = p.createVisualShape(
+                p.GEOM_MESH, fileName=str(sim.obj_path), rgbaColor=list(sim.rgba), physicsClientId=c
+            )
             col = p.createCollisionShape(p.GEOM_MESH, fileName=str(sim.obj_path), physicsClientId=c)
-            body = p.createMultiBody(0.2, col, vis, basePosition=self._drop_position(k),
-                                     baseOrientation=_random_quat_xyzw(rng), physicsClientId=c)
+            body = p.createMultiBody(
+                0.2,
+                col,
+                vis,
+                basePosition=self._drop_position(k),
+                baseOrientation=_random_quat_xyzw(rng),
+                physicsClientId=c,
+            )
             p.changeDynamics(body, -1, lateralFriction=0.8, physicsClientId=c)
             self.bodies.append(_Body(body, obj_id, sim.vertices_m, sim.faces))
         n_dis = int(rng.integers(cfg.distractors_per_scene[0], cfg.distractors_per_scene[1] + 1))
@@ -201,8 +208,14 @@ class SceneBuilder:
             h = rng.uniform(0.03, 0.1)
             vis = p.createVisualShape(kind, radius=size, length=h, rgbaColor=[*rng.random(3), 1], physicsClientId=c)
             col = p.createCollisionShape(kind, radius=size, height=h, physicsClientId=c)
-        p.createMultiBody(0.1, col, vis, basePosition=self._drop_position(k),
-                          baseOrientation=_random_quat_xyzw(rng), physicsClientId=c)
+        p.createMultiBody(
+            0.1,
+            col,
+            vis,
+            basePosition=self._drop_position(k),
+            baseOrientation=_random_quat_xyzw(rng),
+            physicsClientId=c,
+        )
 
     def object_poses_world(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
         """Returns [(obj_id, R_m2w, t_m2w_m)]: the link frame is the model frame (see objects.py)."""
@@ -232,16 +245,27 @@ class SceneBuilder:
         R_w2c = Rz @ R_w2c
         if intrinsics is None:
             return PinholeCamera(cfg.width, cfg.height, cfg.fov_v_deg, R_w2c, -R_w2c @ eye)
-        return PinholeCamera(intrinsics.width, intrinsics.height, intrinsics.fov_v_deg, R_w2c, -R_w2c @ eye,
-                             pp_shift_px=intrinsics.pp_shift_px)
+        return PinholeCamera(
+            intrinsics.width,
+            intrinsics.height,
+            intrinsics.fov_v_deg,
+            R_w2c,
+            -R_w2c @ eye,
+            pp_shift_px=intrinsics.pp_shift_px,
+        )
 
     def random_light(self) -> Light:
         rng = self.rng
         d = rng.normal(size=3)
         d[2] = abs(d[2]) + 0.5
-        return Light(direction=tuple(d), color=tuple(0.8 + 0.2 * rng.random(3)),
-                     ambient=float(rng.uniform(0.4, 0.8)), diffuse=float(rng.uniform(0.2, 0.6)),
-                     specular=float(rng.uniform(0.0, 0.2)), shadow=bool(rng.random() < 0.7))
+        return Light(
+            direction=tuple(d),
+            color=tuple(0.8 + 0.2 * rng.random(3)),
+            ambient=float(rng.uniform(0.4, 0.8)),
+            diffuse=float(rng.uniform(0.2, 0.6)),
+            specular=float(rng.uniform(0.0, 0.2)),
+            shadow=bool(rng.random() < 0.7),
+        )
 
 
 def silhouette(vertices_cam_m: np.ndarray, faces: np.ndarray, K: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -261,21 +285,27 @@ def silhouette(vertices_cam_m: np.ndarray, faces: np.ndarray, K: np.ndarray, sha
     return mask.astype(bool)
 
 
-def _bbox_xywh(mask: np.ndarray) -> list[int]:
+def _bbox_xywh(mask: np.ndarray) -> tuple[int, int, int, int]:
     ys, xs = np.nonzero(mask)
     if len(xs) == 0:
-        return [-1, -1, -1, -1]
-    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+        return (-1, -1, -1, -1)
+    return (int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1))
 
 
 def _mask_rng(seed_seq: np.random.SeedSequence) -> np.random.Generator:
     """A stream of its own for mask corruption: the frames do not depend on the mask settings."""
-    return np.random.default_rng(np.random.SeedSequence(seed_seq.entropy,
-                                                        spawn_key=(*seed_seq.spawn_key, 0x6D41534B)))
+    return np.random.default_rng(np.random.SeedSequence(seed_seq.entropy, spawn_key=(*seed_seq.spawn_key, 0x6D41534B)))
 
 
-def segmenter_masks(visib: list[np.ndarray], seg: np.ndarray, body_ids: list[int], depth_m: np.ndarray,
-                    noise: MaskNoise, rng: np.random.Generator, ignore_ids: tuple[int, ...] = ()) -> list[np.ndarray]:
+def segmenter_masks(
+    visib: list[np.ndarray],
+    seg: np.ndarray,
+    body_ids: list[int],
+    depth_m: np.ndarray,
+    noise: MaskNoise,
+    rng: np.random.Generator,
+    ignore_ids: tuple[int, ...] = (),
+) -> list[np.ndarray]:
     """Returns a corrupted copy of each visible mask (empty ones stay empty).
 
     Uses what the frame knows: a mask may bleed only onto pixels with depth (not the void beyond
@@ -303,8 +333,9 @@ def _add_image_sizes(path: Path, sizes: dict[int, tuple[int, int]]) -> None:
     atomic_write_text(path, bop_json_text(content))
 
 
-def render_scene(scene_dir: Path, cfg: SceneConfig, sim_meshes, seed_seq: np.random.SeedSequence,
-                 first_im_id: int = 0, on_frame=None) -> int:
+def render_scene(
+    scene_dir: Path, cfg: SceneConfig, sim_meshes, seed_seq: np.random.SeedSequence, first_im_id: int = 0, on_frame=None
+) -> int:
     """Builds one scene, renders its frames into `scene_dir` in the BOP layout; returns the frame count.
 
     scene_gt_info.json is written last, so its presence marks a complete scene.
@@ -320,7 +351,10 @@ def render_scene(scene_dir: Path, cfg: SceneConfig, sim_meshes, seed_seq: np.ran
         poses_w = builder.object_poses_world()
         variety = cfg.camera_variety
         intr = draw_intrinsics(variety, rng) if variety is not None else None
-        cameras, gts, infos, sizes = {}, {}, {}, {}
+        cameras: dict[int, CameraInfo] = {}
+        gts: dict[int, list[GtPose]] = {}
+        infos: dict[int, list[GtInfo]] = {}
+        sizes: dict[int, tuple[int, int]] = {}
         for k in range(cfg.frames_per_scene):
             im_id = first_im_id + k
             if variety is not None and variety.per_frame and k > 0:
@@ -335,8 +369,16 @@ def render_scene(scene_dir: Path, cfg: SceneConfig, sim_meshes, seed_seq: np.ran
             visibs = [seg == body.body_id for body in builder.bodies]
             given = visibs
             if cfg.mask_noise is not None:
-                given = segmenter_masks(visibs, seg, [b.body_id for b in builder.bodies], depth_clean,
-                                        cfg.mask_noise, mask_rng, ignore_ids=(builder.plane_id,))
+                assert mask_rng is not None  # made with the mask noise
+                given = segmenter_masks(
+                    visibs,
+                    seg,
+                    [b.body_id for b in builder.bodies],
+                    depth_clean,
+                    cfg.mask_noise,
+                    mask_rng,
+                    ignore_ids=() if builder.plane_id is None else (builder.plane_id,),
+                )
             for gt_idx, (body, (obj_id, R_m2w, t_m2w)) in enumerate(zip(builder.bodies, poses_w)):
                 R = cam.R_w2c @ R_m2w
                 t = cam.R_w2c @ t_m2w + cam.t_w2c_m
@@ -349,10 +391,16 @@ def render_scene(scene_dir: Path, cfg: SceneConfig, sim_meshes, seed_seq: np.ran
                     write_mask(scene_dir / "mask_visib_gt" / name, visib)
                 n_all, n_visib = int(full.sum()), int(visib.sum())
                 gts[im_id].append(GtPose(obj_id=obj_id, R=R, t_m=t))
-                infos[im_id].append(GtInfo(
-                    bbox_obj_xywh=_bbox_xywh(full), bbox_visib_xywh=_bbox_xywh(visib),
-                    px_count_all=n_all, px_count_valid=int((full & (depth_m > 0)).sum()),
-                    px_count_visib=n_visib, visib_fract=n_visib / n_all if n_all else 0.0))
+                infos[im_id].append(
+                    GtInfo(
+                        bbox_obj_xywh=_bbox_xywh(full),
+                        bbox_visib_xywh=_bbox_xywh(visib),
+                        px_count_all=n_all,
+                        px_count_valid=int((full & (depth_m > 0)).sum()),
+                        px_count_visib=n_visib,
+                        visib_fract=n_visib / n_all if n_all else 0.0,
+                    )
+                )
             if cfg.color_jitter > 0:
                 rgb = jitter_colors(rgb, cfg.color_jitter, rng)
             depth_units = np.round(depth_m * 1000.0 / cfg.depth_scale_mm)

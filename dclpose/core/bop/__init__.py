@@ -5,21 +5,51 @@ https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md.
 """
 
 from dclpose.core.bop._io import bop_json_text, load_json
+from dclpose.core.bop.models import ModelInfo, load_model, model_path, read_models_info, write_models_info
+from dclpose.core.bop.results import PoseResult, ResultsWriter, read_results_csv, write_results_csv
+from dclpose.core.bop.scene import (
+    BopScene,
+    BopSplit,
+    CameraInfo,
+    GtInfo,
+    GtPose,
+    Target,
+    TestTarget,
+    read_scene_camera,
+    read_scene_gt,
+    read_scene_gt_info,
+    read_test_targets,
+    write_scene_camera,
+    write_scene_gt,
+    write_scene_gt_info,
+)
 from dclpose.core.fileio import atomic_write_text
-from dclpose.core.bop.models import (ModelInfo, load_model, model_path,
-                                 read_models_info, write_models_info)
-from dclpose.core.bop.results import (PoseResult, ResultsWriter, read_results_csv,
-                                  write_results_csv)
-from dclpose.core.bop.scene import (BopScene, BopSplit, CameraInfo, GtInfo, GtPose,
-                                Target, TestTarget, read_scene_camera, read_scene_gt,
-                                read_scene_gt_info, read_test_targets, write_scene_camera,
-                                write_scene_gt, write_scene_gt_info)
 
 __all__ = [
-    "ModelInfo", "read_models_info", "write_models_info", "model_path", "load_model",
-    "CameraInfo", "GtPose", "GtInfo", "Target", "TestTarget", "BopScene", "BopSplit",
-    "read_scene_camera", "read_scene_gt", "read_scene_gt_info", "read_test_targets",
-    "write_scene_camera", "write_scene_gt", "write_scene_gt_info",
-    "PoseResult", "ResultsWriter", "read_results_csv", "write_results_csv",
-    "atomic_write_text", "bop_json_text", "load_json",
+    "ModelInfo",
+    "read_models_info",
+    "write_models_info",
+    "model_path",
+    "load_model",
+    "CameraInfo",
+    "GtPose",
+    "GtInfo",
+    "Target",
+    "TestTarget",
+    "BopScene",
+    "BopSplit",
+    "read_scene_camera",
+    "read_scene_gt",
+    "read_scene_gt_info",
+    "read_test_targets",
+    "write_scene_camera",
+    "write_scene_gt",
+    "write_scene_gt_info",
+    "PoseResult",
+    "ResultsWriter",
+    "read_results_csv",
+    "write_results_csv",
+    "atomic_write_text",
+    "bop_json_text",
+    "load_json",
 ]

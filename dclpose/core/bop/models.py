@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -17,7 +18,6 @@ from dclpose.core.symmetry import symmetry_transformations
 from dclpose.core.units import MM_PER_M  # noqa: F401 (also re-exported here)
 
 __all__ = ["ModelInfo", "read_models_info", "write_models_info", "model_path", "load_model"]
-
 
 
 @dataclass(frozen=True, eq=False)
@@ -45,8 +45,13 @@ class ModelInfo:
 
     def symmetry_transformations(self, max_sym_disc_step_rad: float | None = None, **kw):
         """``(R (S, 3, 3), t_m (S, 3))``, identity first; see ``dclpose.core.symmetry``."""
-        return symmetry_transformations(self.symmetries_discrete, self.symmetries_continuous,
-                                        max_sym_disc_step_rad, diameter_m=self.diameter_m, **kw)
+        return symmetry_transformations(
+            self.symmetries_discrete,
+            self.symmetries_continuous,
+            max_sym_disc_step_rad,
+            diameter_m=self.diameter_m,
+            **kw,
+        )
 
 
 def _vec3(entry: dict, keys) -> np.ndarray:
@@ -63,8 +68,7 @@ def _parse_info(obj_id: int, e: dict, where: str) -> ModelInfo:
         try:
             disc = np.array(e["symmetries_discrete"], np.float64).reshape(-1, 4, 4)
         except ValueError:
-            raise ValueError(f"{where}: object {obj_id}: symmetries_discrete must be lists "
-                             "of 16 numbers") from None
+            raise ValueError(f"{where}: object {obj_id}: symmetries_discrete must be lists of 16 numbers") from None
         disc[:, :3, 3] /= MM_PER_M
     cont = []
     for s in e.get("symmetries_continuous", []) or []:
@@ -72,8 +76,7 @@ def _parse_info(obj_id: int, e: dict, where: str) -> ModelInfo:
             axis = np.array(s["axis"], np.float64).reshape(3)
             offset = np.array(s.get("offset", [0, 0, 0]), np.float64).reshape(3) / MM_PER_M
         except (KeyError, TypeError, ValueError):
-            raise ValueError(f"{where}: object {obj_id}: bad symmetries_continuous entry "
-                             f"{s!r}") from None
+            raise ValueError(f"{where}: object {obj_id}: bad symmetries_continuous entry {s!r}") from None
         cont.append((axis, offset))
     return ModelInfo(
         obj_id=obj_id,
@@ -106,7 +109,7 @@ def _mm(x) -> float:
 
 
 def _info_json(info: ModelInfo) -> dict:
-    e = {"diameter": _mm(info.diameter_m)}
+    e: dict[str, Any] = {"diameter": _mm(info.diameter_m)}
     for axis, lo, size in zip("xyz", info.min_m, info.size_m):
         if np.isfinite(lo) and np.isfinite(size):
             e[f"min_{axis}"] = _mm(lo)
@@ -120,9 +123,12 @@ def _info_json(info: ModelInfo) -> dict:
         e["symmetries_discrete"] = disc
     if info.symmetries_continuous:
         e["symmetries_continuous"] = [
-            {"axis": [float(a) for a in np.asarray(axis).reshape(3)],
-             "offset": [_mm(o) for o in np.asarray(off).reshape(3)]}
-            for axis, off in info.symmetries_continuous]
+            {
+                "axis": [float(a) for a in np.asarray(axis).reshape(3)],
+                "offset": [_mm(o) for o in np.asarray(off).reshape(3)],
+            }
+            for axis, off in info.symmetries_continuous
+        ]
     return e
 
 

@@ -15,8 +15,7 @@ import numpy as np
 from dclpose.core.fileio import atomic_write_text
 from dclpose.core.units import MM_PER_M  # noqa: F401 (also re-exported here)
 
-__all__ = ["HEADER", "PoseResult", "format_row", "write_results_csv", "read_results_csv",
-           "ResultsWriter"]
+__all__ = ["HEADER", "PoseResult", "format_row", "write_results_csv", "read_results_csv", "ResultsWriter"]
 
 HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 
@@ -27,9 +26,9 @@ class PoseResult:
     im_id: int
     obj_id: int
     score: float
-    R: np.ndarray          # (3, 3)
-    t_m: np.ndarray        # (3,) metres
-    time_s: float = -1.0   # -1: unknown
+    R: np.ndarray  # (3, 3)
+    t_m: np.ndarray  # (3,) metres
+    time_s: float = -1.0  # -1: unknown
 
 
 def _num(x: float) -> str:
@@ -44,10 +43,17 @@ def format_row(r: PoseResult) -> str:
     t_mm = np.asarray(r.t_m, np.float64).reshape(-1) * MM_PER_M
     if R.size != 9 or t_mm.size != 3:
         raise ValueError(f"result {r.scene_id}/{r.im_id}/{r.obj_id}: R needs 9 values, t 3")
-    return ",".join([str(int(r.scene_id)), str(int(r.im_id)), str(int(r.obj_id)), _num(r.score),
-                     " ".join(repr(float(x)) for x in R),
-                     " ".join(repr(round(float(x), 9)) for x in t_mm),
-                     _num(r.time_s)])
+    return ",".join(
+        [
+            str(int(r.scene_id)),
+            str(int(r.im_id)),
+            str(int(r.obj_id)),
+            _num(r.score),
+            " ".join(repr(float(x)) for x in R),
+            " ".join(repr(round(float(x), 9)) for x in t_mm),
+            _num(r.time_s),
+        ]
+    )
 
 
 def write_results_csv(path, results) -> None:
@@ -139,7 +145,7 @@ class ResultsWriter:
         if not self._f.closed:
             self._f.close()
 
-    def __enter__(self) -> "ResultsWriter":
+    def __enter__(self) -> ResultsWriter:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -17,10 +17,10 @@ selection ``dclpose.model.crops.extract_crops`` trains and evaluates on.
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -29,10 +29,26 @@ from dclpose.core.fileio import atomic_write_text
 from dclpose.core.imageio import read_depth, read_mask, read_rgb
 from dclpose.core.units import MM_PER_M  # noqa: F401 (also re-exported here)
 
-__all__ = ["CameraInfo", "GtPose", "GtInfo", "Target", "TestTarget", "BopScene", "BopSplit",
-           "TargetFilter", "read_scene_camera", "read_scene_gt", "read_scene_gt_info",
-           "read_test_targets", "write_scene_camera", "write_scene_gt", "write_scene_gt_info",
-           "GT_INFO_FIELDS", "MIN_VISIB_FRACT", "MIN_PX_VISIB"]
+__all__ = [
+    "CameraInfo",
+    "GtPose",
+    "GtInfo",
+    "Target",
+    "TestTarget",
+    "BopScene",
+    "BopSplit",
+    "TargetFilter",
+    "read_scene_camera",
+    "read_scene_gt",
+    "read_scene_gt_info",
+    "read_test_targets",
+    "write_scene_camera",
+    "write_scene_gt",
+    "write_scene_gt_info",
+    "GT_INFO_FIELDS",
+    "MIN_VISIB_FRACT",
+    "MIN_PX_VISIB",
+]
 
 #: the fields of a scene_gt_info.json entry
 GT_INFO_FIELDS = ("bbox_obj", "bbox_visib", "px_count_all", "px_count_valid", "px_count_visib", "visib_fract")
@@ -111,7 +127,7 @@ class TargetFilter:
     min_px_visib: int | None = MIN_PX_VISIB
 
     @classmethod
-    def everything(cls) -> "TargetFilter":
+    def everything(cls) -> TargetFilter:
         """The filter that keeps every instance."""
         return cls(None, None)
 
@@ -134,8 +150,10 @@ class TargetFilter:
             return None
         info = target.info
         if info is None:
-            raise ValueError(f"scene {target.scene_id} image {target.im_id} gt {target.gt_idx}: "
-                             f"no scene_gt_info.json entry and no masks to derive it from")
+            raise ValueError(
+                f"scene {target.scene_id} image {target.im_id} gt {target.gt_idx}: "
+                f"no scene_gt_info.json entry and no masks to derive it from"
+            )
         if self.min_visib_fract is not None and info.visib_fract < self.min_visib_fract:
             return f"visib_fract < {self.min_visib_fract:g}"
         if self.min_px_visib is not None and info.px_count_visib < self.min_px_visib:
@@ -144,7 +162,8 @@ class TargetFilter:
 
     def split(self, targets) -> tuple[list[Target], Counter]:
         """Returns (the targets that count, Counter of skip reason -> instances skipped)."""
-        kept, skipped = [], Counter()
+        kept: list[Target] = []
+        skipped: Counter[str] = Counter()
         for t in targets:
             why = self.skip_reason(t)
             if why is None:
@@ -181,8 +200,12 @@ def read_scene_camera(path) -> dict[int, CameraInfo]:
         if "cam_R_w2c" in e and "cam_t_w2c" in e:
             R = _arr(e["cam_R_w2c"], 9, where).reshape(3, 3)
             t = _arr(e["cam_t_w2c"], 3, where) / MM_PER_M
-        out[im_id] = CameraInfo(K=_arr(e["cam_K"], 9, where).reshape(3, 3),
-                                depth_scale_mm=float(e.get("depth_scale", 1.0)), R_w2c=R, t_w2c_m=t)
+        out[im_id] = CameraInfo(
+            K=_arr(e["cam_K"], 9, where).reshape(3, 3),
+            depth_scale_mm=float(e.get("depth_scale", 1.0)),
+            R_w2c=R,
+            t_w2c_m=t,
+        )
     return out
 
 
@@ -193,9 +216,13 @@ def read_scene_gt(path) -> dict[int, list[GtPose]]:
         for gt_idx, e in enumerate(lst):
             where = f"{path} image {im_id} gt {gt_idx}"
             try:
-                poses.append(GtPose(obj_id=int(e["obj_id"]),
-                                    R=_arr(e["cam_R_m2c"], 9, where).reshape(3, 3),
-                                    t_m=_arr(e["cam_t_m2c"], 3, where) / MM_PER_M))
+                poses.append(
+                    GtPose(
+                        obj_id=int(e["obj_id"]),
+                        R=_arr(e["cam_R_m2c"], 9, where).reshape(3, 3),
+                        t_m=_arr(e["cam_t_m2c"], 3, where) / MM_PER_M,
+                    )
+                )
             except (KeyError, TypeError) as err:
                 raise ValueError(f"{where}: missing or bad field {err}") from None
         out[im_id] = poses
@@ -203,10 +230,14 @@ def read_scene_gt(path) -> dict[int, list[GtPose]]:
 
 
 def _gt_info(e: dict) -> GtInfo:
-    return GtInfo(bbox_obj_xywh=tuple(int(x) for x in e["bbox_obj"]),
-                  bbox_visib_xywh=tuple(int(x) for x in e["bbox_visib"]),
-                  px_count_all=int(e["px_count_all"]), px_count_valid=int(e["px_count_valid"]),
-                  px_count_visib=int(e["px_count_visib"]), visib_fract=float(e["visib_fract"]))
+    return GtInfo(
+        bbox_obj_xywh=tuple(int(x) for x in e["bbox_obj"]),
+        bbox_visib_xywh=tuple(int(x) for x in e["bbox_visib"]),
+        px_count_all=int(e["px_count_all"]),
+        px_count_valid=int(e["px_count_valid"]),
+        px_count_visib=int(e["px_count_visib"]),
+        visib_fract=float(e["visib_fract"]),
+    )
 
 
 def mask_bbox_xywh(mask: np.ndarray) -> list[int]:
@@ -227,8 +258,7 @@ def read_scene_gt_info(path) -> dict[int, list[GtInfo]]:
             try:
                 infos.append(_gt_info(e))
             except (KeyError, TypeError, ValueError) as err:
-                raise ValueError(f"{path} image {im_id} gt {gt_idx}: missing or bad field "
-                                 f"{err}") from None
+                raise ValueError(f"{path} image {im_id} gt {gt_idx}: missing or bad field {err}") from None
         out[im_id] = infos
     return out
 
@@ -238,8 +268,9 @@ def read_test_targets(path) -> list[TestTarget]:
     if not isinstance(raw, list):
         raise ValueError(f"{path}: expected a JSON list of targets")
     try:
-        return [TestTarget(int(e["scene_id"]), int(e["im_id"]), int(e["obj_id"]),
-                           int(e.get("inst_count", 1))) for e in raw]
+        return [
+            TestTarget(int(e["scene_id"]), int(e["im_id"]), int(e["obj_id"]), int(e.get("inst_count", 1))) for e in raw
+        ]
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{path}: bad target entry ({err})") from None
 
@@ -262,20 +293,30 @@ def write_scene_camera(path, cameras: dict[int, CameraInfo]) -> None:
 
 
 def write_scene_gt(path, gts: dict[int, list[GtPose]]) -> None:
-    content = {int(im_id): [{"cam_R_m2c": _floats(g.R), "cam_t_m2c": _floats(g.t_m, MM_PER_M, 9),
-                             "obj_id": int(g.obj_id)} for g in lst]
-               for im_id, lst in gts.items()}
+    content = {
+        int(im_id): [
+            {"cam_R_m2c": _floats(g.R), "cam_t_m2c": _floats(g.t_m, MM_PER_M, 9), "obj_id": int(g.obj_id)} for g in lst
+        ]
+        for im_id, lst in gts.items()
+    }
     atomic_write_text(path, bop_json_text(content))
 
 
 def write_scene_gt_info(path, infos: dict[int, list[GtInfo]]) -> None:
-    content = {int(im_id): [{"bbox_obj": [int(x) for x in i.bbox_obj_xywh],
-                             "bbox_visib": [int(x) for x in i.bbox_visib_xywh],
-                             "px_count_all": int(i.px_count_all),
-                             "px_count_valid": int(i.px_count_valid),
-                             "px_count_visib": int(i.px_count_visib),
-                             "visib_fract": float(i.visib_fract)} for i in lst]
-               for im_id, lst in infos.items()}
+    content = {
+        int(im_id): [
+            {
+                "bbox_obj": [int(x) for x in i.bbox_obj_xywh],
+                "bbox_visib": [int(x) for x in i.bbox_visib_xywh],
+                "px_count_all": int(i.px_count_all),
+                "px_count_valid": int(i.px_count_valid),
+                "px_count_visib": int(i.px_count_visib),
+                "visib_fract": float(i.visib_fract),
+            }
+            for i in lst
+        ]
+        for im_id, lst in infos.items()
+    }
     atomic_write_text(path, bop_json_text(content))
 
 
@@ -283,7 +324,7 @@ def write_scene_gt_info(path, infos: dict[int, list[GtInfo]]) -> None:
 class BopScene:
     """One ``<split>/<scene_id:06d>`` folder; JSON files are read on first use."""
 
-    def __init__(self, scene_dir):
+    def __init__(self, scene_dir) -> None:
         self.dir = Path(scene_dir)
         if not self.dir.is_dir():
             raise FileNotFoundError(f"BOP scene folder not found: {self.dir}")
@@ -357,8 +398,9 @@ class BopScene:
                 raise FileNotFoundError(f"no scene_gt_info.json in {self.dir}")
             entries = (raw or {}).get(im_id)
             n = max(len(self.gt(im_id)), len(entries or []))
-            cache[im_id] = [self._info_entry(im_id, k, entries[k] if entries and k < len(entries) else None)
-                            for k in range(n)]
+            cache[im_id] = [
+                self._info_entry(im_id, k, entries[k] if entries and k < len(entries) else None) for k in range(n)
+            ]
         return cache[im_id]
 
     def _info_entry(self, im_id: int, gt_idx: int, entry) -> GtInfo:
@@ -384,9 +426,11 @@ class BopScene:
         """The missing scene_gt_info fields of one instance, from its masks (and depth)."""
         out: dict = {}
         need_visib = {"px_count_visib", "bbox_visib"} & set(missing) or (
-            "visib_fract" in missing and "px_count_visib" not in e)
+            "visib_fract" in missing and "px_count_visib" not in e
+        )
         need_full = {"px_count_all", "bbox_obj", "px_count_valid"} & set(missing) or (
-            "visib_fract" in missing and "px_count_all" not in e)
+            "visib_fract" in missing and "px_count_all" not in e
+        )
 
         def load(visib: bool, field: str) -> np.ndarray:
             p = self.mask_path(im_id, gt_idx, visib=visib)
@@ -407,8 +451,9 @@ class BopScene:
                 try:
                     depth = self.depth_raw(im_id)
                 except FileNotFoundError as err:
-                    raise ValueError(f"{where}: no 'px_count_valid', and no depth image to derive it "
-                                     f"from ({err})") from None
+                    raise ValueError(
+                        f"{where}: no 'px_count_valid', and no depth image to derive it from ({err})"
+                    ) from None
                 out["px_count_valid"] = int((m & (depth > 0)).sum())
         if "visib_fract" in missing:
             visib = int(e.get("px_count_visib", out.get("px_count_visib", 0)))
@@ -429,8 +474,7 @@ class BopScene:
                 if p.is_file():
                     self._rgb_pattern = (d, ext)
                     return p
-        raise FileNotFoundError(f"no image {self.dir}/{{{','.join(_RGB_DIRS)}}}/{name}"
-                                f"{{{','.join(_RGB_EXTS)}}}")
+        raise FileNotFoundError(f"no image {self.dir}/{{{','.join(_RGB_DIRS)}}}/{name}{{{','.join(_RGB_EXTS)}}}")
 
     def depth_path(self, im_id: int) -> Path:
         name = f"{int(im_id):06d}"
@@ -482,8 +526,7 @@ class BopSplit:
         return self.root / "test_targets_bop19.json"
 
     def scene_ids(self) -> list[int]:
-        return sorted(int(p.name) for p in self.dir.iterdir()
-                      if p.is_dir() and len(p.name) == 6 and p.name.isdigit())
+        return sorted(int(p.name) for p in self.dir.iterdir() if p.is_dir() and len(p.name) == 6 and p.name.isdigit())
 
     def scene(self, scene_id: int) -> BopScene:
         sid = int(scene_id)
@@ -491,8 +534,13 @@ class BopSplit:
             self._scenes[sid] = BopScene(self.dir / f"{sid:06d}")
         return self._scenes[sid]
 
-    def targets(self, obj_ids: Iterable[int] | None = None, min_visib_fract: float | None = None,
-                targets_file=None, scene_ids: Iterable[int] | None = None) -> Iterator[Target]:
+    def targets(
+        self,
+        obj_ids: Iterable[int] | None = None,
+        min_visib_fract: float | None = None,
+        targets_file=None,
+        scene_ids: Iterable[int] | None = None,
+    ) -> Iterator[Target]:
         """Object instances in (scene_id, im_id, gt_idx) order.
 
         ``targets_file`` (e.g. ``default_targets_path``) restricts to its (scene, image, object)
@@ -502,14 +550,15 @@ class BopSplit:
         """
         objs = None if obj_ids is None else {int(o) for o in obj_ids}
         scenes = None if scene_ids is None else {int(s) for s in scene_ids}
+        plan: Mapping[tuple[int, int], dict[int, int] | None]
         if targets_file is not None:
-            plan: dict[tuple[int, int], dict[int, int]] = {}
+            listed: dict[tuple[int, int], dict[int, int]] = {}
             for tt in read_test_targets(targets_file):
-                plan.setdefault((tt.scene_id, tt.im_id), {})[tt.obj_id] = tt.inst_count
+                listed.setdefault((tt.scene_id, tt.im_id), {})[tt.obj_id] = tt.inst_count
+            plan = listed
         else:
-            plan = {(sid, im): None for sid in self.scene_ids()
-                    for im in self.scene(sid).im_ids()}
-        for (sid, im_id) in sorted(plan):
+            plan = {(sid, im): None for sid in self.scene_ids() for im in self.scene(sid).im_ids()}
+        for sid, im_id in sorted(plan):
             if scenes is not None and sid not in scenes:
                 continue
             wanted = plan[(sid, im_id)]
@@ -524,8 +573,7 @@ class BopSplit:
                 continue
             infos = sc.gt_info(im_id) if sc.has_gt_info(im_id) else None
             if min_visib_fract is not None and infos is None:
-                raise ValueError(f"min_visib_fract needs scene_gt_info.json for image {im_id} "
-                                 f"in {sc.dir}")
+                raise ValueError(f"min_visib_fract needs scene_gt_info.json for image {im_id} in {sc.dir}")
             for gt_idx, pose in enumerate(gts):
                 if objs is not None and pose.obj_id not in objs:
                     continue
@@ -534,12 +582,16 @@ class BopSplit:
                 info = infos[gt_idx] if infos is not None and gt_idx < len(infos) else None
                 if min_visib_fract is not None and (info is None or info.visib_fract < min_visib_fract):
                     continue
-                count = wanted[pose.obj_id] if wanted is not None else None
-                yield Target(sid, im_id, gt_idx, pose.obj_id, pose, info, count)
+                inst_count = wanted[pose.obj_id] if wanted is not None else None
+                yield Target(sid, im_id, gt_idx, pose.obj_id, pose, info, inst_count)
 
-    def counted_targets(self, flt: TargetFilter = TargetFilter(), obj_ids: Iterable[int] | None = None,
-                        targets_file=None, scene_ids: Iterable[int] | None = None
-                        ) -> tuple[list[Target], Counter]:
+    def counted_targets(
+        self,
+        flt: TargetFilter = TargetFilter(),
+        obj_ids: Iterable[int] | None = None,
+        targets_file=None,
+        scene_ids: Iterable[int] | None = None,
+    ) -> tuple[list[Target], Counter]:
         """Returns (the ground-truth instances that count under ``flt``, Counter of skip reason ->
         instances skipped), in :meth:`targets` order. The batch client sends these and
         ``dclpose.clients.evaluate`` scores these (``TargetFilter``'s defaults, as ``dclpose.model.crops``)."""
@@ -548,6 +600,8 @@ class BopSplit:
             if flt.active and t.pose is not None and t.info is None:
                 sc = self.scene(t.scene_id)
                 field = "visib_fract" if flt.min_visib_fract is not None else "px_count_visib"
-                raise ValueError(f"{sc.gt_info_path}: no entry for image {t.im_id} gt {t.gt_idx} and no "
-                                 f"{sc.dir / 'mask_visib'} to derive '{field}' from")
+                raise ValueError(
+                    f"{sc.gt_info_path}: no entry for image {t.im_id} gt {t.gt_idx} and no "
+                    f"{sc.dir / 'mask_visib'} to derive '{field}' from"
+                )
         return flt.split(targets)

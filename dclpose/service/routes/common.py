@@ -14,11 +14,20 @@ PROBLEM_SCHEMA = {"$ref": "#/components/schemas/Problem"}
 
 def problems(*statuses: int) -> dict:
     """Returns the `responses` entries of these problem statuses."""
-    words = {400: "Malformed body", 401: "Missing or invalid API key", 404: "Unknown object",
-             409: "Object id taken", 413: "Body over the size limit", 415: "Unsupported content type",
-             422: "Invalid content (see `code`)", 503: "Not ready, queue full or object unavailable (Retry-After)"}
-    return {s: {"description": words.get(s, "Problem"), "content": {MEDIA_TYPE: {"schema": PROBLEM_SCHEMA}}}
-            for s in statuses}
+    words = {
+        400: "Malformed body",
+        401: "Missing or invalid API key",
+        404: "Unknown object",
+        409: "Object id taken",
+        413: "Body over the size limit",
+        415: "Unsupported content type",
+        422: "Invalid content (see `code`)",
+        503: "Not ready, queue full or object unavailable (Retry-After)",
+    }
+    return {
+        s: {"description": words.get(s, "Problem"), "content": {MEDIA_TYPE: {"schema": PROBLEM_SCHEMA}}}
+        for s in statuses
+    }
 
 
 async def read_form(request: Request, max_fields: int = 200):
@@ -29,8 +38,12 @@ async def read_form(request: Request, max_fields: int = 200):
     dup = sorted(name for name, n in counts.items() if n > 1)
     if dup:
         await form.close()
-        raise ProblemError("validation_error", f"the part {dup[0]!r} was sent {counts[dup[0]]} times; each part "
-                           f"must be sent once" + (f" (also repeated: {dup[1:]})" if len(dup) > 1 else ""), dup[0])
+        raise ProblemError(
+            "validation_error",
+            f"the part {dup[0]!r} was sent {counts[dup[0]]} times; each part "
+            f"must be sent once" + (f" (also repeated: {dup[1:]})" if len(dup) > 1 else ""),
+            dup[0],
+        )
     return form
 
 
@@ -40,8 +53,7 @@ async def file_bytes(form, name: str, what: str) -> bytes:
     if part is None:
         raise ProblemError("missing_part", f"no '{name}' part ({what})", name)
     if not isinstance(part, UploadFile):
-        raise ProblemError("missing_part", f"'{name}' must be a file part (with a filename), not a text field",
-                           name)
+        raise ProblemError("missing_part", f"'{name}' must be a file part (with a filename), not a text field", name)
     return await part.read()
 
 

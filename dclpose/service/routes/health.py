@@ -5,9 +5,9 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
+from dclpose.api.models import Health
 from dclpose.service.deps import EngineDep
 from dclpose.service.routes.common import problems
-from dclpose.api.models import Health
 
 router = APIRouter(tags=["health"])
 
@@ -18,8 +18,7 @@ async def livez() -> dict:
     return {"status": "ok"}
 
 
-@router.get("/readyz", response_model=Health, summary="Readiness: 503 until loaded and warmed",
-            responses=problems(503))
+@router.get("/readyz", response_model=Health, summary="Readiness: 503 until loaded and warmed", responses=problems(503))
 @router.get("/v2/health/ready", response_model=Health, include_in_schema=False, responses=problems(503))
 async def readyz(engine: EngineDep) -> dict:
     return {"status": "ok", "model_version": engine.model_version}

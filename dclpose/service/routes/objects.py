@@ -6,11 +6,11 @@ from fastapi import APIRouter, Depends, Request, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from dclpose.service.deps import EngineDep, require_api_key
+from dclpose.api.models import ObjectInfo, ObjectList, ObjectOnboarded, SymmetrySpec
 from dclpose.runtime.frames import load_json, validation_problem
+from dclpose.service.deps import EngineDep, require_api_key
 from dclpose.service.problems import ProblemError
 from dclpose.service.routes.common import file_bytes, problems, read_form, text_field
-from dclpose.api.models import ObjectInfo, ObjectList, ObjectOnboarded, SymmetrySpec
 
 router = APIRouter(tags=["objects"], dependencies=[Depends(require_api_key)])
 
@@ -28,29 +28,40 @@ set of objects: poses of onboarded objects it never saw are less accurate.
 
 ONBOARD_BODY = {
     "requestBody": {
-        "required": True, "description": ONBOARD_DOC,
-        "content": {"multipart/form-data": {"schema": {
-            "type": "object", "required": ["mesh", "mesh_unit"],
-            "properties": {
-                "mesh": {"type": "string", "format": "binary", "description": "PLY or OBJ"},
-                "mesh_unit": {"type": "string", "enum": ["mm", "m"]},
-                "object_id": {"type": "integer", "minimum": 1},
-                "symmetries": {"$ref": "#/components/schemas/SymmetrySpec"},
-            }},
-            "encoding": {"symmetries": {"contentType": "application/json"}},
-        }},
+        "required": True,
+        "description": ONBOARD_DOC,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["mesh", "mesh_unit"],
+                    "properties": {
+                        "mesh": {"type": "string", "format": "binary", "description": "PLY or OBJ"},
+                        "mesh_unit": {"type": "string", "enum": ["mm", "m"]},
+                        "object_id": {"type": "integer", "minimum": 1},
+                        "symmetries": {"$ref": "#/components/schemas/SymmetrySpec"},
+                    },
+                },
+                "encoding": {"symmetries": {"contentType": "application/json"}},
+            }
+        },
     }
 }
 
 
-@router.get("/v1/objects", response_model=ObjectList, summary="List the objects the service knows",
-            responses=problems(401, 503))
+@router.get(
+    "/v1/objects", response_model=ObjectList, summary="List the objects the service knows", responses=problems(401, 503)
+)
 def list_objects(engine: EngineDep) -> dict:
     return {"objects": [e.describe() for e in engine.catalog.entries()]}
 
 
-@router.get("/v1/objects/{object_id}", response_model=ObjectInfo, summary="One object: diameter, symmetries, cache",
-            responses=problems(401, 404, 422, 503))
+@router.get(
+    "/v1/objects/{object_id}",
+    response_model=ObjectInfo,
+    summary="One object: diameter, symmetries, cache",
+    responses=problems(401, 404, 422, 503),
+)
 def get_object(object_id: int, engine: EngineDep) -> dict:
     return engine.catalog.get(object_id, "object_id").describe()
 
@@ -58,8 +69,11 @@ def get_object(object_id: int, engine: EngineDep) -> dict:
 def _parse_onboard_fields(form) -> tuple[str, int | None, SymmetrySpec]:
     unit = text_field(form, "mesh_unit")
     if unit is None or not unit.strip():
-        raise ProblemError("missing_units", "mesh_unit is required ('mm' or 'm'): the unit of the mesh's "
-                           "coordinates is never guessed", "mesh_unit")
+        raise ProblemError(
+            "missing_units",
+            "mesh_unit is required ('mm' or 'm'): the unit of the mesh's coordinates is never guessed",
+            "mesh_unit",
+        )
     unit = unit.strip()
     if unit not in ("mm", "m"):
         raise ProblemError("validation_error", f"mesh_unit must be 'mm' or 'm', got {unit!r}", "mesh_unit")
@@ -69,8 +83,9 @@ def _parse_onboard_fields(form) -> tuple[str, int | None, SymmetrySpec]:
         try:
             obj_id = int(raw_id)
         except ValueError:
-            raise ProblemError("validation_error", f"object_id must be an integer, got {raw_id!r}",
-                               "object_id") from None
+            raise ProblemError(
+                "validation_error", f"object_id must be an integer, got {raw_id!r}", "object_id"
+            ) from None
         if not 1 <= obj_id <= 2**31 - 1:
             raise ProblemError("validation_error", f"object_id must be in 1..2^31-1, got {obj_id}", "object_id")
     raw_sym = text_field(form, "symmetries")
@@ -84,15 +99,22 @@ def _parse_onboard_fields(form) -> tuple[str, int | None, SymmetrySpec]:
     return unit, obj_id, sym
 
 
-@router.post("/v1/objects", status_code=201, response_model=ObjectOnboarded, summary="Onboard a CAD model",
-             responses=problems(400, 401, 409, 413, 415, 422, 503), openapi_extra=ONBOARD_BODY)
+@router.post(
+    "/v1/objects",
+    status_code=201,
+    response_model=ObjectOnboarded,
+    summary="Onboard a CAD model",
+    responses=problems(400, 401, 409, 413, 415, 422, 503),
+    openapi_extra=ONBOARD_BODY,
+)
 async def onboard_object(request: Request, response: Response, engine: EngineDep) -> dict:
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype != "multipart/form-data":
         raise ProblemError("unsupported_media_type", f"Content-Type {ctype or '(none)'!r}: send multipart/form-data")
     if engine.onboarding is None:
-        raise ProblemError("onboarding_unavailable", "this instance has no folder for onboarded objects "
-                           "(set POSE_ONBOARD_DIR)")
+        raise ProblemError(
+            "onboarding_unavailable", "this instance has no folder for onboarded objects (set POSE_ONBOARD_DIR)"
+        )
     with engine.onboarding_slot():  # bounded: the mesh check, sampling and encoding take a core each
         form = await read_form(request, 8)
         try:
@@ -103,9 +125,11 @@ async def onboard_object(request: Request, response: Response, engine: EngineDep
         finally:
             await form.close()
         if obj_id is not None and obj_id in engine.catalog:
-            raise ProblemError("object_exists", f"object {obj_id} already exists; choose another object_id",
-                               "object_id")
-        entry, warnings = await run_in_threadpool(engine.onboarding.onboard, engine.catalog, mesh, filename,
-                                                  unit, obj_id, sym)
+            raise ProblemError(
+                "object_exists", f"object {obj_id} already exists; choose another object_id", "object_id"
+            )
+        entry, warnings = await run_in_threadpool(
+            engine.onboarding.onboard, engine.catalog, mesh, filename, unit, obj_id, sym
+        )
     response.headers["Location"] = f"/v1/objects/{entry.obj_id}"
     return {**entry.describe(), "warnings": warnings}
