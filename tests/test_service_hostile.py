@@ -273,6 +273,29 @@ def test_a_body_shorter_than_its_content_length_is_408_then_closed(slow_server):
     assert httpx.get(slow_server.url + "/readyz", timeout=5).status_code == 200
 
 
+def test_health_probes_answer_while_stuck_connections_hold_every_slot(tmp_path):
+    # limit_concurrency counts open connections, stuck ones included: the probes must not be refused
+    settings = Settings(header_timeout_s=3.0, limit_concurrency=5, log_format="text")
+    app = create_app(settings)
+    engine = fake_engine(tmp_path, metrics=app.state.metrics)
+    app.dependency_overrides[get_engine] = lambda: engine
+    with ThreadServer(app, settings=settings) as srv:
+        wait_ready(srv.url, timeout_s=10)
+        stuck = [socket.create_connection(("127.0.0.1", srv.port), timeout=5) for _ in range(8)]
+        try:
+            for s in stuck:
+                s.sendall(b"GET /v1/objects HTTP/1.1\r\nHost: 127.0.0.1\r\n")  # never the blank line
+            time.sleep(0.3)
+            with httpx.Client(timeout=5) as c:
+                assert c.get(srv.url + "/v1/objects").status_code == 503  # the limit holds for the API ...
+                assert c.get(srv.url + "/readyz").status_code == 200  # ... not for the probes
+                assert c.get(srv.url + "/livez").status_code == 200
+        finally:
+            for s in stuck:
+                s.close()
+    engine.close()
+
+
 def test_normal_requests_pass_the_timeouts(slow_server):
     with httpx.Client(base_url=slow_server.url, timeout=10) as c:  # keep-alive: several on one connection
         for _ in range(3):

@@ -7,7 +7,9 @@ byte of a later request arrives (the idle time between requests is ``timeout_kee
 closes the connection if that request's headers are not complete when it fires
 (``POSE_HEADER_TIMEOUT_S``). The time to receive the body is bounded in ``ServiceMiddleware``
 (``POSE_REQUEST_TIMEOUT_S``: 408 then close), and ``limit_concurrency`` makes uvicorn answer 503
-above that many connections + requests in progress.
+above that many connections + requests in progress, except to the health probes (``/livez``,
+``/readyz``), which stay answered while stuck connections hold the slots
+(``bench/slow_clients.py`` measures it).
 """
 
 from __future__ import annotations
@@ -21,6 +23,9 @@ from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from dclpose.service.settings import Settings
 
+#: request lines of the health probes (docs/API.md): never refused by limit_concurrency
+HEALTH_PROBES = (b"GET /livez ", b"GET /readyz ", b"HEAD /livez ", b"HEAD /readyz ")
+
 
 class TimedH11Protocol(H11Protocol):
     """H11Protocol that closes a connection whose request headers take over ``header_timeout_s``."""
@@ -30,6 +35,7 @@ class TimedH11Protocol(H11Protocol):
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self._header_timer: asyncio.TimerHandle | None = None
+        self._configured_limit = self.limit_concurrency
 
     def _arm_header_timer(self) -> None:
         self._cancel_header_timer()
@@ -44,7 +50,8 @@ class TimedH11Protocol(H11Protocol):
         self._header_timer = None
         if self.transport.is_closing() or self.conn.their_state is not h11.IDLE:
             return  # the headers arrived (the body is the middleware's to time)
-        self.logger.info(
+        # a warning, so a flood of stuck clients is rate-limited in the log (logs.RateLimitFilter)
+        self.logger.warning(
             "closing a connection whose request headers did not arrive within %.1f s", self.header_timeout_s
         )
         try:
@@ -62,8 +69,14 @@ class TimedH11Protocol(H11Protocol):
         super().connection_lost(exc)
 
     def data_received(self, data: bytes) -> None:
-        if self._header_timer is None and self.conn.their_state is h11.IDLE:
-            self._arm_header_timer()  # the first byte of a keep-alive connection's next request
+        if self.conn.their_state is h11.IDLE:
+            if self._header_timer is None:
+                self._arm_header_timer()  # the first byte of a keep-alive connection's next request
+            # Health probes are exempt from limit_concurrency (it counts open connections, stuck ones
+            # included): a probe refused with 503 during a flood of stuck connections would take the
+            # instance out of service, which is what such a flood is after. Probes carry no body.
+            probe = data.startswith(HEALTH_PROBES)
+            self.limit_concurrency = None if probe else self._configured_limit
         super().data_received(data)
 
     def handle_events(self) -> None:
