@@ -29,6 +29,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from dclpose.clients.demo import service_command, stop_process  # noqa: E402
 from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb  # noqa: E402
 
 K = [600.0, 0, 2048.0, 0, 600.0, 1536.0, 0, 0, 1]
@@ -94,19 +95,7 @@ def main() -> int:
     env = dict(os.environ, PYTHONPATH=args.code_root, POSE_LOG_LEVEL="WARNING", POSE_ICP="off")
     env.update(kv.split("=", 1) for kv in args.env)
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "dclpose.service",
-            "--model-dir",
-            args.model_dir,
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(args.port),
-            "--threads",
-            "1",
-        ],
+        service_command(args.model_dir, args.port, 1),
         cwd=args.code_root,
         env=env,
         stdout=subprocess.DEVNULL,
@@ -158,11 +147,7 @@ def main() -> int:
                 flush=True,
             )
     finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc, 10)
     return 0
 
 

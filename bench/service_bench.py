@@ -27,7 +27,6 @@ import asyncio
 import json
 import os
 import platform
-import socket
 import subprocess
 import sys
 import time
@@ -41,6 +40,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from load_test import check_local, multipart  # noqa: E402
 
+from dclpose.clients.demo import free_port, service_command, stop_process  # noqa: E402
 from dclpose.core.artifacts import read_manifest  # noqa: E402
 from dclpose.core.bop.scene import BopSplit  # noqa: E402
 from dclpose.core.feature_cache import feature_path, read_features  # noqa: E402
@@ -51,12 +51,6 @@ ROOT = Path(__file__).resolve().parents[1]
 MAX_DURATION_S = 120.0
 CONCURRENCY = (1, 4, 16)
 STAGES = ("decode", "preprocess", "queue", "inference", "postprocess", "total")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def object_frames(data: Path, split: str, obj_ids: list[int], min_px: int) -> dict[int, dict]:
@@ -132,29 +126,13 @@ class Server:
     ):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.cmd = [
-            sys.executable,
-            "-m",
-            "dclpose.service",
-            "--model-dir",
-            str(artifacts),
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(self.port),
-            "--threads",
-            str(threads),
-            "--max-batch",
-            str(max_batch),
-            "--max-queue-delay-ms",
-            str(delay_ms),
-            "--queue-limit",
-            str(queue_limit),
-            "--log-format",
-            "text",
-            "--log-level",
-            "WARNING",
-        ]
+        self.cmd = service_command(
+            artifacts,
+            self.port,
+            threads,
+            *("--max-batch", str(max_batch), "--max-queue-delay-ms", str(delay_ms), "--queue-limit", str(queue_limit)),
+            *("--log-format", "text", "--log-level", "WARNING"),
+        )
         self.log = log
         self.env = {**os.environ, "POSE_ORT_SPINNING": "true" if spinning else "false"}
         self.proc: subprocess.Popen | None = None
@@ -192,12 +170,7 @@ class Server:
 
     def stop(self) -> None:
         if self.alive():
-            self.proc.terminate()
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+            stop_process(self.proc, 15)
 
 
 async def load(url: str, forms: list[tuple[int, dict]], clients: int, duration_s: float, max_requests: int) -> dict:

@@ -29,6 +29,8 @@ from pathlib import Path
 import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from dclpose.clients.demo import service_command, stop_process  # noqa: E402
 
 
 def start_service(port: int, header_timeout_s: float, limit_concurrency: int | None, log: Path):
@@ -40,19 +42,7 @@ def start_service(port: int, header_timeout_s: float, limit_concurrency: int | N
     }
     if limit_concurrency is not None:
         env["POSE_LIMIT_CONCURRENCY"] = str(limit_concurrency)
-    cmd = [
-        sys.executable,
-        "-m",
-        "dclpose.service",
-        "--model-dir",
-        str(ROOT / "artifacts" / "demo"),
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(port),
-        "--threads",
-        "1",
-    ]
+    cmd = service_command(ROOT / "artifacts" / "demo", port, 1)
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log.open("wb"), stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     t0 = time.monotonic()
@@ -127,11 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         for s in socks:
             s.close()
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc, 20)
     lat = sorted(ms for _, ms in answers)
     statuses: dict[int, int] = {}
     for st, _ in answers:

@@ -52,7 +52,7 @@ import time
 from collections import Counter
 from collections.abc import Mapping
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -383,17 +383,8 @@ def run_batch(plan: Plan, cfg: BatchConfig, stop: threading.Event | None = None)
     with ResultJournal(cfg.jsonl_path, cfg.csv_path, fsync=cfg.fsync, rebuild_csv=cfg.rebuild_csv) as journal:
         todo = jobs_to_run(plan, cfg, journal, stats)
         if todo:
-            catalogue = _catalogue(pool)
-            unknown = Counter(
-                t.obj_id
-                for j in todo
-                for t in j.targets
-                if t.obj_id not in catalogue or not catalogue[t.obj_id].available
-            )
-            if unknown:
-                stats.notes["targets dropped: object unknown to or unavailable on the service"] = dict(unknown)
-                todo = [_without(j, catalogue) for j in todo]
-                todo = [j for j in todo if j.targets]
+            note = "targets dropped: object unknown to or unavailable on the service"
+            todo = drop_unavailable(todo, _catalogue(pool), stats, note)
         bar = tqdm(
             total=len(todo), unit="img", desc="pose", disable=not cfg.progress, dynamic_ncols=True, smoothing=0.1
         )
@@ -454,18 +445,21 @@ class CatalogueEntry(Protocol):
 
 def _without(job: FrameJob, catalogue: Mapping[int, CatalogueEntry]) -> FrameJob:
     keep = tuple(t for t in job.targets if t.obj_id in catalogue and catalogue[t.obj_id].available)
-    return FrameJob(
-        job.index,
-        job.scene_id,
-        job.im_id,
-        job.frame,
-        job.rgb_path,
-        job.depth_path,
-        job.K,
-        job.depth_scale_mm,
-        keep,
-        job.gt_poses,
+    return replace(job, targets=keep)
+
+
+def drop_unavailable(
+    todo: list[FrameJob], catalogue: Mapping[int, CatalogueEntry], stats: Stats, note: str
+) -> list[FrameJob]:
+    """Drops the targets whose object the catalogue lacks or marks unavailable (counted per object
+    in ``stats.notes[note]``), then the jobs left without a target."""
+    unknown = Counter(
+        t.obj_id for j in todo for t in j.targets if t.obj_id not in catalogue or not catalogue[t.obj_id].available
     )
+    if not unknown:
+        return todo
+    stats.notes[note] = dict(unknown)
+    return [j for j in (_without(j, catalogue) for j in todo) if j.targets]
 
 
 def _record(o: Outcome, journal: ResultJournal, stats: Stats, cfg: BatchConfig, overlay, wanted: set) -> None:

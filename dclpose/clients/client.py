@@ -40,14 +40,15 @@ raises ``PoseServiceError`` with code ``invalid_answer`` (not retried).
 from __future__ import annotations
 
 import asyncio
+import inspect
 import io
 import random
 import time
 import uuid
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Awaitable, Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Concatenate, ParamSpec, TypeVar
 
 import httpx
 import numpy as np
@@ -73,6 +74,8 @@ __all__ = [
 ]
 
 DEFAULT_TIMEOUT = httpx.Timeout(30.0, connect=5.0)
+P = ParamSpec("P")
+R = TypeVar("R")
 NPY_MAGIC = b"\x93NUMPY"
 
 
@@ -599,7 +602,7 @@ def build_pose_request(
 
 
 def _onboard_parts(
-    mesh, mesh_unit: str, object_id: int | None, symmetries: Mapping | None, filename: str | None
+    mesh, mesh_unit: str, object_id: int | None = None, symmetries: Mapping | None = None, filename: str | None = None
 ) -> tuple[dict, dict]:
     if mesh_unit not in ("mm", "m"):
         raise ValueError(f"mesh_unit must be 'mm' or 'm', got {mesh_unit!r}")
@@ -654,6 +657,49 @@ class _Base:
         return rid, {**self._headers, "X-Request-ID": rid}
 
 
+_Outcome = httpx.Response | httpx.TransportError
+
+
+class _Attempts:
+    """The attempts of one call: the same ``X-Request-ID`` on each, and the retry policy's delay
+    before the next (or the PoseServiceError of the last)."""
+
+    def __init__(self, client: _Base, request_id: str | None, idempotent: bool):
+        self.rid, self.headers = client._prepare(request_id)
+        self.retry, self.rng, self.idempotent = client.retry, client._rng, idempotent
+        self.started, self.n = time.monotonic(), 0
+
+    def start(self) -> float:
+        """Counts one more attempt; returns its start (``time.perf_counter``)."""
+        self.n += 1
+        return time.perf_counter()
+
+    def delay_after(self, failed: _Outcome) -> float:
+        """Returns the seconds to wait after a failed attempt; raises its PoseServiceError when none is left."""
+        if isinstance(failed, httpx.Response):
+            err = PoseServiceError.from_response(failed, self.rid)
+        else:
+            err = PoseConnectionError.from_exception(failed, self.rid)
+        err.attempts = self.n
+        delay = self.retry.next_delay_s(self.n, err, self.started, self.rng, self.idempotent)
+        if delay is None:
+            raise err
+        return delay
+
+
+def _async_twin(
+    sync: Callable[Concatenate[Any, P], R],
+) -> Callable[[Callable], Callable[Concatenate[Any, P], Awaitable[R]]]:
+    """Gives an ``AsyncPoseClient`` method the arguments of its ``PoseClient`` twin (for type
+    checkers and ``inspect.signature``); the method itself takes them as ``*args, **kw``."""
+
+    def wrap(method: Callable) -> Callable[Concatenate[Any, P], Awaitable[R]]:
+        method.__signature__ = inspect.signature(sync)  # type: ignore[attr-defined]
+        return method
+
+    return wrap
+
+
 class PoseClient(_Base):
     """Synchronous client of one service URL; thread-safe (one pooled ``httpx.Client``).
 
@@ -693,24 +739,16 @@ class PoseClient(_Base):
         self, method: str, path: str, *, ok=(200,), idempotent: bool = True, request_id: str | None = None, **kw
     ) -> tuple[httpx.Response, int, float]:
         """Returns (response, attempts, seconds of the last attempt); raises PoseServiceError."""
-        rid, headers = self._prepare(request_id)
-        started, attempt = time.monotonic(), 0
+        tries = _Attempts(self, request_id, idempotent)
         while True:
-            attempt += 1
-            t0 = time.perf_counter()
+            t0 = tries.start()
             try:
-                resp = self._http.request(method, path, headers=headers, **kw)
+                outcome: _Outcome = self._http.request(method, path, headers=tries.headers, **kw)
             except httpx.TransportError as exc:
-                err: PoseServiceError = PoseConnectionError.from_exception(exc, rid)
-            else:
-                if resp.status_code in ok:
-                    return resp, attempt, time.perf_counter() - t0
-                err = PoseServiceError.from_response(resp, rid)
-            err.attempts = attempt
-            delay = self.retry.next_delay_s(attempt, err, started, self._rng, idempotent)
-            if delay is None:
-                raise err
-            self._sleep(delay)
+                outcome = exc
+            if isinstance(outcome, httpx.Response) and outcome.status_code in ok:
+                return outcome, tries.n, time.perf_counter() - t0
+            self._sleep(tries.delay_after(outcome))
 
     def pose(
         self,
@@ -838,55 +876,23 @@ class AsyncPoseClient(_Base):
     async def _call(
         self, method: str, path: str, *, ok=(200,), idempotent: bool = True, request_id: str | None = None, **kw
     ) -> tuple[httpx.Response, int, float]:
-        rid, headers = self._prepare(request_id)
-        started, attempt = time.monotonic(), 0
+        """See ``PoseClient._call``."""
+        tries = _Attempts(self, request_id, idempotent)
         while True:
-            attempt += 1
-            t0 = time.perf_counter()
+            t0 = tries.start()
             try:
-                resp = await self._http.request(method, path, headers=headers, **kw)
+                outcome: _Outcome = await self._http.request(method, path, headers=tries.headers, **kw)
             except httpx.TransportError as exc:
-                err: PoseServiceError = PoseConnectionError.from_exception(exc, rid)
-            else:
-                if resp.status_code in ok:
-                    return resp, attempt, time.perf_counter() - t0
-                err = PoseServiceError.from_response(resp, rid)
-            err.attempts = attempt
-            delay = self.retry.next_delay_s(attempt, err, started, self._rng, idempotent)
-            if delay is None:
-                raise err
-            await asyncio.sleep(delay)
+                outcome = exc
+            if isinstance(outcome, httpx.Response) and outcome.status_code in ok:
+                return outcome, tries.n, time.perf_counter() - t0
+            await asyncio.sleep(tries.delay_after(outcome))
 
-    async def pose(
-        self,
-        rgb,
-        depth,
-        K,
-        targets: Iterable,
-        *,
-        depth_scale_mm: float | None = None,
-        masks: Mapping[str, Any] | None = None,
-        crop_offset_xy: Sequence[float] | None = None,
-        seed: int = 0,
-        partial: bool = False,
-        t_unit: str = "m",
-        request_id: str | None = None,
-        rgb_format: str = ".png",
-    ) -> PoseAnswer:
+    @_async_twin(PoseClient.pose)
+    async def pose(self, *args, **kw) -> PoseAnswer:
         """See ``PoseClient.pose``."""
-        files = build_pose_request(
-            rgb,
-            depth,
-            K,
-            targets,
-            depth_scale_mm=depth_scale_mm,
-            masks=masks,
-            crop_offset_xy=crop_offset_xy,
-            seed=seed,
-            partial=partial,
-            t_unit=t_unit,
-            rgb_format=rgb_format,
-        )
+        request_id = kw.pop("request_id", None)
+        files = build_pose_request(*args, **kw)
         resp, attempts, elapsed = await self._call("POST", "/v1/pose", files=files, request_id=request_id)
         return _read(lambda d: PoseAnswer.from_json(d, attempts, elapsed), resp, attempts)
 
@@ -898,15 +904,10 @@ class AsyncPoseClient(_Base):
         resp, _, _ = await self._call("GET", f"/v1/objects/{int(object_id)}")
         return _read(ObjectInfo.from_json, resp)
 
-    async def onboard(
-        self,
-        mesh,
-        mesh_unit: str,
-        object_id: int | None = None,
-        symmetries: Mapping | None = None,
-        filename: str | None = None,
-    ) -> ObjectInfo:
-        form, files = _onboard_parts(mesh, mesh_unit, object_id, symmetries, filename)
+    @_async_twin(PoseClient.onboard)
+    async def onboard(self, *args, **kw) -> ObjectInfo:
+        """See ``PoseClient.onboard``."""
+        form, files = _onboard_parts(*args, **kw)
         resp, _, _ = await self._call("POST", "/v1/objects", ok=(201,), idempotent=False, data=form, files=files)
         return _read(ObjectInfo.from_json, resp)
 

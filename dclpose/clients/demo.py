@@ -52,11 +52,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@contextmanager
-def running_service(artifacts: Path, threads: int, timeout_s: float = 120.0):
-    """Starts the service in a subprocess on 127.0.0.1; yields its URL once /readyz says 200."""
-    port = free_port()
-    cmd = [
+def service_command(artifacts, port: int, threads: int | str, *extra: str) -> list[str]:
+    """The command line that serves the artefact folder on 127.0.0.1:``port``, then the ``extra`` flags."""
+    return [
         sys.executable,
         "-m",
         "dclpose.service",
@@ -68,7 +66,25 @@ def running_service(artifacts: Path, threads: int, timeout_s: float = 120.0):
         str(port),
         "--threads",
         str(threads),
+        *extra,
     ]
+
+
+def stop_process(proc: subprocess.Popen, timeout_s: float) -> None:
+    """Terminates ``proc``; kills it (and reaps it) when it has not exited after ``timeout_s``."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+
+
+@contextmanager
+def running_service(artifacts: Path, threads: int, timeout_s: float = 120.0):
+    """Starts the service in a subprocess on 127.0.0.1; yields its URL once /readyz says 200."""
+    port = free_port()
+    cmd = service_command(artifacts, port, threads)
     env = {**os.environ, "POSE_LOG_FORMAT": "text", "POSE_LOG_LEVEL": "WARNING"}
     proc = subprocess.Popen(cmd, env=env)
     url = f"http://127.0.0.1:{port}"
@@ -88,11 +104,7 @@ def running_service(artifacts: Path, threads: int, timeout_s: float = 120.0):
         print(f"service ready at {url} after {time.perf_counter() - t0:.1f} s (cold start incl. Python start-up)")
         yield url
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc, 10)
 
 
 def query_frame(client: httpx.Client, url: str, scene, im_id: int, targets: list) -> dict:

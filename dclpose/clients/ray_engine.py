@@ -49,7 +49,6 @@ import threading
 import time
 import traceback
 import uuid
-from collections import Counter
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import SimpleNamespace
@@ -58,7 +57,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from dclpose.clients.batch import BatchConfig, Outcome, Stats, _record, _without, jobs_to_run, overlay_writer
+from dclpose.clients.batch import BatchConfig, Outcome, Stats, _record, drop_unavailable, jobs_to_run, overlay_writer
 from dclpose.clients.client import PoseAnswer, PoseServiceError
 from dclpose.clients.journal import ResultJournal
 from dclpose.clients.sources import FrameJob, Plan
@@ -340,19 +339,8 @@ def run_ray_batch(plan: Plan, cfg: BatchConfig, rcfg: RayConfig, stop: threading
     with ResultJournal(cfg.jsonl_path, cfg.csv_path, fsync=cfg.fsync, rebuild_csv=cfg.rebuild_csv) as journal:
         todo = jobs_to_run(plan, cfg, journal, stats)
         if todo:
-            catalogue = export_catalogue(rcfg.model_dir, cfg.models_dir)
-            unknown = Counter(
-                t.obj_id
-                for j in todo
-                for t in j.targets
-                if t.obj_id not in catalogue or not catalogue[t.obj_id].available
-            )
-            if unknown:
-                stats.notes["targets dropped: object not in the model folder or its features do not verify"] = dict(
-                    unknown
-                )
-                todo = [_without(j, catalogue) for j in todo]
-                todo = [j for j in todo if j.targets]
+            note = "targets dropped: object not in the model folder or its features do not verify"
+            todo = drop_unavailable(todo, export_catalogue(rcfg.model_dir, cfg.models_dir), stats, note)
         if todo and not stop.is_set():
             _stream(ray, todo, cfg, rcfg, journal, stats, overlay, wanted, stop)
     stats.wall_s = time.monotonic() - t_start

@@ -41,7 +41,7 @@ import json
 import re
 from collections import defaultdict
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -103,12 +103,15 @@ def _numbered(jobs: list[FrameJob]) -> list[FrameJob]:
         if j.key in seen:
             raise ValueError(f"two frames share (scene_id, im_id) = {j.key}")
         seen.add(j.key)
-        out.append(
-            FrameJob(
-                i, j.scene_id, j.im_id, j.frame, j.rgb_path, j.depth_path, j.K, j.depth_scale_mm, j.targets, j.gt_poses
-            )
-        )
+        out.append(replace(j, index=i))
     return out
+
+
+def _bop_job(scene, sid: int, im: int, targets: tuple[JobTarget, ...], gt_poses: tuple[GtPose, ...]) -> FrameJob:
+    """The (unnumbered) job of image ``im`` of BOP scene ``sid``."""
+    cam = scene.camera(im)
+    rgb, depth = scene.rgb_path(im), scene.depth_path(im)
+    return FrameJob(0, sid, im, f"{sid:06d}/{im:06d}", rgb, depth, cam.K, cam.depth_scale_mm, targets, gt_poses)
 
 
 def bop_plan(
@@ -136,7 +139,6 @@ def bop_plan(
     jobs = []
     for (sid, im), targets in per_image.items():
         sc = bop.scene(sid)
-        cam = sc.camera(im)
         jts = tuple(
             JobTarget(
                 t.obj_id,
@@ -147,20 +149,7 @@ def bop_plan(
             )
             for t in targets
         )
-        jobs.append(
-            FrameJob(
-                0,
-                sid,
-                im,
-                f"{sid:06d}/{im:06d}",
-                sc.rgb_path(im),
-                sc.depth_path(im),
-                cam.K,
-                cam.depth_scale_mm,
-                jts,
-                tuple(sc.gt(im)),
-            )
-        )
+        jobs.append(_bop_job(sc, sid, im, jts, tuple(sc.gt(im))))
     return Plan(_numbered(jobs), f"bop:{Path(root) / split}", {SKIPPED_NOTE: dict(skipped)}, has_gt=True)
 
 
@@ -259,22 +248,8 @@ def mask_dir_plan(
         if not keep:
             continue
         sc = bop.scene(sid)
-        cam = sc.camera(im)
         jts = tuple(JobTarget(o, p) for o, k, p in sorted(keep))
-        jobs.append(
-            FrameJob(
-                0,
-                sid,
-                im,
-                f"{sid:06d}/{im:06d}",
-                sc.rgb_path(im),
-                sc.depth_path(im),
-                cam.K,
-                cam.depth_scale_mm,
-                jts,
-                tuple(sc.gt(im)) if sc.has_gt else (),
-            )
-        )
+        jobs.append(_bop_job(sc, sid, im, jts, tuple(sc.gt(im)) if sc.has_gt else ()))
     has_gt = all(bop.scene(s).has_gt for s in {j.scene_id for j in jobs}) and bool(jobs)
     return Plan(
         _numbered(jobs),

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .rotations import geodesic_angle_deg
-from .spatial import nearest_distances
+from .spatial import extreme_indices, nearest_distances
 
 #: BOP 2019 MSSD thresholds, as fractions of the object diameter (0.05, 0.10, ..., 0.50).
 MSSD_THRESHOLD_FRACTIONS = np.round(np.arange(1, 11) * 0.05, 10)
@@ -255,26 +255,7 @@ def probe_indices(points_m) -> np.ndarray:
             return np.sort(ConvexHull(pts).vertices).astype(np.int64)
         except (QhullError, ValueError):  # flat or degenerate point sets
             pass
-    dirs = np.array(
-        [
-            [1, 0, 0],
-            [0, 1, 0],
-            [0, 0, 1],
-            [1, 1, 0],
-            [1, -1, 0],
-            [1, 0, 1],
-            [1, 0, -1],
-            [0, 1, 1],
-            [0, 1, -1],
-            [1, 1, 1],
-            [1, 1, -1],
-            [1, -1, 1],
-            [1, -1, -1],
-        ],
-        np.float64,
-    )
-    proj = pts @ dirs.T
-    extremes = np.concatenate([proj.argmin(axis=0), proj.argmax(axis=0)])
+    extremes = extreme_indices(pts)
     even = np.linspace(0, len(pts) - 1, min(len(pts), _PROBE_POINTS)).astype(np.int64)
     return np.unique(np.concatenate([extremes, even]))
 

@@ -20,7 +20,21 @@ import time
 
 import numpy as np
 
-__all__ = ["nearest_distances", "max_pairwise_distance", "DiameterBudgetExceeded"]
+__all__ = ["nearest_distances", "max_pairwise_distance", "extreme_indices", "DiameterBudgetExceeded"]
+
+# the 6 face and 4 body diagonals of the unit cube: with the 3 axes, they probe a 3-D point set's extremes
+_FACE_DIAGONALS = [[1, 1, 0], [1, -1, 0], [1, 0, 1], [1, 0, -1], [0, 1, 1], [0, 1, -1]]
+_DIAGONALS_3D = np.array(_FACE_DIAGONALS + [[1, 1, 1], [1, 1, -1], [1, -1, 1], [1, -1, -1]], np.float64)
+
+
+def extreme_indices(p: np.ndarray) -> np.ndarray:
+    """Indices of the points of ``p`` (N, dim) at the minimum, then the maximum, along each axis and,
+    in 3-D, along the 10 diagonals of the unit cube (duplicates kept)."""
+    dirs = np.eye(p.shape[1])
+    if p.shape[1] == 3:
+        dirs = np.concatenate([dirs, _DIAGONALS_3D])
+    proj = p @ dirs.T
+    return np.concatenate([proj.argmin(axis=0), proj.argmax(axis=0)])
 
 
 class DiameterBudgetExceeded(ValueError):
@@ -114,27 +128,7 @@ def _split(p: np.ndarray, node):
 def _lower_bound_sq(p: np.ndarray) -> float:
     """A squared distance actually attained by a pair of ``p``: extremes along axes and diagonals,
     then a few farthest-point sweeps from the best pair's ends."""
-    dim = p.shape[1]
-    dirs = [np.eye(dim)]
-    if dim == 3:
-        s = np.array(
-            [
-                [1, 1, 0],
-                [1, -1, 0],
-                [1, 0, 1],
-                [1, 0, -1],
-                [0, 1, 1],
-                [0, 1, -1],
-                [1, 1, 1],
-                [1, 1, -1],
-                [1, -1, 1],
-                [1, -1, -1],
-            ],
-            np.float64,
-        )
-        dirs.append(s)
-    proj = p @ np.concatenate(dirs).T
-    cand = np.unique(np.concatenate([proj.argmin(axis=0), proj.argmax(axis=0)]))
+    cand = np.unique(extreme_indices(p))
     d2 = _sq_dists(p[cand], p[cand])
     i, _ = np.unravel_index(int(np.argmax(d2)), d2.shape)
     best = float(d2.max())
