@@ -282,8 +282,11 @@ class BatchConfig:
     api_key: str | None = None
     concurrency: int = 2
     balance: str = "least-busy"
-    retry: RetryPolicy = field(default_factory=RetryPolicy)
-    timeout_s: float = 30.0
+    # a whole dataset is more patient than one interactive call (RetryPolicy's own defaults)
+    retry: RetryPolicy = field(
+        default_factory=lambda: RetryPolicy(max_attempts=6, backoff_s=0.5, max_backoff_s=10.0, max_retry_after_s=30.0)
+    )
+    timeout_s: float = 60.0
     max_rate: float = 0.0
     seed: int = 0
     score: str = "confidence"
@@ -518,6 +521,7 @@ class _Help(argparse.RawDescriptionHelpFormatter):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    d = BatchConfig(urls=[], csv_path=Path("-"), jsonl_path=Path("-"))  # the defaults, written once there
     ap = argparse.ArgumentParser(prog="python -m dclpose.clients.batch", description=__doc__, formatter_class=_Help)
     src = ap.add_argument_group("input (a BOP split, optionally with --mask-dir; or --frames)")
     src.add_argument("--dataset", type=Path, help="BOP dataset root (holds models/ and the split folder)")
@@ -575,23 +579,25 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="service URL; repeat for several instances (default $POSE_URL or http://127.0.0.1:8080)",
     )
-    svc.add_argument("--balance", choices=STRATEGIES, default="least-busy", help="how requests spread over --url")
+    svc.add_argument("--balance", choices=STRATEGIES, default=d.balance, help="how requests spread over --url")
     svc.add_argument("--api-key", default=None, help="API key (default $POSE_API_KEY); sent as Authorization: Bearer")
-    svc.add_argument("--concurrency", type=int, default=2, help="requests in flight at once")
-    svc.add_argument("--max-rate", type=float, default=0.0, help="at most this many images per second (0 = no limit)")
-    svc.add_argument("--timeout", type=float, default=60.0, help="seconds per HTTP attempt")
-    svc.add_argument("--max-attempts", type=int, default=6, help="HTTP attempts per image (first included)")
+    svc.add_argument("--concurrency", type=int, default=d.concurrency, help="requests in flight at once")
+    svc.add_argument("--max-rate", type=float, default=d.max_rate, help="most images per second (0 = no limit)")
+    svc.add_argument("--timeout", type=float, default=d.timeout_s, help="seconds per HTTP attempt")
+    svc.add_argument(
+        "--max-attempts", type=int, default=d.retry.max_attempts, help="HTTP attempts per image (first one included)"
+    )
     svc.add_argument(
         "--max-consecutive-failures",
         type=int,
-        default=5,
+        default=d.max_consecutive_failures,
         metavar="N",
         help="stop (exit 1, resumable) after N images in a row fail to connect; 0 = never stop",
     )
-    svc.add_argument("--backoff", type=float, default=0.5, help="base of the exponential backoff, s")
-    svc.add_argument("--max-backoff", type=float, default=10.0, help="cap of one backoff wait, s")
-    svc.add_argument("--max-retry-after", type=float, default=30.0, help="cap of a server's Retry-After, s")
-    svc.add_argument("--seed", type=int, default=0, help="the service's point-sampling seed")
+    svc.add_argument("--backoff", type=float, default=d.retry.backoff_s, help="base of the exponential backoff, s")
+    svc.add_argument("--max-backoff", type=float, default=d.retry.max_backoff_s, help="cap of one backoff wait, s")
+    svc.add_argument("--max-retry-after", type=float, default=d.retry.max_retry_after_s, help="cap of a Retry-After, s")
+    svc.add_argument("--seed", type=int, default=d.seed, help="the service's point-sampling seed")
 
     out = ap.add_argument_group("output")
     out.add_argument("--out", type=Path, default=None, help="folder for results.csv and results.jsonl")
@@ -600,13 +606,13 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument(
         "--score",
         choices=SCORES,
-        default="confidence",
+        default=d.score,
         help="the CSV score: the network's confidence, the fit score, or their product",
     )
     out.add_argument(
         "--time-source",
         choices=TIME_SOURCES,
-        default="server",
+        default=d.time_source,
         help="the CSV time: the service's total per image, or the client's round trip",
     )
     out.add_argument(
@@ -626,8 +632,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="folder for overlay PNGs (estimates magenta, ground truth green); without "
         "--overlay-every / --overlay-sample: 10 evenly spaced frames",
     )
-    out.add_argument("--overlay-every", type=int, default=0, help="draw every K-th frame of the plan (0 = none)")
-    out.add_argument("--overlay-sample", type=int, default=0, help="draw N evenly spaced frames of the plan")
+    out.add_argument("--overlay-every", type=int, default=d.overlay_every, help="draw every K-th frame (0 = none)")
+    out.add_argument("--overlay-sample", type=int, default=d.overlay_sample, help="draw N evenly spaced frames")
     out.add_argument(
         "--models-dir",
         type=Path,
