@@ -23,7 +23,6 @@ import json
 import os
 import platform
 import subprocess
-import sys
 import time
 from datetime import date
 from pathlib import Path
@@ -84,7 +83,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--only", nargs="*", default=None, help="train/evaluate only these variants")
     ap.add_argument("--table", type=Path, default=None, help="also write the markdown table here")
     args = ap.parse_args(argv)
-    py = sys.executable
+    from dclpose.model.evaluate import checkpoint_command
+    from dclpose.model.train import fixed_budget_command
+
     threads = ["--threads", str(args.threads)] if args.threads else []
 
     wall = {}
@@ -94,55 +95,16 @@ def main(argv: list[str] | None = None) -> None:
         run_dir = args.out / name
         if not finished(run_dir, args.steps):
             t0 = time.perf_counter()
-            run(
-                [
-                    py,
-                    "-m",
-                    "dclpose.model.train",
-                    "--data",
-                    str(args.data),
-                    "--preset",
-                    args.preset,
-                    "--out",
-                    str(run_dir),
-                    "--max-steps",
-                    str(args.steps),
-                    "--batch-size",
-                    str(args.batch_size),
-                    "--seed",
-                    str(args.seed),
-                    "--bf16",
-                    "--val-split",
-                    "",
-                    *threads,
-                    *(["--resume"] if (run_dir / "last.pt").exists() else []),
-                    *(["--set", *overrides] if overrides else []),
-                    *extra_train,
-                ]
-            )
+            sets = ["--set", *overrides] if overrides else []
+            options = ["--preset", args.preset, "--seed", str(args.seed), *threads, *sets, *extra_train]
+            run(fixed_budget_command(args.data, run_dir, args.steps, args.batch_size, *options))
             wall[name] = time.perf_counter() - t0
         for _label, variant, extra in ROWS:
             if variant != name:
                 continue
             ev = eval_dir(run_dir, extra)
             if not (ev / "metrics.json").exists():
-                run(
-                    [
-                        py,
-                        "-m",
-                        "dclpose.model.evaluate",
-                        "--checkpoint",
-                        str(run_dir / "last.pt"),
-                        "--data",
-                        str(args.data),
-                        "--split",
-                        args.split,
-                        "--out",
-                        str(ev),
-                        *threads,
-                        *extra,
-                    ]
-                )
+                run(checkpoint_command(run_dir / "last.pt", args.data, args.split, ev, *threads, *extra))
 
     lines = [
         f"Ablations, {args.preset} preset, {args.steps} steps x batch {args.batch_size} "

@@ -84,7 +84,6 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from dclpose.core.preprocess import preprocess_crop  # noqa: E402
 
 DIRECTIONS = ("obs-to-model", "model-to-obs")
 
@@ -300,31 +299,10 @@ def observed_points(crop, diameter_m: float, index: int, n_obs: int = 0, eval_se
     as the mask, then de-duplicated by pixel). n_obs > 0: the network evaluation's own sample
     (``dclpose.model.dataset.PoseDataset`` with seed 123, epoch 0, no augmentation).
     """
-    depth_m = crop.depth.astype(np.float64) * (crop.depth_scale_mm / 1000.0)
     if n_obs > 0:
         seed = int(np.random.default_rng([eval_seed, 0, index]).integers(2**31))
-        obs = preprocess_crop(
-            crop.rgb,
-            depth_m,
-            1000.0,
-            crop.mask_visib,
-            crop.K,
-            diameter_m,
-            n_obs,
-            crop_offset_xy=crop.offset_xy,
-            seed=seed,
-        )
-        return obs.points_cam_m
-    obs = preprocess_crop(
-        crop.rgb,
-        depth_m,
-        1000.0,
-        crop.mask_visib,
-        crop.K,
-        diameter_m,
-        int(np.count_nonzero(crop.mask_visib)),
-        crop_offset_xy=crop.offset_xy,
-    )
+        return crop.observe(diameter_m, n_obs, seed=seed).points_cam_m
+    obs = crop.observe(diameter_m, int(np.count_nonzero(crop.mask_visib)))
     _, first = np.unique(obs.pixels_vu[:, 0] * crop.mask_visib.shape[1] + obs.pixels_vu[:, 1], return_index=True)
     return obs.points_cam_m[np.sort(first)]
 
@@ -484,12 +462,11 @@ def run_baseline(
 
 def write_outputs(out: Path, summary: dict, records: list, preds: list, command: str) -> None:
     from dclpose.core.bop.results import write_results_csv
-    from dclpose.core.metrics import format_markdown, summarize
-    from dclpose.model.evaluate import bop_results
+    from dclpose.core.metrics import summarize
+    from dclpose.model.evaluate import bop_results, tables_markdown
 
     out.mkdir(parents=True, exist_ok=True)
     table = summarize(records)
-    vis = table.__class__(columns=table.columns, rows=summary["by_visibility"], mean=table.mean)
     p = summary["params"]
     voxel = (
         f"{p['voxel_mm']} mm"
@@ -507,12 +484,7 @@ def write_outputs(out: Path, summary: dict, records: list, preds: list, command:
         f"{summary['ransac_failures']} targets; load average at the end "
         f"{', '.join(f'{x:.2f}' for x in summary['machine']['loadavg'])}.",
         "",
-        format_markdown(table),
-        "",
-        "## By visibility (visib_fract buckets; mean over objects, last row all)",
-        "",
-        format_markdown(vis),
-        "",
+        *tables_markdown(table, summary["by_visibility"]),
         f"## Time per target (FPFH + RANSAC + ICP, {summary['threads']} thread(s), wall clock)",
         "",
         timing_markdown(summary["timing"]),

@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dclpose.core.imageio import read_mask  # noqa: E402
 from dclpose.core.objects import load_object_models  # noqa: E402
-from dclpose.core.preprocess import PreprocessError, normalise_model_points, preprocess_crop  # noqa: E402
+from dclpose.core.preprocess import PreprocessError, normalise_model_points  # noqa: E402
 from dclpose.model.checkpoint import load_model_checkpoint  # noqa: E402
 from dclpose.model.crops import load_or_build_crops  # noqa: E402
 
@@ -58,19 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     for i in pick:
         crop = crops[i]
         obj = objects[crop.obj_id]
-        depth_m = crop.depth.astype(np.float64) * (crop.depth_scale_mm / 1000.0)
         try:
-            obs = preprocess_crop(
-                crop.rgb,
-                depth_m,
-                1000.0,
-                crop.mask_visib,
-                crop.K,
-                obj.diameter_m,
-                cfg.n_obs,
-                crop_offset_xy=crop.offset_xy,
-                seed=int(i),
-            )
+            obs = crop.observe(obj.diameter_m, cfg.n_obs, seed=int(i))
         except PreprocessError:
             continue
         exact = exact_mask_crop(args.data, args.split, crop)

@@ -89,59 +89,20 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "grid_sweep")
     args = ap.parse_args(argv)
     py = sys.executable
+    from dclpose.model.evaluate import checkpoint_command
+    from dclpose.model.train import fixed_budget_command
 
     for g in args.grids:
         run_dir = args.out / f"g{g}"
         ckpt = run_dir / "last.pt"
         if not args.skip_train and not (ckpt.exists() and step_of(ckpt) >= args.steps):
-            run(
-                [
-                    py,
-                    "-m",
-                    "dclpose.model.train",
-                    "--data",
-                    str(args.data),
-                    "--preset",
-                    "demo",
-                    "--init",
-                    str(args.init),
-                    "--set",
-                    f"grid={g}",
-                    "--out",
-                    str(run_dir),
-                    "--max-steps",
-                    str(args.steps),
-                    "--batch-size",
-                    str(args.batch_size),
-                    "--lr",
-                    str(args.lr),
-                    "--bf16",
-                    "--val-split",
-                    "",
-                    "--threads",
-                    str(args.train_threads),
-                    *(["--resume"] if ckpt.exists() else []),
-                ]
-            )
+            options = ["--preset", "demo", "--init", str(args.init), "--set", f"grid={g}", "--lr", str(args.lr)]
+            options += ["--threads", str(args.train_threads)]
+            run(fixed_budget_command(args.data, run_dir, args.steps, args.batch_size, *options))
         if ckpt.exists() and not (run_dir / "eval" / "metrics.json").exists():
-            run(
-                [
-                    py,
-                    "-m",
-                    "dclpose.model.evaluate",
-                    "--checkpoint",
-                    str(ckpt),
-                    "--data",
-                    str(args.data),
-                    "--split",
-                    "test",
-                    "--out",
-                    str(run_dir / "eval"),
-                    "--threads",
-                    str(args.train_threads),
-                    *(["--max-samples", str(args.eval_samples)] if args.eval_samples else []),
-                ]
-            )
+            options = ["--threads", str(args.train_threads)]
+            options += ["--max-samples", str(args.eval_samples)] if args.eval_samples else []
+            run(checkpoint_command(ckpt, args.data, "test", run_dir / "eval", *options))
         if ckpt.exists() and not (run_dir / "art" / "manifest.json").exists():
             run(
                 [

@@ -73,6 +73,7 @@ def synthetic_frame(object_id: int, diameter_mm: float, n_targets: int):
 
 def bop_frame(scene_dir: Path, im_id: int, min_px: int, known: set[int]):
     """Returns (request spec, files) of one BOP frame, one target per visible known object."""
+    from dclpose.clients.demo import frame_request
     from dclpose.core.bop.scene import BopScene
 
     scene = BopScene(scene_dir)
@@ -86,14 +87,7 @@ def bop_frame(scene_dir: Path, im_id: int, min_px: int, known: set[int]):
             targets.append({"object_id": gt.obj_id, "mask": f"mask_{k}"})
     if not targets:
         sys.exit(f"no known object with >= {min_px} visible pixels in {scene_dir} image {im_id}")
-    spec = {
-        "K": cam.K.reshape(-1).tolist(),
-        "depth_unit": "scaled",
-        "depth_scale_mm": cam.depth_scale_mm,
-        "targets": targets,
-        "options": {"t_unit": "mm"},
-    }
-    return spec, files
+    return frame_request(cam, targets, "mm"), files
 
 
 def multipart(spec: dict, files: dict[str, bytes]) -> dict:

@@ -5,30 +5,7 @@
 - ``python -m dclpose.clients.evaluate``: a results CSV against the split's ground truth (model.evaluate's table).
 """
 
-from dclpose.clients.client import (
-    AsyncPoseClient,
-    ObjectInfo,
-    PoseAnswer,
-    PoseClient,
-    PoseConnectionError,
-    PoseServiceError,
-    PoseTarget,
-    PoseWarning,
-    Problem,
-    RetryPolicy,
-    TargetPose,
-)
+from dclpose.clients import client
+from dclpose.clients.client import *  # noqa: F403 (the names in client.__all__)
 
-__all__ = [
-    "PoseClient",
-    "AsyncPoseClient",
-    "PoseTarget",
-    "PoseAnswer",
-    "TargetPose",
-    "PoseWarning",
-    "Problem",
-    "ObjectInfo",
-    "PoseServiceError",
-    "PoseConnectionError",
-    "RetryPolicy",
-]
+__all__ = client.__all__

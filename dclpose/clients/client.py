@@ -48,7 +48,7 @@ import uuid
 from collections.abc import Awaitable, Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Concatenate, ParamSpec, TypeVar
+from typing import TYPE_CHECKING, Any, Concatenate, ParamSpec, TypedDict, TypeVar
 
 import httpx
 import numpy as np
@@ -57,6 +57,9 @@ from pydantic import ValidationError, create_model
 from dclpose.api import models as api
 from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
 from dclpose.core.units import MM_PER_M  # noqa: F401 (also re-exported here)
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack
 
 __all__ = [
     "RetryPolicy",
@@ -543,6 +546,18 @@ def build_frame_spec(
     return api.FrameSpec(**spec)
 
 
+class PoseOptions(TypedDict, total=False):
+    """``build_pose_request``'s keyword arguments, which ``PoseClient.pose`` passes on."""
+
+    depth_scale_mm: float | None
+    masks: Mapping[str, Any] | None
+    crop_offset_xy: Sequence[float] | None
+    seed: int
+    partial: bool
+    t_unit: str
+    rgb_format: str
+
+
 def build_pose_request(
     rgb,
     depth,
@@ -751,20 +766,7 @@ class PoseClient(_Base):
             self._sleep(tries.delay_after(outcome))
 
     def pose(
-        self,
-        rgb,
-        depth,
-        K,
-        targets: Iterable,
-        *,
-        depth_scale_mm: float | None = None,
-        masks: Mapping[str, Any] | None = None,
-        crop_offset_xy: Sequence[float] | None = None,
-        seed: int = 0,
-        partial: bool = False,
-        t_unit: str = "m",
-        request_id: str | None = None,
-        rgb_format: str = ".png",
+        self, rgb, depth, K, targets: Iterable, *, request_id: str | None = None, **options: Unpack[PoseOptions]
     ) -> PoseAnswer:
         """Returns the poses of the targets in one RGB-D frame (``POST /v1/pose``, multipart).
 
@@ -773,25 +775,15 @@ class PoseClient(_Base):
             depth: (H, W) uint16 with ``depth_scale_mm``, (H, W) float32/64 metres, or PNG / .npy bytes.
             K: (3, 3) or (9,) intrinsics of the full image, pixels.
             targets: PoseTarget (or {"object_id", "mask"} / (object_id, mask)) per object.
+            options: the keywords of ``build_pose_request`` (``PoseOptions``, checked by type checkers):
+            depth_scale_mm: millimetres per unit of a uint16 depth image.
             masks: name -> mask for targets that name their mask.
             crop_offset_xy: (x0, y0) of the images in the full image, when sending crops.
             seed: point-sampling seed (same inputs + seed = same answer).
             partial: report a failed target in its ``error`` instead of failing the call.
             t_unit: the unit the service answers in (the client converts to metres either way).
         """
-        files = build_pose_request(
-            rgb,
-            depth,
-            K,
-            targets,
-            depth_scale_mm=depth_scale_mm,
-            masks=masks,
-            crop_offset_xy=crop_offset_xy,
-            seed=seed,
-            partial=partial,
-            t_unit=t_unit,
-            rgb_format=rgb_format,
-        )
+        files = build_pose_request(rgb, depth, K, targets, **options)
         resp, attempts, elapsed = self._call("POST", "/v1/pose", files=files, request_id=request_id)
         return _read(lambda d: PoseAnswer.from_json(d, attempts, elapsed), resp, attempts)
 

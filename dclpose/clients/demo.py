@@ -107,6 +107,18 @@ def running_service(artifacts: Path, threads: int, timeout_s: float = 120.0):
         stop_process(proc, 10)
 
 
+def frame_request(cam, targets: list[dict], t_unit: str) -> dict:
+    """The JSON part of a /v1/pose request: a BOP frame of camera ``cam`` (its raw depth image), the
+    ``targets`` (``{"object_id", "mask"}`` each), translations answered in ``t_unit``."""
+    return {
+        "K": cam.K.reshape(-1).tolist(),
+        "depth_unit": "scaled",
+        "depth_scale_mm": cam.depth_scale_mm,
+        "targets": targets,
+        "options": {"t_unit": t_unit},
+    }
+
+
 def query_frame(client: httpx.Client, url: str, scene, im_id: int, targets: list) -> dict:
     """Posts one frame with its targets (multipart) and returns the JSON answer."""
     cam = scene.camera(im_id)
@@ -119,14 +131,7 @@ def query_frame(client: httpx.Client, url: str, scene, im_id: int, targets: list
         name = f"mask_{t.gt_idx}"
         files[name] = (f"{name}.png", encode_mask(scene.mask_visib(im_id, t.gt_idx)), "image/png")
         request_targets.append({"object_id": t.obj_id, "mask": name})
-    request = {
-        "K": cam.K.reshape(-1).tolist(),
-        "depth_unit": "scaled",
-        "depth_scale_mm": cam.depth_scale_mm,
-        "targets": request_targets,
-        "options": {"t_unit": "m"},
-    }
-    files["request"] = (None, json.dumps(request), "application/json")
+    files["request"] = (None, json.dumps(frame_request(cam, request_targets, "m")), "application/json")
     r = client.post(f"{url}/v1/pose", files=files, timeout=30.0)
     if r.status_code != 200:
         raise RuntimeError(f"{r.status_code}: {r.text[:500]}")

@@ -25,7 +25,7 @@ from dclpose.core.artifacts import FORMAT_VERSION, Manifest, read_manifest, sha2
 from dclpose.core.bop.models import load_model, model_path, read_models_info, write_models_info
 from dclpose.core.feature_cache import FeatureCache, feature_path, mesh_sha256
 from dclpose.export.graphs import DEFAULT_OPSET, check_exportable, check_onnx, export_encoder, export_pose
-from dclpose.export.parity import ParityError, Tolerances, check_parity
+from dclpose.export.parity import ParityError, ParityReport, Tolerances, check_parity
 from dclpose.export.runtime import export_network
 from dclpose.model.checkpoint import load_model_checkpoint
 from dclpose.model.config import DCLConfig
@@ -186,17 +186,23 @@ def export_artifacts(
         batches = tuple(parity_batches) if pose_batch_dynamic else (1,)
         clouds = [(e.points_norm, e.colors) for e in entries[:8]]
         diameter = max(e.diameter_m for e in entries)
-        report = check_parity(
-            net,
-            staging / ENCODER_FILE,
-            staging / POSE_FILE,
-            diameter_m=diameter,
-            batches=batches,
-            model_clouds=clouds,
-            tolerances=tolerances,
-            threads=threads,
-        )
-        log.info("%s", report.format_table())
+
+        def parity(pose_file: str) -> ParityReport:
+            """The parity report of the staged encoder and ``pose_file`` against the torch network (logged)."""
+            report = check_parity(
+                net,
+                staging / ENCODER_FILE,
+                staging / pose_file,
+                diameter_m=diameter,
+                batches=batches,
+                model_clouds=clouds,
+                tolerances=tolerances,
+                threads=threads,
+            )
+            log.info("%s", report.format_table())
+            return report
+
+        report = parity(POSE_FILE)
         if strict_parity:
             report.raise_if_failed()
         extra_parity = {"fp32": report.to_dict()}
@@ -217,18 +223,7 @@ def export_artifacts(
                 staging / POSE_FILE, staging / POSE_INT8_FILE, calib, mode=int8, coverage=int8_coverage
             )
             graphs[POSE_INT8_FILE] = check_onnx(staging / POSE_INT8_FILE)
-            q_report = check_parity(
-                net,
-                staging / ENCODER_FILE,
-                staging / POSE_INT8_FILE,
-                diameter_m=diameter,
-                batches=batches,
-                model_clouds=clouds,
-                tolerances=tolerances,
-                threads=threads,
-            )
-            log.info("%s", q_report.format_table())
-            extra_parity["int8"] = q_report.to_dict()
+            extra_parity["int8"] = parity(POSE_INT8_FILE).to_dict()
             pose_files["int8"] = POSE_INT8_FILE
             quant = dataclasses.asdict(info)
 

@@ -18,6 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dclpose.core.bop.scene import BopSplit
+from dclpose.core.preprocess import ObservedCloud, preprocess_crop
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +43,15 @@ class Crop:
     t_m: np.ndarray  # (3,)
     visib_fract: float
     image_wh: tuple[int, int] = (640, 480)  # the full frame's size, px (MSPD scales with width)
+
+    def depth_m(self) -> np.ndarray:
+        """The crop's depth in metres (float64)."""
+        return self.depth.astype(np.float64) * (self.depth_scale_mm / 1000.0)
+
+    def observe(self, diameter_m: float, n_points: int, seed: int = 0) -> ObservedCloud:
+        """``preprocess_crop`` of the crop as it is (no augmentation), from its depth in metres."""
+        depth_m, K, xy = self.depth_m(), self.K, self.offset_xy
+        return preprocess_crop(self.rgb, depth_m, 1000.0, self.mask_visib, K, diameter_m, n_points, xy, seed)
 
 
 def padded_box(bbox_xywh, shape_hw, margin: float = 0.15, min_margin_px: int = 4):

@@ -137,7 +137,7 @@ class PoseDataset(Dataset):
             rgb, depth_m, mask = self._augmented_inputs(crop, rng)
         else:
             rgb, mask = crop.rgb, crop.mask_visib
-            depth_m = crop.depth.astype(np.float64) * (crop.depth_scale_mm / 1000.0)
+            depth_m = crop.depth_m()
         return preprocess_crop(
             rgb,
             depth_m,

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 
 from dclpose.core.bop.results import PoseResult, write_results_csv
-from dclpose.core.metrics import format_markdown, summarize
+from dclpose.core.metrics import SummaryTable, format_markdown, summarize
 from dclpose.core.objects import load_object_models
 from dclpose.model.checkpoint import load_model_checkpoint
 from dclpose.model.crops import load_or_build_crops
@@ -46,6 +47,13 @@ def visibility_breakdown(records: list) -> list[dict]:
             mean["obj_id"] = f"visib {lo:.1f}-{min(hi, 1.0):.1f}"
             rows.append(mean)
     return rows
+
+
+def tables_markdown(table: SummaryTable, by_visibility: list[dict]) -> list[str]:
+    """metrics.md's per-object table, then the by-visibility one (``visibility_breakdown``'s rows), as lines."""
+    vis = SummaryTable(columns=table.columns, rows=by_visibility, mean=table.mean)
+    heading = "## By visibility (visib_fract buckets; mean over objects, last row all)"
+    return [format_markdown(table), "", heading, "", format_markdown(vis), ""]
 
 
 def bop_results(preds: list[dict]) -> list[PoseResult]:
@@ -152,19 +160,13 @@ def evaluate_checkpoint(
 def write_outputs(out: Path, summary: dict, records: list, preds: list) -> None:
     out.mkdir(parents=True, exist_ok=True)
     table = summarize(records)
-    vis = table.__class__(columns=table.columns, rows=summary["by_visibility"], mean=table.mean)
     cd = summary["chamfer_mean_m"]
     icp = summary.get("icp")
     md = [
         f"# {summary['checkpoint']} on `{summary['split']}` ({summary['n_targets']} targets, "
         f"{summary['refine_iters']} refinement iterations{', then ICP' if icp else ''})",
         "",
-        format_markdown(table),
-        "",
-        "## By visibility (visib_fract buckets; mean over objects, last row all)",
-        "",
-        format_markdown(vis),
-        "",
+        *tables_markdown(table, summary["by_visibility"]),
     ]
     if icp:
         net = summary["network_only"]
@@ -197,6 +199,14 @@ def write_outputs(out: Path, summary: dict, records: list, preds: list) -> None:
     (out / "metrics.md").write_text("\n".join(md))
     (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=float))
     write_results_csv(out / "results.csv", bop_results(preds))
+
+
+def checkpoint_command(checkpoint: Path, data: Path, split: str, out: Path, *extra: str) -> list[str]:
+    """The command line that evaluates ``checkpoint`` on ``data``'s ``split`` into ``out``, then the ``extra`` flags."""
+    return [
+        *(sys.executable, "-m", "dclpose.model.evaluate", "--checkpoint", str(checkpoint)),
+        *("--data", str(data), "--split", split, "--out", str(out), *extra),
+    ]
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -26,6 +26,7 @@ import csv
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -114,6 +115,17 @@ def plot_curve(log_path: Path, png_path: Path) -> None:
     fig.tight_layout()
     fig.savefig(png_path, dpi=90)
     plt.close(fig)
+
+
+def fixed_budget_command(data: Path, out: Path, max_steps: int, batch_size: int, *extra: str) -> list[str]:
+    """The command line of a run of exactly ``max_steps`` steps without validation, in bf16 (resumed
+    where ``out`` holds a last.pt), then the ``extra`` flags: the benchmarks' equal-budget runs."""
+    return [
+        *(sys.executable, "-m", "dclpose.model.train", "--data", str(data), "--out", str(out)),
+        *("--max-steps", str(max_steps), "--batch-size", str(batch_size), "--bf16", "--val-split", ""),
+        *(["--resume"] if (out / "last.pt").exists() else []),
+        *extra,
+    ]
 
 
 def _parser(defaults: bool = True) -> argparse.ArgumentParser:
