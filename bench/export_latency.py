@@ -17,7 +17,6 @@ Run it on an otherwise idle machine: the numbers are only comparable within one 
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import sys
@@ -26,6 +25,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from dclpose.core.cli import parser_from_doc
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -86,17 +87,11 @@ def _quick_artifacts(tmp: Path) -> tuple[Path, Path]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(
-        prog="python bench/export_latency.py",
-        description=__doc__.split("\n\n")[0],
-        epilog=__doc__.split("\n\n", 1)[1],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    ap = parser_from_doc("python bench/export_latency.py", __doc__)
     ap.add_argument("--artifacts", type=Path, help="artefact folder written by python -m dclpose.export.cli")
     ap.add_argument(
         "--checkpoint",
         type=Path,
-        default=None,
         help="checkpoint for the torch eager row (default: the manifest's extra.checkpoint.path)",
     )
     ap.add_argument("--threads", type=int, default=2, help="intra-op threads for torch and onnxruntime (default 2)")

@@ -50,7 +50,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -71,7 +71,15 @@ from dclpose.clients.client import (
     new_request_id,
 )
 from dclpose.clients.journal import JournalError, ResultJournal
-from dclpose.clients.sources import MASK_NAMINGS, FrameJob, Plan, bop_plan, frames_plan, mask_dir_plan
+from dclpose.clients.sources import (
+    MASK_NAMINGS,
+    FrameJob,
+    Plan,
+    add_visibility_options,
+    bop_plan,
+    frames_plan,
+    mask_dir_plan,
+)
 from dclpose.core.bop.results import PoseResult, format_row
 from dclpose.core.bop.scene import MIN_PX_VISIB, MIN_VISIB_FRACT, TargetFilter
 
@@ -346,14 +354,27 @@ def overlay_writer(cfg: BatchConfig, n_jobs: int):
     )
 
 
-def jobs_to_run(plan: Plan, cfg: BatchConfig, journal: ResultJournal, stats: Stats) -> list:
-    """The plan's jobs not yet in the journal (after its repair and the resume check), capped by --limit."""
+def open_journal(cfg: BatchConfig) -> ResultJournal:
+    return ResultJournal(cfg.jsonl_path, cfg.csv_path, fsync=cfg.fsync, rebuild_csv=cfg.rebuild_csv)
+
+
+def jobs_to_run(
+    plan: Plan,
+    cfg: BatchConfig,
+    journal: ResultJournal,
+    stats: Stats,
+    catalogue: Callable[[], Mapping[int, CatalogueEntry]],
+    dropped_note: str,
+) -> list:
+    """The plan's jobs not yet in the journal (after its repair and the resume check), capped by --limit,
+    less the targets the catalogue (asked only when any job is left) cannot serve: see ``drop_unavailable``."""
     if journal.repaired:
         stats.notes["csv repaired from the journal"] = journal.repaired
     _check_resume(plan, journal, stats)
     todo = [j for j in plan.jobs if j.key not in journal.done]
     stats.skipped = len(plan.jobs) - len(todo)
-    return todo if cfg.limit is None else todo[: cfg.limit]
+    todo = todo if cfg.limit is None else todo[: cfg.limit]
+    return drop_unavailable(todo, catalogue(), stats, dropped_note) if todo else todo
 
 
 class ServiceUnreachable(RuntimeError):
@@ -383,11 +404,9 @@ def run_batch(plan: Plan, cfg: BatchConfig, stop: threading.Event | None = None)
     pool = EndpointPool(cfg.urls, cfg.api_key, cfg.timeout_s, cfg.retry, cfg.balance, stop)
     overlay, wanted = overlay_writer(cfg, len(plan.jobs))
     t_start = time.monotonic()
-    with ResultJournal(cfg.jsonl_path, cfg.csv_path, fsync=cfg.fsync, rebuild_csv=cfg.rebuild_csv) as journal:
-        todo = jobs_to_run(plan, cfg, journal, stats)
-        if todo:
-            note = "targets dropped: object unknown to or unavailable on the service"
-            todo = drop_unavailable(todo, _catalogue(pool), stats, note)
+    with open_journal(cfg) as journal:
+        note = "targets dropped: object unknown to or unavailable on the service"
+        todo = jobs_to_run(plan, cfg, journal, stats, lambda: _catalogue(pool), note)
         bar = tqdm(
             total=len(todo), unit="img", desc="pose", disable=not cfg.progress, dynamic_ncols=True, smoothing=0.1
         )
@@ -535,18 +554,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="restrict to the images and objects of a BOP targets file (test_targets_bop19.json)",
     )
     src.add_argument("--bop19-targets", action="store_true", help="use DATASET/test_targets_bop19.json")
-    src.add_argument(
-        "--min-visib-fract",
-        type=float,
-        default=None,
-        help=f"skip ground-truth instances less visible than this (default {MIN_VISIB_FRACT}, as "
-        "clients.evaluate; scene_gt_info.json or the masks)",
-    )
-    src.add_argument(
-        "--min-px-visib",
-        type=int,
-        default=None,
-        help=f"and those with fewer visible pixels (default {MIN_PX_VISIB}, as clients.evaluate)",
+    add_visibility_options(
+        src,
+        None,
+        None,
+        f"skip ground-truth instances less visible than this (default {MIN_VISIB_FRACT}, as clients.evaluate; "
+        "scene_gt_info.json or the masks)",
+        f"and those with fewer visible pixels (default {MIN_PX_VISIB}, as clients.evaluate)",
     )
     src.add_argument(
         "--all-targets", action="store_true", help="send every ground-truth instance, however little of it is visible"
@@ -739,6 +753,32 @@ def make_plan(args) -> Plan:
     return bop_plan(args.dataset, args.split, targets, flt, args.obj_ids, args.scenes)
 
 
+#: the BatchConfig fields that take the value of the command-line option of the same name
+_SAME_NAME_OPTIONS = (
+    "concurrency",
+    "balance",
+    "max_rate",
+    "seed",
+    "score",
+    "time_source",
+    "fsync",
+    "rebuild_csv",
+    "limit",
+    "progress",
+    "overlay_every",
+    "overlay_sample",
+    "max_consecutive_failures",
+)
+
+#: the RetryPolicy fields and the command-line options that give them
+_RETRY_OPTIONS = {
+    "max_attempts": "max_attempts",
+    "backoff_s": "backoff",
+    "max_backoff_s": "max_backoff",
+    "max_retry_after_s": "max_retry_after",
+}
+
+
 def config_from_args(args) -> BatchConfig:
     if args.out is None and (args.csv is None or args.jsonl is None):
         raise ValueError("give --out, or both --csv and --jsonl")
@@ -755,28 +795,11 @@ def config_from_args(args) -> BatchConfig:
         csv_path=args.csv or args.out / "results.csv",
         jsonl_path=args.jsonl or args.out / "results.jsonl",
         api_key=args.api_key or os.environ.get("POSE_API_KEY") or None,
-        concurrency=args.concurrency,
-        balance=args.balance,
-        retry=RetryPolicy(
-            max_attempts=args.max_attempts,
-            backoff_s=args.backoff,
-            max_backoff_s=args.max_backoff,
-            max_retry_after_s=args.max_retry_after,
-        ),
+        retry=RetryPolicy(**{name: getattr(args, option) for name, option in _RETRY_OPTIONS.items()}),
         timeout_s=args.timeout,
-        max_rate=args.max_rate,
-        seed=args.seed,
-        score=args.score,
-        time_source=args.time_source,
-        fsync=args.fsync,
-        rebuild_csv=args.rebuild_csv,
-        limit=args.limit,
-        progress=args.progress,
         overlays_dir=args.overlays,
-        overlay_every=args.overlay_every,
-        overlay_sample=args.overlay_sample,
         models_dir=models,
-        max_consecutive_failures=args.max_consecutive_failures,
+        **{name: getattr(args, name) for name in _SAME_NAME_OPTIONS},
     )
 
 

@@ -46,7 +46,7 @@ import random
 import time
 import uuid
 from collections.abc import Awaitable, Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Concatenate, ParamSpec, TypedDict, TypeVar
 
@@ -152,15 +152,7 @@ class Problem:
 
     @classmethod
     def from_model(cls, p: api.Problem) -> Problem:
-        return cls(
-            status=p.status,
-            code=p.code,
-            title=p.title,
-            detail=p.detail,
-            field=p.field,
-            request_id=p.request_id,
-            instance=p.instance,
-        )
+        return cls(**{f.name: getattr(p, f.name) for f in fields(cls)})
 
     @classmethod
     def from_json(cls, d: Mapping) -> Problem:
@@ -168,15 +160,7 @@ class Problem:
         return cls.from_model(api.Problem.model_validate(d))
 
     def to_json(self) -> dict:
-        return {
-            "status": self.status,
-            "code": self.code,
-            "title": self.title,
-            "detail": self.detail,
-            "field": self.field,
-            "request_id": self.request_id,
-            "instance": self.instance,
-        }
+        return asdict(self)
 
 
 class PoseServiceError(Exception):

@@ -35,6 +35,7 @@ from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from dclpose.clients.sources import add_visibility_options
 from dclpose.core.bop.results import PoseResult, read_results_csv
 from dclpose.core.bop.scene import MIN_PX_VISIB, MIN_VISIB_FRACT, BopSplit, GtPose, Target, TargetFilter
 from dclpose.core.evaluation import add_or_adds_eval_m, pose_error_record
@@ -332,17 +333,12 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"model points per object (default: the manifest's n_model, else {DEFAULT_N_POINTS})",
     )
     ap.add_argument("--targets-file", type=Path, default=None, help="e.g. test_targets_bop19.json")
-    ap.add_argument(
-        "--min-visib-fract",
-        type=float,
-        default=MIN_VISIB_FRACT,
-        help="ground-truth instances less visible than this are not scored (as model.evaluate and clients.batch)",
-    )
-    ap.add_argument(
-        "--min-px-visib",
-        type=int,
-        default=MIN_PX_VISIB,
-        help="nor those with fewer visible pixels (as model.evaluate and clients.batch)",
+    add_visibility_options(
+        ap,
+        MIN_VISIB_FRACT,
+        MIN_PX_VISIB,
+        "ground-truth instances less visible than this are not scored (as model.evaluate and clients.batch)",
+        "nor those with fewer visible pixels (as model.evaluate and clients.batch)",
     )
     ap.add_argument("--all-targets", action="store_true", help="score every ground-truth instance (no filter)")
     ap.add_argument(

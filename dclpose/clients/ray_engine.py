@@ -57,9 +57,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from dclpose.clients.batch import BatchConfig, Outcome, Stats, _record, drop_unavailable, jobs_to_run, overlay_writer
+from dclpose.clients.batch import BatchConfig, Outcome, Stats, _record, jobs_to_run, open_journal, overlay_writer
 from dclpose.clients.client import PoseAnswer, PoseServiceError
-from dclpose.clients.journal import ResultJournal
 from dclpose.clients.sources import FrameJob, Plan
 from dclpose.core.artifacts import read_manifest, verify_files
 from dclpose.core.bop.models import model_path
@@ -128,15 +127,11 @@ def job_row(job: FrameJob) -> dict:
 
 
 def _error(
-    status: int | None,
-    code: str,
-    detail: str,
-    request_id: str | None = None,
-    field: str | None = None,
-    transient: bool = False,
+    code: str, detail: str, request_id: str | None = None, field: str | None = None, transient: bool = False
 ) -> dict:
+    """A worker's failure: no HTTP, so no status."""
     return {
-        "error": {"status": status, "code": code, "detail": detail, "request_id": request_id, "field": field},
+        "error": {"status": None, "code": code, "detail": detail, "request_id": request_id, "field": field},
         "transient": transient,
     }
 
@@ -182,7 +177,7 @@ class PoseWorkerState:
             masks = {f"mask_{i}": Path(m).read_bytes() for i, (_, m) in enumerate(row["targets"])}
         except OSError as err:  # may appear later: not journaled, a rerun retries it
             return {
-                **_error(None, "input_error", str(err), rid, transient=True),
+                **_error("input_error", str(err), rid, transient=True),
                 "wall_s": time.perf_counter() - t_start,
             }
         t_read = time.perf_counter()
@@ -199,7 +194,7 @@ class PoseWorkerState:
             spec = FrameSpec.model_validate(spec_json)
         except ValidationError as err:
             e = validation_problem(err)
-            return {**_error(None, e.kind, e.detail, rid, e.field), "wall_s": time.perf_counter() - t_start}
+            return {**_error(e.kind, e.detail, rid, e.field), "wall_s": time.perf_counter() - t_start}
         try:  # ... run as the service runs it (the runtime's checks, decoding and estimate_frame)
             self.runtime.check_targets(spec)
             t0 = time.perf_counter()
@@ -208,7 +203,7 @@ class PoseWorkerState:
             res = self.runtime.estimate_frame(frame)
             t4 = time.perf_counter()
         except PoseError as err:  # what the service answers with an error for the whole frame
-            return {**_error(None, err.kind, err.detail, rid, err.field), "wall_s": time.perf_counter() - t_start}
+            return {**_error(err.kind, err.detail, rid, err.field), "wall_s": time.perf_counter() - t_start}
         results = []
         for i, r in enumerate(res.results):
             if isinstance(r, TargetFailure):
@@ -265,7 +260,7 @@ class PoseWorker:
                 res = self.state.estimate(row)
             except Exception as err:  # a bug or a resource problem: not journaled, a rerun retries it
                 log.error("%s: %s", row.get("frame"), traceback.format_exc())
-                res = {**_error(None, "worker_error", f"{type(err).__name__}: {err}", transient=True), "wall_s": 0.0}
+                res = {**_error("worker_error", f"{type(err).__name__}: {err}", transient=True), "wall_s": 0.0}
             res["worker"] = self.name
             out.append(json.dumps(res, separators=(",", ":")))
         return {"index": np.asarray(batch["index"], np.int64), "result": np.asarray(out, dtype=object)}
@@ -336,11 +331,9 @@ def run_ray_batch(plan: Plan, cfg: BatchConfig, rcfg: RayConfig, stop: threading
     verify_files(manifest)
     overlay, wanted = overlay_writer(cfg, len(plan.jobs))
     t_start = time.monotonic()
-    with ResultJournal(cfg.jsonl_path, cfg.csv_path, fsync=cfg.fsync, rebuild_csv=cfg.rebuild_csv) as journal:
-        todo = jobs_to_run(plan, cfg, journal, stats)
-        if todo:
-            note = "targets dropped: object not in the model folder or its features do not verify"
-            todo = drop_unavailable(todo, export_catalogue(rcfg.model_dir, cfg.models_dir), stats, note)
+    with open_journal(cfg) as journal:
+        note = "targets dropped: object not in the model folder or its features do not verify"
+        todo = jobs_to_run(plan, cfg, journal, stats, lambda: export_catalogue(rcfg.model_dir, cfg.models_dir), note)
         if todo and not stop.is_set():
             _stream(ray, todo, cfg, rcfg, journal, stats, overlay, wanted, stop)
     stats.wall_s = time.monotonic() - t_start

@@ -49,6 +49,14 @@ import numpy as np
 from dclpose.core.bop.scene import BopSplit, GtPose, TargetFilter, read_test_targets
 
 MASK_NAMINGS = ("auto", "bop", "obj")
+
+
+def add_visibility_options(group, default_fract: float | None, default_px: int | None, fract_help: str, px_help: str):
+    """Adds --min-visib-fract / --min-px-visib (the TargetFilter of the batch CLI and the evaluator)."""
+    group.add_argument("--min-visib-fract", type=float, default=default_fract, help=fract_help)
+    group.add_argument("--min-px-visib", type=int, default=default_px, help=px_help)
+
+
 #: Plan.notes key of the ground-truth instances a BOP plan leaves out (reason -> count)
 SKIPPED_NOTE = "targets skipped, not counted (clients.evaluate does not score them either)"
 _OBJ_MASK = re.compile(r"^(?P<im>\d+)_(?P<obj>\d+)_(?P<k>\d+)\.png$")

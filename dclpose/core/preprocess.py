@@ -192,15 +192,7 @@ def preprocess_crop(
     colors = rgb[pixels_vu[:, 0], pixels_vu[:, 1]].astype(np.float32) / 255.0
     centre_m = points.mean(axis=0)
     points_norm = ((points - centre_m) / diameter_m).astype(np.float32)
-    return ObservedCloud(
-        points_norm=points_norm,
-        colors=colors,
-        centre_m=centre_m,
-        scale_m=float(diameter_m),
-        n_valid=n_valid,
-        pixels_vu=pixels_vu,
-        warnings=tuple(warnings),
-    )
+    return ObservedCloud(points_norm, colors, centre_m, float(diameter_m), n_valid, pixels_vu, tuple(warnings))
 
 
 def normalise_model_points(points_obj_m: np.ndarray, diameter_m: float) -> np.ndarray:

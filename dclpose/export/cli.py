@@ -14,22 +14,17 @@ nothing) when parity fails, unless --allow-parity-failure.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
 from pathlib import Path
 
+from dclpose.core.cli import parser_from_doc
 from dclpose.export.graphs import DEFAULT_OPSET
 from dclpose.export.parity import ParityError
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m dclpose.export.cli",
-        description=__doc__.split("\n\n")[0],
-        epilog=__doc__.split("\n\n", 1)[1],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    ap = parser_from_doc("python -m dclpose.export.cli", __doc__)
     ap.add_argument("--checkpoint", type=Path, required=True, help="model.train checkpoint (.pt)")
     ap.add_argument(
         "--models", type=Path, required=True, help="BOP models folder (models_info.json + obj_XXXXXX.ply, mm)"

@@ -25,6 +25,29 @@ FDA_MODES = ("none", "p2p", "c2c", "both")
 POSE_HEADS = ("direct", "lsq")
 
 
+#: The tiny and paper presets, field by field: (tiny, paper); None leaves the field at its default.
+_PRESETS: dict[str, tuple[Any, Any]] = {
+    "n_obs": (64, 1024),
+    "n_model": (64, 1024),
+    "grid": (8, 32),
+    "voxel_channels": ((8, 16), (32, 64, 128, 256)),
+    "convs_per_stage": (1, None),
+    "point_channels": ((16,), (64, 64)),
+    "disengage_hidden": (32, 256),
+    "pose_dim": (32, 256),
+    "match_dim": (16, 64),
+    "decoder_channels": ((32,), (256, 128)),
+    "conf_channels": ((32,), (128, 128)),
+    "fuse_channels": ((64, 64), (512, 512, 1024)),
+    "head_channels": ((32,), (512, 128)),
+    "refine_channels": ((64, 64), (512, 512, 1024)),
+}
+
+
+def _preset(column: int) -> dict[str, Any]:
+    return {name: values[column] for name, values in _PRESETS.items() if values[column] is not None}
+
+
 @dataclass(frozen=True)
 class DCLConfig:
     # --- inputs
@@ -110,24 +133,7 @@ class DCLConfig:
     @classmethod
     def tiny(cls, **overrides: Any) -> DCLConfig:
         """Unit-test size: 64 points, 8^3 grid, two stages."""
-        base: dict[str, Any] = dict(
-            n_obs=64,
-            n_model=64,
-            grid=8,
-            voxel_channels=(8, 16),
-            convs_per_stage=1,
-            point_channels=(16,),
-            disengage_hidden=32,
-            pose_dim=32,
-            match_dim=16,
-            decoder_channels=(32,),
-            conf_channels=(32,),
-            fuse_channels=(64, 64),
-            head_channels=(32,),
-            refine_channels=(64, 64),
-        )
-        base.update(overrides)
-        return cls(**base)
+        return cls(**{**_preset(0), **overrides})
 
     @classmethod
     def demo(cls, **overrides: Any) -> DCLConfig:
@@ -139,23 +145,7 @@ class DCLConfig:
     @classmethod
     def paper(cls, **overrides: Any) -> DCLConfig:
         """Paper-like sizes: 1024 points, 32^3 grid, 4 stages, D_p = 256, D_m = 64."""
-        base: dict[str, Any] = dict(
-            n_obs=1024,
-            n_model=1024,
-            grid=32,
-            voxel_channels=(32, 64, 128, 256),
-            point_channels=(64, 64),
-            disengage_hidden=256,
-            pose_dim=256,
-            match_dim=64,
-            decoder_channels=(256, 128),
-            conf_channels=(128, 128),
-            fuse_channels=(512, 512, 1024),
-            head_channels=(512, 128),
-            refine_channels=(512, 512, 1024),
-        )
-        base.update(overrides)
-        return cls(**base)
+        return cls(**{**_preset(1), **overrides})
 
     # ----------------------------------------------------------------- checkpoints
     def to_dict(self) -> dict[str, Any]:

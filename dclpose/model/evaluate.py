@@ -62,18 +62,8 @@ def bop_results(preds: list[dict]) -> list[PoseResult]:
     for p in preds:
         key = (p["scene_id"], p["im_id"])
         per_image[key] = per_image.get(key, 0.0) + p["time_s"]
-    return [
-        PoseResult(
-            scene_id=p["scene_id"],
-            im_id=p["im_id"],
-            obj_id=p["obj_id"],
-            score=p["score"],
-            R=p["R"],
-            t_m=p["t_m"],
-            time_s=per_image[(p["scene_id"], p["im_id"])],
-        )
-        for p in preds
-    ]
+    keys = ("scene_id", "im_id", "obj_id", "score", "R", "t_m")
+    return [PoseResult(**{k: p[k] for k in keys}, time_s=per_image[(p["scene_id"], p["im_id"])]) for p in preds]
 
 
 def evaluate_checkpoint(

@@ -173,14 +173,7 @@ class SceneBuilder:
                 p.GEOM_MESH, fileName=str(sim.obj_path), rgbaColor=list(sim.rgba), physicsClientId=c
             )
             col = p.createCollisionShape(p.GEOM_MESH, fileName=str(sim.obj_path), physicsClientId=c)
-            body = p.createMultiBody(
-                0.2,
-                col,
-                vis,
-                basePosition=self._drop_position(k),
-                baseOrientation=_random_quat_xyzw(rng),
-                physicsClientId=c,
-            )
+            body = self._drop(0.2, col, vis, k)
             p.changeDynamics(body, -1, lateralFriction=0.8, physicsClientId=c)
             self.bodies.append(_Body(body, obj_id, sim.vertices_m, sim.faces))
         n_dis = int(rng.integers(cfg.distractors_per_scene[0], cfg.distractors_per_scene[1] + 1))
@@ -189,9 +182,17 @@ class SceneBuilder:
         for _ in range(480):  # 2 s at 240 Hz is enough for everything to come to rest
             p.stepSimulation(physicsClientId=c)
 
-    def _drop_position(self, k: int) -> list[float]:
+    def _drop(self, mass: float, col: int, vis: int, k: int) -> int:
+        """Adds the k-th dropped body (0.1 + 0.12 k m up, at a random place and turn) and returns its id."""
         xy = self.rng.uniform(-self.cfg.drop_radius_m, self.cfg.drop_radius_m, size=2)
-        return [float(xy[0]), float(xy[1]), 0.1 + 0.12 * k]
+        return p.createMultiBody(
+            mass,
+            col,
+            vis,
+            basePosition=[float(xy[0]), float(xy[1]), 0.1 + 0.12 * k],
+            baseOrientation=_random_quat_xyzw(self.rng),
+            physicsClientId=self.client,
+        )
 
     def _add_distractor(self, k: int) -> None:
         c, rng = self.client, self.rng
@@ -208,14 +209,7 @@ class SceneBuilder:
             h = rng.uniform(0.03, 0.1)
             vis = p.createVisualShape(kind, radius=size, length=h, rgbaColor=[*rng.random(3), 1], physicsClientId=c)
             col = p.createCollisionShape(kind, radius=size, height=h, physicsClientId=c)
-        p.createMultiBody(
-            0.1,
-            col,
-            vis,
-            basePosition=self._drop_position(k),
-            baseOrientation=_random_quat_xyzw(rng),
-            physicsClientId=c,
-        )
+        self._drop(0.1, col, vis, k)
 
     def object_poses_world(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
         """Returns [(obj_id, R_m2w, t_m2w_m)]: the link frame is the model frame (see objects.py)."""
