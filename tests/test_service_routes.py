@@ -581,6 +581,16 @@ def test_onboard_without_mesh_unit_is_422_missing_units(client):
     )
 
 
+def test_onboard_with_an_unknown_part_is_422_and_the_schema_says_so(client):
+    # a misspelt part (here "symmetry" for "symmetries") must not be ignored silently
+    files = {"mesh": ("box.ply", box_ply_bytes(80.0)), "symmetry": (None, '{"symmetries_discrete": []}')}
+    assert_problem(
+        client.post("/v1/objects", files=files, data={"mesh_unit": "mm"}), 422, "validation_error", "symmetry"
+    )
+    body = client.get("/openapi.json").json()["paths"]["/v1/objects"]["post"]["requestBody"]
+    assert body["content"]["multipart/form-data"]["schema"]["additionalProperties"] is False
+
+
 def test_onboard_with_the_wrong_unit_is_422_bad_mesh(client):
     body = assert_problem(
         client.post("/v1/objects", files={"mesh": ("box.ply", box_ply_bytes(80.0))}, data={"mesh_unit": "m"}),

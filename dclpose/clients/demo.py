@@ -81,12 +81,17 @@ def stop_process(proc: subprocess.Popen, timeout_s: float) -> None:
 
 
 @contextmanager
-def running_service(artifacts: Path, threads: int, timeout_s: float = 120.0):
-    """Starts the service in a subprocess on 127.0.0.1; yields its URL once /readyz says 200."""
+def running_service(
+    artifacts: Path, threads: int, timeout_s: float = 120.0, env: dict | None = None, log: Path | None = None
+):
+    """Starts the service in a subprocess on 127.0.0.1; yields its URL once /readyz says 200.
+
+    ``env``: extra POSE_* variables (over text logs at WARNING); ``log``: a file for its output."""
     port = free_port()
     cmd = service_command(artifacts, port, threads)
-    env = {**os.environ, "POSE_LOG_FORMAT": "text", "POSE_LOG_LEVEL": "WARNING"}
-    proc = subprocess.Popen(cmd, env=env)
+    full_env = {**os.environ, "POSE_LOG_FORMAT": "text", "POSE_LOG_LEVEL": "WARNING", **(env or {})}
+    out = None if log is None else Path(log).open("wb")
+    proc = subprocess.Popen(cmd, env=full_env, stdout=out, stderr=None if out is None else subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     t0 = time.perf_counter()
     try:
@@ -105,6 +110,8 @@ def running_service(artifacts: Path, threads: int, timeout_s: float = 120.0):
         yield url
     finally:
         stop_process(proc, 10)
+        if out is not None:
+            out.close()
 
 
 def frame_request(cam, targets: list[dict], t_unit: str) -> dict:

@@ -26,6 +26,8 @@ set of objects: poses of onboarded objects it never saw are less accurate.
          http://127.0.0.1:8080/v1/objects
 """
 
+ONBOARD_PARTS = {"mesh", "mesh_unit", "object_id", "symmetries"}
+
 ONBOARD_BODY = {
     "requestBody": {
         "required": True,
@@ -35,6 +37,7 @@ ONBOARD_BODY = {
                 "schema": {
                     "type": "object",
                     "required": ["mesh", "mesh_unit"],
+                    "additionalProperties": False,
                     "properties": {
                         "mesh": {"type": "string", "format": "binary", "description": "PLY or OBJ"},
                         "mesh_unit": {"type": "string", "enum": ["mm", "m"]},
@@ -118,6 +121,13 @@ async def onboard_object(request: Request, response: Response, engine: EngineDep
     with engine.onboarding_slot():  # bounded: the mesh check, sampling and encoding take a core each
         form = await read_form(request, 8)
         try:
+            unknown = sorted(set(form.keys()) - ONBOARD_PARTS)
+            if unknown:  # the schema says additionalProperties: false; a typo must not be ignored
+                raise ProblemError(
+                    "validation_error",
+                    f"unknown part {unknown[0]!r}; the parts are {', '.join(sorted(ONBOARD_PARTS))}",
+                    unknown[0],
+                )
             unit, obj_id, sym = _parse_onboard_fields(form)
             mesh = await file_bytes(form, "mesh", "the PLY or OBJ file")
             part = form.get("mesh")
