@@ -131,11 +131,11 @@ def test_format_1_checkpoints_still_load(tmp_path):
 
 
 def test_the_committed_demo_model_loads():
-    path = ROOT / "checkpoints" / "demo" / "model.pt"  # a format-1 fp16 release (read only)
+    path = ROOT / "checkpoints" / "demo" / "model.pt"  # the fp16 release of demo model v3 (read only)
     net, cfg, ckpt = load_model_checkpoint(path)
-    assert ckpt["format"] == 1 and cfg == DCLConfig.demo() and "optimizer" not in ckpt
+    assert ckpt["format"] == 2 and cfg == DCLConfig.demo() and "optimizer" not in ckpt
     assert {p.dtype for p in net.parameters()} == {torch.float32}
-    assert ckpt["schedule"]["step"] == 6273
+    assert ckpt["schedule"]["step"] == 8000  # the end of its schedule (docs/RESULTS.md)
     train = train_config(ckpt)
     assert (train.preset, train.lr, train.bf16, train.augment, train.val_masks, train.train_split) == (
         "demo",
