@@ -23,6 +23,8 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY dclpose/__init__.py ./dclpose/__init__.py
 COPY dclpose/core ./dclpose/core
+COPY dclpose/api ./dclpose/api
+COPY dclpose/runtime ./dclpose/runtime
 COPY dclpose/service ./dclpose/service
 COPY deploy/entrypoint.py /opt/dclpose/entrypoint.py
 RUN set -eu; \

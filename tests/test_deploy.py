@@ -287,7 +287,8 @@ def test_dockerignore_keeps_local_state_out():
     for name in (".git", ".venv", "data", "runs", "checkpoints", ".pytest_cache"):
         assert name in lines
     # what the Dockerfile copies is not ignored
-    assert not {"dclpose", "dclpose/core", "dclpose/service"} & lines and "!artifacts/demo" in lines
+    assert not {"dclpose", "dclpose/core", "dclpose/api", "dclpose/runtime", "dclpose/service"} & lines
+    assert "!artifacts/demo" in lines
     assert {"dclpose/model", "dclpose/export", "dclpose/synth"} <= lines  # the torch side stays out
 
 
@@ -391,3 +392,26 @@ def test_compose_needs_an_api_key_and_has_a_cache_tmpfs():
 def test_the_image_creates_the_cache_dir_for_the_app_user():
     text = (ROOT / "Dockerfile").read_text()
     assert "POSE_CACHE_DIR=/var/cache/dclpose" in text and "/var/cache/dclpose" in text.split("chown", 1)[1]
+
+
+def test_the_image_copies_every_package_the_service_imports():
+    # the service's layers (tests/test_layering.py): core <- api <- runtime <- service, nothing else
+    import ast
+
+    copied = set(re.findall(r"^COPY dclpose/(\w+) ", (ROOT / "Dockerfile").read_text(), re.M))
+    needed, todo = set(), ["service"]
+    while todo:
+        pkg = todo.pop()
+        needed.add(pkg)
+        for path in (ROOT / "dclpose" / pkg).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                mods = (
+                    [a.name for a in node.names]
+                    if isinstance(node, ast.Import)
+                    else ([node.module] if isinstance(node, ast.ImportFrom) and node.module and not node.level else [])
+                )
+                for m in mods:
+                    parts = m.split(".")
+                    if parts[0] == "dclpose" and len(parts) > 1 and parts[1] not in needed | set(todo):
+                        todo.append(parts[1])
+    assert copied == needed == {"core", "api", "runtime", "service"}, (copied, needed)
