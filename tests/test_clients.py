@@ -6,6 +6,7 @@ import io
 import json
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -305,3 +306,13 @@ def test_journal_refuses_a_csv_it_did_not_write_unless_asked_to_rebuild(tmp_path
     with pytest.raises(JournalError, match="corrupt"):
         ResultJournal(jl, csv)
     assert os.path.getsize(jl) > 0
+
+
+def test_the_demo_defaults_point_at_the_bundled_model():
+    # `make demo` runs the demo with no flags: its defaults must name the committed artefacts
+    from dclpose.clients import demo
+
+    repo = Path(__file__).resolve().parents[1]
+    assert demo.DEFAULT_ARTIFACTS == repo / "artifacts" / "demo"
+    assert (demo.DEFAULT_ARTIFACTS / "manifest.json").is_file()
+    assert demo.DEFAULT_FRAMES.parent == repo / "data"

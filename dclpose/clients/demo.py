@@ -31,7 +31,7 @@ from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
 from dclpose.core.metrics import add_m, adds_m, rotation_error_deg
 from dclpose.core.objects import load_object_models
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]  # the repository: dclpose/clients/demo.py
 DEFAULT_ARTIFACTS = ROOT / "artifacts" / "demo"
 DEFAULT_FRAMES = ROOT / "data" / "demo-query"
 

@@ -50,7 +50,7 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def git_commit(repo=Path(__file__).resolve().parents[1]) -> str | None:
+def git_commit(repo=Path(__file__).resolve().parents[2]) -> str | None:
     """Returns ``git rev-parse HEAD`` of the project, or None outside a git checkout."""
     try:
         r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=10)
