@@ -18,7 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dclpose.core.bop.scene import BopSplit
-from dclpose.core.preprocess import ObservedCloud, preprocess_crop
+from dclpose.core.preprocess import ObservedCloud, depth_to_metres, preprocess_crop
 
 log = logging.getLogger(__name__)
 
@@ -45,8 +45,8 @@ class Crop:
     image_wh: tuple[int, int] = (640, 480)  # the full frame's size, px (MSPD scales with width)
 
     def depth_m(self) -> np.ndarray:
-        """The crop's depth in metres (float64)."""
-        return self.depth.astype(np.float64) * (self.depth_scale_mm / 1000.0)
+        """The crop's depth in metres (float64; ``dclpose.core.preprocess.depth_to_metres``)."""
+        return depth_to_metres(self.depth, self.depth_scale_mm)
 
     def observe(self, diameter_m: float, n_points: int, seed: int = 0) -> ObservedCloud:
         """``preprocess_crop`` of the crop as it is (no augmentation), from its depth in metres."""

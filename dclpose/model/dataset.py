@@ -110,7 +110,7 @@ class PoseDataset(Dataset):
     def _augmented_inputs(self, crop: Crop, rng: np.random.Generator):
         a = self.augment
         rgb, mask = crop.rgb, crop.mask_visib
-        depth_m = crop.depth.astype(np.float64) * (crop.depth_scale_mm / 1000.0)
+        depth_m = crop.depth_m()
         if a.p_mask_noise > 0 and rng.random() < a.p_mask_noise:
             mask = corrupt_mask(mask, a.mask_noise, rng, allowed=depth_m > 0)
         elif a.p_erode > 0 and rng.random() < a.p_erode:
