@@ -25,6 +25,20 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "release": ("dclpose.model.release", "checkpoint -> fp16 release weights + model card [train extra]"),
 }
 
+#: what the extras add (pyproject.toml): a command that needs one of them says so instead of a traceback
+OPTIONAL_PACKAGES = {
+    "torch",
+    "pybullet",
+    "trimesh",
+    "matplotlib",
+    "onnx",
+    "onnxscript",
+    "cv2",
+    "scipy",
+    "ray",
+    "open3d",
+}
+
 BENCH_DIR = Path(__file__).resolve().parents[1] / "bench"
 
 
@@ -78,10 +92,13 @@ def main(argv: list[str] | None = None) -> int:
     module_name = COMMANDS[command][0]
     try:
         module = importlib.import_module(module_name)
-    except ImportError as exc:  # a torch-side command without the `train` extra
+    except ImportError as exc:
+        missing = (exc.name or "").split(".")[0]
+        if missing not in OPTIONAL_PACKAGES:  # a real bug, not a missing extra: show it
+            raise
         print(
-            f"dclpose {command}: needs a package that is not installed ({exc.name}); "
-            f"install the extra, e.g. pip install 'dclpose[train]'",
+            f"dclpose {command}: needs {missing}, which is not installed; install the extra, "
+            f"e.g. pip install 'dclpose[train]'",
             file=sys.stderr,
         )
         return 2
