@@ -15,6 +15,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from mesh_fixtures import box_mesh_mm
 
 H, W = 24, 32
 K = [1066.778, 0.0, 15.5, 0.0, 1067.487, 11.5, 0.0, 0.0, 1.0]
@@ -25,16 +26,6 @@ def rot(axis, angle_deg) -> np.ndarray:
     k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
     th = np.deg2rad(angle_deg)
     return np.eye(3) + np.sin(th) * k + (1 - np.cos(th)) * k @ k
-
-
-def box_mesh_mm(sx, sy, sz):
-    """An axis-aligned box centred at the origin: 8 vertices, 12 triangles."""
-    v = np.array(
-        [[x, y, z] for x in (-sx / 2, sx / 2) for y in (-sy / 2, sy / 2) for z in (-sz / 2, sz / 2)], np.float32
-    )
-    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
-    f = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))], np.int32)
-    return v, f
 
 
 def write_raw_ply(path: Path, v, f, props: dict, texture_file: str | None = None) -> None:

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from mesh_fixtures import box_mesh_mm
 
 from dclpose.core import metrics as M
 from dclpose.core.bop.models import ModelInfo, write_models_info
@@ -26,9 +27,7 @@ def _flip(axis: int) -> np.ndarray:
 
 
 def _box(sx, sy, sz):
-    v = np.array([[x, y, z] for x in (-sx / 2, sx / 2) for y in (-sy / 2, sy / 2) for z in (-sz / 2, sz / 2)])
-    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
-    return v, np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
+    return box_mesh_mm(sx, sy, sz, np.float64)
 
 
 def _prism(radius, height, sections):

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mesh_fixtures import box_mesh_mm
 
 from dclpose.core.icp import REASONS, IcpParams, build_icp_model, build_icp_model_from_points, refine_pose
 from dclpose.core.mesh import triangle_areas
@@ -27,24 +28,7 @@ F_PX = 600.0
 
 
 def box_mesh(half=(0.04, 0.03, 0.02)):
-    v = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * half
-    f = np.array(
-        [
-            [0, 1, 3],
-            [0, 3, 2],
-            [4, 6, 7],
-            [4, 7, 5],
-            [0, 4, 5],
-            [0, 5, 1],
-            [2, 3, 7],
-            [2, 7, 6],
-            [0, 2, 6],
-            [0, 6, 4],
-            [1, 5, 7],
-            [1, 7, 3],
-        ]
-    )
-    return v, f
+    return box_mesh_mm(*(2 * np.asarray(half, np.float64)), np.float64)
 
 
 def cylinder_mesh(r=0.03, h=0.05, n=64):

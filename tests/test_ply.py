@@ -4,29 +4,14 @@ import struct
 
 import numpy as np
 import pytest
+from mesh_fixtures import box_mesh_mm
 
 from dclpose.core.ply import read_ply, write_ply
 
 
 def _cube():
-    v = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], np.float64) * 0.5
-    f = np.array(
-        [
-            [0, 1, 3],
-            [0, 3, 2],
-            [4, 6, 7],
-            [4, 7, 5],
-            [0, 4, 5],
-            [0, 5, 1],
-            [2, 3, 7],
-            [2, 7, 6],
-            [0, 2, 6],
-            [0, 6, 4],
-            [1, 5, 7],
-            [1, 7, 3],
-        ]
-    )
-    return v, f
+    v, f = box_mesh_mm(0.5, 0.5, 0.5, np.float64)
+    return v + 0.25, f  # corners at 0 and 0.5
 
 
 @pytest.mark.parametrize("binary", [True, False])

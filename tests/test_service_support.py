@@ -178,26 +178,11 @@ def box_ply_bytes(size_mm: float = 80.0) -> bytes:
     import tempfile
     from pathlib import Path
 
+    from mesh_fixtures import box_mesh_mm
+
     from dclpose.core.ply import write_ply
 
-    h = size_mm / 2
-    v = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)], np.float64)
-    f = np.array(
-        [
-            [0, 1, 3],
-            [0, 3, 2],
-            [4, 6, 7],
-            [4, 7, 5],
-            [0, 4, 5],
-            [0, 5, 1],
-            [2, 3, 7],
-            [2, 7, 6],
-            [0, 2, 6],
-            [0, 6, 4],
-            [1, 5, 7],
-            [1, 7, 3],
-        ]
-    )
+    v, f = box_mesh_mm(size_mm, size_mm, size_mm, np.float64)
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / "box.ply"
         write_ply(p, v, f, colors=np.full((8, 3), 180, np.uint8))

@@ -7,6 +7,7 @@ import pytest
 
 from dclpose.core import metrics as M
 from dclpose.core.mesh import mesh_diameter
+from dclpose.core.rotations import quat_wxyz_to_matrix
 from dclpose.core.spatial import max_pairwise_distance, nearest_distances
 
 scipy_spatial = pytest.importorskip("scipy.spatial", reason="scipy is not installed (the `cv` extra)")
@@ -81,23 +82,7 @@ def test_nearest_distances_checks_its_input():
 
 def _poses(n, seed):
     rng = np.random.default_rng(seed)
-    q = rng.normal(size=(n, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    R = np.stack(
-        [
-            1 - 2 * (y * y + z * z),
-            2 * (x * y - w * z),
-            2 * (x * z + w * y),
-            2 * (x * y + w * z),
-            1 - 2 * (x * x + z * z),
-            2 * (y * z - w * x),
-            2 * (x * z - w * y),
-            2 * (y * z + w * x),
-            1 - 2 * (x * x + y * y),
-        ],
-        -1,
-    ).reshape(n, 3, 3)
+    R = quat_wxyz_to_matrix(rng.normal(size=(n, 4)))  # uniform rotations (normalised inside)
     return R, rng.normal(scale=0.05, size=(n, 3)) + [0, 0, 0.6]
 
 
