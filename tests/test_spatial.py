@@ -171,3 +171,16 @@ def test_nearest_other_distances_equals_the_brute_force_loop():
     got = nearest_other_distances(p, chunk_elements=1000)
     assert np.allclose(got, expect, rtol=0, atol=1e-12)
     assert nearest_other_distances(np.array([[0.0, 0, 0], [0, 0, 0], [1, 0, 0]]))[0] == 0.0  # duplicates
+
+
+def test_the_gemm_nearest_distances_equal_the_exact_ones_far_from_the_origin():
+    from dclpose.core.spatial import nearest_distances_gemm
+
+    rng = np.random.default_rng(11)
+    for offset in (0.0, 0.8, 1e3):  # 1 km: the uncentred expanded form would lose millimetres here
+        q = rng.normal(size=(300, 3)) * 0.05 + offset
+        p = rng.normal(size=(200, 3)) * 0.05 + offset
+        np.testing.assert_allclose(nearest_distances_gemm(q, p), nearest_distances(q, p), rtol=0, atol=1e-12)
+    assert np.all(nearest_distances_gemm(p[:20], p) == 0.0)  # a point of the cloud: exactly 0
+    with pytest.raises(ValueError, match="empty"):
+        nearest_distances_gemm(q, np.zeros((0, 3)))

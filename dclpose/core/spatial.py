@@ -20,7 +20,13 @@ import time
 
 import numpy as np
 
-__all__ = ["nearest_distances", "max_pairwise_distance", "extreme_indices", "DiameterBudgetExceeded"]
+__all__ = [
+    "nearest_distances",
+    "nearest_distances_gemm",
+    "max_pairwise_distance",
+    "extreme_indices",
+    "DiameterBudgetExceeded",
+]
 
 # the 6 face and 4 body diagonals of the unit cube: with the 3 axes, they probe a 3-D point set's extremes
 _FACE_DIAGONALS = [[1, 1, 0], [1, -1, 0], [1, 0, 1], [1, 0, -1], [0, 1, 1], [0, 1, -1]]
@@ -80,6 +86,29 @@ def nearest_distances(query, points, chunk_elements: int = CHUNK_ELEMENTS) -> np
     for s in range(0, len(q), rows):
         out[s : s + rows] = _sq_dists(q[s : s + rows], p).min(axis=1)
     return np.sqrt(out)
+
+
+def nearest_distances_gemm(query, points) -> np.ndarray:
+    """(M,) float64: like :func:`nearest_distances`, about 4x faster for a few hundred points (one
+    matrix product instead of per-coordinate differences), for hot paths (the service's fit score).
+
+    Both clouds are first centred on the points' centroid, so the expanded form |q|^2 + |p|^2 - 2 q.p
+    only cancels at the clouds' own scale (an object, not its distance from the camera); the nearest
+    point it picks is then re-measured in the difference form. The distance returned is exact to
+    the point chosen, which is the nearest unless two lie within rounding (~1e-15 of the cloud's
+    size squared) of each other: not bit-equal to scipy, unlike :func:`nearest_distances`.
+    """
+    q = _as_points(query, "query")
+    p = _as_points(points, "points")
+    if q.shape[1] != p.shape[1]:
+        raise ValueError(f"query and points must have the same dimension, got {q.shape} and {p.shape}")
+    if len(p) == 0:
+        raise ValueError("points must not be empty")
+    c = p.mean(axis=0)
+    qc, pc = q - c, p - c
+    d2 = (qc * qc).sum(1)[:, None] + (pc * pc).sum(1)[None, :] - 2.0 * (qc @ pc.T)
+    nearest = p[np.argmin(d2, axis=1)]
+    return np.sqrt(((q - nearest) ** 2).sum(1))
 
 
 def nearest_other_distances(points, chunk_elements: int = CHUNK_ELEMENTS) -> np.ndarray:
