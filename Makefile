@@ -13,7 +13,7 @@ DEMO_DATA ?= data/demo
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[train,dev,ray]"
+	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[train,dev,ray,openvino]"
 	touch $(STAMP)
 
 setup: $(STAMP)

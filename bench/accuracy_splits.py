@@ -15,6 +15,7 @@ network + ICP on the same targets (dclpose.core.icp, what the service runs with 
 Usage:
     python bench/accuracy_splits.py --artifacts artifacts/demo --data data/demo --out runs/acc_demo \\
         --splits test test_noisy test_masks test_cam --icp [--threads 1]
+    python bench/accuracy_splits.py --artifacts artifacts/demo --backend openvino --precision bf16 ...
     python bench/accuracy_splits.py --checkpoint runs/x/best.pt ... --refine-iters 0   # no refiner
 """
 
@@ -76,8 +77,8 @@ def run_split(args, split: str) -> Path:
             cmd.append("--icp")
         if args.refine_iters is not None:
             cmd += ["--refine-iters", str(args.refine_iters)]
-        if args.variant and not args.checkpoint:
-            cmd += ["--variant", args.variant]
+        if not args.checkpoint:
+            cmd += ["--precision", args.precision, "--backend", args.backend]
         print(" ".join(cmd), file=sys.stderr, flush=True)
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     return out / "metrics.json"
@@ -88,7 +89,10 @@ def main(argv: list[str] | None = None) -> int:
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", type=Path)
     src.add_argument("--artifacts", type=Path)
-    ap.add_argument("--variant", default="fp32", help="artefacts' pose graph: fp32 or int8")
+    ap.add_argument(
+        "--precision", "--variant", dest="precision", default="fp32", help="artefacts' pose graph: fp32, bf16 or int8"
+    )
+    ap.add_argument("--backend", default="onnxruntime", help="onnxruntime or openvino (artefacts only)")
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--splits", nargs="+", default=["test", "test_noisy", "test_masks", "test_cam"])
     ap.add_argument("--out", type=Path, required=True, help="one model.evaluate folder per split goes here")

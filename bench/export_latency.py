@@ -1,4 +1,5 @@
-"""Latency of the pose graph: torch eager vs onnxruntime fp32 vs int8 (full QDQ / largest nodes).
+"""Latency of the pose graph per backend x precision x batch: torch eager, onnxruntime fp32 / int8,
+OpenVINO fp32 / int8 / mixed bf16 (the service's bf16) / whole-graph bf16 (for reference).
 
 Usage:
     python bench/export_latency.py --artifacts artifacts/demo --threads 2
@@ -9,9 +10,12 @@ Usage:
 Every row runs the pose graph alone on one object's cached features (what a request costs after
 onboarding), at each batch size, with ``--threads`` intra-op threads for torch and onnxruntime.
 FLOPs per sample are counted from the ONNX graph's MatMul / Gemm / Conv shapes
-(``dclpose.export.flops``); "% peak" divides the achieved rate by an fp32 MatMul peak measured in the same
-run (a 1024 x 1024 x 1024 onnxruntime MatMul at the same thread count). int8 graphs are quantised
-into a temporary folder (synthetic calibration on the cached objects) unless shipped.
+(``dclpose.export.flops``); "% fp32 pk" divides the achieved rate by an fp32 MatMul peak measured in
+the same run (a 1024 x 1024 x 1024 MatMul at the same thread count, the faster of onnxruntime and
+OpenVINO), "% bf16 pk" by the bf16 one (the same MatMul in OpenVINO's mixed bf16, on the AMX tiles
+where the CPU has them). int8 graphs are quantised into a temporary folder (synthetic calibration on
+the cached objects) unless shipped. OpenVINO rows need the ``openvino`` extra (``--no-openvino``
+skips them).
 Run it on an otherwise idle machine: the numbers are only comparable within one run.
 """
 
@@ -69,6 +73,49 @@ def matmul_peak_gflops(threads: int, n: int = 1024, reps: int = 10) -> float:
     return 2.0 * n**3 / min(times) / 1e9
 
 
+def openvino_peaks_gflops(threads: int, n: int = 1024, reps: int = 10) -> dict[str, float]:
+    """Returns the fp32 and (mixed) bf16 GFLOP/s of one n x n x n MatMul on OpenVINO's CPU plugin."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    from dclpose.runtime.sessions import SessionConfig, cpu_has_native_bf16, open_graph
+
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["a", "b"], ["y"])],
+        "peak",
+        [
+            helper.make_tensor_value_info("a", TensorProto.FLOAT, [n, n]),
+            helper.make_tensor_value_info("b", TensorProto.FLOAT, [n, n]),
+        ],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [n, n])],
+    )
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "mm.onnx"
+        onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), str(path))
+        a, b = np.random.rand(n, n).astype(np.float32), np.random.rand(n, n).astype(np.float32)
+        for precision in ("fp32", "bf16") if cpu_has_native_bf16() else ("fp32",):
+            g = open_graph(path, SessionConfig(threads, backend="openvino", precision=precision))
+            times = _time(lambda g=g: g.run(["y"], {"a": a, "b": b}), reps, 3)
+            out[precision] = 2.0 * n**3 / min(times) / 1e9
+    return out
+
+
+def _openvino_bf16_hint_graph(path: Path, threads: int):
+    """The pose graph under OpenVINO's own whole-graph bf16 (INFERENCE_PRECISION_HINT=bf16): the
+    reference the service's mixed bf16 is measured against (not served: its rotations drift)."""
+    import openvino as ov
+
+    from dclpose.runtime.openvino_backend import compile_properties
+    from dclpose.runtime.sessions import SessionConfig
+
+    props = {**compile_properties(SessionConfig(threads)), "INFERENCE_PRECISION_HINT": "bf16"}
+    compiled = ov.Core().compile_model(str(path), "CPU", props)
+    req = compiled.create_infer_request()
+    names = [i.get_any_name() for i in compiled.inputs]
+    return lambda x: req.infer({k: x[k] for k in names})
+
+
 def _quick_artifacts(tmp: Path) -> tuple[Path, Path]:
     """Exports a random-init tiny model on two box objects; returns (artefact folder, checkpoint)."""
     import torch
@@ -109,6 +156,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--calib-samples", type=int, default=32, help="synthetic calibration samples (default 32)")
     ap.add_argument("--torch-bf16", action="store_true", help="add a torch eager row under bf16 autocast")
     ap.add_argument("--no-torch", action="store_true", help="skip the torch eager rows")
+    ap.add_argument("--no-openvino", action="store_true", help="skip the OpenVINO rows")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
     ap.add_argument(
         "--quick",
@@ -125,6 +173,8 @@ def main(argv: list[str] | None = None) -> None:
     from dclpose.export.quantize import quantize_pose, synthetic_calibration
     from dclpose.export.runtime import ort_session, run_pose
     from dclpose.model.checkpoint import load_model_checkpoint
+    from dclpose.runtime.network import POSE_OUTPUTS
+    from dclpose.runtime.sessions import SessionConfig, cpu_has_native_bf16, open_graph, openvino_installed
 
     tmp_ctx = tempfile.TemporaryDirectory()
     tmp = Path(tmp_ctx.name)
@@ -161,10 +211,21 @@ def main(argv: list[str] | None = None) -> None:
         else:
             print(f"no checkpoint at {ckpt!s}: skipping the torch rows (pass --checkpoint)")
 
+    use_ov = openvino_installed() and not args.no_openvino
+    ov_graphs: dict[str, tuple[Path, str]] = {}
+    if use_ov:
+        ov_graphs["openvino fp32"] = (graphs["ort fp32"], "fp32")
+        if "int8" in m.pose_files:
+            ov_graphs["openvino int8 (shipped)"] = (m.path(m.pose_files["int8"]), "fp32")
+        if cpu_has_native_bf16():
+            ov_graphs["openvino bf16 (mixed)"] = (graphs["ort fp32"], "bf16")
     peak = matmul_peak_gflops(args.threads)
+    ov_peaks = openvino_peaks_gflops(args.threads) if use_ov else {}
+    peak = max(peak, ov_peaks.get("fp32", 0.0))
+    peak_bf16 = ov_peaks.get("bf16", float("nan"))
     flops = graph_flops(graphs["ort fp32"], batch=1)
     print(
-        f"threads {args.threads}; fp32 MatMul peak {peak:.0f} GFLOP/s; pose graph "
+        f"threads {args.threads}; MatMul peaks fp32 {peak:.0f}, bf16 {peak_bf16:.0f} GFLOP/s; pose graph "
         f"{flops / 1e9:.3f} GFLOP/sample (MatMul/Gemm/Conv); N_X={m.n_obs}, N_Y={m.n_model}, {m.model_version}"
     )
 
@@ -193,6 +254,13 @@ def main(argv: list[str] | None = None) -> None:
         for name, path in graphs.items():
             sess = ort_session(path, args.threads)
             runners[name] = lambda sess=sess, x=x: run_pose(sess, x)
+        for name, (path, precision) in ov_graphs.items():
+            g = open_graph(path, SessionConfig(args.threads, backend="openvino", precision=precision))
+            feeds = {k: x[k] for k in g.input_names}
+            runners[name] = lambda g=g, feeds=feeds: g.run(POSE_OUTPUTS, feeds)
+        if use_ov and cpu_has_native_bf16():
+            hint = _openvino_bf16_hint_graph(graphs["ort fp32"], args.threads)
+            runners["openvino bf16 (whole graph)"] = lambda hint=hint, x=x: hint(x)
         for name, fn in runners.items():
             t = _time(fn, args.reps, args.warmup)
             med = statistics.median(t)
@@ -210,23 +278,31 @@ def main(argv: list[str] | None = None) -> None:
                     "gflop_per_sample": flops / 1e9,
                     "gflops": rate,
                     "peak_fraction": rate / peak,
+                    "bf16_peak_fraction": rate / peak_bf16,
                 }
             )
 
     head = (
-        f"{'variant':<22}{'batch':>6}{'median ms':>11}{'p90 ms':>9}"
-        f"{'ms/sample':>11}{'samples/s':>11}{'GFLOP/s':>9}{'% peak':>8}"
+        f"{'variant':<28}{'batch':>6}{'median ms':>11}{'p90 ms':>9}"
+        f"{'ms/sample':>11}{'samples/s':>11}{'GFLOP/s':>9}{'% fp32 pk':>10}{'% bf16 pk':>10}"
     )
     print(head)
     for r in rows:
         print(
-            f"{r['variant']:<22}{r['batch']:>6}{r['median_ms']:>11.2f}{r['p90_ms']:>9.2f}{r['ms_per_sample']:>11.2f}"
-            f"{r['samples_per_s']:>11.1f}{r['gflops']:>9.1f}{100 * r['peak_fraction']:>7.0f}%"
+            f"{r['variant']:<28}{r['batch']:>6}{r['median_ms']:>11.2f}{r['p90_ms']:>9.2f}{r['ms_per_sample']:>11.2f}"
+            f"{r['samples_per_s']:>11.1f}{r['gflops']:>9.1f}{100 * r['peak_fraction']:>9.0f}%"
+            f"{100 * r['bf16_peak_fraction']:>9.0f}%"
         )
     if args.json:
         args.json.write_text(
             json.dumps(
-                {"peak_gflops": peak, "gflop_per_sample": flops / 1e9, "model_version": m.model_version, "rows": rows},
+                {
+                    "peak_gflops": peak,
+                    "bf16_peak_gflops": peak_bf16,
+                    "gflop_per_sample": flops / 1e9,
+                    "model_version": m.model_version,
+                    "rows": rows,
+                },
                 indent=2,
             )
         )

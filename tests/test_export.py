@@ -35,7 +35,7 @@ from dclpose.export.runtime import export_network
 from dclpose.model.checkpoint import load_model_checkpoint, save_checkpoint
 from dclpose.model.config import DCLConfig
 from dclpose.model.network import DCLNet
-from dclpose.runtime.network import OrtNetwork
+from dclpose.runtime.network import OnnxNetwork
 from dclpose.runtime.sessions import SessionConfig
 
 TOL = Tolerances()  # R 0.01 deg, t 0.01 mm, confidences 1e-4
@@ -145,7 +145,7 @@ def test_served_chain_matches_torch_on_cached_features(exported):
     obs = np.stack([(e.points_norm @ r.T)[rng.choice(m.n_model, m.n_obs)] for r in R]).astype(np.float32)
     obs -= obs.mean(1, keepdims=True)
     cols = np.repeat(e.colors[None, : m.n_obs], 3, 0)
-    network = OrtNetwork(
+    network = OnnxNetwork(
         m.path(m.encoder_file),
         m.path(m.pose_files["fp32"]),
         m.model_version,

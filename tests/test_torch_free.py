@@ -7,6 +7,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 SERVING_PACKAGES = ("dclpose.core", "dclpose.runtime", "dclpose.api", "dclpose.service", "dclpose.clients")
 FORBIDDEN = ("torch", "pybullet", "trimesh", "onnx")  # onnx (not onnxruntime) is export-only
@@ -119,6 +121,8 @@ SERVE_SCRIPT = textwrap.dedent(
                 time.sleep(0.2)
             r = c.post("/v1/pose", files=multipart())
             out["pose"] = [r.status_code, r.json()]
+            net = c.app.state.engine.network
+            out["backend"] = [net.backend, net.precision]
             r = c.post("/v1/pose", json=json_body())
             out["pose_json"] = r.status_code
             r = c.post("/v1/objects", files={{"mesh": ("box.ply", box_ply_bytes(80.0))}}, data={{"mesh_unit": "mm"}})
@@ -140,14 +144,35 @@ SERVE_SCRIPT = textwrap.dedent(
 )
 
 
-def test_service_serves_without_opencv_and_scipy():
-    code = SERVE_SCRIPT.format(blocked=NOT_SERVED, root=str(ROOT), packages=SERVING_PACKAGES)
+def _openvino_installed() -> bool:
+    from dclpose.runtime.sessions import openvino_installed
+
+    return openvino_installed()
+
+
+@pytest.mark.parametrize(
+    "image",
+    [
+        pytest.param(False, id="pip-install"),
+        # the container: openvino instead of onnxruntime (Dockerfile), both graphs on openvino
+        pytest.param(
+            True,
+            id="image-openvino-only",
+            marks=pytest.mark.skipif(not _openvino_installed(), reason="the openvino extra is not installed"),
+        ),
+    ],
+)
+def test_service_serves_without_opencv_and_scipy(image):
+    blocked = NOT_SERVED + (("onnxruntime",) if image else ())
+    code = SERVE_SCRIPT.format(blocked=blocked, root=str(ROOT), packages=SERVING_PACKAGES)
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-4000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert set(res["failed"]) == NEEDS_CV_EXTRA, res["failed"]
     assert all("cv2" in why for why in res["failed"].values()), res["failed"]
     assert res["codecs"] == ["pillow"] and res["leaked"] == []
+    if image:
+        assert res["backend"][0] == "openvino", res["backend"]
     status, body = res["pose"]
     assert status == 200, body
     pose = body["results"][0]

@@ -90,8 +90,8 @@ class RayConfig:
     address: str | None = None  # None: start a local instance; "auto": join the running cluster
     workers: int | None = None  # actors; None: the cluster's CPUs // threads
     batch_size: int = 4  # frames per map_batches call
-    threads: int = 1  # onnxruntime intra-op threads (and CPUs reserved) per worker
-    pose_variant: str = "fp32"
+    threads: int = 1  # intra-op threads of the graphs (and CPUs reserved) per worker
+    precision: str | None = None  # pose graph precision; None: the driver's POSE_PRECISION or the default
 
 
 def ray_config_from_args(args) -> RayConfig:
@@ -140,17 +140,17 @@ class PoseWorkerState:
     """One worker's runtime (``dclpose.runtime``: the network and object catalogue, opened as the
     service opens them, under the service's defaults)."""
 
-    def __init__(self, model_dir, threads: int = 1, pose_variant: str = "fp32", seed: int = 0, icp: str | None = None):
+    def __init__(
+        self, model_dir, threads: int = 1, precision: str | None = None, seed: int = 0, icp: str | None = None
+    ):
         from dclpose.runtime.config import IcpConfig, RuntimeSettings
         from dclpose.runtime.estimator import PoseRuntime
         from dclpose.runtime.loading import open_model
-        from dclpose.runtime.sessions import SessionConfig
 
         base = RuntimeSettings(_env_file=None).runtime_config()  # the driver's POSE_* and the defaults
         config = replace(
             base,
-            session=SessionConfig(threads, base.session.spinning),
-            pose_variant=pose_variant,
+            session=replace(base.session, threads=threads, precision=precision or base.session.precision),
             icp=IcpConfig(icp_mode(icp)),
         )
         # No models folder: features are verified (encoder, sampling, checksum), never rebuilt on a worker;
@@ -246,10 +246,10 @@ def icp_mode(mode: str | None = None) -> str:
 class PoseWorker:
     """The map_batches callable: one PoseWorkerState per actor, one JSON answer per frame."""
 
-    def __init__(self, model_dir: str, threads: int, pose_variant: str, seed: int, icp: str | None = None):
+    def __init__(self, model_dir: str, threads: int, precision: str | None, seed: int, icp: str | None = None):
         import ray
 
-        self.state = PoseWorkerState(model_dir, threads, pose_variant, seed, icp)
+        self.state = PoseWorkerState(model_dir, threads, precision, seed, icp)
         self.name = f"{ray.util.get_node_ip_address()}:{os.getpid()}"
 
     def __call__(self, batch: dict) -> dict:
@@ -369,7 +369,7 @@ def _stream(
             fn_constructor_kwargs={
                 "model_dir": os.path.abspath(rcfg.model_dir),
                 "threads": rcfg.threads,
-                "pose_variant": rcfg.pose_variant,
+                "precision": rcfg.precision,
                 "seed": cfg.seed,
                 "icp": icp_mode(),
             },

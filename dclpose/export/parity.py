@@ -1,7 +1,7 @@
 """onnxruntime against torch, per output and in physical units.
 
 Both graphs are chained as the service chains them, through the service's own runner
-(``dclpose.runtime.network.OrtNetwork``: encode -> pose), and compared
+(``dclpose.runtime.network.OnnxNetwork``: encode -> pose), and compared
 with the unfolded torch network (``encode_model`` -> ``forward_with_model_features``) on
 
 - ``fixed``: deterministic, realistic inputs: a model cloud (an exported object's sampled points,

@@ -75,11 +75,12 @@ def evaluate_checkpoint(
     bf16: bool = False,
     min_visib_fract: float = 0.1,
     artifacts: Path | None = None,
-    variant: str = "fp32",
+    precision: str = "fp32",
     threads: int = 1,
     pose_head: str | None = None,
     icp: bool = False,
     icp_iterations: int | None = None,
+    backend: str = "onnxruntime",
 ):
     """Returns (summary dict, records, predictions) of a checkpoint (torch) or artefacts (onnxruntime).
 
@@ -90,10 +91,10 @@ def evaluate_checkpoint(
         from dclpose.model.config import DCLConfig
         from dclpose.model.predict import OnnxPosePredictor
 
-        onnx_net = OnnxPosePredictor(artifacts, variant, threads)  # its refine_iters: the manifest's
+        onnx_net = OnnxPosePredictor(artifacts, precision, threads, backend)  # refine_iters: the manifest's
         cfg = DCLConfig.from_dict(onnx_net.manifest.config)
         net: PosePredictor = onnx_net
-        source = f"{artifacts} ({variant}, onnxruntime)"
+        source = f"{artifacts} ({onnx_net.network.backend}, {onnx_net.network.precision})"
     else:
         if checkpoint is None:
             raise ValueError("evaluate_checkpoint needs a checkpoint or artifacts")
@@ -207,8 +208,21 @@ def main(argv: list[str] | None = None) -> None:
     )
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", type=Path, help="a torch checkpoint (evaluated in torch)")
-    src.add_argument("--artifacts", type=Path, help="an exported artefact folder (evaluated in onnxruntime)")
-    ap.add_argument("--variant", default="fp32", help="pose graph of the artefacts: fp32 or int8")
+    src.add_argument("--artifacts", type=Path, help="an exported artefact folder (evaluated as the service runs it)")
+    ap.add_argument(
+        "--precision",
+        "--variant",
+        dest="precision",
+        default="fp32",
+        choices=("auto", "fp32", "bf16", "int8"),
+        help="the artefacts' pose graph precision (int8: the exported int8 graph; bf16: openvino only)",
+    )
+    ap.add_argument(
+        "--backend",
+        default="onnxruntime",
+        choices=("auto", "onnxruntime", "openvino"),
+        help="inference backend of the artefacts' pose graph",
+    )
     ap.add_argument("--data", type=Path, required=True, help="BOP dataset root")
     ap.add_argument("--split", default="test")
     ap.add_argument("--out", type=Path, required=True, help="folder for metrics.md/json and results.csv")
@@ -241,11 +255,12 @@ def main(argv: list[str] | None = None) -> None:
         args.bf16,
         args.min_visib_fract,
         args.artifacts,
-        args.variant,
+        args.precision,
         args.threads or 1,
         args.pose_head,
         args.icp,
         args.icp_iterations,
+        backend=args.backend,
     )
     write_outputs(args.out, summary, records, preds)
     print((args.out / "metrics.md").read_text())

@@ -80,33 +80,23 @@ class OnnxPosePredictor:
     """The exported pose graph as a drop-in for the torch network in `evaluate_dataset`.
 
     Runs the artefact folder's graphs through the service's runner
-    (``dclpose.runtime.network.OrtNetwork``, sessions from ``dclpose.runtime.sessions``) on its cached
+    (``dclpose.runtime.network.OnnxNetwork``, sessions from ``dclpose.runtime.sessions``) on its cached
     per-object features, as the service does, so evaluating with it measures exactly what is served:
     encoder features, graph and refinement included.
     """
 
-    def __init__(self, artifacts_dir, variant: str = "fp32", threads: int = 1):
-        from dclpose.core.artifacts import ArtifactError, read_manifest, verify_files
+    def __init__(self, artifacts_dir, precision: str = "fp32", threads: int = 1, backend: str = "onnxruntime"):
+        from dclpose.core.artifacts import read_manifest, verify_files
         from dclpose.core.feature_cache import feature_path, read_features
         from dclpose.model.config import DCLConfig
-        from dclpose.runtime.network import OrtNetwork
+        from dclpose.runtime.loading import load_network
         from dclpose.runtime.sessions import SessionConfig
 
         self.manifest = m = read_manifest(artifacts_dir)
         # the refinement iterations the exported pose graph runs (fixed at export)
         self.refine_iters: int = int(m.extra.get("refine_iters", DCLConfig.from_dict(m.config).refine_iters))
         verify_files(m)
-        if variant not in m.pose_files:
-            raise ArtifactError(f"pose variant {variant!r} is not in {m.root} (has {sorted(m.pose_files)})")
-        self.network = OrtNetwork(
-            m.path(m.encoder_file),
-            m.path(m.pose_files[variant]),
-            m.model_version + ("" if variant == "fp32" else f"-{variant}"),
-            m.n_obs,
-            m.n_model,
-            m.model_feature_dim,
-            SessionConfig(threads=int(threads)),
-        )
+        self.network = load_network(m, SessionConfig(threads=int(threads), backend=backend, precision=precision))
         feats_dir = m.path(m.features_dir)
         self.features = {oid: read_features(feature_path(feats_dir, oid)) for oid in m.objects}
 

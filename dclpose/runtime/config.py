@@ -8,6 +8,7 @@ defaults.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, cast
@@ -47,8 +48,9 @@ class WarningLimits:
 class RuntimeConfig:
     """Everything ``PoseRuntime`` needs beyond the artefact folder."""
 
-    session: SessionConfig = SessionConfig()
-    pose_variant: str = "fp32"
+    # the product default: openvino bf16 where it is installed on an AMX / AVX512-BF16 CPU, else
+    # onnxruntime fp32 (accuracy of each in docs/RESULTS.md, speed in docs/BENCHMARKS.md)
+    session: SessionConfig = SessionConfig(backend="auto", precision="auto")
     max_image_pixels: int = 4096 * 3072  # the largest colour mode of common RGB-D cameras (Azure Kinect)
     max_decoded_bytes: int = 128 * MIB  # per frame: decoded images + each target's preprocessing
     max_targets: int = 64  # per frame
@@ -77,7 +79,7 @@ class RuntimeSettings(BaseSettings):
         "model folder's features/ is read-only (POSE_CACHE_DIR)",
     )
     threads: int = Field(
-        _D.session.threads, ge=0, description="onnxruntime intra-op threads; 0 = the CPUs this process may use"
+        _D.session.threads, ge=0, description="intra-op threads of the graphs; 0 = the CPUs this process may use"
     )
     ort_spinning: bool = Field(
         _D.session.spinning,
@@ -85,9 +87,22 @@ class RuntimeSettings(BaseSettings):
         "calls (off by default: on 2 cores spinning threads slow decoding and preprocessing, "
         "p50 at concurrency 1 was 69 ms with it and 44 ms without, docs/BENCHMARKS.md)",
     )
-    pose_variant: Literal["fp32", "int8"] = Field(
-        cast(Literal["fp32", "int8"], _D.pose_variant),  # RuntimeConfig keeps it as a plain str
-        description="which pose graph of the artefact folder runs: fp32, or the int8-quantised one if exported",
+    backend: Literal["auto", "onnxruntime", "openvino"] = Field(
+        cast(Literal["auto", "onnxruntime", "openvino"], _D.session.backend),  # SessionConfig: a plain str
+        description="inference backend of the graphs: onnxruntime, openvino (the 'openvino' extra; "
+        "the container's only one), or auto: openvino where installed on a CPU with native bf16 "
+        "(AMX / AVX512-BF16) or where onnxruntime is absent, else onnxruntime",
+    )
+    precision: Literal["auto", "fp32", "bf16", "int8"] = Field(
+        cast(Literal["auto", "fp32", "bf16", "int8"], _D.session.precision),
+        description="pose graph precision: fp32; bf16 (openvino on AMX / AVX512-BF16 CPUs: matrix "
+        "products in bf16, the rest fp32); int8 (the artefact folder's int8 graph, if exported); "
+        "auto: bf16 where the backend and CPU give it, else fp32",
+    )
+    pose_variant: Literal["fp32", "int8"] | None = Field(
+        None,
+        description="deprecated: POSE_PRECISION (fp32 or int8) replaces it; where it is set and "
+        "POSE_PRECISION is auto, it is taken as the precision",
     )
     max_image_pixels: int = Field(
         _D.max_image_pixels,
@@ -121,16 +136,32 @@ class RuntimeSettings(BaseSettings):
         _D.limits.border_px, ge=0, description="a mask this close to the image edge is reported as truncated"
     )
 
+    def model_post_init(self, context, /) -> None:
+        if self.pose_variant is not None:
+            logging.getLogger(__name__).warning(
+                "POSE_POSE_VARIANT is deprecated: set POSE_PRECISION=%s instead%s",
+                self.pose_variant,
+                "" if self.precision == "auto" else f" (POSE_PRECISION={self.precision} wins)",
+            )
+
     def runtime_config(self) -> RuntimeConfig:
         return RuntimeConfig(
-            session=SessionConfig(self.threads, self.ort_spinning),
-            pose_variant=self.pose_variant,
+            session=SessionConfig(
+                self.threads, self.ort_spinning, backend=self.backend, precision=self.effective_precision
+            ),
             max_image_pixels=self.max_image_pixels,
             max_decoded_bytes=int(self.max_decoded_mb * MIB),
             max_targets=self.max_targets,
             limits=WarningLimits(self.min_fit_score, self.depth_range_m, self.border_px),
             icp=IcpConfig(self.icp),
         )
+
+    @property
+    def effective_precision(self) -> str:
+        """precision, or the deprecated pose_variant where only that was set."""
+        if self.pose_variant is not None and self.precision == "auto":
+            return self.pose_variant
+        return self.precision
 
     @property
     def models_path(self) -> Path | None:

@@ -17,22 +17,39 @@ from dclpose.core.bop.models import model_path, read_models_info
 from dclpose.core.feature_cache import CacheError, FeatureCache, MissingEntryError, StaleCacheError
 from dclpose.runtime.catalog import CatalogEntry, ObjectCatalog
 from dclpose.runtime.config import RuntimeConfig
-from dclpose.runtime.network import OrtNetwork
+from dclpose.runtime.network import OnnxNetwork
 from dclpose.runtime.onboarding import OnboardStore
 from dclpose.runtime.sessions import SessionConfig
 
 log = logging.getLogger(__name__)
 
 
-def load_network(manifest: Manifest, variant: str = "fp32", session: SessionConfig = SessionConfig()) -> OrtNetwork:
-    """Returns the folder's encoder and pose graph (`variant`: fp32, or int8 where exported)."""
-    if variant not in manifest.pose_files:
-        raise ArtifactError(f"pose variant {variant!r} is not in {manifest.root} (has {sorted(manifest.pose_files)})")
-    version = manifest.model_version + ("" if variant == "fp32" else f"-{variant}")
-    return OrtNetwork(
+def pose_file_key(precision: str) -> str:
+    """The manifest's pose graph a (resolved) precision runs: ``int8`` its own, fp32 and bf16 the
+    fp32 graph (bf16 is how openvino computes it)."""
+    return "int8" if precision == "int8" else "fp32"
+
+
+def model_version_of(manifest: Manifest, precision: str) -> str:
+    """The manifest's model_version, suffixed with the precision where it is not fp32: answers of
+    different precisions differ, so they carry different versions."""
+    return manifest.model_version + ("" if precision == "fp32" else f"-{precision}")
+
+
+def load_network(manifest: Manifest, session: SessionConfig = SessionConfig()) -> OnnxNetwork:
+    """Returns the folder's encoder and pose graph on `session`'s backend and precision (``int8``
+    needs the folder's int8 graph)."""
+    session = session.resolved()
+    key = pose_file_key(session.precision)
+    if key not in manifest.pose_files:
+        raise ArtifactError(
+            f"precision {session.precision!r} needs the {key} pose graph, which {manifest.root} does not "
+            f"have (has {sorted(manifest.pose_files)})"
+        )
+    return OnnxNetwork(
         manifest.path(manifest.encoder_file),
-        manifest.path(manifest.pose_files[variant]),
-        version,
+        manifest.path(manifest.pose_files[key]),
+        model_version_of(manifest, session.precision),
         manifest.n_obs,
         manifest.n_model,
         manifest.model_feature_dim,
@@ -129,7 +146,7 @@ class OpenedModel:
     """An artefact folder opened for inference."""
 
     manifest: Manifest
-    network: OrtNetwork
+    network: OnnxNetwork
     catalog: ObjectCatalog
     onboarding: OnboardStore | None
 
@@ -151,7 +168,7 @@ def open_model(
     Ray engine passes the folder's own copy, <model_dir>/models, when it verifies read-only)."""
     manifest = read_manifest(model_dir)
     verify_files(manifest)
-    network = load_network(manifest, config.pose_variant, config.session)
+    network = load_network(manifest, config.session)
     cache = FeatureCache(
         manifest.path(manifest.features_dir),
         manifest.encoder_sha256,

@@ -1,9 +1,12 @@
 """The two ONNX graphs behind one small interface, ``PoseNetwork`` (route tests use a fake).
 
-One onnxruntime session per graph per process (``dclpose.runtime.sessions.build_session``), with
-explicit thread counts: onnxruntime's default counts the host's cores, not the container's. Inputs
-are fed by the names each session declares, so a pose graph that does not read ``points_model``
-(the direct head) is not given it.
+One compiled graph per graph per process (``dclpose.runtime.sessions.open_graph``), with explicit
+thread counts: onnxruntime's default counts the host's cores, not the container's. The pose graph
+runs on the session config's backend and precision; the object encoder on the same backend at fp32
+(its features are cached and must not depend on a speed setting). Inputs are fed by the names each graph declares,
+so a pose graph that does not read ``points_model`` (the direct head) is not given it. Every R
+leaves here re-orthonormalised in float64 (``project_to_so3``): a bf16 graph's is off SO(3) by
+up to a few per cent, an fp32 graph's by ~1e-7.
 """
 
 from __future__ import annotations
@@ -14,9 +17,9 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
-import onnxruntime as ort
 
-from dclpose.runtime.sessions import SessionConfig, build_session, session_options  # noqa: F401 (re-exported)
+from dclpose.core.rotations import project_to_so3
+from dclpose.runtime.sessions import SessionConfig, open_graph, session_options  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -24,7 +27,7 @@ POSE_OUTPUTS = ("R", "t_norm", "conf_obs", "pose_confidence")
 
 
 class PoseNetwork(Protocol):
-    """What the service needs from the network; shapes in the docstrings of OrtNetwork."""
+    """What the service needs from the network; shapes in the docstrings of OnnxNetwork."""
 
     model_version: str
     n_obs: int
@@ -39,13 +42,7 @@ class PoseNetwork(Protocol):
     ) -> dict[str, np.ndarray]: ...
 
 
-def _static_batch(session: ort.InferenceSession) -> int | None:
-    dims = [i.shape[0] for i in session.get_inputs() if i.shape]
-    fixed = [d for d in dims if isinstance(d, int)]
-    return min(fixed) if fixed else None
-
-
-class OrtNetwork:
+class OnnxNetwork:
     """The object encoder and the pose graph of one artefact folder."""
 
     def __init__(
@@ -58,15 +55,16 @@ class OrtNetwork:
         feature_dim: int,
         session: SessionConfig = SessionConfig(),
     ):
-        self.encoder = build_session(encoder_path, session)
-        self.pose_session = build_session(pose_path, session)
+        self.session_config = session = session.resolved()
+        self.encoder = open_graph(encoder_path, session, fp32=True)
+        self.pose_graph = open_graph(pose_path, session)
+        self.backend, self.precision = session.backend, session.precision
         self.model_version = model_version
         self.n_obs, self.n_model, self.feature_dim = n_obs, n_model, feature_dim
-        self.session_config = session
         self.threads = session.intra_op_threads
-        self.pose_inputs = [i.name for i in self.pose_session.get_inputs()]
-        self.encoder_inputs = [i.name for i in self.encoder.get_inputs()]
-        outputs = [o.name for o in self.pose_session.get_outputs()]
+        self.pose_inputs = list(self.pose_graph.input_names)
+        self.encoder_inputs = list(self.encoder.input_names)
+        outputs = list(self.pose_graph.output_names)
         missing = [n for n in POSE_OUTPUTS if n not in outputs]
         if missing:
             raise ValueError(f"{pose_path} lacks outputs {missing} (has {outputs})")
@@ -74,7 +72,7 @@ class OrtNetwork:
         if unknown:
             raise ValueError(f"{pose_path} declares unknown inputs {sorted(unknown)}")
         # A graph exported with a fixed batch of 1 is run one target at a time.
-        self.max_graph_batch = _static_batch(self.pose_session)
+        self.max_graph_batch = self.pose_graph.static_batch
 
     def encode(self, points_model: np.ndarray, colors_model: np.ndarray) -> np.ndarray:
         """Returns (B, N_Y, C) model features of (B, N_Y, 3) normalised points and [0, 1] colours."""
@@ -87,7 +85,7 @@ class OrtNetwork:
     def pose(
         self, points_obs: np.ndarray, colors_obs: np.ndarray, model_features: np.ndarray, points_model: np.ndarray
     ) -> dict[str, np.ndarray]:
-        """Returns R (B, 3, 3), t_norm (B, 3), conf_obs (B, N_X), pose_confidence (B,).
+        """Returns R (B, 3, 3) float64 rotations, t_norm (B, 3), conf_obs (B, N_X), pose_confidence (B,).
 
         Args:
             points_obs: (B, N_X, 3) preprocess_crop's points_norm; colors_obs (B, N_X, 3) in [0, 1].
@@ -100,8 +98,9 @@ class OrtNetwork:
             "points_model": points_model,
         }
         feeds = {k: np.ascontiguousarray(feeds[k], np.float32) for k in self.pose_inputs}
-        out = self.pose_session.run(list(POSE_OUTPUTS), feeds)
-        return dict(zip(POSE_OUTPUTS, out))
+        out = dict(zip(POSE_OUTPUTS, self.pose_graph.run(POSE_OUTPUTS, feeds)))
+        out["R"] = project_to_so3(np.asarray(out["R"], np.float64))
+        return out
 
     def warm_up(self, batch_sizes=(1,)) -> float:
         """Runs the encoder once and the pose graph at each batch size; returns the seconds it took."""

@@ -30,8 +30,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--onboard-dir", help="folder for onboarded objects (POSE_ONBOARD_DIR)")
     p.add_argument("--host", help="address to listen on (POSE_HOST; default 127.0.0.1)")
     p.add_argument("--port", type=int, help="TCP port (POSE_PORT; default 8080)")
-    p.add_argument("--threads", type=int, help="onnxruntime intra-op threads (POSE_THREADS; 0 = all usable CPUs)")
-    p.add_argument("--pose-variant", choices=("fp32", "int8"))
+    p.add_argument("--threads", type=int, help="inference intra-op threads (POSE_THREADS; 0 = all usable CPUs)")
+    p.add_argument(
+        "--backend", choices=("auto", "onnxruntime", "openvino"), help="inference backend (POSE_BACKEND; default auto)"
+    )
+    p.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "bf16", "int8"),
+        help="pose graph precision (POSE_PRECISION; default auto: bf16 on openvino with AMX / AVX512-BF16, else fp32)",
+    )
+    p.add_argument("--pose-variant", choices=("fp32", "int8"), help="deprecated: use --precision")
     p.add_argument("--max-batch", type=int)
     p.add_argument("--max-queue-delay-ms", type=float)
     p.add_argument("--queue-limit", type=int)

@@ -74,12 +74,10 @@ class EngineConfig:
     limits: WarningLimits = _R.limits
     icp: IcpConfig = _R.icp
     session: SessionConfig = _R.session
-    pose_variant: str = _R.pose_variant
 
     def runtime_config(self) -> RuntimeConfig:
         return RuntimeConfig(
             session=self.session,
-            pose_variant=self.pose_variant,
             max_image_pixels=self.max_image_pixels,
             max_decoded_bytes=self.max_decoded_bytes,
             max_targets=self.max_targets,

@@ -36,7 +36,6 @@ def engine_config(settings: Settings) -> EngineConfig:
         limits=rc.limits,
         icp=rc.icp,
         session=rc.session,
-        pose_variant=rc.pose_variant,
     )
 
 
@@ -58,13 +57,20 @@ def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
         config,
         metrics,
         opened.onboarding,
-        info={"pose_variant": settings.pose_variant, "threads": threads, "icp": settings.icp},
+        info={
+            "backend": network.backend,
+            "precision": network.precision,
+            "threads": threads,
+            "icp": settings.icp,
+        },
     )
     entries = opened.catalog.entries()
     n_ok = sum(e.available for e in entries)
     log.info(
-        "loaded %s: %d/%d objects usable, %d threads, warm-up %.0f ms, ICP %s (models built in %.0f ms), %.1f s in all",
+        "loaded %s on %s/%s: %d/%d objects usable, %d threads, warm-up %.0f ms, ICP %s (models built in %.0f ms), %.1f s in all",
         network.model_version,
+        network.backend,
+        network.precision,
         n_ok,
         len(entries),
         threads,
@@ -72,6 +78,12 @@ def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
         settings.icp,
         engine.icp_build_s * 1e3,
         time.perf_counter() - t0,
-        extra={"model_version": network.model_version, "objects": n_ok, "threads": threads},
+        extra={
+            "model_version": network.model_version,
+            "backend": network.backend,
+            "precision": network.precision,
+            "objects": n_ok,
+            "threads": threads,
+        },
     )
     return engine

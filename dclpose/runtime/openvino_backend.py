@@ -1,0 +1,116 @@
+"""The pose graph on the OpenVINO runtime: fp32, int8, and mixed bf16 on AMX / AVX512-BF16 CPUs.
+
+bf16 here is *mixed* precision, chosen by measurement (docs/BENCHMARKS.md, docs/RESULTS.md): the
+matrix products and convolutions (``BF16_OPS``, nearly all of the graph's FLOPs) take bf16 inputs
+and accumulate in fp32 on the AMX tiles; everything else (softmax over correspondences, the
+confidence-weighted sums, the 6D -> rotation Gram-Schmidt, the pose composition of the
+refinement) stays fp32. OpenVINO's own ``INFERENCE_PRECISION_HINT=bf16`` runs the whole graph in
+bf16: on the demo model's test_masks crops that left R off orthonormal by up to 0.06 and moved the
+rotation of asymmetric objects by a median 1.4 deg from fp32, against 0.23 deg mixed.
+
+The mixing is explicit in the graph (Convert nodes around each op in ``BF16_OPS``, compiled with an
+fp32 inference precision) rather than per-node runtime hints, which the CPU plugin ignores for bf16.
+The object encoder never comes here (``dclpose.runtime.sessions``).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from dclpose.runtime.sessions import SessionConfig
+
+BF16_OPS = ("MatMul", "Convolution")  # the FLOPs: these always compute in bf16
+BF16_REGION_OPS = ("Relu", "Add", "Maximum", "MaxPool")  # bf16 only between two of BF16_OPS (mix_bf16)
+
+
+def _core():
+    import openvino as ov
+
+    return ov.Core()
+
+
+def mix_bf16(model, heavy: Sequence[str] = BF16_OPS, region: Sequence[str] = BF16_REGION_OPS) -> int:
+    """Rewrites `model` (an ``openvino.Model``) in place so its matrix products compute in bf16.
+
+    In topological order: each fp32 op of `heavy` takes bf16 inputs (a Convert where its input is
+    fp32) and gives a bf16 output; an op of `region` joins when every non-constant input is
+    already bf16 (a bias Add or a ReLU between two matrix products stays in bf16 instead of paying
+    two Converts); every other consumer of a bf16 output reads it through one Convert back to fp32.
+    Returns the number of ops computing in bf16."""
+    import openvino.opset13 as ops
+    from openvino import Type
+
+    in_bf16: set[str] = set()  # friendly names of the ops that now compute in bf16
+    for op in list(model.get_ordered_ops()):
+        kind = op.get_type_name()
+        if op.get_output_size() != 1 or op.get_output_element_type(0) != Type.f32:
+            continue
+        sources = [op.input(i).get_source_output() for i in range(op.get_input_size())]
+        if kind in region:
+            feeders = [s for s in sources if s.get_node().get_type_name() != "Constant"]
+            if not feeders or not all(s.get_node().get_friendly_name() in in_bf16 for s in feeders):
+                continue
+        elif kind not in heavy:
+            continue
+        for i, src in enumerate(sources):
+            if src.get_element_type() == Type.f32 and src.get_node().get_friendly_name() not in in_bf16:
+                op.input(i).replace_source_output(ops.convert(src, "bf16").output(0))
+        op.validate_and_infer_types()
+        in_bf16.add(op.get_friendly_name())
+    for op in list(model.get_ordered_ops()):
+        if op.get_friendly_name() not in in_bf16:
+            continue
+        outside = [c for c in op.output(0).get_target_inputs() if c.get_node().get_friendly_name() not in in_bf16]
+        if outside:
+            back = ops.convert(op.output(0), "f32")
+            for c in outside:
+                c.replace_source_output(back.output(0))
+    model.validate_nodes_and_infer_types()
+    return len(in_bf16)
+
+
+def compile_properties(config: SessionConfig) -> dict:
+    """The CPU plugin's properties: `threads` threads in one stream, latency-first, fp32 inference
+    precision (bf16 is explicit in the graph, ``mix_bf16``), threads not pinned to cores (the
+    service's decoding and preprocessing share the same cores)."""
+    return {
+        "INFERENCE_PRECISION_HINT": "f32",
+        "INFERENCE_NUM_THREADS": int(config.intra_op_threads),
+        "NUM_STREAMS": 1,
+        "PERFORMANCE_HINT": "LATENCY",
+        "ENABLE_CPU_PINNING": False,
+    }
+
+
+class OvGraph:
+    """A graph compiled by OpenVINO's CPU plugin; one infer request per calling thread."""
+
+    backend = "openvino"
+
+    def __init__(self, path: str | Path, config: SessionConfig):
+        core = _core()
+        model = core.read_model(str(path))
+        self.n_bf16_ops = mix_bf16(model) if config.precision == "bf16" else 0
+        self.compiled = core.compile_model(model, "CPU", compile_properties(config))
+        self.input_names = [i.get_any_name() for i in self.compiled.inputs]
+        self.output_names = [o.get_any_name() for o in self.compiled.outputs]
+        dims = [i.get_partial_shape()[0] for i in self.compiled.inputs if i.get_partial_shape().rank.get_length()]
+        fixed = [d.get_length() for d in dims if d.is_static]
+        self.static_batch = min(fixed) if fixed else None
+        self._local = threading.local()
+
+    def _request(self):
+        req = getattr(self._local, "request", None)
+        if req is None:
+            req = self._local.request = self.compiled.create_infer_request()
+        return req
+
+    def run(self, outputs: Sequence[str], feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        req = self._request()
+        req.infer({k: np.ascontiguousarray(v) for k, v in feeds.items()})
+        # copies: the request's output tensors are reused by its next call
+        return [np.array(req.get_tensor(name).data, copy=True) for name in outputs]
