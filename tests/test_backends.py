@@ -68,7 +68,7 @@ def test_bf16_on_onnxruntime_is_refused():
         SessionConfig(backend="onnxruntime", precision="bf16").resolved()
 
 
-def _matmul_onnx(tmp_path: Path) -> Path:
+def _matmul_onnx(tmp_path: Path, m: int = 32, k: int = 64) -> Path:
     import onnx
     from onnx import TensorProto, helper
 
@@ -76,10 +76,10 @@ def _matmul_onnx(tmp_path: Path) -> Path:
         [helper.make_node("MatMul", ["a", "b"], ["y"]), helper.make_node("Add", ["y", "a"], ["z"])],
         "mm",
         [
-            helper.make_tensor_value_info("a", TensorProto.FLOAT, ["n", 64]),
-            helper.make_tensor_value_info("b", TensorProto.FLOAT, [64, 64]),
+            helper.make_tensor_value_info("a", TensorProto.FLOAT, [m, k]),
+            helper.make_tensor_value_info("b", TensorProto.FLOAT, [k, k]),
         ],
-        [helper.make_tensor_value_info("z", TensorProto.FLOAT, ["n", 64])],
+        [helper.make_tensor_value_info("z", TensorProto.FLOAT, [m, k])],
     )
     path = tmp_path / "mm.onnx"
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
@@ -98,7 +98,7 @@ def test_mixed_bf16_rounds_the_matmul_inputs_and_keeps_the_rest_fp32(tmp_path):
     pytest.importorskip("onnx")
     path = _matmul_onnx(tmp_path)
     rng = np.random.default_rng(0)
-    a = rng.standard_normal((8, 64)).astype(np.float32)
+    a = rng.standard_normal((32, 64)).astype(np.float32)
     b = rng.standard_normal((64, 64)).astype(np.float32)
     g32 = open_graph(path, SessionConfig(1, backend="openvino", precision="fp32"))
     g16 = open_graph(path, SessionConfig(1, backend="openvino", precision="bf16"))
@@ -112,6 +112,21 @@ def test_mixed_bf16_rounds_the_matmul_inputs_and_keeps_the_rest_fp32(tmp_path):
     bound = (np.abs(a).astype(np.float64) @ np.abs(b)) * 2.0**-8 + np.abs(exact) * 2.0**-8 + 1e-4
     assert (np.abs(z16 - exact) <= bound).all()
     assert np.abs(z16 - exact).max() > 1e-2  # ... which is not what fp32 gives: bf16 really ran
+
+
+@needs_bf16
+def test_small_matrix_products_stay_fp32(tmp_path):
+    """The rotation compositions and point transforms (K = 3) and products with a dynamic or tiny
+    dimension (the 6D head's N = 6, a batch-sized M) are not worth bf16 and are precision-sensitive."""
+    pytest.importorskip("onnx")
+    rng = np.random.default_rng(2)
+    for m, k in ((32, 3), (4, 64)):
+        g16 = open_graph(_matmul_onnx(tmp_path, m, k), SessionConfig(1, backend="openvino", precision="bf16"))
+        assert g16.n_bf16_ops == 0, (m, k)  # type: ignore[attr-defined]
+        a = rng.standard_normal((m, k)).astype(np.float32)
+        b = rng.standard_normal((k, k)).astype(np.float32)
+        (z,) = g16.run(["z"], {"a": a, "b": b})
+        assert np.abs(z - (a.astype(np.float64) @ b + a)).max() < 1e-5
 
 
 def _softmax_onnx(tmp_path: Path) -> Path:

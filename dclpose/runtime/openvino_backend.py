@@ -1,16 +1,18 @@
 """The pose graph on the OpenVINO runtime: fp32, int8, and mixed bf16 on AMX / AVX512-BF16 CPUs.
 
 bf16 here is *mixed* precision, chosen by measurement (docs/BENCHMARKS.md, docs/RESULTS.md): the
-matrix products and convolutions (``BF16_OPS``, nearly all of the graph's FLOPs) take bf16 inputs
-and accumulate in fp32 on the AMX tiles; everything else (softmax over correspondences, the
-confidence-weighted sums, the 6D -> rotation Gram-Schmidt, the pose composition of the
-refinement) stays fp32. OpenVINO's own ``INFERENCE_PRECISION_HINT=bf16`` runs the whole graph in
-bf16: on the demo model's test_masks crops that left R off orthonormal by up to 0.06 and moved the
-rotation of asymmetric objects by a median 1.4 deg from fp32, against 0.23 deg mixed.
+convolutions and the large matrix products (``is_heavy``: nearly all of the graph's FLOPs) take
+bf16 inputs and accumulate in fp32 on the AMX tiles; everything else (softmax over
+correspondences, the confidence-weighted sums, the rotation and translation heads, the 6D ->
+rotation Gram-Schmidt, the pose composition of the refinement) stays fp32. OpenVINO's own
+``INFERENCE_PRECISION_HINT=bf16`` runs the whole graph in bf16: on 64 of the demo model's
+test_masks crops that left R off orthonormal by up to 0.06 and moved the rotation of the
+asymmetric objects a median 1.45 deg from fp32, against 0.15 deg mixed (R orthonormal to fp32
+precision, since the rotation algebra stays fp32).
 
-The mixing is explicit in the graph (Convert nodes around each op in ``BF16_OPS``, compiled with an
-fp32 inference precision) rather than per-node runtime hints, which the CPU plugin ignores for bf16.
-The object encoder never comes here (``dclpose.runtime.sessions``).
+The mixing is explicit in the graph (Convert nodes around each heavy op, compiled with an fp32
+inference precision) rather than per-node runtime hints, which the CPU plugin ignores for bf16.
+The object encoder comes here at fp32 only (``dclpose.runtime.sessions``).
 """
 
 from __future__ import annotations
@@ -23,8 +25,8 @@ import numpy as np
 
 from dclpose.runtime.sessions import SessionConfig
 
-BF16_OPS = ("MatMul", "Convolution")  # the FLOPs: these always compute in bf16
-BF16_REGION_OPS = ("Relu", "Add", "Maximum", "MaxPool")  # bf16 only between two of BF16_OPS (mix_bf16)
+MIN_BF16_DIM = 16  # a MatMul computes in bf16 only if M, K and N are all at least this (is_heavy)
+BF16_REGION_OPS = ("Relu", "Add", "Maximum", "MaxPool")  # bf16 only between two heavy ops (mix_bf16)
 
 
 def _core():
@@ -33,10 +35,42 @@ def _core():
     return ov.Core()
 
 
-def mix_bf16(model, heavy: Sequence[str] = BF16_OPS, region: Sequence[str] = BF16_REGION_OPS) -> int:
+def _mnk(op) -> tuple[int | None, int | None, int | None]:
+    """(M, K, N) of a MatMul from its static input shapes (None where a dimension is dynamic or the
+    input is a vector)."""
+
+    def dims(i: int) -> list[int | None]:
+        shape = op.input(i).get_partial_shape()
+        if shape.rank.is_dynamic:
+            return []
+        return [d.get_length() if d.is_static else None for d in shape]
+
+    a, b = dims(0), dims(1)
+    if len(a) < 2 or len(b) < 2:
+        return None, None, None
+    attrs = op.get_attributes()
+    m, k = (a[-1], a[-2]) if attrs.get("transpose_a") else (a[-2], a[-1])
+    n = b[-2] if attrs.get("transpose_b") else b[-1]
+    return m, k, n
+
+
+def is_heavy(op, min_dim: int = MIN_BF16_DIM) -> bool:
+    """A convolution, or a matrix product whose M, K and N are all static and >= `min_dim`: the
+    products that hold the FLOPs. The small ones stay fp32: the 6D rotation and translation heads
+    (N = 6, 3), the rotation compositions and point transforms (K = 3), the per-sample pooled MLPs
+    and weighted sums (M = the batch, or 1)."""
+    kind = op.get_type_name()
+    if kind == "Convolution":
+        return True
+    if kind != "MatMul":
+        return False
+    return all(d is not None and d >= min_dim for d in _mnk(op))
+
+
+def mix_bf16(model, heavy=is_heavy, region: Sequence[str] = BF16_REGION_OPS) -> int:
     """Rewrites `model` (an ``openvino.Model``) in place so its matrix products compute in bf16.
 
-    In topological order: each fp32 op of `heavy` takes bf16 inputs (a Convert where its input is
+    In topological order: each fp32 op for which `heavy(op)` is true takes bf16 inputs (a Convert where its input is
     fp32) and gives a bf16 output; an op of `region` joins when every non-constant input is
     already bf16 (a bias Add or a ReLU between two matrix products stays in bf16 instead of paying
     two Converts); every other consumer of a bf16 output reads it through one Convert back to fp32.
@@ -54,7 +88,7 @@ def mix_bf16(model, heavy: Sequence[str] = BF16_OPS, region: Sequence[str] = BF1
             feeders = [s for s in sources if s.get_node().get_type_name() != "Constant"]
             if not feeders or not all(s.get_node().get_friendly_name() in in_bf16 for s in feeders):
                 continue
-        elif kind not in heavy:
+        elif not heavy(op):
             continue
         for i, src in enumerate(sources):
             if src.get_element_type() == Type.f32 and src.get_node().get_friendly_name() not in in_bf16:
