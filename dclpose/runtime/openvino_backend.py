@@ -7,8 +7,8 @@ correspondences, the confidence-weighted sums, the rotation and translation head
 rotation Gram-Schmidt, the pose composition of the refinement) stays fp32. OpenVINO's own
 ``INFERENCE_PRECISION_HINT=bf16`` runs the whole graph in bf16: on 64 of the demo model's
 test_masks crops that left R off orthonormal by up to 0.06 and moved the rotation of the
-asymmetric objects a median 1.45 deg from fp32, against 0.15 deg mixed (R orthonormal to fp32
-precision, since the rotation algebra stays fp32).
+asymmetric objects a median 1.36 deg (p90 3.0) from fp32, against 0.13 deg (p90 0.27) mixed, R
+orthonormal to fp32 precision since the rotation algebra stays fp32 (bench/bf16_drift.py).
 
 The mixing is explicit in the graph (Convert nodes around each heavy op, compiled with an fp32
 inference precision) rather than per-node runtime hints, which the CPU plugin ignores for bf16.
