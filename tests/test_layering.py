@@ -24,6 +24,8 @@ ALLOWED = {
     "synth": {"core", "synth"},
     "model": {"core", "runtime", "synth", "model", "export"},
     "export": {"core", "runtime", "model", "export"},
+    # own objects: mesh formats, symmetry detection, and the pipeline that renders, trains and exports
+    "objects": {"core", "runtime", "synth", "model", "export", "objects"},
 }
 
 # module -> what it may import beyond its package's layers, and why
