@@ -2,7 +2,8 @@
 
 Starts ``python -m dclpose.service`` on 127.0.0.1 (the demo model, onboarding into a temporary
 folder), then onboards generated binary PLY meshes (millimetres) of the given vertex counts and
-prints, per mesh, the answer's status and code and the wall time of the request. Shapes:
+prints, per mesh, the answer's status and code (or diameter, exact or approximate) and the wall
+time of the request. Shapes:
 
 - ``torus``: a ring grid (CAD-like: most vertices far inside the diameter's search);
 - ``box``: a finely subdivided box surface (vertices on six faces);
@@ -109,7 +110,13 @@ def main(argv: list[str] | None = None) -> int:
                     )
                 dt = time.perf_counter() - t1
                 body = r.json()
-                code = body.get("code", "") if r.status_code >= 400 else f"object {body.get('object_id')}"
+                if r.status_code >= 400:
+                    code = body.get("code", "")
+                else:  # the diameter, and whether it is exact (no approximate_diameter warning)
+                    approx = any(w["code"] == "approximate_diameter" for w in body.get("warnings", []))
+                    code = f"object {body.get('object_id')}, {body.get('diameter_mm'):.4f} mm" + (
+                        " (approximate_diameter)" if approx else " (exact)"
+                    )
                 rows.append((shape, len(mesh.vertices), path.stat().st_size / 2**20, r.status_code, code, dt))
                 print(f"{shape} {len(mesh.vertices)}: {r.status_code} {code} {dt:.1f} s", flush=True)
     print("\n| shape | vertices | PLY (MiB) | status | answer | wall time (s) |\n|---|---:|---:|---:|---|---:|")

@@ -286,13 +286,39 @@ def test_openapi_and_problem_kinds_know_the_new_codes(tmp_path):
     assert json.loads(json.dumps(Settings().model_dump(mode="json")))["max_decoded_mb"] == 128
 
 
-def test_a_mesh_whose_diameter_is_too_expensive_is_bad_mesh(tmp_path, monkeypatch):
+def test_a_mesh_whose_exact_diameter_is_too_expensive_gets_the_certified_upper_bound(tmp_path, monkeypatch):
     import dclpose.runtime.onboarding
 
-    monkeypatch.setattr(dclpose.runtime.onboarding, "DIAMETER_CPU_S", -1.0)  # any search is over budget
+    app, engine = make_client(tmp_path)
+    files = {"mesh": ("box.ply", box_ply_bytes(), "application/octet-stream"), "mesh_unit": (None, "mm")}
+    with TestClient(app) as c:
+        r = c.post("/v1/objects", files=files)  # within the budget: exact, no warning about it
+        assert r.status_code == 201, r.text
+        assert "approximate_diameter" not in {w["code"] for w in r.json()["warnings"]}
+        assert r.json()["diameter_mm"] == pytest.approx(80 * 3**0.5, rel=1e-6)
+
+        monkeypatch.setattr(dclpose.runtime.onboarding, "DIAMETER_CPU_S", -1.0)  # any search is over budget
+        r = c.post("/v1/objects", files=files)
+        assert r.status_code == 201, r.text
+        body = r.json()
+        codes = [w["code"] for w in body["warnings"]]
+        assert codes.count("approximate_diameter") == 1 and "unseen_object" in codes
+        (w,) = [w for w in body["warnings"] if w["code"] == "approximate_diameter"]
+        assert "CPU seconds" in w["message"] and "bracket" in w["message"]
+        # the bracket's upper end: never below the exact 80 sqrt(3) mm, at most 0.3 % above it
+        assert 80 * 3**0.5 * (1 - 1e-6) <= body["diameter_mm"] <= 80 * 3**0.5 * 1.003
+        assert engine.onboarding_in_progress == 0
+    engine.close()
+
+
+def test_a_mesh_over_the_vertex_cap_is_bad_mesh_naming_the_cap(tmp_path, monkeypatch):
+    import dclpose.runtime.onboarding
+
+    assert dclpose.runtime.onboarding.MAX_VERTICES == 2_000_000
+    monkeypatch.setattr(dclpose.runtime.onboarding, "MAX_VERTICES", 7)  # the 8-vertex box is over it
     app, engine = make_client(tmp_path)
     files = {"mesh": ("box.ply", box_ply_bytes(), "application/octet-stream"), "mesh_unit": (None, "mm")}
     with TestClient(app) as c:
         body = problem(c.post("/v1/objects", files=files), 422, "bad_mesh", "mesh")
-        assert "CPU seconds" in body["detail"] and engine.onboarding_in_progress == 0
+        assert "8 vertices, over the limit of 7" in body["detail"] and engine.onboarding_in_progress == 0
     engine.close()

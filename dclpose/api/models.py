@@ -133,7 +133,7 @@ class Warning_(BaseModel):
         ...,
         description="few_points | depth_outliers | missing_depth | near_border | "
         "depth_out_of_range | low_fit | symmetric_object | unseen_object | "
-        "mesh_off_centre | preprocess",
+        "mesh_off_centre | approximate_diameter | preprocess",
     )
     message: str = Field(..., description="for people; the code is the stable part")
 

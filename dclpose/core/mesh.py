@@ -1,5 +1,6 @@
-"""Mesh geometry helpers: surface sampling with colours, farthest point sampling, diameter, bbox,
-and edge-length subdivision (dense vertices on the same surface, for vertex-based metrics).
+"""Mesh geometry helpers: surface sampling with colours, farthest point sampling, diameter (exact, or
+a certified bracket within 0.3 % when the exact one is too slow), bbox, and edge-length subdivision
+(dense vertices on the same surface, for vertex-based metrics).
 
 Units follow the input (metres inside the code). numpy only (the serving path onboards meshes
 without scipy).
@@ -7,14 +8,21 @@ without scipy).
 
 from __future__ import annotations
 
+import functools
+from dataclasses import dataclass
+
 import numpy as np
 
-from .spatial import max_pairwise_distance
+from .spatial import DiameterBudgetExceeded, _far_candidates, _sq_dists, max_pairwise_distance
 
 __all__ = [
     "sample_surface",
     "farthest_point_sample",
     "mesh_diameter",
+    "DiameterEstimate",
+    "width_directions",
+    "approximate_mesh_diameter_m",
+    "estimate_mesh_diameter_m",
     "bbox_extents",
     "triangle_areas",
     "edge_lengths",
@@ -133,6 +141,214 @@ def mesh_diameter(vertices: np.ndarray, max_cpu_s: float | None = None) -> float
     dclpose.core.spatial.DiameterBudgetExceeded after ``max_cpu_s`` CPU seconds (None: no bound).
     """
     return max_pairwise_distance(np.asarray(vertices, np.float64).reshape(-1, 3), max_cpu_s)
+
+
+# ----------------------------------------------------------------------------- certified approximate diameter
+#: grid cells per side of each of the three cube faces of :func:`width_directions` (3 * 16^2 = 768
+#: directions; relative gap 1 / min cos(cover) - 1 = 0.269 %, under :data:`DIAMETER_MAX_GAP`)
+DIAMETER_GRID_PER_FACE = 16
+#: the grid lines of a face are at tan(w s) / tan(w), s uniform in [-1, 1]: w = pi/4 is the
+#: equi-angular cube map, w -> 0 the uniform grid; 0.7 gives the smallest worst cell at 16 per side
+_GRID_WARP = 0.7
+#: the largest relative gap upper / lower - 1 of :func:`approximate_mesh_diameter_m` this module promises
+DIAMETER_MAX_GAP = 0.003
+#: elements of one (rows x directions) block of projections (2 MiB of float64, cache-sized)
+WIDTH_CHUNK_ELEMENTS = 1 << 18
+#: relative slack on the upper bounds (and absolute, on every width, as a fraction of the centred
+#: points' extent sum_k max |x_k|): over 1000x the float64 rounding of a projection, a centring or a
+#: distance, negligible next to the gap
+_BOUND_SLACK = 1e-12
+
+
+@dataclass(frozen=True)
+class DiameterEstimate:
+    """A mesh's diameter in metres (float64) and how it was obtained.
+
+    ``method`` "exact": ``diameter_m == lower_m == upper_m`` is the exact largest vertex distance
+    (:func:`mesh_diameter`). Otherwise (``exact`` False) the true diameter lies in
+    ``[lower_m, upper_m]``, ``lower_m`` a distance two vertices attain and ``upper_m`` a proven bound
+    with ``upper_m / lower_m - 1 <= DIAMETER_MAX_GAP``, and ``diameter_m`` is ``upper_m``;
+    ``method`` says which bound gave ``upper_m``: "ball" (twice the radius of a ball holding the
+    vertices) or "widths" (directional widths over ``n_directions`` directions).
+    """
+
+    diameter_m: float
+    lower_m: float
+    upper_m: float
+    method: str = "exact"
+    n_directions: int = 0
+
+    @property
+    def exact(self) -> bool:
+        return self.method == "exact"
+
+    @property
+    def relative_gap(self) -> float:
+        """upper_m / lower_m - 1 (0.0 when exact or for a single point)."""
+        return self.upper_m / self.lower_m - 1.0 if self.lower_m > 0 else 0.0
+
+
+@functools.lru_cache(maxsize=4)
+def width_directions(per_face: int = DIAMETER_GRID_PER_FACE) -> tuple[np.ndarray, np.ndarray]:
+    """A deterministic cover of the directions (up to sign) by ``3 * per_face**2`` cells, each with
+    the cosine of its proven angular radius: ``(directions (K, 3) unit float64, cos_cover (K,))``.
+
+    Construction (a cube map): for each axis k, the face {x_k = 1, |x_j| <= 1} of the cube is cut
+    by a per_face x per_face grid into quadrilaterals Q (grid lines at tan(0.7 s) /
+    tan(0.7), s uniform in [-1, 1]); a cell is the cone over Q, its direction d the normalised sum
+    of its four unit corner directions, and ``cos_cover`` = min over the four corners c of d . c / |c|.
+
+    Proof that every unit vector u is within the angle arccos(cos_cover) of some cell's d, up to
+    sign: let k maximise |u_k| and s = sign(u_k); then s u / |u_k| lies on the face x_k = 1, so in
+    some Q. The vectors within an angle a < 90 deg of d form a convex cone, whose intersection with
+    the face's plane is convex; if it holds Q's four corners (a = arccos(cos_cover)) it holds their
+    convex hull Q, hence s u. (So the angle to d, quasi-convex on the plane, is largest over Q at a
+    corner: ``cos_cover`` is the cell's exact angular radius, not an estimate.) Per_face 16 gives
+    768 cells, none wider than 4.2 deg (1 / min cos_cover - 1 = 0.269 %); 768 Fibonacci-sphere
+    directions with their antipodes leave 0.35 % (measured from their Delaunay facets), and their
+    cover radius has no such elementary proof.
+
+    Read-only arrays, cached per ``per_face``.
+    """
+    if per_face < 1:
+        raise ValueError(f"per_face must be >= 1, got {per_face}")
+    s = np.linspace(-1.0, 1.0, per_face + 1)
+    t = np.tan(_GRID_WARP * s) / np.tan(_GRID_WARP)
+    t[0], t[-1] = -1.0, 1.0  # the face's own edges, whatever tan rounds to
+    dirs, coss = [], []
+    for k in range(3):
+        corners = []
+        for di in (0, 1):
+            for dj in (0, 1):
+                a, b = np.meshgrid(t[di : per_face + di], t[dj : per_face + dj], indexing="ij")
+                c = np.empty((a.size, 3))
+                c[:, k] = 1.0
+                c[:, (k + 1) % 3], c[:, (k + 2) % 3] = a.ravel(), b.ravel()
+                corners.append(c / np.linalg.norm(c, axis=1, keepdims=True))
+        d = corners[0] + corners[1] + corners[2] + corners[3]
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        dirs.append(d)
+        coss.append(np.min([np.sum(c * d, axis=1) for c in corners], axis=0))
+    directions, cos_cover = np.concatenate(dirs), np.concatenate(coss)
+    directions.setflags(write=False)
+    cos_cover.setflags(write=False)
+    return directions, cos_cover
+
+
+def _attained_sq(p: np.ndarray, directions: np.ndarray) -> float:
+    """A squared distance two of the points ``p`` (N, 3) attain: the farthest pair among the extreme
+    points along ``directions`` (k, 3), then farthest-point sweeps from one of its ends (each
+    projection a contiguous matrix-vector product: no arg-reduction along the long axis of an (N, k)
+    array, which numpy does slowly). The same arithmetic as :func:`mesh_diameter`'s distances, so
+    never above the exact diameter it returns."""
+    cand = []
+    for d in directions:
+        pr = p @ d
+        cand += [int(np.argmin(pr)), int(np.argmax(pr))]
+    idx = np.unique(cand)
+    d2 = _sq_dists(p[idx], p[idx])
+    i, _ = np.unravel_index(int(np.argmax(d2)), d2.shape)
+    best, a = float(d2.max()), int(idx[i])
+    for _ in range(4):  # the farthest point from a, then from that one, ...
+        row = _sq_dists(p[a : a + 1], p)[0]
+        b = int(np.argmax(row))
+        if float(row[b]) <= best:
+            break
+        best, a = float(row[b]), b
+    return best
+
+
+def _ball_bound(q: np.ndarray) -> float:
+    """2 min_c max_x |x - c| over two centres c (bounding-box centre, centroid): for any c,
+    |a - b| <= |a - c| + |c - b|. Tight for centrally symmetric point sets (spheres, boxes,
+    cylinders about their middle), loose (up to 2 / sqrt(3)) otherwise."""
+    r_sq = min(float(_sq_dists(q, c[None]).max()) for c in (0.5 * (q.min(axis=0) + q.max(axis=0)), q.mean(axis=0)))
+    return 2.0 * float(np.sqrt(r_sq)) * (1.0 + _BOUND_SLACK)
+
+
+def _width_bound(x: np.ndarray, per_face: int, chunk_elements: int) -> tuple[float, np.ndarray]:
+    """max over the cells of :func:`width_directions` of width / cos(cover) for the centred points
+    ``x`` (N, 3), and the widths (K,). Projections in (rows x K) blocks of ``chunk_elements``."""
+    directions, cos_cover = width_directions(per_face)
+    k = len(directions)
+    hi = np.full(k, -np.inf)
+    lo = np.full(k, np.inf)
+    rows = max(1, int(chunk_elements) // k)
+    for s in range(0, len(x), rows):
+        proj = x[s : s + rows] @ directions.T  # (rows, K): never the whole (N, K)
+        np.maximum(hi, proj.max(axis=0), out=hi)
+        np.minimum(lo, proj.min(axis=0), out=lo)
+    widths = hi - lo
+    slack = _BOUND_SLACK * float(np.abs(x).max(axis=0).sum())
+    return float(np.max((widths + slack) / cos_cover)) * (1.0 + _BOUND_SLACK), widths
+
+
+def approximate_mesh_diameter_m(
+    vertices_m: np.ndarray,
+    per_face: int = DIAMETER_GRID_PER_FACE,
+    chunk_elements: int = WIDTH_CHUNK_ELEMENTS,
+    ball: bool = True,
+) -> DiameterEstimate:
+    """A certified bracket on the largest distance between two vertices (metres, float64), within
+    :data:`DIAMETER_MAX_GAP` (0.3 %), for when :func:`mesh_diameter` would take too long. Time O(N)
+    for a centrally symmetric mesh (~0.5 s for a 2M-vertex sphere), else O(N K) for K = 3 per_face^2
+    directions (768: ~2 s for 2M vertices on one core); memory O(N + chunk_elements).
+
+    Lower bound ``lower_m``: a distance two vertices attain (extreme vertices along 12 directions,
+    later also along the 8 widest ones, then farthest-point sweeps).
+
+    Upper bound, first (``ball``, "ball"): 2 max |x - c| about the bounding-box centre or the
+    centroid, returned if within the gap of ``lower_m`` (a sphere, box, cylinder, needle centred on
+    its middle). Else ("widths"): let a, b be a farthest pair, D = |b - a|, u = (b - a) / D and d
+    the direction of a cell of :func:`width_directions` that holds u up to sign, with angular
+    radius th. The width of the vertices along d, w(d) = max x.d - min x.d >= |(b - a).d| =
+    D cos(angle(u, d)) >= D cos th, so D <= U = max over cells of w(d) / cos th(d). The widest
+    direction's two extreme vertices are at least its width apart, so lower_m >= max w and
+    U / lower_m - 1 <= 1 / min cos th - 1 = 0.269 % for per_face 16.
+
+    Only the vertices that can end a farthest pair are used (the radial filter of
+    :func:`dclpose.core.spatial.max_pairwise_distance`, which keeps both ends of every farthest
+    pair: all either bound needs). No convex hull: this runs when the exact search ran out of time,
+    which is when nearly every vertex is on the hull (a finely tessellated sphere), so a hull would
+    cost seconds and drop nothing (and qhull's merging of near-coplanar facets may drop extreme
+    points, which would void the width bound).
+
+    Floating point: widths are of the points centred on their bounding box; the bounds are raised
+    by 1e-12 relative (and each width by 1e-12 of the centred extent), over 1000x the rounding, so
+    ``upper_m`` bounds the float64 exact diameter too. ValueError for NaN or infinite vertices.
+    """
+    p = np.asarray(vertices_m, np.float64).reshape(-1, 3)
+    if not np.isfinite(p).all():
+        raise ValueError("vertices must be finite")
+    if len(p) < 2:
+        return DiameterEstimate(0.0, 0.0, 0.0)
+    best_sq = _attained_sq(p, width_directions(2)[0])
+    if best_sq == 0.0:  # all vertices coincide
+        return DiameterEstimate(0.0, 0.0, 0.0)
+    q = _far_candidates(p, best_sq)
+    upper = _ball_bound(q) if ball else np.inf
+    lower = float(np.sqrt(best_sq))
+    if upper <= lower * (1.0 + DIAMETER_MAX_GAP):
+        return DiameterEstimate(upper, lower, upper, "ball")
+    directions, _ = width_directions(per_face)
+    x = q - 0.5 * (q.min(axis=0) + q.max(axis=0))
+    width_upper, widths = _width_bound(x, per_face, chunk_elements)
+    lower = float(np.sqrt(max(best_sq, _attained_sq(q, directions[np.argsort(widths)[-8:]]))))
+    method = "widths" if width_upper < upper else "ball"
+    upper = max(min(upper, width_upper), lower)  # max: only if rounding put a bound under an attained distance
+    return DiameterEstimate(upper, lower, upper, method, len(directions))
+
+
+def estimate_mesh_diameter_m(vertices_m: np.ndarray, max_cpu_s: float | None = None) -> DiameterEstimate:
+    """The exact diameter (metres, float64) of the vertices if :func:`mesh_diameter` finds it within
+    ``max_cpu_s`` CPU seconds of search (None: no bound), else :func:`approximate_mesh_diameter_m`'s
+    certified bracket (``method``/``exact`` say which)."""
+    v = np.asarray(vertices_m, np.float64).reshape(-1, 3)
+    try:
+        d = mesh_diameter(v, max_cpu_s)
+    except DiameterBudgetExceeded:
+        return approximate_mesh_diameter_m(v)
+    return DiameterEstimate(d, d, d)
 
 
 def bbox_extents(vertices: np.ndarray):

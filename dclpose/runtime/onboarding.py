@@ -27,10 +27,9 @@ import numpy as np
 from dclpose.api.models import SymmetrySpec
 from dclpose.core.bop.models import MM_PER_M, ModelInfo, model_path, read_models_info, write_models_info
 from dclpose.core.feature_cache import FeatureCache, load_mesh_m, mesh_sha256
-from dclpose.core.mesh import bbox_extents, mesh_diameter, triangle_areas
+from dclpose.core.mesh import DIAMETER_MAX_GAP, bbox_extents, estimate_mesh_diameter_m, triangle_areas
 from dclpose.core.obj import parse_obj
 from dclpose.core.ply import Mesh, read_ply, write_ply
-from dclpose.core.spatial import DiameterBudgetExceeded
 from dclpose.runtime.catalog import CatalogEntry, ObjectCatalog
 from dclpose.runtime.errors import PoseError
 
@@ -38,9 +37,17 @@ log = logging.getLogger(__name__)
 
 UNIT_TO_M = {"mm": 1.0 / MM_PER_M, "m": 1.0}
 DIAMETER_RANGE_M = (0.001, 10.0)
-#: CPU seconds the exact diameter may take (a 30k-vertex tessellated sphere: ~4 s; a 300k ring: ~1 s)
-DIAMETER_CPU_S = 20.0
-MAX_VERTICES = 500_000  # the exact diameter of a finely tessellated sphere grows ~n^1.8 (100k: ~36 s)
+#: CPU seconds the exact diameter's search may take before the certified bracket is used instead
+#: (dclpose.core.mesh.approximate_mesh_diameter_m: within 0.3 %, 0.5 s for a 2M-vertex sphere, ~2 s
+#: at most for 2M vertices). The search of a 2M-vertex ring or box needs ~0.1 s after its ~0.9 s
+#: set-up; that of a finely tessellated sphere (every vertex on the hull) grows ~n^1.8 (100k
+#: vertices: ~36 s), so this is short: check_mesh_m takes ~3 CPU seconds for a 2M-vertex sphere
+#: (set-up + 1 s + bracket), ~1.2 s for a 300k one.
+DIAMETER_CPU_S = 1.0
+#: the most vertices an uploaded mesh may have (422 bad_mesh above it; POSE_MAX_UPLOAD_BYTES bounds
+#: the parsing before this is checked). The diameter's time is bounded at any size (exact within
+#: DIAMETER_CPU_S, else the bracket), so this bounds the rest: sampling, encoding, the ICP model
+MAX_VERTICES = 2_000_000
 UNSEEN_WARNING = {
     "code": "unseen_object",
     "message": "the network was not trained on this object: "
@@ -112,25 +119,42 @@ def _symmetry_info(obj_id: int, diameter_m: float, lo_m, size_m, spec: SymmetryS
     )
 
 
+#: faces whose areas are summed at once by _has_positive_area
+_AREA_CHUNK_FACES = 1 << 16
+
+
+def _has_positive_area(v: np.ndarray, f: np.ndarray) -> bool:
+    """Whether the faces' total area is positive, a chunk of faces at a time: a usable mesh is
+    answered from its first faces (0.01 s, not 1.5 s for 4M faces). The same answer as
+    ``triangle_areas(v, f).sum() > 0`` for finite vertices (areas are >= 0); with NaN ones it may say
+    True where that says False, and check_mesh_m then refuses the mesh for its NaNs instead."""
+    return any(triangle_areas(v, f[s : s + _AREA_CHUNK_FACES]).sum() > 0 for s in range(0, len(f), _AREA_CHUNK_FACES))
+
+
 def check_mesh_m(mesh_m: Mesh, unit: str) -> tuple[float, list[dict]]:
-    """Returns (diameter_m, warnings) after checking the mesh (metres) is usable."""
-    v, f = mesh_m.vertices, mesh_m.faces
+    """Returns (diameter_m, warnings) after checking the mesh (metres) is usable.
+
+    The diameter is exact, or (with an ``approximate_diameter`` warning) the upper end of a certified
+    bracket within 0.3 % when the exact search needs over ``DIAMETER_CPU_S`` CPU seconds."""
+    v, f = np.asarray(mesh_m.vertices, np.float64), mesh_m.faces
     if len(v) > MAX_VERTICES:
-        raise PoseError("bad_mesh", f"the mesh has {len(v)} vertices, over {MAX_VERTICES}", "mesh")
-    if len(f) == 0 or not triangle_areas(v, f).sum() > 0:
+        raise PoseError(
+            "bad_mesh", f"the mesh has {len(v):,} vertices, over the limit of {MAX_VERTICES:,}: decimate it", "mesh"
+        )
+    if not _has_positive_area(v, f):
         raise PoseError("bad_mesh", "the mesh has no faces with positive area (a point cloud?)", "mesh")
     if not np.isfinite(v).all():
         raise PoseError("bad_mesh", "the mesh has NaN or infinite vertices", "mesh")
-    try:
-        d = mesh_diameter(v, DIAMETER_CPU_S)
-    except DiameterBudgetExceeded:
-        raise PoseError(
-            "bad_mesh",
-            f"the mesh's exact diameter needs more than {DIAMETER_CPU_S:g} CPU seconds "
-            f"({len(v)} vertices, nearly all on its convex hull, e.g. a finely tessellated "
-            "sphere): decimate it",
-            "mesh",
-        ) from None
+    est = estimate_mesh_diameter_m(v, DIAMETER_CPU_S)
+    # Exact when the search finishes within its budget, else the bracket's upper end: a proven bound,
+    # never below the true diameter, so every use of the diameter as a size the object must fit in
+    # (the preprocessing's outlier radius, the ICP grid margin and trim distances, the 1 mm - 10 m
+    # unit check) still holds the whole object. The price: thresholds scaled by the diameter
+    # (ADD(-S)'s 0.1 d in evaluations of models_info.json, the fit score's 0.05 d) are up to
+    # DIAMETER_MAX_GAP (0.3 %) more lenient than exact ones would be; the lower end would make them
+    # stricter but is no bound for the sizes. The network's normalisation scale moves by at most as
+    # much. The approximate_diameter warning below gives the bracket.
+    d = est.diameter_m
     lo, hi = DIAMETER_RANGE_M
     if not lo <= d <= hi:
         hint = (
@@ -151,6 +175,17 @@ def check_mesh_m(mesh_m: Mesh, unit: str) -> tuple[float, list[dict]]:
                 "message": f"the mesh's bounding-box centre is "
                 f"{np.linalg.norm(centre) * 1e3:.1f} mm from its origin; the network expects models "
                 "centred on the origin (BOP convention), so accuracy may suffer",
+            }
+        )
+    if not est.exact:
+        warnings.append(
+            {
+                "code": "approximate_diameter",
+                "message": f"the exact diameter of these {len(v):,} vertices needs more than "
+                f"{DIAMETER_CPU_S:g} CPU seconds (a finely tessellated round mesh?): diameter_mm is "
+                f"the upper end of the certified bracket [{est.lower_m * 1e3:.9g}, {est.upper_m * 1e3:.9g}] "
+                f"mm (relative width {est.relative_gap:.1e}, at most {DIAMETER_MAX_GAP:.1%}); decimate "
+                "the mesh for an exact one",
             }
         )
     return d, warnings
