@@ -230,6 +230,89 @@ def test_pose_request_names_every_unit_and_refuses_ambiguous_depth():
         build_pose_request(rgb, depth, K, [(1, "nope")], depth_scale_mm=1.0)
 
 
+def _sent(files, part):
+    data = files[part][1]
+    if data.startswith(b"\x93NUMPY"):
+        return np.load(io.BytesIO(data))
+    from dclpose.core.imageio import decode_depth, decode_mask, decode_rgb
+
+    return {"rgb": decode_rgb, "depth": decode_depth}.get(part, decode_mask)(data)
+
+
+def test_pose_request_is_cut_to_the_targets_union_box_by_default():
+    from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
+
+    H2, W2 = 120, 160
+    rgb = np.arange(H2 * W2 * 3, dtype=np.uint32).reshape(H2, W2, 3).astype(np.uint8)
+    depth = np.zeros((H2, W2), np.uint16)
+    a, b = np.zeros((H2, W2), bool), np.zeros((H2, W2), bool)
+    a[40:50, 30:45], b[60:70, 90:100] = True, True
+    depth[a | b] = 700
+    files = build_pose_request(rgb, depth, K, [(1, a), (2, b)], depth_scale_mm=1.0)
+    spec = json.loads(files["request"][1])
+    assert spec["crop_offset_xy"] == [30 - 16, 40 - 16]  # the union box, 16 px around
+    cut = (slice(24, 86), slice(14, 116))
+    np.testing.assert_array_equal(_sent(files, "depth"), depth[cut])
+    assert _sent(files, "depth").dtype == np.uint16 and files["depth"][0] == "depth.npy"
+    np.testing.assert_array_equal(_sent(files, "rgb"), rgb[cut])
+    np.testing.assert_array_equal(_sent(files, "mask_0"), a[cut])
+    np.testing.assert_array_equal(_sent(files, "mask_1"), b[cut])
+    # the margin is clipped at the image edge; an offset given is added to
+    edge = np.zeros((H2, W2), bool)
+    edge[0:5, 150:160] = True
+    f = build_pose_request(rgb, depth, K, [(1, edge)], depth_scale_mm=1.0, crop_offset_xy=(100, 50), crop_margin_px=3)
+    assert json.loads(f["request"][1])["crop_offset_xy"] == [100 + 147, 50]
+    assert _sent(f, "depth").shape == (8, 13)
+    # a bbox-only target (the mask is everything): cut to the box as the service cuts the mask
+    everything = np.ones((H2, W2), bool)
+    f = build_pose_request(
+        rgb, depth, K, [PoseTarget(3, everything, (20.5, 10.0, 30.0, 20.0))], depth_scale_mm=1.0, crop_margin_px=0
+    )
+    spec = json.loads(f["request"][1])
+    assert spec["crop_offset_xy"] == [20, 10] and spec["targets"][0]["bbox_xywh"] == [20.5, 10.0, 30.0, 20.0]
+    assert _sent(f, "mask_0").shape == (20, 31)  # columns floor(20.5)..ceil(50.5), rows 10..30
+    # encoded inputs are decoded and cut too; depth_format="png" sends a 16-bit PNG
+    f = build_pose_request(
+        encode_rgb(rgb), encode_depth(depth), K, [(1, encode_mask(a))], depth_scale_mm=1.0, depth_format="png"
+    )
+    assert f["depth"][0] == "depth.png" and _sent(f, "depth").shape == (10 + 32, 15 + 32)
+    np.testing.assert_array_equal(_sent(f, "rgb"), rgb[24:66, 14:61])
+    # crop=False: as given
+    f = build_pose_request(rgb, depth, K, [(1, a)], depth_scale_mm=1.0, crop=False)
+    assert "crop_offset_xy" not in json.loads(f["request"][1]) and _sent(f, "depth").shape == (H2, W2)
+    with pytest.raises(ValueError, match="depth_format"):
+        build_pose_request(rgb, depth, K, [(1, a)], depth_scale_mm=1.0, depth_format="tiff")
+
+
+def test_a_frame_the_client_cannot_cut_is_sent_as_given_for_the_service_to_judge():
+    from dclpose.core.imageio import encode_depth, encode_mask
+
+    rgb, depth, mask = frame()
+    for kw in (
+        dict(rgb=b"not an image"),  # undecodable: the service says corrupt_image
+        dict(targets=[(1, np.zeros((H, W), bool))]),  # no masked pixel: empty_mask
+        dict(targets=[(1, np.ones((H // 2, W), bool))]),  # sizes disagree: shape_mismatch
+        dict(targets=[PoseTarget(1, mask, (float("nan"), 0, 5, 5))]),  # invalid box: validation_error
+        dict(depth=encode_mask(depth > 0)),  # an 8-bit depth PNG: bad_depth_dtype
+    ):
+        args = dict(rgb=rgb, depth=depth, K=K, targets=[(1, mask)], depth_scale_mm=1.0) | kw
+        f = build_pose_request(**args)
+        assert "crop_offset_xy" not in json.loads(f["request"][1])
+        if isinstance(args["rgb"], bytes):
+            assert f["rgb"][1] == args["rgb"]
+    # uint16 .npy bytes are 'scaled' depth (they need a scale); float .npy bytes are metres
+    u16 = io.BytesIO()
+    np.save(u16, depth)
+    f = build_pose_request(rgb, u16.getvalue(), K, [(1, mask)], depth_scale_mm=0.1, crop=False)
+    spec = json.loads(f["request"][1])
+    assert spec["depth_unit"] == "scaled" and spec["depth_scale_mm"] == 0.1 and f["depth"][1] == u16.getvalue()
+    with pytest.raises(ValueError, match="depth_scale_mm"):
+        build_pose_request(rgb, u16.getvalue(), K, [(1, mask)])
+    assert encode_depth(depth)  # PNG bytes still need the scale too
+    with pytest.raises(ValueError, match="depth_scale_mm"):
+        build_pose_request(rgb, encode_depth(depth), K, [(1, mask)])
+
+
 def test_pool_spreads_over_urls_and_avoids_a_dead_one():
     a, b = ScriptedApp([(200, JSON, answer())]), ScriptedApp([(200, JSON, answer())])
     rgb, depth, mask = frame()

@@ -68,6 +68,11 @@ def test_an_npy_header_declaring_a_huge_array_is_refused_before_allocating(clien
     # a header that lies about the data it carries is corrupt, not read past its end
     r = client.post("/v1/pose", files=multipart(s, depth=npy_header_only((48, 64), "<f4")))
     assert_problem(r, 422, "corrupt_image", "depth")
+    # the same for raw uint16 depth ('scaled')
+    r = client.post("/v1/pose", files=multipart(depth=npy_header_only((10**6, 10**6), "<u2")))
+    assert_problem(r, 422, "image_too_large", "depth")
+    r = client.post("/v1/pose", files=multipart(depth=npy_header_only((48, 64), ">u2")))
+    assert_problem(r, 422, "corrupt_image", "depth")
     still_answers(client)
 
 

@@ -216,6 +216,50 @@ def test_pose_in_metres_with_npy_depth(client):
     np.testing.assert_allclose(res["t"], expected_t_m(), atol=1e-6)
 
 
+def test_raw_uint16_npy_depth_is_scaled_depth_with_the_png_answer(client):
+    """A uint16 .npy is 'scaled' depth like a 16-bit PNG (nothing to decode); the answer is the PNG's,
+    and it counts 2 bytes a pixel against the memory budget, as the PNG does."""
+    from dclpose.api.models import FrameSpec
+    from dclpose.runtime.frames import decoded_bytes
+
+    _, depth, _ = frame_arrays()
+    png = client.post("/v1/pose", files=multipart()).json()["results"][0]
+    for raw in (npy_bytes(depth), npy_bytes(depth.astype(">u2")), npy_bytes(np.asfortranarray(depth))):
+        r = client.post("/v1/pose", files=multipart(depth=raw))
+        assert r.status_code == 200, r.text
+        res = r.json()["results"][0]
+        assert res["t"] == png["t"] and res["R"] == png["R"] and res["n_points"] == png["n_points"]
+    r = client.post("/v1/pose", json=json_body(depth=__import__("base64").b64encode(npy_bytes(depth)).decode()))
+    assert r.status_code == 200 and r.json()["results"][0]["t"] == png["t"]
+    f = multipart(depth=npy_bytes(depth))
+    total, px = decoded_bytes(
+        FrameSpec.model_validate(spec()), f["rgb"][1], f["depth"][1], {"mask_0": f["mask_0"][1]}, 10**9
+    )
+    assert total == px * (3 + 2 + 1)
+
+
+def test_npy_depth_whose_dtype_does_not_match_its_unit_is_bad_depth_dtype(client):
+    _, depth, _ = frame_arrays()
+    metres = spec(depth_unit="m", depth_scale_mm=None)
+    body = assert_problem(
+        client.post("/v1/pose", files=multipart(metres, depth=npy_bytes(depth))), 422, "bad_depth_dtype", "depth"
+    )
+    assert "uint16" in body["detail"] and "'scaled'" in body["detail"]
+    body = assert_problem(
+        client.post("/v1/pose", files=multipart(depth=npy_bytes(depth.astype(np.float32) / 1000))),
+        422,
+        "bad_depth_dtype",
+        "depth",
+    )
+    assert "float depth is metres" in body["detail"]
+    for wrong in (depth.astype(np.int16), depth.astype(np.uint32), depth.astype(np.uint8)):
+        assert_problem(client.post("/v1/pose", files=multipart(depth=npy_bytes(wrong))), 422, "bad_depth_dtype")
+    assert_problem(client.post("/v1/pose", files=multipart(depth=npy_bytes(depth[None]))), 422, "shape_mismatch")
+    assert_problem(client.post("/v1/pose", files=multipart(depth=npy_bytes(depth)[:-10])), 422, "corrupt_image")
+    still = client.post("/v1/pose", files=multipart(depth=npy_bytes(depth)))
+    assert still.status_code == 200
+
+
 def test_pose_several_targets_and_the_symmetry_warning(client):
     req = spec(targets=[{"object_id": 1, "mask": "mask_0"}, {"object_id": 2, "mask": "mask_0"}])
     r = client.post("/v1/pose", files=multipart(req))
@@ -488,13 +532,19 @@ def test_api_keys_are_required_when_configured(tmp_path):
 
 
 def test_queue_full_is_503_with_retry_after(tmp_path):
+    """Admission before the body (tests/test_admission.py has the concurrent cases): the limit counts
+    the targets of the requests in progress; an admitted request is never refused afterwards."""
     app, engine = make_client(tmp_path, queue_limit=1)
     with TestClient(app) as c:
         req = spec(targets=[{"object_id": 1, "mask": "mask_0"}, {"object_id": 1, "mask": "mask_0"}])
+        assert c.post("/v1/pose", files=multipart(req)).status_code == 200  # admitted, then counted as 2
+        engine.pose_in_progress = 1  # one target in progress
         r = c.post("/v1/pose", files=multipart(req))
         assert_problem(r, 503, "queue_full")
         assert int(r.headers["retry-after"]) >= 1
+        engine.pose_in_progress = 0
         assert c.post("/v1/pose", files=multipart()).status_code == 200
+        assert engine.pose_in_progress == 0
     engine.close()
 
 

@@ -72,13 +72,17 @@ class FrameSpec(Strict):
         ..., description="3x3 intrinsics of the FULL image, row-major: 9 numbers or 3 rows of 3"
     )
     depth_unit: Literal["scaled", "m"] | None = Field(
-        None, description="required. 'scaled': uint16 PNG, mm = value x depth_scale_mm; 'm': float32 .npy in metres"
+        None,
+        description="required. 'scaled': 16-bit PNG or raw uint16 .npy, mm = value x depth_scale_mm; "
+        "'m': float32 .npy in metres",
     )
     depth_scale_mm: float | None = Field(
         None, description="millimetres per depth unit (1.0 for mm PNGs, 0.1 for YCB-V); required with 'scaled'"
     )
     crop_offset_xy: tuple[float, float] = Field(
-        (0.0, 0.0), description="(x0, y0) of the images' top-left pixel in the full image (for crops)"
+        (0.0, 0.0),
+        description="(x0, y0) of the images' top-left pixel in the full image (for crops; K stays the full "
+        "image's, and a crop holding every target pixel gets the full frame's answer)",
     )
     targets: list[Target] = Field(..., min_length=1)
     options: Options = Field(default_factory=Options)
@@ -104,7 +108,7 @@ class JsonPoseRequest(FrameSpec):
     """The application/json form: FrameSpec plus base64 images."""
 
     rgb: str = Field(..., description="base64 PNG or JPEG, 8-bit RGB")
-    depth: str = Field(..., description="base64 16-bit PNG ('scaled') or float32 .npy ('m')")
+    depth: str = Field(..., description="base64 16-bit PNG or uint16 .npy ('scaled'), or float32 .npy ('m')")
     masks: dict[str, str] = Field(..., description="mask name -> base64 PNG (non-zero = object)")
 
     model_config = ConfigDict(

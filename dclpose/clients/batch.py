@@ -61,6 +61,9 @@ from tqdm import tqdm
 
 from dclpose.clients.balancer import STRATEGIES, EndpointPool
 from dclpose.clients.client import (
+    DEFAULT_CROP_MARGIN_PX,
+    DEFAULT_DEPTH_FORMAT,
+    DEPTH_FORMATS,
     ObjectInfo,
     PoseAnswer,
     PoseClient,
@@ -109,9 +112,13 @@ class Outcome:
         return self.error
 
 
-def estimate_frame(job: FrameJob, pool: EndpointPool, seed: int = 0) -> Outcome:
-    """Sends one frame (its files' bytes, as they are on disk) and returns the outcome; never raises
-    for service or file errors."""
+def estimate_frame(job: FrameJob, pool: EndpointPool, seed: int = 0, request_options: Mapping | None = None) -> Outcome:
+    """Sends one frame and returns the outcome; never raises for service or file errors.
+
+    ``request_options``: more keywords of ``PoseClient.pose`` (``crop``, ``crop_margin_px``,
+    ``depth_format``). By default the client cuts the images and masks to the targets' union box
+    (decoding the files here) and sends that crop; with ``crop=False`` the files' bytes go as they
+    are on disk."""
     try:
         rgb, depth = job.rgb_path.read_bytes(), job.depth_path.read_bytes()
         targets = [PoseTarget(t.obj_id, t.mask_path.read_bytes()) for t in job.targets]
@@ -129,6 +136,7 @@ def estimate_frame(job: FrameJob, pool: EndpointPool, seed: int = 0) -> Outcome:
             partial=True,
             t_unit="mm",
             request_id=f"batch-{job.scene_id}-{job.im_id}-{new_request_id()[:8]}",
+            **(request_options or {}),
         )
     except PoseServiceError as err:
         return Outcome(job, error=err, transient=pool.retry.is_retryable(err), wall_s=time.perf_counter() - t0)
@@ -308,6 +316,13 @@ class BatchConfig:
     overlay_sample: int = 0
     models_dir: Path | None = None
     max_consecutive_failures: int = 5  # images in a row that fail to connect after their retries; 0 = never stop
+    crop: bool = True  # send each image cut to its targets' union box + crop_margin_px (PoseClient.pose)
+    crop_margin_px: int = DEFAULT_CROP_MARGIN_PX
+    depth_format: str = DEFAULT_DEPTH_FORMAT  # how cut depth goes on the wire: raw uint16 .npy or PNG
+
+    def request_options(self) -> dict:
+        """The keywords of ``PoseClient.pose`` these settings give."""
+        return {"crop": self.crop, "crop_margin_px": self.crop_margin_px, "depth_format": self.depth_format}
 
 
 def _check_resume(plan: Plan, journal: ResultJournal, stats: Stats) -> None:
@@ -424,7 +439,7 @@ def run_batch(plan: Plan, cfg: BatchConfig, stop: threading.Event | None = None)
                         limiter.wait()
                         if stop.is_set():
                             break
-                        pending.add(ex.submit(estimate_frame, job, pool, cfg.seed))
+                        pending.add(ex.submit(estimate_frame, job, pool, cfg.seed, cfg.request_options()))
                     if not pending:
                         break
                     done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
@@ -612,6 +627,26 @@ def build_parser() -> argparse.ArgumentParser:
     svc.add_argument("--max-backoff", type=float, default=d.retry.max_backoff_s, help="cap of one backoff wait, s")
     svc.add_argument("--max-retry-after", type=float, default=d.retry.max_retry_after_s, help="cap of a Retry-After, s")
     svc.add_argument("--seed", type=int, default=d.seed, help="the service's point-sampling seed")
+    svc.add_argument(
+        "--no-crop",
+        dest="crop",
+        action="store_false",
+        help="send the files whole instead of cut to the targets' union box + --crop-margin (the answer is "
+        "the same; cropping saves upload and the service's decoding, at the client's decoding cost)",
+    )
+    svc.add_argument(
+        "--crop-margin",
+        dest="crop_margin_px",
+        type=int,
+        default=d.crop_margin_px,
+        help="pixels around the targets' union box when cropping",
+    )
+    svc.add_argument(
+        "--depth-format",
+        choices=DEPTH_FORMATS,
+        default=d.depth_format,
+        help="how cropped depth is sent: raw uint16 .npy (nothing to decode) or 16-bit PNG (fewer bytes)",
+    )
 
     out = ap.add_argument_group("output")
     out.add_argument("--out", type=Path, default=None, help="folder for results.csv and results.jsonl")
@@ -767,6 +802,9 @@ _SAME_NAME_OPTIONS = (
     "progress",
     "overlay_every",
     "overlay_sample",
+    "crop",
+    "crop_margin_px",
+    "depth_format",
     "max_consecutive_failures",
 )
 

@@ -11,10 +11,15 @@ Usage::
 
 Conventions: poses map object -> camera (``X_cam = R @ X_obj + t_m``); every length the client
 returns is in metres (``t_m``, ``diameter_m``), whatever ``t_unit`` the request asked the service
-for. Depth is sent as the service wants it, with the unit named: a uint16 array (or PNG bytes)
-with ``depth_scale_mm`` (millimetres per unit), or a float32 / float64 array in metres (sent as
-a float32 ``.npy``). Nothing is guessed: a uint16 depth without ``depth_scale_mm``, or a float
-depth with one, is a ``ValueError`` before anything is sent.
+for. Depth is sent as the service wants it, with the unit named: a uint16 array (or 16-bit PNG /
+uint16 ``.npy`` bytes) with ``depth_scale_mm`` (millimetres per unit; a uint16 array goes as a raw
+uint16 ``.npy`` by default, ``depth_format="png"`` for a 16-bit PNG), or a float32 / float64 array
+in metres (sent as a float32 ``.npy``). Nothing is guessed: a uint16 depth without
+``depth_scale_mm``, or a float depth with one, is a ``ValueError`` before anything is sent.
+
+Cropping: by default ``pose`` cuts the images and masks to the union box of the targets plus a
+16 px margin and sends that crop with its ``crop_offset_xy``; the service's answer is the one it
+gives for the whole frame (``build_pose_request`` says how; ``crop=False`` sends the frame whole).
 
 Retries: connection failures, timeouts, 429 and 503 (except the permanent 503s
 ``object_unavailable`` and ``onboarding_unavailable``) are retried up to
@@ -55,7 +60,7 @@ import numpy as np
 from pydantic import ValidationError, create_model
 
 from dclpose.api import models as api
-from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
+from dclpose.core.imageio import decode_depth, decode_mask, decode_rgb, encode_depth, encode_mask, encode_rgb
 from dclpose.core.units import MM_PER_M  # noqa: F401 (also re-exported here)
 
 if TYPE_CHECKING:
@@ -460,17 +465,47 @@ def _check_K(K) -> list[float]:
     return k.reshape(-1).tolist()
 
 
-def _depth_part(depth, depth_scale_mm: float | None) -> tuple[str, float | None, tuple]:
-    """Returns (depth_unit, depth_scale_mm, httpx file tuple) of a depth array or encoded bytes."""
+def _npy_dtype(data: bytes) -> np.dtype | None:
+    """Returns the dtype a .npy's header declares (None if the header cannot be read: the service
+    then names the problem)."""
+    from numpy.lib import format as npy_format
+
+    f = io.BytesIO(data)
+    try:
+        version = npy_format.read_magic(f)
+        read = npy_format.read_array_header_1_0 if version == (1, 0) else npy_format.read_array_header_2_0
+        _, _, dtype = read(f, max_header_size=4096)
+    except (ValueError, OSError, EOFError, SyntaxError, TypeError):
+        return None
+    return dtype
+
+
+def _is_uint16(dtype: np.dtype | None) -> bool:
+    return dtype is not None and dtype.kind == "u" and dtype.itemsize == 2 and dtype.fields is None
+
+
+def _npy(a: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _depth_unit(depth, depth_scale_mm: float | None) -> tuple[str, float | None]:
+    """Returns (depth_unit, depth_scale_mm) of a depth array or encoded bytes; ValueError for a
+    depth whose unit would have to be guessed."""
     if isinstance(depth, (bytes, bytearray, memoryview)):
-        data = bytes(depth)
+        data = bytes(depth[:4096])
         if data.startswith(NPY_MAGIC):
+            if _is_uint16(_npy_dtype(data)):  # raw depth units, like a 16-bit PNG
+                if depth_scale_mm is None:
+                    raise ValueError("uint16 depth .npy bytes need depth_scale_mm (millimetres per depth unit)")
+                return "scaled", float(depth_scale_mm)
             if depth_scale_mm is not None:
-                raise ValueError("depth .npy bytes are metres: do not pass depth_scale_mm")
-            return "m", None, ("depth.npy", data, "application/octet-stream")
+                raise ValueError("float depth .npy bytes are metres: do not pass depth_scale_mm")
+            return "m", None
         if depth_scale_mm is None:
             raise ValueError("depth PNG bytes need depth_scale_mm (millimetres per depth unit)")
-        return "scaled", float(depth_scale_mm), ("depth.png", data, "image/png")
+        return "scaled", float(depth_scale_mm)
     d = np.asarray(depth)
     if d.ndim != 2:
         raise ValueError(f"depth must be (H, W), got shape {d.shape}")
@@ -481,14 +516,33 @@ def _depth_part(depth, depth_scale_mm: float | None) -> tuple[str, float | None,
             )
         if not depth_scale_mm > 0:
             raise ValueError(f"depth_scale_mm must be > 0, got {depth_scale_mm}")
-        return "scaled", float(depth_scale_mm), ("depth.png", encode_depth(d), "image/png")
+        return "scaled", float(depth_scale_mm)
     if d.dtype in (np.float32, np.float64):
         if depth_scale_mm is not None:
             raise ValueError("float depth is in metres; depth_scale_mm applies to uint16 depth only")
-        buf = io.BytesIO()
-        np.save(buf, d.astype(np.float32, copy=False))
-        return "m", None, ("depth.npy", buf.getvalue(), "application/octet-stream")
+        return "m", None
     raise ValueError(f"depth must be uint16 (with depth_scale_mm) or float32/float64 metres, got dtype {d.dtype}")
+
+
+def _depth_file(depth, depth_format: str) -> tuple:
+    """Returns the httpx file tuple of a depth array (already checked by ``_depth_unit``) or bytes."""
+    if isinstance(depth, (bytes, bytearray, memoryview)):
+        data = bytes(depth)
+        if data.startswith(NPY_MAGIC):
+            return ("depth.npy", data, "application/octet-stream")
+        return ("depth.png", data, "image/png")
+    d = np.asarray(depth)
+    if d.dtype == np.uint16:
+        if depth_format == "png":
+            return ("depth.png", encode_depth(d), "image/png")
+        return ("depth.npy", _npy(d), "application/octet-stream")
+    return ("depth.npy", _npy(d.astype(np.float32, copy=False)), "application/octet-stream")
+
+
+def _depth_part(depth, depth_scale_mm: float | None, depth_format: str = "npy") -> tuple[str, float | None, tuple]:
+    """Returns (depth_unit, depth_scale_mm, httpx file tuple) of a depth array or encoded bytes."""
+    unit, scale = _depth_unit(depth, depth_scale_mm)
+    return unit, scale, _depth_file(depth, depth_format)
 
 
 def _rgb_part(rgb, rgb_format: str) -> tuple:
@@ -502,6 +556,126 @@ def _rgb_part(rgb, rgb_format: str) -> tuple:
         raise ValueError(f"rgb must be (H, W, 3) uint8 in RGB order, got {a.dtype} {a.shape}")
     kind = "image/jpeg" if ext.lower() in (".jpg", ".jpeg") else "image/png"
     return ("rgb" + ext, encode_rgb(a, ext), kind)
+
+
+# ----------------------------------------------------------------------------- cropping
+#: pixels added on every side of the targets' union box when the client crops (``crop_margin_px``);
+#: at least the service's POSE_BORDER_PX (2), so ``near_border`` warnings are those of the full frame
+DEFAULT_CROP_MARGIN_PX = 16
+#: how a uint16 depth array goes on the wire: "npy" (raw uint16, nothing to decode) or "png";
+#: chosen with bench/decode_bench.py (docs/API.md, "Depth formats")
+DEFAULT_DEPTH_FORMAT = "npy"
+DEPTH_FORMATS = ("npy", "png")
+_MAX_COORD_PX = 65536.0  # the service's bound on crop offsets and boxes (dclpose.runtime.frames)
+
+
+class _NoCrop(Exception):
+    """The frame cannot be cropped on the client (undecodable bytes, sizes that disagree, an invalid
+    box, no masked pixel): it is sent as given, and the service answers with its problem."""
+
+
+def _is_bytes(x) -> bool:
+    return isinstance(x, (bytes, bytearray, memoryview))
+
+
+def _decoded_rgb(rgb) -> np.ndarray:
+    if not _is_bytes(rgb):
+        return np.asarray(rgb)
+    try:
+        return decode_rgb(bytes(rgb))
+    except (ValueError, OSError) as e:
+        raise _NoCrop(f"rgb: {e}") from None
+
+
+def _decoded_depth(depth) -> np.ndarray:
+    if not _is_bytes(depth):
+        return np.asarray(depth)
+    data = bytes(depth)
+    try:
+        if data.startswith(NPY_MAGIC):
+            d = np.load(io.BytesIO(data), allow_pickle=False)
+            if not (_is_uint16(d.dtype) or (d.dtype.kind == "f" and d.dtype.itemsize in (4, 8))):
+                raise ValueError(f"a {d.dtype} .npy")  # the service names what it wants
+            return d.astype(np.uint16 if _is_uint16(d.dtype) else d.dtype.newbyteorder("="), copy=False)
+        d = decode_depth(data)
+    except (ValueError, OSError, EOFError) as e:
+        raise _NoCrop(f"depth: {e}") from None
+    if d.dtype != np.uint16 or d.ndim != 2:  # an 8-bit or colour PNG: the service says bad_depth_dtype
+        raise _NoCrop(f"depth: a {d.dtype} {d.shape} PNG")
+    return d
+
+
+def _decoded_mask(mask) -> np.ndarray:
+    if _is_bytes(mask):
+        try:
+            return decode_mask(bytes(mask))
+        except (ValueError, OSError) as e:
+            raise _NoCrop(f"mask: {e}") from None
+    return np.asarray(mask)
+
+
+def _box_px(bbox_xywh, offset: tuple[float, float], shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    """Returns (r0, r1, c0, c1) of a full-image box in the images' pixels, as the service cuts a mask
+    to it (floor / ceil), clipped to the images."""
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    if not (np.isfinite([x, y, w, h]).all() and w > 0 and h > 0 and max(abs(x), abs(y), w, h) <= _MAX_COORD_PX):
+        raise _NoCrop("an invalid bbox_xywh")  # the service names it
+    c0, r0 = int(np.floor(x - offset[0])), int(np.floor(y - offset[1]))
+    c1, r1 = int(np.ceil(x - offset[0] + w)), int(np.ceil(y - offset[1] + h))
+    H, W = shape
+    return max(r0, 0), min(max(r1, 0), H), max(c0, 0), min(max(c1, 0), W)
+
+
+def _target_box(mask: np.ndarray, bbox_xywh, offset, shape) -> tuple[int, int, int, int] | None:
+    """Returns the bounding box (r0, r1, c0, c1) of the pixels the service will use for a target (its
+    mask, cut to its bbox_xywh), None when there is none."""
+    r0, r1, c0, c1 = (0, shape[0], 0, shape[1]) if bbox_xywh is None else _box_px(bbox_xywh, offset, shape)
+    if r1 <= r0 or c1 <= c0:
+        return None
+    sub = mask[r0:r1, c0:c1]
+    rows, cols = np.flatnonzero(sub.any(axis=1)), np.flatnonzero(sub.any(axis=0))
+    if not len(rows):
+        return None
+    return r0 + int(rows[0]), r0 + int(rows[-1]) + 1, c0 + int(cols[0]), c0 + int(cols[-1]) + 1
+
+
+def crop_box(
+    masks: Sequence[np.ndarray],
+    bboxes: Sequence[Sequence[float] | None],
+    shape: tuple[int, int],
+    margin_px: int = DEFAULT_CROP_MARGIN_PX,
+    crop_offset_xy: Sequence[float] = (0.0, 0.0),
+) -> tuple[int, int, int, int] | None:
+    """Returns (r0, r1, c0, c1): the union of the targets' boxes (each mask cut to its optional
+    full-image ``bbox_xywh``, as the service cuts it) grown by ``margin_px`` and clipped to the image;
+    None when no target has a pixel (nothing to crop to: the service names the empty mask)."""
+    offset = (float(crop_offset_xy[0]), float(crop_offset_xy[1]))
+    boxes = [b for m, bb in zip(masks, bboxes) if (b := _target_box(m, bb, offset, shape)) is not None]
+    if not boxes:
+        return None
+    r0, r1 = min(b[0] for b in boxes), max(b[1] for b in boxes)
+    c0, c1 = min(b[2] for b in boxes), max(b[3] for b in boxes)
+    m = max(int(margin_px), 0)
+    return max(r0 - m, 0), min(r1 + m, shape[0]), max(c0 - m, 0), min(c1 + m, shape[1])
+
+
+def _cropped(rgb, depth, mask_data: dict[str, Any], bboxes: list[tuple[str, Any]], offset, margin_px: int):
+    """Returns (rgb, depth, masks, crop offset) cut to the targets' union box, or None when the crop
+    would be the whole image; raises _NoCrop when the frame cannot be cropped here."""
+    rgb_a, depth_a = _decoded_rgb(rgb), _decoded_depth(depth)
+    masks = {name: _decoded_mask(m) for name, m in mask_data.items()}
+    shape = depth_a.shape[:2]
+    if depth_a.ndim != 2 or rgb_a.shape[:2] != shape or any(m.shape != shape for m in masks.values()):
+        raise _NoCrop("the images and masks differ in size")  # the service says shape_mismatch
+    box = crop_box([masks[n] for n, _ in bboxes], [bb for _, bb in bboxes], shape, margin_px, offset)
+    if box is None:
+        raise _NoCrop("no target has a masked pixel")
+    r0, r1, c0, c1 = box
+    if (r0, r1, c0, c1) == (0, shape[0], 0, shape[1]):
+        return None
+    cut = (slice(r0, r1), slice(c0, c1))
+    new_offset = (float(offset[0]) + c0, float(offset[1]) + r0)
+    return rgb_a[cut], depth_a[cut], {n: m[cut] for n, m in masks.items()}, new_offset
 
 
 def build_frame_spec(
@@ -540,6 +714,9 @@ class PoseOptions(TypedDict, total=False):
     partial: bool
     t_unit: str
     rgb_format: str
+    crop: bool
+    crop_margin_px: int
+    depth_format: str
 
 
 def build_pose_request(
@@ -555,12 +732,32 @@ def build_pose_request(
     partial: bool = False,
     t_unit: str = "m",
     rgb_format: str = ".png",
+    crop: bool = True,
+    crop_margin_px: int = DEFAULT_CROP_MARGIN_PX,
+    depth_format: str = DEFAULT_DEPTH_FORMAT,
 ) -> dict:
     """Returns the httpx ``files`` of one multipart POST /v1/pose (checks shapes and units first; the
-    ``request`` part is ``build_frame_spec``'s ``api.FrameSpec``, as JSON)."""
+    ``request`` part is ``build_frame_spec``'s ``api.FrameSpec``, as JSON).
+
+    ``crop`` (default): the images and masks are cut to the union box of the targets (each mask cut
+    to its ``bbox_xywh`` where it has one, as the service cuts it) plus ``crop_margin_px`` on every
+    side, and sent with the matching ``crop_offset_xy`` (added to a given one): the service answers
+    exactly what it answers for the whole frame (same points, same seed: the same R, t), at a
+    fraction of the bytes and of its decoding. Encoded inputs (PNG / JPEG / .npy bytes) are decoded
+    here to be cut; a frame that cannot be cut here (undecodable bytes, sizes that disagree, no
+    masked pixel) is sent as given, so the service names its problem. ``crop=False`` sends the
+    images as given.
+
+    ``depth_format``: how a uint16 depth array goes on the wire, ``"npy"`` (raw uint16 in a .npy,
+    nothing for the service to decode; the default, measured in bench/decode_bench.py) or ``"png"``
+    (16-bit PNG: fewer bytes, more CPU on both ends). Float depth is always a float32 .npy in metres;
+    encoded depth bytes are sent as they are unless cropped.
+    """
     options = api.Options(t_unit=t_unit, seed=seed, partial=partial)  # refuses a bad option before any encoding
-    unit, scale, depth_file = _depth_part(depth, depth_scale_mm)
-    spec_targets, mask_files = [], {}
+    if depth_format not in DEPTH_FORMATS:
+        raise ValueError(f"depth_format must be one of {DEPTH_FORMATS}, got {depth_format!r}")
+    unit, scale = _depth_unit(depth, depth_scale_mm)
+    spec_targets, mask_data, boxes = [], {}, []
     for i, t in enumerate(_as_target(x) for x in targets):
         if isinstance(t.mask, str):
             name = t.mask
@@ -571,20 +768,33 @@ def build_pose_request(
             name, data = f"mask_{i}", t.mask
         if name in ("rgb", "depth", "request"):
             raise ValueError(f"a mask cannot be called {name!r}")
-        if name not in mask_files:
-            mask_files[name] = _png_mask(data, f"target {i}")
+        if name not in mask_data:
+            if not _is_bytes(data) and np.asarray(data).ndim != 2:
+                raise ValueError(f"target {i}: a mask must be (H, W), got shape {np.asarray(data).shape}")
+            mask_data[name] = data
         entry: dict[str, Any] = {"object_id": int(t.object_id), "mask": name}
         if t.bbox_xywh is not None:
             entry["bbox_xywh"] = [float(x) for x in t.bbox_xywh]
         spec_targets.append(api.Target(**entry))
+        boxes.append((name, t.bbox_xywh))
     if not spec_targets:
         raise ValueError("pose needs at least one target")
+    offset = tuple(float(x) for x in crop_offset_xy) if crop_offset_xy is not None else None
+    if crop:
+        try:
+            cut = _cropped(rgb, depth, mask_data, boxes, offset or (0.0, 0.0), crop_margin_px)
+        except _NoCrop:
+            cut = None
+        if cut is not None:
+            if _is_bytes(rgb):  # encoded colour was decoded to be cut: re-encode it losslessly
+                rgb_format = ".png"
+            rgb, depth, mask_data, offset = cut
     spec = build_frame_spec(
         K,
         unit,
         spec_targets,
         depth_scale_mm=scale,
-        crop_offset_xy=crop_offset_xy,
+        crop_offset_xy=offset,
         seed=options.seed,
         partial=options.partial,
         t_unit=options.t_unit,
@@ -593,10 +803,10 @@ def build_pose_request(
     files = {
         "request": (None, spec.model_dump_json(exclude_unset=True), "application/json"),
         "rgb": _rgb_part(rgb, rgb_format),
-        "depth": depth_file,
+        "depth": _depth_file(depth, depth_format),
     }
-    for name, data in mask_files.items():
-        files[name] = (f"{name}.png", data, "image/png")
+    for name, data in mask_data.items():
+        files[name] = (f"{name}.png", _png_mask(data, f"mask {name!r}"), "image/png")
     return files
 
 
@@ -766,6 +976,12 @@ class PoseClient(_Base):
             seed: point-sampling seed (same inputs + seed = same answer).
             partial: report a failed target in its ``error`` instead of failing the call.
             t_unit: the unit the service answers in (the client converts to metres either way).
+            crop: cut the images and masks to the targets' union box + ``crop_margin_px`` (default
+                True, 16 px) before sending, with the matching ``crop_offset_xy``: the same answer as
+                the whole frame, for a fraction of the bytes and of the service's decoding.
+                ``crop=False`` sends the images as given.
+            depth_format: ``"npy"`` (default: raw uint16, nothing to decode) or ``"png"`` for a
+                uint16 depth array.
         """
         files = build_pose_request(rgb, depth, K, targets, **options)
         resp, attempts, elapsed = self._call("POST", "/v1/pose", files=files, request_id=request_id)

@@ -193,9 +193,23 @@ def decode_mask_part(data: bytes, max_pixels: int, field: str) -> np.ndarray:
         raise PoseError("corrupt_image", f"{field}: {e}", field) from None
 
 
+def _is_uint16(dtype: np.dtype) -> bool:
+    return dtype.kind == "u" and dtype.itemsize == 2 and dtype.fields is None and dtype.subdtype is None
+
+
+def _is_float(dtype: np.dtype) -> bool:
+    return dtype.kind == "f" and dtype.itemsize in (4, 8) and dtype.fields is None and dtype.subdtype is None
+
+
 def decode_depth_part(data: bytes, depth_unit: str, max_pixels: int, field: str = "depth") -> np.ndarray:
-    """Returns (H, W) uint16 ('scaled' PNG) or float32 metres ('m' .npy) depth."""
+    """Returns (H, W) uint16 ('scaled': a 16-bit PNG or a uint16 .npy) or float32 metres ('m': a
+    float32 .npy) depth.
+
+    A .npy's header (dtype, shape, data length) is checked before anything is allocated; a dtype
+    that does not match ``depth_unit`` is ``bad_depth_dtype``."""
     h = sniff(data, field)
+    if h.format == "npy":
+        return _decode_npy_depth(data, depth_unit, max_pixels, field)
     if depth_unit == "scaled":
         if h.format != "png" or h.bit_depth != 16 or h.colour_type != PNG_GREY:
             got = (
@@ -205,7 +219,7 @@ def decode_depth_part(data: bytes, depth_unit: str, max_pixels: int, field: str 
             )
             raise PoseError(
                 "bad_depth_dtype",
-                f"depth_unit 'scaled' needs a single-channel 16-bit PNG, got "
+                f"depth_unit 'scaled' needs a single-channel 16-bit PNG or a uint16 .npy, got "
                 f"{got}; 8-bit depth is refused (almost always an image read by mistake)",
                 field,
             )
@@ -214,16 +228,28 @@ def decode_depth_part(data: bytes, depth_unit: str, max_pixels: int, field: str 
             return decode_depth(data)
         except ValueError:
             raise PoseError("corrupt_image", f"{field}: could not decode the 16-bit PNG", field) from None
-    if h.format != "npy":
+    raise PoseError(
+        "bad_depth_dtype",
+        f"depth_unit 'm' needs a float32 .npy in metres, got a "
+        f"{h.format.upper()} (send 16-bit PNGs with depth_unit 'scaled')",
+        field,
+    )
+
+
+def _decode_npy_depth(data: bytes, depth_unit: str, max_pixels: int, field: str) -> np.ndarray:
+    """Returns the depth of .npy bytes: uint16 for 'scaled', float32 metres for 'm'."""
+    shape, dtype, offset = _npy_header(data, field)  # checked before anything is allocated
+    if depth_unit == "scaled" and not _is_uint16(dtype):
+        hint = " (float depth is metres: send it with depth_unit 'm')" if _is_float(dtype) else ""
         raise PoseError(
             "bad_depth_dtype",
-            f"depth_unit 'm' needs a float32 .npy in metres, got a "
-            f"{h.format.upper()} (send 16-bit PNGs with depth_unit 'scaled')",
+            f"{field}: depth_unit 'scaled' needs a uint16 .npy (raw depth units, mm = value x "
+            f"depth_scale_mm) or a 16-bit PNG, got a {dtype} .npy{hint}",
             field,
         )
-    shape, dtype, offset = _npy_header(data, field)  # checked before anything is allocated
-    if dtype not in (np.float32, np.float64):
-        raise PoseError("bad_depth_dtype", f"{field}: the .npy must hold float32 metres, got {dtype}", field)
+    if depth_unit != "scaled" and not _is_float(dtype):
+        hint = " (raw uint16 depth goes with depth_unit 'scaled' and depth_scale_mm)" if _is_uint16(dtype) else ""
+        raise PoseError("bad_depth_dtype", f"{field}: the .npy must hold float32 metres, got {dtype}{hint}", field)
     if len(shape) != 2:
         raise PoseError("shape_mismatch", f"{field}: the .npy must be (H, W), got {shape}", field)
     size = shape[0] * shape[1]
@@ -243,7 +269,7 @@ def decode_depth_part(data: bytes, depth_unit: str, max_pixels: int, field: str 
         arr = np.load(io.BytesIO(data), allow_pickle=False)
     except (ValueError, OSError, EOFError) as e:
         raise PoseError("corrupt_image", f"{field}: corrupt .npy ({e})", field) from None
-    return np.ascontiguousarray(arr, np.float32)
+    return np.ascontiguousarray(arr, np.uint16 if depth_unit == "scaled" else np.float32)
 
 
 def float_depth_problem(depth: np.ndarray) -> str | None:
@@ -274,7 +300,11 @@ def _npy_header(data: bytes, field: str) -> tuple[tuple[int, ...], np.dtype, int
     except (ValueError, OSError, EOFError, SyntaxError, TypeError) as e:
         raise PoseError("corrupt_image", f"{field}: corrupt .npy header ({e})", field) from None
     if dtype.hasobject:
-        raise PoseError("bad_depth_dtype", f"{field}: the .npy must hold float32 metres, got {dtype}", field)
+        raise PoseError(
+            "bad_depth_dtype",
+            f"{field}: the .npy must hold uint16 depth units ('scaled') or float32 metres ('m'), got {dtype}",
+            field,
+        )
     return tuple(int(n) for n in shape), dtype, f.tell()
 
 
@@ -311,7 +341,7 @@ def check_units(spec: FrameSpec) -> float:
     if spec.depth_unit is None:
         raise PoseError(
             "missing_units",
-            "depth_unit is required: 'scaled' (uint16 PNG with depth_scale_mm) "
+            "depth_unit is required: 'scaled' (16-bit PNG or uint16 .npy with depth_scale_mm) "
             "or 'm' (float32 .npy in metres); it is never guessed",
             "depth_unit",
         )
@@ -382,7 +412,8 @@ def check_crop_offset(spec: FrameSpec, width: int | None = None, height: int | N
 
 
 MIB = 1024 * 1024
-#: decoded bytes per pixel: rgb (H, W, 3) uint8, 'scaled' depth (H, W) uint16, 'm' depth float32, a mask bool
+#: decoded bytes per pixel: rgb (H, W, 3) uint8, 'scaled' depth (H, W) uint16 (16-bit PNG or uint16
+#: .npy), 'm' depth float32 (a float .npy), a mask bool
 RGB_BYTES_PX, DEPTH_PNG_BYTES_PX, DEPTH_NPY_BYTES_PX, MASK_BYTES_PX = 3, 2, 4, 1
 
 
@@ -431,7 +462,9 @@ def decoded_bytes(
                 field,
             )
     px = w * h
-    depth_px = DEPTH_NPY_BYTES_PX if depth.startswith(NPY_MAGIC) else DEPTH_PNG_BYTES_PX
+    depth_px = DEPTH_PNG_BYTES_PX
+    if depth.startswith(NPY_MAGIC) and not _is_uint16(_npy_header(depth, "depth")[1]):
+        depth_px = DEPTH_NPY_BYTES_PX  # float .npy: float32 metres; a uint16 .npy stays 2 bytes a pixel
     total = px * (RGB_BYTES_PX + depth_px + MASK_BYTES_PX * len(used))
     if max_decoded_bytes is not None and total > max_decoded_bytes:
         raise PoseError(

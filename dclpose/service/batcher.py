@@ -3,8 +3,10 @@
 One worker thread owns the pose graph. It takes the oldest waiting target, waits at most
 ``max_delay_s`` for up to ``max_batch - 1`` more, runs them as one batch and hands each result back
 to its request's event loop. ``max_batch = 1`` (the default: batching measured no throughput gain
-on 2 cores) degenerates to a plain serial worker. At most ``queue_limit`` targets wait; a request
-that would overflow the queue is refused whole (``QueueFull``, answered 503 + Retry-After).
+on 2 cores) degenerates to a plain serial worker. With a ``queue_limit``, at most that many targets
+wait and a submission that would overflow the queue is refused whole (``QueueFull``). The service
+passes none: it bounds the work in progress before a request's body is read (``Engine.pose_slot``,
+503 ``queue_full``), so the queue never refuses a request that was already uploaded and decoded.
 """
 
 from __future__ import annotations
@@ -75,7 +77,7 @@ class MicroBatcher:
         run_batch: blocking; called with 1..max_batch payloads.
         max_batch: most payloads per call.
         max_delay_s: longest wait after the first payload for the batch to fill.
-        queue_limit: most payloads waiting (not counting the batch being run).
+        queue_limit: most payloads waiting (not counting the batch being run); None = unbounded.
         on_batch: called (batch_size, inference_s, queue_waits_s) after each batch (metrics).
     """
 
@@ -84,12 +86,12 @@ class MicroBatcher:
         run_batch: Callable[[list], Sequence],
         max_batch: int = 1,
         max_delay_s: float = 0.0,
-        queue_limit: int = 64,
+        queue_limit: int | None = 64,
         on_batch: Callable[[int, float, list[float]], None] | None = None,
         name: str = "pose-batcher",
     ):
-        if max_batch < 1 or queue_limit < 1 or max_delay_s < 0:
-            raise ValueError("need max_batch >= 1, queue_limit >= 1, max_delay_s >= 0")
+        if max_batch < 1 or (queue_limit is not None and queue_limit < 1) or max_delay_s < 0:
+            raise ValueError("need max_batch >= 1, queue_limit >= 1 (or None), max_delay_s >= 0")
         self.run_batch, self.max_batch, self.max_delay_s = run_batch, max_batch, max_delay_s
         self.queue_limit, self.on_batch = queue_limit, on_batch
         self._pending: collections.deque[_Job] = collections.deque()
@@ -104,9 +106,16 @@ class MicroBatcher:
     def waiting(self) -> int:
         return len(self._pending)
 
-    def retry_after_s(self) -> int:
-        """Returns a Retry-After estimate: the time to drain the queue, at least 1 s."""
-        batches = math.ceil((len(self._pending) + 1) / self.max_batch)
+    @property
+    def mean_batch_s(self) -> float:
+        """A running estimate of one batch's time (seconds)."""
+        return self._mean_batch_s
+
+    def retry_after_s(self, ahead: int | None = None) -> int:
+        """Returns a Retry-After estimate, at least 1 s: the time to run ``ahead`` targets (default:
+        those waiting) and one more."""
+        n = len(self._pending) if ahead is None else max(int(ahead), 0)
+        batches = math.ceil((n + 1) / self.max_batch)
         return max(1, math.ceil(batches * self._mean_batch_s))
 
     async def submit(self, payloads: Sequence) -> list[Outcome]:
@@ -119,7 +128,7 @@ class MicroBatcher:
         with self._cond:
             if self._stopping:
                 raise BatcherStopped("the service is shutting down")
-            if len(self._pending) + len(jobs) > self.queue_limit:
+            if self.queue_limit is not None and len(self._pending) + len(jobs) > self.queue_limit:
                 raise QueueFull(len(self._pending), self.retry_after_s())
             self._pending.extend(jobs)
             self._cond.notify()

@@ -1,17 +1,24 @@
-"""FastAPI dependencies: the loaded engine, settings, metrics and the API-key check.
+"""FastAPI dependencies: the loaded engine, settings, metrics, the API-key check and admission.
 
 Route tests replace ``get_engine`` through ``app.dependency_overrides`` with an Engine built around
 a fake network; nothing else needs faking.
+
+Admission (``PoseSlotDep``, ``OnboardingSlotDep``) runs after the API key and the engine's
+readiness and before the route reads a byte of the body (the routes declare no body parameter, so
+FastAPI reads nothing first): a request refused with 503 + Retry-After costs its headers only. The
+slot is held until the answer has been sent (``scope="request"``) and released however the request
+ends: answered, failed, timed out or abandoned by its client.
 """
 
 from __future__ import annotations
 
 import hmac
+from collections.abc import AsyncIterator
 from typing import Annotated
 
 from fastapi import Depends, Request
 
-from dclpose.service.engine import Engine
+from dclpose.service.engine import Engine, PoseSlot
 from dclpose.service.metrics import Metrics
 from dclpose.service.problems import ProblemError
 from dclpose.service.settings import Settings
@@ -38,6 +45,23 @@ def get_engine(request: Request) -> Engine:
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 EngineDep = Annotated[Engine, Depends(get_engine)]
+
+
+# async: they run on the event loop, where the slot counters live (no thread between check and count)
+async def admit_pose(engine: EngineDep) -> AsyncIterator[PoseSlot]:
+    """Admits a POST /v1/pose before its body is read (``Engine.pose_slot``: 503 queue_full)."""
+    with engine.pose_slot() as slot:
+        yield slot
+
+
+async def admit_onboarding(engine: EngineDep) -> AsyncIterator[None]:
+    """Admits a POST /v1/objects before its body is read (``Engine.onboarding_slot``: 503 onboarding_busy)."""
+    with engine.onboarding_slot():
+        yield
+
+
+PoseSlotDep = Annotated[PoseSlot, Depends(admit_pose, scope="request")]
+OnboardingSlotDep = Annotated[None, Depends(admit_onboarding, scope="request")]
 
 
 def _presented_key(request: Request) -> str | None:

@@ -5,6 +5,10 @@ All inference logic is the runtime's; the Engine only schedules it: ``prepare_al
 loop, the batched ``run`` in the batcher's thread, ``finish_all`` off the event loop. Routes hold no
 logic beyond parsing. Route tests build an Engine around a fake ``PoseNetwork`` and hand it over
 ``dependency_overrides``.
+
+Admission happens before a request's body is read (``pose_slot``, ``onboarding_slot``, taken by
+the routes' dependencies in ``dclpose.service.deps``): under overload a refused request costs its
+headers and a 503, not an upload, a decode and a preprocessing.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from dclpose.runtime.frames import Frame
 from dclpose.runtime.network import PoseNetwork
 from dclpose.runtime.pipeline import Prepared
 from dclpose.runtime.sessions import SessionConfig
-from dclpose.service.batcher import BatcherStopped, MicroBatcher, QueueFull
+from dclpose.service.batcher import BatcherStopped, MicroBatcher
 from dclpose.service.metrics import Metrics
 from dclpose.service.problems import ProblemError, problem_body
 
@@ -63,7 +67,7 @@ class EngineConfig:
 
     max_batch: int = 1  # targets per graph call (POSE_MAX_BATCH)
     max_queue_delay_ms: float = 0.0  # longest wait for a batch to fill
-    queue_limit: int = 64  # targets waiting beyond this answer 503 queue_full
+    queue_limit: int = 64  # targets in progress at or beyond this: a new request answers 503 queue_full
     memory_pool_bytes: int = 384 * 2**20  # all requests in flight (POSE_MEMORY_POOL_MB)
     memory_wait_s: float = 10.0
     max_concurrent_onboarding: int = 1  # POSE_MAX_CONCURRENT_ONBOARDING
@@ -103,17 +107,18 @@ class Engine:
         self.metrics = metrics or Metrics()
         self.onboarding = onboarding  # service.onboarding.OnboardStore or None
         self.info = info or {}
-        self.batcher = MicroBatcher(
+        self.batcher = MicroBatcher(  # unbounded: pose_slot bounds the work in progress, before the body
             self._run_batch,
             config.max_batch,
             config.max_queue_delay_ms / 1e3,
-            config.queue_limit,
+            None,
             on_batch=self._observe_batch,
         )
         if onboarding is not None:
             onboarding.on_entry = self.runtime.prepare_entry  # onboarded objects get their ICP model at once
         self.icp_build_s = self.runtime.warm_icp()
         self.memory_in_use = 0  # bytes reserved by the pose requests in flight (event loop only)
+        self.pose_in_progress = 0  # targets of the admitted POST /v1/pose (event loop only): pose_slot
         self.onboarding_in_progress = 0  # POST /v1/objects in progress (event loop only)
         self._memory_freed: asyncio.Condition | None = None
 
@@ -191,6 +196,30 @@ class Engine:
                 await run_in_threadpool(release_memory)
 
     @contextlib.contextmanager
+    def pose_slot(self):
+        """Admits one POST /v1/pose before its body is read, and holds its place until it is answered
+        (event loop only: no await between the check and the increment).
+
+        A request is refused with ProblemError queue_full (503, Retry-After) when the admitted
+        requests' targets already reach ``queue_limit``. It is admitted as one target (its body, and
+        so its target count, is not known yet); ``PoseSlot.hold`` counts the rest once its spec is
+        read. The slot is released however the request ends (answer, error, client disconnect)."""
+        limit = self.config.queue_limit
+        if self.pose_in_progress >= limit:
+            retry = self.batcher.retry_after_s(self.pose_in_progress)
+            raise ProblemError(
+                "queue_full",
+                f"{self.pose_in_progress} targets are in progress (POSE_QUEUE_LIMIT={limit}); retry in {retry} s",
+                headers={"Retry-After": str(retry)},
+            )
+        slot = PoseSlot(self)
+        self.pose_in_progress += 1
+        try:
+            yield slot
+        finally:
+            self.pose_in_progress -= slot.targets
+
+    @contextlib.contextmanager
     def onboarding_slot(self):
         """Holds one of ``max_concurrent_onboarding`` slots (event loop only: no await between the
         check and the increment); ProblemError onboarding_busy (503, Retry-After) when all are taken."""
@@ -218,14 +247,8 @@ class Engine:
         prepared = await run_in_threadpool(self.runtime.prepare_all, frame)
         t1 = time.perf_counter()
         jobs = [p for p in prepared if isinstance(p, Prepared)]
-        try:
+        try:  # admitted before its body was read (pose_slot): the queue takes every target
             outcomes = await self.batcher.submit(jobs)
-        except QueueFull as err:
-            raise ProblemError(
-                "queue_full",
-                f"{err.waiting} targets are waiting (limit {self.config.queue_limit}); retry in {err.retry_after_s} s",
-                headers={"Retry-After": str(err.retry_after_s)},
-            ) from None
         except BatcherStopped as err:
             raise ProblemError("not_ready", str(err), headers={"Retry-After": "5"}) from None
         finally:
@@ -261,6 +284,21 @@ class Engine:
             postprocess=(t3 - t2) * 1e3,
         )
         return {"request_id": request_id, "model_version": self.model_version, "results": results}
+
+
+class PoseSlot:
+    """One admitted pose request's place in ``Engine.pose_in_progress``: 1 target until ``hold``."""
+
+    def __init__(self, engine: Engine):
+        self.engine = engine
+        self.targets = 1
+
+    def hold(self, n_targets: int) -> None:
+        """Counts the request as ``n_targets`` (its spec, read after admission); never refuses: the
+        request is already uploaded, so refusing it now would waste what admission saved."""
+        n = max(int(n_targets), 1)
+        self.engine.pose_in_progress += n - self.targets
+        self.targets = n
 
 
 def _distinct_batch_time(outcomes) -> float:

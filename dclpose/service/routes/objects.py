@@ -8,7 +8,7 @@ from starlette.concurrency import run_in_threadpool
 
 from dclpose.api.models import ObjectInfo, ObjectList, ObjectOnboarded, SymmetrySpec
 from dclpose.runtime.frames import load_json, validation_problem
-from dclpose.service.deps import EngineDep, require_api_key
+from dclpose.service.deps import EngineDep, OnboardingSlotDep, require_api_key
 from dclpose.service.problems import ProblemError
 from dclpose.service.routes.common import file_bytes, problems, read_form, text_field
 
@@ -110,7 +110,8 @@ def _parse_onboard_fields(form) -> tuple[str, int | None, SymmetrySpec]:
     responses=problems(400, 401, 409, 413, 415, 422, 503),
     openapi_extra=ONBOARD_BODY,
 )
-async def onboard_object(request: Request, response: Response, engine: EngineDep) -> dict:
+async def onboard_object(request: Request, response: Response, engine: EngineDep, _slot: OnboardingSlotDep) -> dict:
+    # admitted (_slot: bounded, the mesh check, sampling and encoding take a core each) before the body is read
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype != "multipart/form-data":
         raise ProblemError("unsupported_media_type", f"Content-Type {ctype or '(none)'!r}: send multipart/form-data")
@@ -118,28 +119,25 @@ async def onboard_object(request: Request, response: Response, engine: EngineDep
         raise ProblemError(
             "onboarding_unavailable", "this instance has no folder for onboarded objects (set POSE_ONBOARD_DIR)"
         )
-    with engine.onboarding_slot():  # bounded: the mesh check, sampling and encoding take a core each
-        form = await read_form(request, 8)
-        try:
-            unknown = sorted(set(form.keys()) - ONBOARD_PARTS)
-            if unknown:  # the schema says additionalProperties: false; a typo must not be ignored
-                raise ProblemError(
-                    "validation_error",
-                    f"unknown part {unknown[0]!r}; the parts are {', '.join(sorted(ONBOARD_PARTS))}",
-                    unknown[0],
-                )
-            unit, obj_id, sym = _parse_onboard_fields(form)
-            mesh = await file_bytes(form, "mesh", "the PLY or OBJ file")
-            part = form.get("mesh")
-            filename = getattr(part, "filename", None)
-        finally:
-            await form.close()
-        if obj_id is not None and obj_id in engine.catalog:
+    form = await read_form(request, 8)
+    try:
+        unknown = sorted(set(form.keys()) - ONBOARD_PARTS)
+        if unknown:  # the schema says additionalProperties: false; a typo must not be ignored
             raise ProblemError(
-                "object_exists", f"object {obj_id} already exists; choose another object_id", "object_id"
+                "validation_error",
+                f"unknown part {unknown[0]!r}; the parts are {', '.join(sorted(ONBOARD_PARTS))}",
+                unknown[0],
             )
-        entry, warnings = await run_in_threadpool(
-            engine.onboarding.onboard, engine.catalog, mesh, filename, unit, obj_id, sym
-        )
+        unit, obj_id, sym = _parse_onboard_fields(form)
+        mesh = await file_bytes(form, "mesh", "the PLY or OBJ file")
+        part = form.get("mesh")
+        filename = getattr(part, "filename", None)
+    finally:
+        await form.close()
+    if obj_id is not None and obj_id in engine.catalog:
+        raise ProblemError("object_exists", f"object {obj_id} already exists; choose another object_id", "object_id")
+    entry, warnings = await run_in_threadpool(
+        engine.onboarding.onboard, engine.catalog, mesh, filename, unit, obj_id, sym
+    )
     response.headers["Location"] = f"/v1/objects/{entry.obj_id}"
     return {**entry.describe(), "warnings": warnings}

@@ -9,16 +9,17 @@ from starlette.concurrency import run_in_threadpool
 
 from dclpose.api.models import PoseResponse
 from dclpose.runtime.frames import parse_json_request, parse_spec
-from dclpose.service.deps import EngineDep, require_api_key
+from dclpose.service.deps import EngineDep, PoseSlotDep, require_api_key
 from dclpose.service.problems import ProblemError
 from dclpose.service.routes.common import file_bytes, problems, read_form
 
 router = APIRouter(tags=["pose"], dependencies=[Depends(require_api_key)])
 
 MULTIPART_DOC = """\
-Parts: `request` (JSON, the FrameSpec schema), `rgb` (PNG/JPEG), `depth` (16-bit PNG with
-`depth_unit: "scaled"` + `depth_scale_mm`, or float32 `.npy` in metres with `depth_unit: "m"`),
-and one PNG part per mask, named as `targets[].mask` says. Example:
+Parts: `request` (JSON, the FrameSpec schema), `rgb` (PNG/JPEG), `depth` (16-bit PNG or raw
+uint16 `.npy` with `depth_unit: "scaled"` + `depth_scale_mm`, or float32 `.npy` in metres with
+`depth_unit: "m"`), and one PNG part per mask, named as `targets[].mask` says. Send crops with
+`crop_offset_xy` (K stays the full image's) to save upload and decoding. Example:
 
     curl -F request='{"K": [572.4, 0, 325.3, 0, 573.6, 242.0, 0, 0, 1], "depth_unit": "scaled",
                       "depth_scale_mm": 1.0, "targets": [{"object_id": 1, "mask": "mask_0"}],
@@ -41,7 +42,7 @@ OPENAPI_BODY = {
                         "depth": {
                             "type": "string",
                             "format": "binary",
-                            "description": "16-bit PNG ('scaled') or float32 .npy in metres ('m')",
+                            "description": "16-bit PNG or uint16 .npy ('scaled'), or float32 .npy in metres ('m')",
                         },
                         "mask_0": {
                             "type": "string",
@@ -94,12 +95,14 @@ async def _read_multipart(request: Request, max_parts: int):
     responses=problems(400, 401, 404, 413, 415, 422, 503),
     openapi_extra=OPENAPI_BODY,
 )
-async def estimate_pose(request: Request, engine: EngineDep) -> dict:
+async def estimate_pose(request: Request, engine: EngineDep, slot: PoseSlotDep) -> dict:
     """Returns R, t (object -> camera: X_cam = R X_obj + t), confidences, fit scores and warnings.
 
     Each target names an object of the catalogue and a mask image. Units are never guessed:
-    `depth_unit` is required, and `t_unit` (default m) is echoed in every result.
+    `depth_unit` is required, and `t_unit` (default m) is echoed in every result. Under load a
+    request is refused (503 `queue_full`, `Retry-After`) before its body is read.
     """
+    # admitted (slot) before anything below reads the body
     t0 = time.perf_counter()
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype == "multipart/form-data":
@@ -112,6 +115,7 @@ async def estimate_pose(request: Request, engine: EngineDep) -> dict:
             "unsupported_media_type",
             f"Content-Type {ctype or '(none)'!r}: send multipart/form-data or application/json",
         )
+    slot.hold(len(spec.targets))  # admitted as one target; now it counts as what it asks for
     engine.check_request(spec)
     need = engine.frame_memory(spec, rgb, depth, masks)  # image headers only: refuses before decoding
     # the encoded parts stay held while the frame is decoded and estimated: they count against the pool too

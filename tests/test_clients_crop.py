@@ -1,0 +1,140 @@
+"""The client crops by default, and the real service answers the crop exactly as it answers the
+whole frame: same R, t, confidence, points and warnings (a random-init tiny model on a rendered BOP
+frame, served by the real app with uvicorn on 127.0.0.1; the recipe of tests/test_service_e2e.py).
+
+Covered: several targets (their union box), a bbox-only target (a mask that covers the whole image,
+cut by its ``bbox_xywh``), encoded inputs (PNG bytes, decoded and cut by the client), uint16 depth as
+a raw .npy or a PNG, and images that are already a crop (an offset the client adds to)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from clients_support import ThreadServer, build_artefacts, real_service_app, wait_ready
+
+from dclpose.clients.client import PoseClient, PoseTarget, build_pose_request
+from dclpose.core.bop.scene import BopScene
+from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
+
+pytestmark = pytest.mark.slow
+MIN_PX = 60
+
+
+@pytest.fixture(scope="module")
+def artefacts(tmp_path_factory):
+    return build_artefacts(tmp_path_factory.mktemp("crop"), n_frames=2)
+
+
+@pytest.fixture(scope="module")
+def service(artefacts):
+    with ThreadServer(real_service_app(artefacts)) as srv:
+        wait_ready(srv.url, timeout_s=60)
+        yield srv.url
+
+
+def frame(root, im_index=0):
+    scene = BopScene(root / "test" / "000000")
+    im = scene.im_ids()[im_index]
+    cam = scene.camera(im)
+    targets, seen = [], set()
+    for k, gt in enumerate(scene.gt(im)):
+        m = scene.mask_visib(im, k)
+        if m.sum() >= MIN_PX and gt.obj_id not in seen:
+            seen.add(gt.obj_id)
+            targets.append(PoseTarget(gt.obj_id, m))
+    assert len(targets) >= 2, "the rendered frame should show at least two objects"
+    return scene.rgb(im), scene.depth_raw(im), cam, targets
+
+
+def assert_same_answer(a, b):
+    assert len(a.results) == len(b.results)
+    for r, s in zip(a.results, b.results):
+        assert r.ok and s.ok and r.object_id == s.object_id
+        np.testing.assert_allclose(r.R, s.R, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(r.t_m, s.t_m, rtol=0, atol=1e-9)
+        assert r.confidence == pytest.approx(s.confidence, abs=1e-9)
+        assert r.n_points == s.n_points and r.fit_score == pytest.approx(s.fit_score, abs=1e-12)
+        assert [w.code for w in r.warnings] == [w.code for w in s.warnings]
+
+
+def request_spec(files) -> dict:
+    return json.loads(files["request"][1])
+
+
+def test_a_cropped_request_answers_exactly_as_the_whole_frame(service, artefacts):
+    rgb, depth, cam, targets = frame(artefacts)
+    kw = dict(depth_scale_mm=cam.depth_scale_mm, seed=3, t_unit="mm")
+    cropped = build_pose_request(rgb, depth, cam.K, targets, **kw)
+    spec = request_spec(cropped)
+    x0, y0 = spec["crop_offset_xy"]
+    sent = np.load(__import__("io").BytesIO(cropped["depth"][1]))
+    assert sent.dtype == np.uint16 and spec["depth_unit"] == "scaled"  # raw uint16 .npy by default
+    h, w = sent.shape
+    assert h * w < depth.size  # really cut
+    # the union box of the masks + 16 px, clipped to the image
+    rows = np.flatnonzero(np.any([t.mask.any(axis=1) for t in targets], axis=0))
+    cols = np.flatnonzero(np.any([t.mask.any(axis=0) for t in targets], axis=0))
+    assert (y0, x0) == (max(rows[0] - 16, 0), max(cols[0] - 16, 0))
+    assert (y0 + h, x0 + w) == (min(rows[-1] + 17, depth.shape[0]), min(cols[-1] + 17, depth.shape[1]))
+    with PoseClient(service) as c:
+        whole = c.pose(rgb, depth, cam.K, targets, crop=False, **kw)
+        crop = c.pose(rgb, depth, cam.K, targets, **kw)  # the default
+        crop_png = c.pose(rgb, depth, cam.K, targets, depth_format="png", **kw)
+        as_bytes = c.pose(
+            encode_rgb(rgb),
+            encode_depth(depth),
+            cam.K,
+            [PoseTarget(t.object_id, encode_mask(t.mask)) for t in targets],
+            **kw,
+        )  # encoded inputs: decoded and cut by the client
+    for other in (crop, crop_png, as_bytes):
+        assert_same_answer(whole, other)
+    assert "crop_offset_xy" not in request_spec(build_pose_request(rgb, depth, cam.K, targets, crop=False, **kw))
+
+
+def test_a_bbox_only_target_is_cropped_to_its_box(service, artefacts):
+    """A detector gives boxes only: the mask is the whole image and bbox_xywh cuts it (as the service
+    cuts it); the client crops to the box, not to the all-ones mask."""
+    rgb, depth, cam, targets = frame(artefacts)
+    t = targets[0]
+    r, c = np.nonzero(t.mask)
+    box = [float(c.min()) - 2.5, float(r.min()) - 3.0, float(c.max() - c.min()) + 6.0, float(r.max() - r.min()) + 6.0]
+    everything = np.ones(depth.shape, bool)
+    target = PoseTarget(t.object_id, everything, box)
+    kw = dict(depth_scale_mm=cam.depth_scale_mm, seed=1, partial=True)
+    files = build_pose_request(rgb, depth, cam.K, [target], crop_margin_px=4, **kw)
+    x0, y0 = request_spec(files)["crop_offset_xy"]
+    sent = np.load(__import__("io").BytesIO(files["depth"][1]))
+    assert (x0, y0) == (max(np.floor(box[0]) - 4, 0), max(np.floor(box[1]) - 4, 0))
+    assert sent.shape[1] <= np.ceil(box[2]) + 1 + 8 and sent.shape[0] <= np.ceil(box[3]) + 1 + 8
+    with PoseClient(service) as cl:
+        whole = cl.pose(rgb, depth, cam.K, [target], crop=False, **kw)
+        crop = cl.pose(rgb, depth, cam.K, [target], crop_margin_px=4, **kw)
+    assert_same_answer(whole, crop)
+
+
+def test_images_that_are_already_a_crop_are_cut_further(service, artefacts):
+    rgb, depth, cam, targets = frame(artefacts, 1)
+    off = (7, 5)  # the caller's images start at (7, 5) of the full image
+    cut = (slice(off[1], None), slice(off[0], None))
+    tg = [PoseTarget(t.object_id, t.mask[cut]) for t in targets]
+    kw = dict(depth_scale_mm=cam.depth_scale_mm, crop_offset_xy=off, seed=2)
+    files = build_pose_request(rgb[cut], depth[cut], cam.K, tg, **kw)
+    x0, y0 = request_spec(files)["crop_offset_xy"]
+    assert x0 >= off[0] and y0 >= off[1]
+    with PoseClient(service) as c:
+        whole = c.pose(rgb[cut], depth[cut], cam.K, tg, crop=False, **kw)
+        crop = c.pose(rgb[cut], depth[cut], cam.K, tg, **kw)
+        full = c.pose(
+            rgb,
+            depth,
+            cam.K,
+            [PoseTarget(t.object_id, t.mask) for t in targets],
+            seed=2,
+            depth_scale_mm=cam.depth_scale_mm,
+            crop=False,
+        )
+    assert_same_answer(whole, crop)
+    assert_same_answer(full, crop)  # and both are the full frame's answer
