@@ -234,3 +234,24 @@ def test_settings_read_backend_and_precision(monkeypatch):
     monkeypatch.setenv("POSE_PRECISION", "fp64")
     with pytest.raises(ValueError):
         RuntimeSettings(_env_file=None)
+
+
+def test_opening_a_model_caps_numpys_blas_threads():
+    """OpenBLAS's idle threads busy-wait on the graphs' cores: open_model caps them (POSE_BLAS_THREADS)."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from dclpose.runtime.config import RuntimeConfig
+    from dclpose.runtime.loading import open_model
+    from dclpose.runtime.sessions import limit_blas_threads
+
+    if not any(i.get("user_api") == "blas" for i in threadpool_info()):
+        pytest.skip("numpy has no BLAS library threadpoolctl can see")
+    blas = lambda: [i["num_threads"] for i in threadpool_info() if i.get("user_api") == "blas"]  # noqa: E731
+    before = blas()
+    try:
+        threadpool_limits(2, user_api="blas")
+        assert limit_blas_threads(0) is None and blas() == [2] * len(before)  # 0: left as it is
+        open_model(DEMO, RuntimeConfig(session=SessionConfig(1)))
+        assert blas() == [1] * len(before)
+    finally:
+        threadpool_limits(max(before), user_api="blas")

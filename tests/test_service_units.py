@@ -149,7 +149,8 @@ def test_settings_come_from_the_environment(monkeypatch):
     monkeypatch.setenv("POSE_POSE_VARIANT", "int8")
     s = Settings()
     assert s.api_keys == ["a", "b"] and s.max_batch == 8 and s.max_queue_delay_ms == 2.5
-    assert s.effective_precision == "int8" and s.runtime_config().session.precision == "int8"  # the deprecated name still works
+    # the deprecated name still works
+    assert s.effective_precision == "int8" and s.runtime_config().session.precision == "int8"
     assert Settings(threads=0).intra_op_threads == available_cpus() and Settings(threads=3).intra_op_threads == 3
     assert s.icp == "on"  # the lead picks the default after measuring (docs/API.md)
     monkeypatch.setenv("POSE_ICP", "off")

@@ -51,6 +51,7 @@ class RuntimeConfig:
     # the product default: openvino bf16 where it is installed on an AMX / AVX512-BF16 CPU, else
     # onnxruntime fp32 (accuracy of each in docs/RESULTS.md, speed in docs/BENCHMARKS.md)
     session: SessionConfig = SessionConfig(backend="auto", precision="auto")
+    blas_threads: int = 1  # numpy's BLAS threads (sessions.limit_blas_threads); 0 leaves them as they are
     max_image_pixels: int = 4096 * 3072  # the largest colour mode of common RGB-D cameras (Azure Kinect)
     max_decoded_bytes: int = 128 * MIB  # per frame: decoded images + each target's preprocessing
     max_targets: int = 64  # per frame
@@ -104,6 +105,12 @@ class RuntimeSettings(BaseSettings):
         description="deprecated: POSE_PRECISION (fp32 or int8) replaces it; where it is set and "
         "POSE_PRECISION is auto, it is taken as the precision",
     )
+    blas_threads: int = Field(
+        _D.blas_threads,
+        ge=0,
+        description="numpy's BLAS (OpenBLAS) threads in this process; 0 = leave them as they are. 1 by "
+        "default: more only busy-wait on the cores the graphs need (docs/BENCHMARKS.md)",
+    )
     max_image_pixels: int = Field(
         _D.max_image_pixels,
         ge=1,
@@ -149,6 +156,7 @@ class RuntimeSettings(BaseSettings):
             session=SessionConfig(
                 self.threads, self.ort_spinning, backend=self.backend, precision=self.effective_precision
             ),
+            blas_threads=self.blas_threads,
             max_image_pixels=self.max_image_pixels,
             max_decoded_bytes=int(self.max_decoded_mb * MIB),
             max_targets=self.max_targets,

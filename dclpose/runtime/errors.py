@@ -17,7 +17,9 @@ CODES: dict[str, str] = {
     "missing_part": "A referenced multipart part or image is missing",
     # images
     "corrupt_image": "An image could not be decoded",
-    "bad_depth_dtype": "Depth must be a 16-bit PNG or a uint16 .npy (depth_unit scaled), or a float32 .npy in metres (m)",
+    "bad_depth_dtype": (
+        "Depth must be a 16-bit PNG or a uint16 .npy (depth_unit scaled), or a float32 .npy in metres (m)"
+    ),
     "bad_dtype": "An image has the wrong data type",
     "image_too_large": "An image has more pixels than allowed",
     "shape_mismatch": "Images and masks must have the same size",

@@ -19,7 +19,7 @@ from dclpose.runtime.catalog import CatalogEntry, ObjectCatalog
 from dclpose.runtime.config import RuntimeConfig
 from dclpose.runtime.network import OnnxNetwork
 from dclpose.runtime.onboarding import OnboardStore
-from dclpose.runtime.sessions import SessionConfig
+from dclpose.runtime.sessions import SessionConfig, limit_blas_threads
 
 log = logging.getLogger(__name__)
 
@@ -168,6 +168,7 @@ def open_model(
     Ray engine passes the folder's own copy, <model_dir>/models, when it verifies read-only)."""
     manifest = read_manifest(model_dir)
     verify_files(manifest)
+    limit_blas_threads(config.blas_threads)
     network = load_network(manifest, config.session)
     cache = FeatureCache(
         manifest.path(manifest.features_dir),

@@ -133,6 +133,26 @@ class SessionConfig:
         return f"{r.backend}/{r.precision}"
 
 
+def limit_blas_threads(threads: int) -> int | None:
+    """Caps numpy's BLAS (OpenBLAS) threads for this process; returns the cap set, None where no BLAS
+    library was found. 0 leaves BLAS as it is.
+
+    Why: the runtime's numpy work (ICP, fit scores, preprocessing) does small products that gain
+    nothing from threads, and OpenBLAS's idle threads busy-wait on the cores the graphs run on. On
+    the 2-core dev machine (docs/BENCHMARKS.md) capping them at 1 took the service's p50 at
+    concurrency 1 from 22.8 to 15.7 ms and its CPU per object from 45 to 22 ms; the graph's own
+    time in the service fell from 12.3 to 7.2 ms, its time alone.
+    """
+    if threads <= 0:
+        return None
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    if not any(i.get("user_api") == "blas" for i in threadpool_info()):
+        return None
+    threadpool_limits(int(threads), user_api="blas")  # not as a context: the cap stays for the process
+    return int(threads)
+
+
 class Graph(Protocol):
     """One compiled graph, whatever the backend: inputs by name, outputs as float arrays."""
 

@@ -78,10 +78,12 @@ class EngineConfig:
     limits: WarningLimits = _R.limits
     icp: IcpConfig = _R.icp
     session: SessionConfig = _R.session
+    blas_threads: int = _R.blas_threads
 
     def runtime_config(self) -> RuntimeConfig:
         return RuntimeConfig(
             session=self.session,
+            blas_threads=self.blas_threads,
             max_image_pixels=self.max_image_pixels,
             max_decoded_bytes=self.max_decoded_bytes,
             max_targets=self.max_targets,

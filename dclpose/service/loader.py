@@ -36,6 +36,7 @@ def engine_config(settings: Settings) -> EngineConfig:
         limits=rc.limits,
         icp=rc.icp,
         session=rc.session,
+        blas_threads=rc.blas_threads,
     )
 
 
@@ -67,7 +68,8 @@ def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
     entries = opened.catalog.entries()
     n_ok = sum(e.available for e in entries)
     log.info(
-        "loaded %s on %s/%s: %d/%d objects usable, %d threads, warm-up %.0f ms, ICP %s (models built in %.0f ms), %.1f s in all",
+        "loaded %s on %s/%s: %d/%d objects usable, %d threads, warm-up %.0f ms, ICP %s "
+        "(models built in %.0f ms), %.1f s in all",
         network.model_version,
         network.backend,
         network.precision,

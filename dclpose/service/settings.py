@@ -39,7 +39,12 @@ class Settings(RuntimeSettings):
     max_queue_delay_ms: float = Field(
         _E.max_queue_delay_ms, ge=0, le=1000, description="longest wait for a batch to fill"
     )
-    queue_limit: int = Field(_E.queue_limit, ge=1, description="targets of the pose requests in progress (upload to answer) at or beyond which a new request is refused before its body is read: 503 queue_full")
+    queue_limit: int = Field(
+        _E.queue_limit,
+        ge=1,
+        description="targets of the pose requests in progress (upload to answer) at or beyond which "
+        "a new request is refused before its body is read: 503 queue_full",
+    )
     max_upload_bytes: int = Field(32 * 1024 * 1024, ge=1024, description="request body limit (413 above)")
     memory_pool_mb: float = Field(
         _E.memory_pool_bytes / 2**20,
