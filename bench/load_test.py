@@ -182,6 +182,7 @@ async def phase(url: str, forms: list[dict], clients: int, args, headers: dict) 
         stats = {"status": Counter(), "latency": [], "refused_latency": [], "targets": 0, "server": {}}
         budget = [args.max_requests]
         cpu0 = process_cpu_s(args.server_pid)
+        client_cpu0 = time.process_time()  # this load generator's own CPU: it shares the machine
         t0 = time.perf_counter()
         stop_at = t0 + args.duration
         await asyncio.gather(
@@ -189,6 +190,7 @@ async def phase(url: str, forms: list[dict], clients: int, args, headers: dict) 
         )
         wall = time.perf_counter() - t0
         cpu = None if cpu0 is None else process_cpu_s(args.server_pid) - cpu0
+        client_cpu = time.process_time() - client_cpu0
     lat = np.asarray(stats["latency"]) * 1e3
     ref = np.asarray(stats["refused_latency"]) * 1e3
     ok = len(lat)
@@ -208,6 +210,7 @@ async def phase(url: str, forms: list[dict], clients: int, args, headers: dict) 
         "objects_per_s": round(stats["targets"] / wall, 3),
         "objects_ok": stats["targets"],
         "server_cpu_s": None if cpu is None else round(cpu, 3),
+        "client_cpu_s": round(client_cpu, 3),  # the load generator's (same machine): cores it took from the server
         "server_cpu_ms_per_object": None
         if cpu is None or not stats["targets"]
         else round(1e3 * cpu / stats["targets"], 2),
@@ -297,9 +300,10 @@ async def run(args, url: str) -> dict:
 def table(summary: dict) -> str:
     head = (
         "| clients | seconds | 200 | 503 | other | accepted requests/s | accepted objects/s "
-        "| p50 (ms) | p99 (ms) | 503 p50 (ms) | server CPU ms / object | server CPU ms / 503 (est.) |"
+        "| p50 (ms) | p99 (ms) | 503 p50 (ms) | server CPU ms / object | server CPU ms / 503 (est.) "
+        "| client CPU (cores) |"
     )
-    lines = [head, "|" + "---:|" * 12]
+    lines = [head, "|" + "---:|" * 13]
     for p in summary["phases"]:
         c = p["status_counts"]
         other = sum(v for k, v in c.items() if k not in ("200", "503"))
@@ -307,7 +311,7 @@ def table(summary: dict) -> str:
             f"| {p['clients']} | {p['wall_s']:.1f} | {c.get('200', 0)} | {c.get('503', 0)} | {other} | "
             f"{p['requests_per_s']:.2f} | {p['objects_per_s']:.2f} | {p['latency_ms']['p50']} | "
             f"{p['latency_ms']['p99']} | {p['refused_latency_ms']['p50']} | {p['server_cpu_ms_per_object']} | "
-            f"{p.get('server_cpu_ms_per_refusal_est', '')} |"
+            f"{p.get('server_cpu_ms_per_refusal_est', '')} | {p['client_cpu_s'] / p['wall_s']:.2f} |"
         )
     return "\n".join(lines)
 
