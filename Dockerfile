@@ -1,4 +1,5 @@
-# dclpose pose service: onnxruntime on the CPU, no torch. See deploy/README.md.
+# dclpose pose service: OpenVINO on the CPU (bf16 on AMX / AVX512-BF16 hosts, fp32 elsewhere), no torch.
+# See deploy/README.md.
 #
 #   docker build -t dclpose-service .
 #   docker run --rm -p 8080:8080 --cpus 2 dclpose-service
@@ -17,9 +18,14 @@ ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_NO_CACHE_DIR=1 \
     PYTHONDONTWRITEBYTECODE=1
 WORKDIR /src
-# Only what the serving path needs: `pip install .` then finds just the dclpose packages copied
-# here (core, runtime, api, service; pyproject's include list is dclpose*), so the base dependencies are installed and no extra: no torch, and
-# no OpenCV or scipy either (the `cv` extra; images are decoded with Pillow, geometry is numpy).
+# Only what the serving path needs: `pip install .[openvino]` then finds just the dclpose packages
+# copied here (core, runtime, api, service; pyproject's include list is dclpose*), so the base
+# dependencies and the openvino extra are installed: no torch, and no OpenCV or scipy either (the
+# `cv` extra; images are decoded with Pillow, geometry is numpy).
+# One inference runtime: OpenVINO runs both graphs (fp32, and bf16 where the CPU has it: 2x faster
+# at equal accuracy, docs/BENCHMARKS.md), so onnxruntime (69 MB) is removed, and of OpenVINO only
+# the CPU plugin and the ONNX / IR readers are kept (its GPU / NPU plugins and other frontends are
+# 66 MB): the image stays under 400 MB (deploy/container_check.sh measures it).
 COPY pyproject.toml README.md ./
 COPY dclpose/__init__.py ./dclpose/__init__.py
 COPY dclpose/core ./dclpose/core
@@ -27,20 +33,30 @@ COPY dclpose/api ./dclpose/api
 COPY dclpose/runtime ./dclpose/runtime
 COPY dclpose/service ./dclpose/service
 COPY deploy/entrypoint.py /opt/dclpose/entrypoint.py
+# a one-op graph: the build checks that the stripped OpenVINO still reads and compiles ONNX
+COPY deploy/probe.onnx /src/probe.onnx
 RUN set -eu; \
     [ -n "${PIP_CERT:-}" ] || unset PIP_CERT; \
     python3 -m venv /opt/venv; \
-    /opt/venv/bin/python -m pip install --no-compile . ; \
+    /opt/venv/bin/python -m pip install --no-compile ".[openvino]" ; \
+    /opt/venv/bin/python -m pip uninstall --yes onnxruntime >/dev/null; \
     /opt/venv/bin/python -m pip uninstall --yes pip setuptools wheel >/dev/null 2>&1 || true; \
     site=$(/opt/venv/bin/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])"); \
     find "$site/numpy" -depth -type d -name tests -exec rm -rf {} +; \
-    rm -rf "$site/onnxruntime/transformers" "$site/onnxruntime/quantization" "$site/onnxruntime/tools"; \
-    for m in torch cv2 scipy; do \
+    ov="$site/openvino"; \
+    rm -f "$ov"/libs/libopenvino_intel_gpu_plugin.so "$ov"/libs/libopenvino_intel_npu_plugin.so "$ov"/libs/cache.json; \
+    for f in gguf jax paddle pytorch tensorflow tensorflow_lite; do \
+        rm -rf "$ov"/libs/libopenvino_${f}_frontend.so* "$ov/frontend/$f"; \
+    done; \
+    rm -rf "$ov/include"; \
+    for m in torch cv2 scipy onnxruntime; do \
         if /opt/venv/bin/python -c "import $m" 2>/dev/null; then echo "$m must not be in the image" >&2; exit 1; fi; \
     done; \
-    /opt/venv/bin/python -c "import sys, numpy, onnxruntime, PIL, dclpose.service.main, dclpose.core.imageio, dclpose.core.mesh; \
-bad = sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'cv2', 'scipy'}); assert not bad, bad; \
-print('imports ok (no torch, cv2 or scipy): numpy', numpy.__version__, 'onnxruntime', onnxruntime.__version__, 'Pillow', PIL.__version__)"; \
+    /opt/venv/bin/python -c "import sys, numpy, openvino, PIL, dclpose.service.main, dclpose.core.imageio, dclpose.core.mesh; \
+from dclpose.runtime.sessions import SessionConfig, open_graph; \
+open_graph('/src/probe.onnx', SessionConfig(1, backend='openvino')); \
+bad = sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'cv2', 'scipy', 'onnxruntime'}); assert not bad, bad; \
+print('imports ok (no torch, cv2, scipy or onnxruntime): numpy', numpy.__version__, 'openvino', openvino.__version__, 'Pillow', PIL.__version__)"; \
     /opt/venv/bin/python -m compileall -q -j 0 /opt/venv/lib /opt/dclpose >/dev/null
 
 # ---- runtime ----------------------------------------------------------------------------------

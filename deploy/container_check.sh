@@ -16,8 +16,12 @@
 # (g) the server stopped by its pid, the container removed, the image removed (KEEP_IMAGE=1 keeps
 # it) and dangling layers pruned. The base image is kept.
 #
+# Also bounded: the image size (MAX_IMAGE_MB, 400) and the cold start, container start to /readyz
+# 200 (MAX_COLD_START_S, 3), and the server must say it serves on openvino.
+#
 # Knobs (environment): IMAGE, BASE_IMAGE_NAME, CA_BUNDLE, PY, READY_TIMEOUT, BUILD_TIMEOUT,
-# MIN_OK_FRACTION, MIN_TARGETS, KEEP_IMAGE, REBUILD_BASE=1 (make the base again).
+# MIN_OK_FRACTION, MIN_TARGETS, MAX_IMAGE_MB, MAX_COLD_START_S, KEEP_IMAGE, REBUILD_BASE=1 (make
+# the base again).
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -32,6 +36,8 @@ BUILD_TIMEOUT=${BUILD_TIMEOUT:-1800}
 QUERY_TIMEOUT=${QUERY_TIMEOUT:-600}
 MIN_OK_FRACTION=${MIN_OK_FRACTION:-0.7}
 MIN_TARGETS=${MIN_TARGETS:-5}
+MAX_IMAGE_MB=${MAX_IMAGE_MB:-400}
+MAX_COLD_START_S=${MAX_COLD_START_S:-3}
 KEEP_IMAGE=${KEEP_IMAGE:-0}
 NICE=${NICE:-nice -n 10}
 B=(buildah --storage-driver vfs)
@@ -155,6 +161,13 @@ log "(c) built in $((SECONDS - TB)) s"
 SIZE=$("${B[@]}" images --format '{{.Size}}' "$IMAGE" | head -1)
 BASE_SIZE=$("${B[@]}" images --format '{{.Size}}' "$BASE_IMAGE_NAME" | head -1)
 log "(d) image size: $SIZE (base image $BASE_SIZE)"
+# buildah prints e.g. "378 MB" (decimal units): the bound is checked on that figure
+SIZE_MB=$(python3 -c 'import re, sys
+m = re.fullmatch(r"\s*([0-9.]+)\s*([kMG]?B)\s*", sys.argv[1])
+print(round(float(m[1]) * {"B": 1e-6, "kB": 1e-3, "MB": 1.0, "GB": 1e3}[m[2]]) if m else "")' "$SIZE")
+[ -n "$SIZE_MB" ] || fail "could not read the image size from '$SIZE'"
+[ "$SIZE_MB" -le "$MAX_IMAGE_MB" ] || fail "the image is $SIZE_MB MB, over the $MAX_IMAGE_MB MB bound"
+log "(d) $SIZE_MB MB <= $MAX_IMAGE_MB MB"
 # where the rest goes: the venv and its largest packages, the model (du -sm inside the image)
 SIZE_CTR=$("${B[@]}" from --pull=never --quiet "$IMAGE")
 timeout 120 "${B[@]}" run --isolation chroot "$SIZE_CTR" -- sh -c \
@@ -209,14 +222,19 @@ log "(f) starting '${ENTRY_CMD[*]}' as user $RUN_USER on 127.0.0.1:$PORT"
 SERVER_PID=$!
 URL="http://127.0.0.1:$PORT"
 TR=$SECONDS
+TR_NS=$(date +%s%N)
 until [ "$(curl -s -o /dev/null -w '%{http_code}' --max-time 2 "$URL/readyz" || true)" = 200 ]; do
     kill -0 "$SERVER_PID" 2>/dev/null || { cat "$SERVER_LOG"; fail "the server exited before it was ready"; }
     [ $((SECONDS - TR)) -lt "$READY_TIMEOUT" ] || { tail -20 "$SERVER_LOG"; fail "not ready after $READY_TIMEOUT s"; }
-    sleep 0.5
+    sleep 0.05
 done
-log "(f) ready after $((SECONDS - TR)) s: $(curl -s --max-time 5 "$URL/readyz")"
+COLD_MS=$((($(date +%s%N) - TR_NS) / 1000000))
+log "(f) ready after $COLD_MS ms (cold start: container start to /readyz 200): $(curl -s --max-time 5 "$URL/readyz")"
 grep -E "^entrypoint:" "$SERVER_LOG" | sed 's/^/    /'
 grep -iE "loaded .* objects usable" "$SERVER_LOG" | sed 's/^/    /' | cut -c1-300 || true
+grep -qE "loaded .* on openvino/" "$SERVER_LOG" || fail "the image did not serve on openvino (see the 'loaded' line)"
+[ "$COLD_MS" -le $((MAX_COLD_START_S * 1000)) ] \
+    || fail "cold start $COLD_MS ms, over the ${MAX_COLD_START_S} s bound (a loaded machine? MAX_COLD_START_S=...)"
 
 timeout 30 "${B[@]}" run --isolation chroot --network host --user "$RUN_USER" "$CTR" -- "${HEALTH_CMD[@]}" \
     || fail "the image's HEALTHCHECK command failed"

@@ -3,7 +3,7 @@
 Usage (the image's ENTRYPOINT is ``python /opt/dclpose/entrypoint.py``):
     entrypoint.py [serve] [python -m dclpose.service flags...]   start the service (the default)
     entrypoint.py healthcheck                          exit 0 if GET /livez answers 200 (HEALTHCHECK)
-    entrypoint.py threads                              print the onnxruntime threads serve would use
+    entrypoint.py threads                              print the inference threads serve would use
 
 serve runs ``python -m dclpose.service --host $POSE_HOST --port $POSE_PORT`` (defaults 0.0.0.0 and 8080)
 with the model folder from POSE_MODEL_DIR (the image sets /models/demo) and, unless POSE_THREADS
@@ -97,7 +97,7 @@ def serve(args: list[str]) -> int:
     port = env.get("POSE_PORT", "8080")
     cmd = [sys.executable, "-m", "dclpose.service", "--host", host, "--port", port, *args]
     print(
-        f"entrypoint: onnxruntime threads {threads} ({source}); exec {' '.join(cmd[1:])}", file=sys.stderr, flush=True
+        f"entrypoint: inference threads {threads} ({source}); exec {' '.join(cmd[1:])}", file=sys.stderr, flush=True
     )
     os.execve(sys.executable, cmd, env)
     return 127  # not reached

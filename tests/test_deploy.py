@@ -220,9 +220,11 @@ def test_dockerfile_args_stages_and_user():
     pip_at = next(i for i, (kw, a) in enumerate(builder) if kw == "RUN" and "pip install" in a)
     assert ("ARG", "PIP_CERT") in builder[:pip_at], "ARG PIP_CERT must come before pip install"
     assert "python3 -m venv" in builder[pip_at][1]
-    # the base dependencies only: `pip install .` with no extras, and no torch anywhere
-    assert re.search(r"pip install [^;&|]*\s\.\s*(;|$)", builder[pip_at][1])
-    assert not re.search(r"\.\[", builder[pip_at][1])
+    # the base dependencies and the openvino extra only (no torch anywhere), and onnxruntime removed:
+    # one inference runtime in the image
+    (extras,) = re.findall(r'pip install [^;&|]*\s"?\.\[([a-z,]+)\]"?\s*(?:;|$)', builder[pip_at][1])
+    assert extras == "openvino"
+    assert re.search(r"pip uninstall --yes onnxruntime", builder[pip_at][1])
     assert "RUN" in kws
     (user,) = [a for kw, a in runtime if kw == "USER"]
     uid = user.split(":")[0]

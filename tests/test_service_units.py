@@ -255,3 +255,31 @@ def test_a_flood_of_one_error_is_rate_limited_and_counted():
     now[0] = 10.0  # next window: the first one through says how many were dropped
     r = rec("Exception in ASGI application: [Errno 24] Too many open files")
     assert f.filter(r) and r.suppressed == 9_995 and "9995 more like this suppressed" in r.getMessage()
+
+
+def test_icp_models_are_built_after_the_engine_is_up(tmp_path, monkeypatch):
+    """The ICP models (most of the cold start) are built in the background: the Engine is usable at
+    once, and a request that needs one still gets it (built once, under the catalogue's lock)."""
+    import threading
+    import time
+
+    from test_service_support import fake_engine
+
+    from dclpose.runtime.catalog import CatalogEntry
+
+    release = threading.Event()
+    built = []
+
+    def slow_build(self):
+        release.wait(10)  # the background build holds on until the test lets it go
+        built.append(self.obj_id)
+        return None
+
+    monkeypatch.setattr(CatalogEntry, "_build_icp", slow_build)
+    t0 = time.perf_counter()
+    engine = fake_engine(tmp_path)
+    assert time.perf_counter() - t0 < 5 and engine.icp_build_s is None  # not waiting for the models
+    assert not engine.wait_icp_warm(0.05)
+    release.set()
+    assert engine.wait_icp_warm(10) and engine.icp_build_s is not None
+    assert sorted(built) == sorted(e.obj_id for e in engine.catalog.entries() if e.available)

@@ -17,6 +17,7 @@ import asyncio
 import contextlib
 import ctypes
 import logging
+import threading
 import time
 from dataclasses import dataclass
 
@@ -118,11 +119,30 @@ class Engine:
         )
         if onboarding is not None:
             onboarding.on_entry = self.runtime.prepare_entry  # onboarded objects get their ICP model at once
-        self.icp_build_s = self.runtime.warm_icp()
+        # The ICP models (~0.3 s an object) are built after the service is ready, in the background:
+        # they were most of the cold start (2.4 of 3.8 s in the container). A request that needs one
+        # not built yet builds it, or waits for it (CatalogEntry.icp_model is built once, under a lock).
+        self.icp_build_s: float | None = None  # seconds, once the background build is done
+        self._icp_thread = threading.Thread(target=self._warm_icp, name="icp-warm-up", daemon=True)
+        self._icp_thread.start()
         self.memory_in_use = 0  # bytes reserved by the pose requests in flight (event loop only)
         self.pose_in_progress = 0  # targets of the admitted POST /v1/pose (event loop only): pose_slot
         self.onboarding_in_progress = 0  # POST /v1/objects in progress (event loop only)
         self._memory_freed: asyncio.Condition | None = None
+
+    def _warm_icp(self) -> None:
+        try:
+            self.icp_build_s = self.runtime.warm_icp()
+        except Exception:  # noqa: BLE001 - a model that fails is built (and reported) at its first request
+            log.exception("building the ICP models in the background failed")
+            return
+        n = sum(e.available for e in self.runtime.catalog.entries())
+        log.info("ICP models of %d objects built in %.0f ms (in the background)", n, self.icp_build_s * 1e3)
+
+    def wait_icp_warm(self, timeout_s: float | None = None) -> bool:
+        """Waits for the background ICP build; True if it is done."""
+        self._icp_thread.join(timeout_s)
+        return not self._icp_thread.is_alive()
 
     @property
     def network(self) -> PoseNetwork:

@@ -69,7 +69,7 @@ def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
     n_ok = sum(e.available for e in entries)
     log.info(
         "loaded %s on %s/%s: %d/%d objects usable, %d threads, warm-up %.0f ms, ICP %s "
-        "(models built in %.0f ms), %.1f s in all",
+        "(models building in the background), %.1f s in all",
         network.model_version,
         network.backend,
         network.precision,
@@ -78,7 +78,6 @@ def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
         threads,
         warm_s * 1e3,
         settings.icp,
-        engine.icp_build_s * 1e3,
         time.perf_counter() - t0,
         extra={
             "model_version": network.model_version,
