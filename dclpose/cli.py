@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval-model": ("dclpose.model.evaluate", "evaluate a torch checkpoint on a BOP split [train extra]"),
     "export": ("dclpose.export.cli", "checkpoint -> ONNX graphs, manifest and feature cache [train extra]"),
     "release": ("dclpose.model.release", "checkpoint -> fp16 release weights + model card [train extra]"),
+    "objects": ("dclpose.objects.cli", "your own meshes -> data, fine-tune, report, served model [train extra]"),
 }
 
 #: what the extras add (pyproject.toml): a command that needs one of them says so instead of a traceback
