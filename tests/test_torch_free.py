@@ -153,7 +153,7 @@ def _openvino_installed() -> bool:
 @pytest.mark.parametrize(
     "image",
     [
-        pytest.param(False, id="pip-install"),
+        pytest.param(False, id="pip-install"),  # the base install: onnxruntime, no openvino
         # the container: openvino instead of onnxruntime (Dockerfile), both graphs on openvino
         pytest.param(
             True,
@@ -163,7 +163,7 @@ def _openvino_installed() -> bool:
     ],
 )
 def test_service_serves_without_opencv_and_scipy(image):
-    blocked = NOT_SERVED + (("onnxruntime",) if image else ())
+    blocked = NOT_SERVED + (("onnxruntime",) if image else ("openvino",))
     code = SERVE_SCRIPT.format(blocked=blocked, root=str(ROOT), packages=SERVING_PACKAGES)
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-4000:]
@@ -171,8 +171,7 @@ def test_service_serves_without_opencv_and_scipy(image):
     assert set(res["failed"]) == NEEDS_CV_EXTRA, res["failed"]
     assert all("cv2" in why for why in res["failed"].values()), res["failed"]
     assert res["codecs"] == ["pillow"] and res["leaked"] == []
-    if image:
-        assert res["backend"][0] == "openvino", res["backend"]
+    assert res["backend"] == (["openvino", res["backend"][1]] if image else ["onnxruntime", "fp32"]), res["backend"]
     status, body = res["pose"]
     assert status == 200, body
     pose = body["results"][0]
