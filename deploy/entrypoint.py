@@ -96,9 +96,7 @@ def serve(args: list[str]) -> int:
     host = env.get("POSE_HOST", "0.0.0.0")
     port = env.get("POSE_PORT", "8080")
     cmd = [sys.executable, "-m", "dclpose.service", "--host", host, "--port", port, *args]
-    print(
-        f"entrypoint: inference threads {threads} ({source}); exec {' '.join(cmd[1:])}", file=sys.stderr, flush=True
-    )
+    print(f"entrypoint: inference threads {threads} ({source}); exec {' '.join(cmd[1:])}", file=sys.stderr, flush=True)
     os.execve(sys.executable, cmd, env)
     return 127  # not reached
 
