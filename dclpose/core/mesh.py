@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .spatial import DiameterBudgetExceeded, _far_candidates, _sq_dists, max_pairwise_distance
+from .spatial import DiameterBudgetExceeded, _far_candidates, _farthest_pair_sq, _sq_dists, max_pairwise_distance
 
 __all__ = [
     "sample_surface",
@@ -245,17 +245,7 @@ def _attained_sq(p: np.ndarray, directions: np.ndarray) -> float:
     for d in directions:
         pr = p @ d
         cand += [int(np.argmin(pr)), int(np.argmax(pr))]
-    idx = np.unique(cand)
-    d2 = _sq_dists(p[idx], p[idx])
-    i, _ = np.unravel_index(int(np.argmax(d2)), d2.shape)
-    best, a = float(d2.max()), int(idx[i])
-    for _ in range(4):  # the farthest point from a, then from that one, ...
-        row = _sq_dists(p[a : a + 1], p)[0]
-        b = int(np.argmax(row))
-        if float(row[b]) <= best:
-            break
-        best, a = float(row[b]), b
-    return best
+    return _farthest_pair_sq(p, np.unique(cand))
 
 
 def _ball_bound(q: np.ndarray) -> float:

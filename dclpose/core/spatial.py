@@ -157,7 +157,13 @@ def _split(p: np.ndarray, node):
 def _lower_bound_sq(p: np.ndarray) -> float:
     """A squared distance actually attained by a pair of ``p``: extremes along axes and diagonals,
     then a few farthest-point sweeps from the best pair's ends."""
-    cand = np.unique(extreme_indices(p))
+    return _farthest_pair_sq(p, np.unique(extreme_indices(p)))
+
+
+def _farthest_pair_sq(p: np.ndarray, cand: np.ndarray) -> float:
+    """The largest squared distance among the points ``p[cand]``, then raised by a few
+    farthest-point sweeps over all of ``p`` from one end of that pair: a distance two points of
+    ``p`` attain."""
     d2 = _sq_dists(p[cand], p[cand])
     i, _ = np.unravel_index(int(np.argmax(d2)), d2.shape)
     best = float(d2.max())
