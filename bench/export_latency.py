@@ -22,6 +22,7 @@ Run it on an otherwise idle machine: the numbers are only comparable within one 
 from __future__ import annotations
 
 import json
+import math
 import statistics
 import sys
 import tempfile
@@ -47,12 +48,10 @@ def _time(fn, reps: int, warmup: int) -> list[float]:
     return out
 
 
-def matmul_peak_gflops(threads: int, n: int = 1024, reps: int = 10) -> float:
-    """Returns the fp32 GFLOP/s of one n x n x n onnxruntime MatMul at this thread count."""
+def _save_matmul_onnx(path: Path, n: int) -> None:
+    """Writes a one-node graph, y = a @ b with a, b (n, n) float32, to `path`."""
     import onnx
     from onnx import TensorProto, helper
-
-    from dclpose.export.runtime import ort_session
 
     graph = helper.make_graph(
         [helper.make_node("MatMul", ["a", "b"], ["y"])],
@@ -63,10 +62,16 @@ def matmul_peak_gflops(threads: int, n: int = 1024, reps: int = 10) -> float:
         ],
         [helper.make_tensor_value_info("y", TensorProto.FLOAT, [n, n])],
     )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), str(path))
+
+
+def matmul_peak_gflops(threads: int, n: int = 1024, reps: int = 10) -> float:
+    """Returns the fp32 GFLOP/s of one n x n x n onnxruntime MatMul at this thread count."""
+    from dclpose.export.runtime import ort_session
+
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "mm.onnx"
-        onnx.save(model, str(path))
+        _save_matmul_onnx(path, n)
         sess = ort_session(path, threads)
         a, b = np.random.rand(n, n).astype(np.float32), np.random.rand(n, n).astype(np.float32)
         times = _time(lambda: sess.run(None, {"a": a, "b": b}), reps, 3)
@@ -75,24 +80,12 @@ def matmul_peak_gflops(threads: int, n: int = 1024, reps: int = 10) -> float:
 
 def openvino_peaks_gflops(threads: int, n: int = 1024, reps: int = 10) -> dict[str, float]:
     """Returns the fp32 and (mixed) bf16 GFLOP/s of one n x n x n MatMul on OpenVINO's CPU plugin."""
-    import onnx
-    from onnx import TensorProto, helper
-
     from dclpose.runtime.sessions import SessionConfig, cpu_has_native_bf16, open_graph
 
-    graph = helper.make_graph(
-        [helper.make_node("MatMul", ["a", "b"], ["y"])],
-        "peak",
-        [
-            helper.make_tensor_value_info("a", TensorProto.FLOAT, [n, n]),
-            helper.make_tensor_value_info("b", TensorProto.FLOAT, [n, n]),
-        ],
-        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [n, n])],
-    )
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "mm.onnx"
-        onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), str(path))
+        _save_matmul_onnx(path, n)
         a, b = np.random.rand(n, n).astype(np.float32), np.random.rand(n, n).astype(np.float32)
         for precision in ("fp32", "bf16") if cpu_has_native_bf16() else ("fp32",):
             g = open_graph(path, SessionConfig(threads, backend="openvino", precision=precision))
@@ -291,7 +284,11 @@ def main(argv: list[str] | None = None) -> None:
         print(
             f"{r['variant']:<28}{r['batch']:>6}{r['median_ms']:>11.2f}{r['p90_ms']:>9.2f}{r['ms_per_sample']:>11.2f}"
             f"{r['samples_per_s']:>11.1f}{r['gflops']:>9.1f}{100 * r['peak_fraction']:>9.0f}%"
-            f"{100 * r['bf16_peak_fraction']:>9.0f}%"
+            + (
+                f"{100 * r['bf16_peak_fraction']:>9.0f}%"
+                if not math.isnan(r["bf16_peak_fraction"])
+                else f"{'-':>10}"
+            )
         )
     if args.json:
         args.json.write_text(
