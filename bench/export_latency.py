@@ -284,11 +284,7 @@ def main(argv: list[str] | None = None) -> None:
         print(
             f"{r['variant']:<28}{r['batch']:>6}{r['median_ms']:>11.2f}{r['p90_ms']:>9.2f}{r['ms_per_sample']:>11.2f}"
             f"{r['samples_per_s']:>11.1f}{r['gflops']:>9.1f}{100 * r['peak_fraction']:>9.0f}%"
-            + (
-                f"{100 * r['bf16_peak_fraction']:>9.0f}%"
-                if not math.isnan(r["bf16_peak_fraction"])
-                else f"{'-':>10}"
-            )
+            + (f"{100 * r['bf16_peak_fraction']:>9.0f}%" if not math.isnan(r["bf16_peak_fraction"]) else f"{'-':>10}")
         )
     if args.json:
         args.json.write_text(
