@@ -95,7 +95,7 @@ def run(tmp_path_factory):
     init = tiny_init(root / "init.pt")
     cfg = tiny(meshes, root / "out", init=init)
     out = root / "out"
-    real_eval, real_save = pipeline._evaluate_split, train_module.save_checkpoint
+    real_eval, real_save = pipeline.evaluate_split, train_module.save_checkpoint
     calls: list[tuple[str, str]] = []
     evaluated: list[tuple[str, str]] = []
 
@@ -120,20 +120,20 @@ def run(tmp_path_factory):
         return {s: v["status"] for s, v in json.loads((out / "state.json").read_text())["stages"].items()}
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(pipeline, "_evaluate_split", interrupted)
+        mp.setattr(pipeline, "evaluate_split", interrupted)
         with pytest.raises(KeyboardInterrupt):
             run_pipeline(cfg)
     first = statuses()
     kept = (out / "eval" / "before" / "test" / "metrics.json").stat().st_mtime_ns
     scenes = (out / "data" / "train" / "000000" / "scene_gt_info.json").stat().st_mtime_ns
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(pipeline, "_evaluate_split", counting)
+        mp.setattr(pipeline, "evaluate_split", counting)
         mp.setattr(train_module, "save_checkpoint", stop_after_last_pt)
         with pytest.raises(KeyboardInterrupt):
             run_pipeline(cfg)
     second = statuses()
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(pipeline, "_evaluate_split", counting)
+        mp.setattr(pipeline, "evaluate_split", counting)
         result = run_pipeline(cfg)
     return {
         "root": root,
@@ -191,8 +191,12 @@ def test_every_stage_left_its_outputs(run):
     sim = data / "models_sim" / f"obj_{NEW:06d}"
     assert (sim / f"obj_{NEW:06d}.obj").is_file() and (sim / f"obj_{NEW:06d}.ply").is_file()
     assert any(p.suffix == ".png" for p in sim.iterdir())  # vertex colours drawn as a texture atlas
-    for split in ("train", "val", *TEST_SPLITS):
+    for split in ("train", "train_replay", "val", *TEST_SPLITS):
         assert (data / split / "000000" / "scene_gt_info.json").is_file(), split
+    replay = json.loads((data / "train_replay" / "000000" / "scene_gt.json").read_text())
+    assert {g["obj_id"] for frame in replay.values() for g in frame} == {5}  # demo objects only
+    state = json.loads((out / "state.json").read_text())
+    assert "train,train_replay" in state["stages"]["train"]["result"]["command"]  # trained on it too
     assert (data / "test_masks" / "000000" / "mask_visib_gt").is_dir()  # --mask-noise
     gen = json.loads((data / "test_cam" / "generation.json").read_text())
     assert gen["config"]["camera_variety"] is not None and "cameras" in gen["stats"]
@@ -454,5 +458,12 @@ def test_presets_and_settings_are_checked(tmp_path):
         make_config(tmp_path, tmp_path / "o", "mm", "tiny", demo_objects=(9,))
     assert make_config(tmp_path, tmp_path / "o", "mm", "demo", init="none").init is None
     cfg = make_config(tmp_path, tmp_path / "o", "mm", "demo")
-    assert cfg.init == pipeline.DEFAULT_INIT and cfg.steps == 3000 and cfg.demo_objects == tuple(range(1, 9))
+    assert cfg.init == pipeline.DEFAULT_INIT and cfg.steps == 5000 and cfg.demo_objects == tuple(range(1, 9))
+    with pytest.raises(PipelineError, match="replay-per-scene"):
+        make_config(tmp_path, tmp_path / "o", "mm", "tiny", replay_per_scene=(0, 2))
+    for scene in range(20):  # replay scenes: demo objects only, as many as asked
+        ids = pipeline.scene_objects(0, "train_replay", scene, [9, 10, 11], list(range(1, 9)), cfg)
+        assert set(ids) <= set(range(1, 9)) and 3 <= len(ids) <= 6
+        mixed = pipeline.scene_objects(0, "train", scene, [9, 10, 11], list(range(1, 9)), cfg)
+        assert {9, 10, 11} <= set(mixed) and 1 <= len(set(mixed) - {9, 10, 11}) <= 3
     shutil.rmtree(tmp_path / "o", ignore_errors=True)

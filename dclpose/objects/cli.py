@@ -70,8 +70,18 @@ def build_parser():
     )
     d = tr.add_argument_group("data (defaults: the preset's)")
     d.add_argument("--demo-objects", type=int, nargs="+", default=None, metavar="ID", help="demo objects kept (1-8)")
-    d.add_argument("--train-scenes", type=int, default=None, help="mixed training scenes (120)")
+    d.add_argument("--train-scenes", type=int, default=None, help="mixed training scenes (200)")
     d.add_argument("--train-cam-scenes", type=int, default=None, help="training scenes with other cameras (30)")
+    d.add_argument(
+        "--replay-scenes", type=int, default=None, help="training scenes of demo objects only, against forgetting (60)"
+    )
+    d.add_argument(
+        "--replay-per-scene",
+        type=_pair(int),
+        default=None,
+        metavar="MIN,MAX",
+        help="demo objects per replay scene (3,6)",
+    )
     d.add_argument("--val-scenes", type=int, default=None, help="validation scenes (4)")
     d.add_argument("--test-scenes", type=int, default=None, help="scenes of each of the 4 test splits (16)")
     d.add_argument("--frames-per-scene", type=int, default=None, help="views per training scene (8)")
@@ -82,8 +92,8 @@ def build_parser():
     d.add_argument("--distractors", type=_pair(int), default=None, metavar="MIN,MAX", help="clutter (0,3)")
     d.add_argument("--seed", type=int, default=None, help="base seed (0)")
     t = tr.add_argument_group("fine-tune (defaults: the preset's)")
-    t.add_argument("--steps", type=int, default=None, help="schedule length in steps (3000)")
-    t.add_argument("--max-minutes", type=float, default=None, help="training time budget, minutes (35)")
+    t.add_argument("--steps", type=int, default=None, help="schedule length in steps (5000)")
+    t.add_argument("--max-minutes", type=float, default=None, help="training time budget, minutes (58)")
     t.add_argument("--batch-size", type=int, default=None, help="(16)")
     t.add_argument("--lr", type=float, default=None, help="Adam learning rate (5e-4)")
     t.add_argument("--warmup-steps", type=int, default=None, help="(100)")
@@ -130,7 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     given = {
         k: getattr(args, k)
         for k in (
-            "init train_scenes train_cam_scenes val_scenes test_scenes frames_per_scene test_frames_per_scene "
+            "init train_scenes train_cam_scenes replay_scenes replay_per_scene val_scenes test_scenes frames_per_scene "
+            "test_frames_per_scene "
             "new_per_scene demo_per_scene distractors seed steps max_minutes batch_size lr warmup_steps val_every "
             "val_samples bf16 use icp workers threads progress from_stage stop_after skip_broken sym_max_error"
         ).split()

@@ -18,7 +18,8 @@ dataset       a BOP dataset ``data/``: the demo objects (``dclpose.synth.objects
               ``MODEL_MAX_EDGE_M``, as the demo models), ``models_sim/`` OBJ (m) for pybullet,
               ``models_info.json`` with the symmetries
 render        ``data/train`` (+ ``train_cam``: other cameras) of mixed scenes (the new objects with
-              demo objects and clutter), ``data/val`` and the held-out ``test``, ``test_noisy``
+              demo objects and clutter), ``data/train_replay`` of demo objects only (so the
+              fine-tune keeps them: replay against forgetting), ``data/val`` and the held-out ``test``, ``test_noisy``
               (``--depth-noise sensor``), ``test_masks`` (``--mask-noise``), ``test_cam``
               (``--camera-variety``); scene by scene, so an interrupted render resumes
 baseline      exports the ``--init`` weights with every object's features (``artifacts_init/``: the
@@ -89,13 +90,16 @@ STAGE_HELP = {
     "report": "report.md + report.json",
 }
 TEST_SPLITS = ("test", "test_noisy", "test_masks", "test_cam")
-TRAIN_SPLITS = ("train", "train_cam")
+TRAIN_SPLITS = ("train", "train_cam", "train_replay")
 #: the first id of a new object: after every demo object's (dclpose.synth.objects.DEMO_OBJECTS)
 FIRST_NEW_ID = 9
 STATE_FORMAT = 1
 DEFAULT_INIT = Path(__file__).resolve().parents[2] / "checkpoints" / "demo" / "model.pt"
 #: split -> offset of its seed from the run's base seed (distinct scenes in every split)
-_SPLIT_SEEDS = {"train": 0, "train_cam": 1, "val": 2, "test": 3, "test_noisy": 4, "test_masks": 5, "test_cam": 6}
+_SPLIT_SEEDS = {
+    **{"train": 0, "train_cam": 1, "val": 2, "test": 3, "test_noisy": 4, "test_masks": 5, "test_cam": 6},
+    "train_replay": 7,
+}
 _SYMMETRY_KEYS = {"symmetries_discrete", "symmetries_continuous"}
 _SYMMETRY_EXTRA_KEYS = {"frame", "source", "note", "name"}
 
@@ -111,7 +115,9 @@ class ObjectsConfig:
 
     Sizes: ``*_scenes`` x ``frames_per_scene`` (train, train_cam) or ``test_frames_per_scene``
     (val and the four test splits); ``new_per_scene`` new objects (all when there are fewer) and
-    ``demo_per_scene`` demo objects in every scene, plus ``distractors`` unannotated primitives.
+    ``demo_per_scene`` demo objects in every scene, plus ``distractors`` unannotated primitives;
+    ``replay_scenes`` more training scenes hold ``replay_per_scene`` demo objects and no new one
+    (their share of the training targets is what keeps the demo objects from being forgotten).
     """
 
     meshes_dir: Path
@@ -121,8 +127,10 @@ class ObjectsConfig:
     init: Path | None = None
     demo_objects: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7, 8)
     # --- render
-    train_scenes: int = 120
+    train_scenes: int = 200
     train_cam_scenes: int = 30
+    replay_scenes: int = 60
+    replay_per_scene: tuple[int, int] = (3, 6)
     val_scenes: int = 4
     test_scenes: int = 16
     frames_per_scene: int = 8
@@ -137,13 +145,13 @@ class ObjectsConfig:
     distractors: tuple[int, int] = (0, 3)
     color_jitter: float = 0.15
     # --- train
-    steps: int = 3000
+    steps: int = 5000
     batch_size: int = 16
     lr: float = 5e-4
     warmup_steps: int = 100
     val_every: int = 500
     val_samples: int = 150
-    max_minutes: float | None = 35.0
+    max_minutes: float | None = 58.0
     bf16: bool = True
     use: str = "best"  # the checkpoint exported: best.pt (validation) or last.pt
     # --- evaluation / export
@@ -175,8 +183,10 @@ class ObjectsConfig:
         for name in counts:
             if getattr(self, name) < 1:
                 raise PipelineError(f"{name.replace('_', '-')} must be >= 1")
-        if self.train_cam_scenes < 0 or self.val_scenes < 0:
-            raise PipelineError("--train-cam-scenes and --val-scenes must be >= 0")
+        if self.train_cam_scenes < 0 or self.val_scenes < 0 or self.replay_scenes < 0:
+            raise PipelineError("--train-cam-scenes, --replay-scenes and --val-scenes must be >= 0")
+        if not 1 <= self.replay_per_scene[0] <= self.replay_per_scene[1]:
+            raise PipelineError("need 1 <= MIN <= MAX for --replay-per-scene")
         if self.new_per_scene < 1 or not 0 <= self.demo_per_scene[0] <= self.demo_per_scene[1]:
             raise PipelineError("need --new-per-scene >= 1 and 0 <= MIN <= MAX for --demo-per-scene")
         unknown = sorted(set(self.demo_objects) - set(range(1, FIRST_NEW_ID)))
@@ -200,6 +210,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "demo_objects": (5,),
         "train_scenes": 2,
         "train_cam_scenes": 0,
+        "replay_scenes": 1,
+        "replay_per_scene": (1, 1),
         "val_scenes": 1,
         "test_scenes": 1,
         "frames_per_scene": 2,
@@ -237,7 +249,8 @@ def make_config(meshes_dir, out, unit: str, preset: str = "demo", **given: Any) 
     values = {**PRESETS[preset], **{k: v for k, v in given.items() if v is not None}}
     init = values.get("init")
     values["init"] = None if init is None or str(init).lower() in ("none", "") else Path(init)
-    for k in ("demo_objects", "distance_m", "cam_distance_m", "demo_per_scene", "distractors", "parity_batches"):
+    pairs = ("distance_m", "cam_distance_m", "demo_per_scene", "replay_per_scene", "distractors", "parity_batches")
+    for k in ("demo_objects", *pairs):
         if k in values:
             values[k] = tuple(values[k])
     if "cam_resolutions" in values:
@@ -594,10 +607,14 @@ def scene_objects(
     seed: int, split: str, scene_id: int, new_ids: Sequence[int], demo_ids: Sequence[int], cfg: ObjectsConfig
 ) -> list[int]:
     """The objects of one scene: ``new_per_scene`` new ones (all if fewer) and ``demo_per_scene``
-    demo ones, drawn from a stream of their own (seed, split, scene)."""
+    demo ones, drawn from a stream of their own (seed, split, scene); a ``train_replay`` scene
+    holds ``replay_per_scene`` demo objects and no new one."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(split.encode()), scene_id, 0x0B1EC7]))
-    new = rng.choice(np.asarray(new_ids), size=min(cfg.new_per_scene, len(new_ids)), replace=False)
-    k = min(int(rng.integers(cfg.demo_per_scene[0], cfg.demo_per_scene[1] + 1)), len(demo_ids))
+    replay = split == "train_replay"
+    n_new = 0 if replay else min(cfg.new_per_scene, len(new_ids))
+    new = rng.choice(np.asarray(new_ids), size=n_new, replace=False) if n_new else np.zeros(0, np.int64)
+    lo, hi = cfg.replay_per_scene if replay else cfg.demo_per_scene
+    k = min(int(rng.integers(lo, hi + 1)), len(demo_ids))
     demo = rng.choice(np.asarray(demo_ids), size=k, replace=False) if k else np.zeros(0, np.int64)
     return sorted(int(i) for i in (*new, *demo))
 
@@ -631,6 +648,7 @@ def split_plan(cfg: ObjectsConfig) -> list[tuple[str, int, int, Any]]:
             cfg.frames_per_scene,
             replace(base, color_jitter=cfg.color_jitter, camera_variety=variety),
         ),
+        ("train_replay", cfg.replay_scenes, cfg.frames_per_scene, replace(base, color_jitter=cfg.color_jitter)),
         ("val", cfg.val_scenes, cfg.test_frames_per_scene, base),
         ("test", cfg.test_scenes, cfg.test_frames_per_scene, base),
         ("test_noisy", cfg.test_scenes, cfg.test_frames_per_scene, replace(base, depth_noise=DEPTH_NOISE["sensor"])),
@@ -737,9 +755,9 @@ class Pipeline:
             return {"demo_objects": sorted(c.demo_objects)}
         if name == "render":
             keys = (
-                "train_scenes train_cam_scenes val_scenes test_scenes frames_per_scene test_frames_per_scene width "
-                "height distance_m cam_resolutions cam_distance_m new_per_scene demo_per_scene distractors "
-                "color_jitter seed"
+                "train_scenes train_cam_scenes replay_scenes replay_per_scene val_scenes test_scenes frames_per_scene "
+                "test_frames_per_scene width height distance_m cam_resolutions cam_distance_m new_per_scene "
+                "demo_per_scene distractors color_jitter seed"
             ).split()
             return _plain({k: getattr(c, k) for k in keys})
         if name in ("baseline", "train"):
@@ -1212,7 +1230,7 @@ class Pipeline:
         splits = self._test_splits()
         for k, split in enumerate(splits):
             t = time.perf_counter()
-            summary = _evaluate_split(self.data, split, artifacts, dest / split, self.cfg.icp, self.cfg.cpu_threads)
+            summary = evaluate_split(self.data, split, artifacts, dest / split, self.cfg.icp, self.cfg.cpu_threads)
             n = summary.get("n_targets", 0)
             mean = (summary.get("mean") or {}).get("add_s_lt_0_1d")
             res = "no targets" if not n else f"{n} targets, ADD(-S) < 0.1 d {mean:.1f} % (mean over objects)"
@@ -1322,7 +1340,7 @@ class Pipeline:
         return {"report": str(self.out / "report.md")}
 
 
-def _evaluate_split(data: Path, split: str, artifacts: Path, out: Path, icp: bool, threads: int) -> dict:
+def evaluate_split(data: Path, split: str, artifacts: Path, out: Path, icp: bool, threads: int) -> dict:
     """metrics.json of the artefacts on one split (kept if there already: an interrupted stage resumes)."""
     if (out / "metrics.json").is_file():
         return json.loads((out / "metrics.json").read_text())
