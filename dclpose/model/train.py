@@ -163,6 +163,7 @@ def _parser(defaults: bool = True) -> argparse.ArgumentParser:
     opt("--bf16", action="store_true", default=False, help="bfloat16 autocast (AMX on these CPUs)")
     opt("--threads", type=int, default=None, help="torch intra-op threads (default: usable CPUs / processes)")
     opt("--log-every", type=int, default=20, help="steps between log rows")
+    opt("--no-progress", action="store_true", default=False, help="no progress bars (building the crop caches)")
     opt("--val-every", type=int, default=d.val_every, help="steps between validations (and last.pt writes)")
     opt("--seed", type=int, default=d.seed)
     opt("--no-augment", action="store_true", default=False, help="the same as --augment none")
@@ -183,7 +184,8 @@ def _parser(defaults: bool = True) -> argparse.ArgumentParser:
     return ap
 
 
-SESSION_OPTIONS = ("out", "resume", "threads", "log_every", "max_minutes")  # not part of a run's TrainConfig
+# not part of a run's TrainConfig
+SESSION_OPTIONS = ("out", "resume", "threads", "log_every", "max_minutes", "no_progress")
 
 
 def train_fields(options: dict) -> dict:
@@ -204,6 +206,7 @@ def main(argv: list[str] | None = None) -> None:
     if world > 1:
         dist.init_process_group("gloo")
     is_main = rank == 0
+    bars = is_main and not args.no_progress
     torch.set_num_threads(args.threads or max(1, len(os.sched_getaffinity(0)) // world))
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -243,14 +246,14 @@ def main(argv: list[str] | None = None) -> None:
         c
         for split in train.train_split.split(",")
         if split.strip()
-        for c in load_or_build_crops(data, split.strip(), progress=is_main)
+        for c in load_or_build_crops(data, split.strip(), progress=bars)
     ]
     augment = {"none": None, "classic": Augment(), "realistic": Augment.realistic()}[train.augment]
     train_set = PoseDataset(train_crops, objects, cfg.n_obs, augment, seed=train.seed)
     val_set = None
     if train.val_split and (data / train.val_split).is_dir():
         val_set = PoseDataset(
-            load_or_build_crops(data, train.val_split, progress=is_main),
+            load_or_build_crops(data, train.val_split, progress=bars),
             objects,
             cfg.n_obs,
             Augment.masks_only() if train.val_masks == "segmenter" else None,
@@ -388,7 +391,7 @@ def main(argv: list[str] | None = None) -> None:
         return f
 
     model.train()
-    bar = tqdm(total=total_steps, initial=step, unit="step", disable=not is_main, smoothing=0.05)
+    bar = tqdm(total=total_steps, initial=step, unit="step", disable=not bars, smoothing=0.05)
     acc = {k: 0.0 for k in LOSS_KEYS}
     n_acc, t_log = 0, time.perf_counter()
     used = time_fraction()
@@ -454,6 +457,12 @@ def main(argv: list[str] | None = None) -> None:
                     pose_mm=f"{1000 * acc['final_pose_m'] / n_acc:.1f}",
                     sps=row["samples_per_s"],
                 )
+                if not bars and step % (args.log_every * max(1, total_steps // (20 * args.log_every))) == 0:
+                    print(  # without bars, a plain line about every 5 % of the schedule
+                        f"step {step}/{total_steps}: loss {acc['loss'] / n_acc:.4f}, "
+                        f"{row['samples_per_s']} samples/s, {row['elapsed_s'] / 60:.1f} min",
+                        flush=True,
+                    )
                 acc = {k: 0.0 for k in LOSS_KEYS}
                 n_acc, t_log = 0, now
             if is_main and step % train.val_every == 0:

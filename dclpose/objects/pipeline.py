@@ -1286,6 +1286,7 @@ class Pipeline:
         c = self.cfg
         run = self.out / "train"
         session = ["--threads", str(c.cpu_threads), "--log-every", str(max(1, min(20, c.steps // 10)))]
+        session += [] if c.progress else ["--no-progress"]
         last = run / "last.pt"
         minutes = c.max_minutes
         if last.is_file():
