@@ -1,26 +1,15 @@
 """bench/classical_baseline.py: the 4 x 4 -> (R, t) frame direction, and FPFH + RANSAC + ICP on a
 synthetic cloud with a known pose (that part runs only where open3d imports: the `baseline` extra)."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
+from bench_support import load_bench
 
 from dclpose.core.rotations import axis_angle_to_matrix, geodesic_angle_deg
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def _load():
-    name = "classical_baseline"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / "classical_baseline.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module  # dataclasses resolve the module by name
-        spec.loader.exec_module(module)
-    return sys.modules[name]
+    return load_bench("classical_baseline")
 
 
 _AXIS = np.array([0.3, -0.8, 0.5])

@@ -2,29 +2,19 @@
 (``mask_i`` is the record's i-th target, whatever order the answers come in), refusals count as wrong,
 and the tables' precision / recall / ROC area are what their definitions give."""
 
-import importlib.util
 import json
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
+from bench_support import load_bench
 
 from dclpose.core.bop.scene import BopSplit
 from dclpose.core.objects import load_object_models
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def _load():
-    name = "fit_calibration"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / "fit_calibration.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
+    return load_bench("fit_calibration")
 
 
 def test_auroc_is_the_mann_whitney_probability_with_ties_halved():
