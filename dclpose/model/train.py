@@ -460,7 +460,7 @@ def main(argv: list[str] | None = None) -> None:
                 if not bars and step % (args.log_every * max(1, total_steps // (20 * args.log_every))) == 0:
                     print(  # without bars, a plain line about every 5 % of the schedule
                         f"step {step}/{total_steps}: loss {acc['loss'] / n_acc:.4f}, "
-                        f"{row['samples_per_s']} samples/s, {row['elapsed_s'] / 60:.1f} min",
+                        f"{row['samples_per_s']} samples/s, {(elapsed_before + now - t_start) / 60:.1f} min",
                         flush=True,
                     )
                 acc = {k: 0.0 for k in LOSS_KEYS}
