@@ -210,6 +210,43 @@ def test_bf16_network_returns_rotations_and_is_thread_safe():
         assert r is not None and np.array_equal(r["R"], ref["R"]) and np.array_equal(r["t_norm"], ref["t_norm"])
 
 
+@needs_openvino
+def test_overlapping_calls_take_the_shared_thread_model_with_equal_results():
+    """streams=2: a call that starts while another runs goes to the second compiled model (threads
+    shared by two streams); its answers equal the lone call's."""
+    from dclpose.core.artifacts import read_manifest
+
+    m = read_manifest(DEMO)
+    g = open_graph(m.path(m.pose_files["fp32"]), SessionConfig(2, backend="openvino", streams=2))
+    assert g.compiled_shared is not None and g.compiled_shared.get_property("NUM_STREAMS") == 2
+    feeds = _demo_inputs(1, m.n_obs, m.n_model, m.model_feature_dim, seed=2)
+    feeds = {k: feeds[k] for k in g.input_names}
+    names = ["R", "t_norm"]
+    ref = g.run(names, feeds)
+    assert g.calls_shared == 0  # alone: the model with every thread
+    results: list = [None] * 6
+    go = threading.Barrier(6, timeout=30)
+
+    def work(i):
+        go.wait()
+        for _ in range(5):
+            results[i] = g.run(names, feeds)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert g.calls_shared > 0 and g._in_flight == 0
+    for r in results:
+        assert r is not None
+        for a, b in zip(r, ref):
+            assert np.abs(a - b).max() < 1e-4
+    assert open_graph(m.path(m.pose_files["fp32"]), SessionConfig(2, backend="openvino")).compiled_shared is None
+    with pytest.raises(ValueError, match="streams"):
+        SessionConfig(streams=0)
+
+
 def test_precision_picks_the_pose_file_and_the_version(monkeypatch):
     from dclpose.core.artifacts import ArtifactError, read_manifest
     from dclpose.runtime.loading import load_network, model_version_of, pose_file_key

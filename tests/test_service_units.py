@@ -45,6 +45,23 @@ def test_batcher_groups_concurrent_targets_up_to_max_batch():
     assert all(o[0].queue_s >= 0 and o[0].inference_s >= 0 for o in out)
 
 
+def test_batcher_with_two_workers_runs_two_batches_at_once():
+    """workers=2 (POSE_INFER_STREAMS 2): a second batch starts while the first runs; every job gets
+    its own result and the batch ids stay distinct."""
+    both = threading.Barrier(2, timeout=5)  # passes only if two run_batch calls overlap
+    b = MicroBatcher(lambda xs: both.wait() is not None and [x + 1 for x in xs], max_batch=1, workers=2)
+
+    async def main():
+        return await asyncio.gather(*(b.submit([i]) for i in range(6)))
+
+    out = run(main())
+    b.stop()
+    assert [o[0].result for o in out] == [1, 2, 3, 4, 5, 6]
+    assert len({o[0].batch_id for o in out}) == 6
+    with pytest.raises(ValueError, match="workers"):
+        MicroBatcher(lambda xs: xs, workers=0)
+
+
 def test_batcher_without_delay_runs_one_at_a_time():
     sizes = []
     b = MicroBatcher(lambda xs: sizes.append(len(xs)) or xs, max_batch=1, max_delay_s=0.0)

@@ -82,6 +82,13 @@ class RuntimeSettings(BaseSettings):
     threads: int = Field(
         _D.session.threads, ge=0, description="intra-op threads of the graphs; 0 = the CPUs this process may use"
     )
+    infer_streams: int = Field(
+        _D.session.streams,
+        ge=1,
+        le=64,
+        description="pose-graph calls that may run at once (openvino: overlapping calls run side by "
+        "side on a share of the threads each, a lone call on all of them; docs/BENCHMARKS.md)",
+    )
     ort_spinning: bool = Field(
         _D.session.spinning,
         description="onnxruntime intra-op threads busy-wait between "
@@ -154,7 +161,11 @@ class RuntimeSettings(BaseSettings):
     def runtime_config(self) -> RuntimeConfig:
         return RuntimeConfig(
             session=SessionConfig(
-                self.threads, self.ort_spinning, backend=self.backend, precision=self.effective_precision
+                self.threads,
+                self.ort_spinning,
+                backend=self.backend,
+                precision=self.effective_precision,
+                streams=self.infer_streams,
             ),
             blas_threads=self.blas_threads,
             max_image_pixels=self.max_image_pixels,

@@ -107,21 +107,28 @@ def mix_bf16(model, heavy=is_heavy, region: Sequence[str] = BF16_REGION_OPS) -> 
     return len(in_bf16)
 
 
-def compile_properties(config: SessionConfig) -> dict:
-    """The CPU plugin's properties: `threads` threads in one stream, latency-first, fp32 inference
-    precision (bf16 is explicit in the graph, ``mix_bf16``), threads not pinned to cores (the
-    service's decoding and preprocessing share the same cores)."""
+def compile_properties(config: SessionConfig, streams: int = 1) -> dict:
+    """The CPU plugin's properties: `threads` threads in one stream (or shared by ``streams``
+    streams), fp32 inference precision (bf16 is explicit in the graph, ``mix_bf16``), threads not
+    pinned to cores (the service's decoding and preprocessing share the same cores)."""
+    threads = int(config.intra_op_threads)
     return {
         "INFERENCE_PRECISION_HINT": "f32",
-        "INFERENCE_NUM_THREADS": int(config.intra_op_threads),
-        "NUM_STREAMS": 1,
+        "INFERENCE_NUM_THREADS": threads,
+        "NUM_STREAMS": max(1, min(int(streams), threads)),
         "PERFORMANCE_HINT": "LATENCY",
         "ENABLE_CPU_PINNING": False,
     }
 
 
 class OvGraph:
-    """A graph compiled by OpenVINO's CPU plugin; one infer request per calling thread."""
+    """A graph compiled by OpenVINO's CPU plugin; one infer request per calling thread.
+
+    With ``config.streams`` > 1 it is compiled twice: for a lone call (all threads in one stream)
+    and for calls that overlap (``streams`` streams sharing the threads): a call that starts while
+    another is running takes the second, so under load the calls run side by side, each on fewer
+    threads (cheaper per call than splitting one small graph over every core), and a call alone
+    still gets every thread."""
 
     backend = "openvino"
 
@@ -130,6 +137,13 @@ class OvGraph:
         model = core.read_model(str(path))
         self.n_bf16_ops = mix_bf16(model) if config.precision == "bf16" else 0
         self.compiled = core.compile_model(model, "CPU", compile_properties(config))
+        self.streams = max(1, min(int(config.streams), int(config.intra_op_threads)))
+        self.compiled_shared = (
+            core.compile_model(model, "CPU", compile_properties(config, self.streams)) if self.streams > 1 else None
+        )
+        self._in_flight = 0
+        self._count_lock = threading.Lock()
+        self.calls_shared = 0  # calls that overlapped another (ran on the shared-thread model)
         self.input_names = [i.get_any_name() for i in self.compiled.inputs]
         self.output_names = [o.get_any_name() for o in self.compiled.outputs]
         dims = [i.get_partial_shape()[0] for i in self.compiled.inputs if i.get_partial_shape().rank.get_length()]
@@ -137,14 +151,25 @@ class OvGraph:
         self.static_batch = min(fixed) if fixed else None
         self._local = threading.local()
 
-    def _request(self):
-        req = getattr(self._local, "request", None)
+    def _request(self, shared: bool = False):
+        name = "shared" if shared else "request"
+        req = getattr(self._local, name, None)
         if req is None:
-            req = self._local.request = self.compiled.create_infer_request()
+            compiled = self.compiled_shared if shared and self.compiled_shared is not None else self.compiled
+            req = compiled.create_infer_request()
+            setattr(self._local, name, req)
         return req
 
     def run(self, outputs: Sequence[str], feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
-        req = self._request()
-        req.infer({k: np.ascontiguousarray(v) for k, v in feeds.items()})
-        # copies: the request's output tensors are reused by its next call
-        return [np.array(req.get_tensor(name).data, copy=True) for name in outputs]
+        with self._count_lock:
+            shared = self.compiled_shared is not None and self._in_flight > 0
+            self._in_flight += 1
+            self.calls_shared += int(shared)
+        try:
+            req = self._request(shared)
+            req.infer({k: np.ascontiguousarray(v) for k, v in feeds.items()})
+            # copies: the request's output tensors are reused by its next call
+            return [np.array(req.get_tensor(name).data, copy=True) for name in outputs]
+        finally:
+            with self._count_lock:
+                self._in_flight -= 1

@@ -87,15 +87,22 @@ class SessionConfig:
     """``threads`` intra-op threads (0 = the CPUs this process may use); ``spinning``: whether
     onnxruntime's threads busy-wait between calls (off: a lone call can be slightly slower, but the
     threads no longer take the cores that decoding and preprocessing need); ``providers`` in
-    onnxruntime's order of preference; ``backend`` and ``precision`` of the pose graph (module doc)."""
+    onnxruntime's order of preference; ``backend`` and ``precision`` of the pose graph (module doc);
+    ``streams``: pose-graph calls that may run at once (openvino: a call that starts while another
+    runs goes to a second compiled model of ``streams`` streams sharing the ``threads``, so two
+    overlapping calls run side by side on their own threads, while a lone call keeps all of them;
+    onnxruntime: calls share its one intra-op pool)."""
 
     threads: int = 0
     spinning: bool = False
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
     backend: str = "onnxruntime"
     precision: str = "fp32"
+    streams: int = 1
 
     def __post_init__(self):
+        if int(self.streams) < 1:
+            raise ValueError(f"streams must be >= 1, got {self.streams}")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend {self.backend!r} is not one of {BACKENDS}")
         if self.precision not in PRECISIONS:
@@ -124,7 +131,7 @@ class SessionConfig:
                 raise ValueError("precision 'bf16' needs the openvino backend (onnxruntime's CPU provider has no bf16)")
             if not cpu_has_native_bf16():
                 raise ValueError("precision 'bf16' needs a CPU with AMX-BF16 or AVX512-BF16; this one has neither")
-        return SessionConfig(self.threads, self.spinning, self.providers, backend, precision)
+        return SessionConfig(self.threads, self.spinning, self.providers, backend, precision, self.streams)
 
     @property
     def label(self) -> str:

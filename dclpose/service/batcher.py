@@ -79,6 +79,8 @@ class MicroBatcher:
         max_delay_s: longest wait after the first payload for the batch to fill.
         queue_limit: most payloads waiting (not counting the batch being run); None = unbounded.
         on_batch: called (batch_size, inference_s, queue_waits_s) after each batch (metrics).
+        workers: threads that run batches (more than one: batches may run at once, for a graph
+            that runs overlapping calls side by side, ``SessionConfig.streams``).
     """
 
     def __init__(
@@ -89,9 +91,10 @@ class MicroBatcher:
         queue_limit: int | None = 64,
         on_batch: Callable[[int, float, list[float]], None] | None = None,
         name: str = "pose-batcher",
+        workers: int = 1,
     ):
-        if max_batch < 1 or (queue_limit is not None and queue_limit < 1) or max_delay_s < 0:
-            raise ValueError("need max_batch >= 1, queue_limit >= 1 (or None), max_delay_s >= 0")
+        if max_batch < 1 or (queue_limit is not None and queue_limit < 1) or max_delay_s < 0 or workers < 1:
+            raise ValueError("need max_batch >= 1, queue_limit >= 1 (or None), max_delay_s >= 0, workers >= 1")
         self.run_batch, self.max_batch, self.max_delay_s = run_batch, max_batch, max_delay_s
         self.queue_limit, self.on_batch = queue_limit, on_batch
         self._pending: collections.deque[_Job] = collections.deque()
@@ -99,8 +102,12 @@ class MicroBatcher:
         self._stopping = False
         self._mean_batch_s = 0.05  # running estimate for Retry-After
         self._batches = 0
-        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
-        self._thread.start()
+        self._threads = [
+            threading.Thread(target=self._loop, name=f"{name}-{i}" if workers > 1 else name, daemon=True)
+            for i in range(workers)
+        ]
+        for t in self._threads:
+            t.start()
 
     @property
     def waiting(self) -> int:
@@ -148,7 +155,9 @@ class MicroBatcher:
             self._cond.notify_all()
         for j in left:
             _hand_back(j, None, BatcherStopped("the service is shutting down"))
-        self._thread.join(timeout_s)
+        deadline = time.perf_counter() + timeout_s
+        for t in self._threads:
+            t.join(max(0.0, deadline - time.perf_counter()))
 
     # ------------------------------------------------------------------ worker thread
     def _take_batch(self) -> list[_Job] | None:
@@ -187,10 +196,12 @@ class MicroBatcher:
             except Exception as e:  # noqa: BLE001 - handed to the requests, which log it
                 results, exc = [None] * len(batch), e
             dt = time.perf_counter() - t0
-            self._batches += 1
-            self._mean_batch_s = 0.8 * self._mean_batch_s + 0.2 * dt
+            with self._cond:  # several workers: batch ids stay distinct
+                self._batches += 1
+                batch_id = self._batches
+                self._mean_batch_s = 0.8 * self._mean_batch_s + 0.2 * dt
             for job, res, wait in zip(batch, results, waits):
-                value = None if exc else Outcome(res, wait, dt, len(batch), self._batches)
+                value = None if exc else Outcome(res, wait, dt, len(batch), batch_id)
                 _hand_back(job, value, exc)
             if self.on_batch is not None:
                 try:

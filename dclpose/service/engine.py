@@ -116,6 +116,7 @@ class Engine:
             config.max_queue_delay_ms / 1e3,
             None,
             on_batch=self._observe_batch,
+            workers=config.session.streams,
         )
         if onboarding is not None:
             onboarding.on_entry = self.runtime.prepare_entry  # onboarded objects get their ICP model at once
