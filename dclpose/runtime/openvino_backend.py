@@ -161,15 +161,20 @@ class OvGraph:
         return req
 
     def run(self, outputs: Sequence[str], feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        if self.compiled_shared is None:  # one stream (the default): no counting on the hot path
+            return self._infer(self._request(), outputs, feeds)
         with self._count_lock:
-            shared = self.compiled_shared is not None and self._in_flight > 0
+            shared = self._in_flight > 0
             self._in_flight += 1
             self.calls_shared += int(shared)
         try:
-            req = self._request(shared)
-            req.infer({k: np.ascontiguousarray(v) for k, v in feeds.items()})
-            # copies: the request's output tensors are reused by its next call
-            return [np.array(req.get_tensor(name).data, copy=True) for name in outputs]
+            return self._infer(self._request(shared), outputs, feeds)
         finally:
             with self._count_lock:
                 self._in_flight -= 1
+
+    @staticmethod
+    def _infer(req, outputs: Sequence[str], feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        req.infer({k: np.ascontiguousarray(v) for k, v in feeds.items()})
+        # copies: the request's output tensors are reused by its next call
+        return [np.array(req.get_tensor(name).data, copy=True) for name in outputs]
