@@ -69,6 +69,11 @@ def write_meshes(n: int, held_out, dest: Path, seed: int = 0) -> list[int]:
     return ids
 
 
+def _pct(v: float | None) -> str:
+    """One decimal, or '-' for a split without such targets."""
+    return "-" if v is None else f"{v:.1f}"
+
+
 def onboarded_eval(ckpt: Path, eval_data: Path, out: Path, threads: int) -> dict:
     """Exports ``ckpt`` with eval_data's models (features only: never trained on) and scores it."""
     from dclpose.export.pipeline import export_artifacts
@@ -91,7 +96,7 @@ def onboarded_eval(ckpt: Path, eval_data: Path, out: Path, threads: int) -> dict
             "demo_mean": float(np.mean(demo)) if demo else None,
         }
         print(
-            f"{split}: unseen {res[split]['unseen_mean']:.1f} %, demo {res[split]['demo_mean']:.1f} % "
+            f"{split}: unseen {_pct(res[split]['unseen_mean'])} %, demo {_pct(res[split]['demo_mean'])} % "
             f"({time.perf_counter() - t:.0f} s)",
             flush=True,
         )
@@ -109,8 +114,8 @@ def table(dirs: list[Path]) -> str:
         per = ", ".join(f"{v:.0f}" if v is not None else "-" for v in e["test"]["unseen_per_object"].values())
         lines.append(
             f"| {r['objects']} | {r.get('steps') or '-'} | {r.get('train_min') or '-'} | "
-            + " | ".join(f"{e[s]['unseen_mean']:.1f}" for s in TEST_SPLITS)
-            + f" | {per} | {e['test']['demo_mean']:.1f} |"
+            + " | ".join(_pct(e[s]["unseen_mean"]) for s in TEST_SPLITS)
+            + f" | {per} | {_pct(e['test']['demo_mean'])} |"
         )
     return "\n".join(lines)
 
