@@ -13,6 +13,7 @@ dataset's held-out test splits, network + ICP as served. ``--objects 0`` scores 
 Usage:
     python bench/many_objects.py --objects 96 --steps 1500 --out runs/many96 --eval-data runs/own4b/data
     python bench/many_objects.py --table runs/many0 runs/many96     # the curve so far
+    python bench/many_objects.py --write-held-out /work/own4        # the four-object run's meshes
 
 Every stage resumes (the pipeline's state.json; each evaluated split is kept). Each run writes
 ``result.json``; ``--table`` prints them side by side.
@@ -43,6 +44,29 @@ def random_urdfs_dir() -> Path:
     return Path(pybullet_data.getDataPath()) / "random_urdfs"
 
 
+def write_mesh(i: int, dest: Path) -> Path:
+    """random_urdfs mesh ``i`` scaled by its URDF's scale to millimetres, as a uniform-grey OBJ in ``dest``."""
+    root = random_urdfs_dir()
+    dest.mkdir(parents=True, exist_ok=True)
+    out = dest / f"urdf{i:03d}.obj"
+    if out.is_file():
+        return out
+    urdf = (root / f"{i:03d}" / f"{i:03d}.urdf").read_text()
+    m = re.search(r'scale="([\d.eE+-]+) ([\d.eE+-]+) ([\d.eE+-]+)"', urdf)
+    scale = np.array([float(x) for x in m.groups()]) if m else np.ones(3)
+    lines = []
+    for line in (root / f"{i:03d}" / f"{i:03d}.obj").read_text().splitlines():
+        if line.startswith("v "):
+            v = np.array([float(x) for x in line.split()[1:4]]) * scale * 1000.0  # m -> mm
+            lines.append(f"v {v[0]:.4f} {v[1]:.4f} {v[2]:.4f}")
+        elif line.startswith(("f ", "o ", "g ")):
+            lines.append(line)
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(out)
+    return out
+
+
 def write_meshes(n: int, held_out, dest: Path, seed: int = 0) -> list[int]:
     """Writes N random_urdfs meshes (ids drawn without the held-out ones) as mm OBJ; returns the ids."""
     root = random_urdfs_dir()
@@ -50,22 +74,7 @@ def write_meshes(n: int, held_out, dest: Path, seed: int = 0) -> list[int]:
     ids = sorted(np.random.default_rng(seed).choice(pool, size=n, replace=False).tolist()) if n else []
     dest.mkdir(parents=True, exist_ok=True)
     for i in ids:
-        out = dest / f"urdf{i:03d}.obj"
-        if out.is_file():
-            continue
-        urdf = (root / f"{i:03d}" / f"{i:03d}.urdf").read_text()
-        m = re.search(r'scale="([\d.eE+-]+) ([\d.eE+-]+) ([\d.eE+-]+)"', urdf)
-        scale = np.array([float(x) for x in m.groups()]) if m else np.ones(3)
-        lines = []
-        for line in (root / f"{i:03d}" / f"{i:03d}.obj").read_text().splitlines():
-            if line.startswith("v "):
-                v = np.array([float(x) for x in line.split()[1:4]]) * scale * 1000.0  # m -> mm
-                lines.append(f"v {v[0]:.4f} {v[1]:.4f} {v[2]:.4f}")
-            elif line.startswith(("f ", "o ", "g ")):
-                lines.append(line)
-        tmp = out.with_suffix(".tmp")
-        tmp.write_text("\n".join(lines) + "\n")
-        tmp.replace(out)
+        write_mesh(i, dest)
     return ids
 
 
@@ -133,7 +142,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path)
     ap.add_argument("--table", type=Path, nargs="+", help="print the curve of these run folders and stop")
+    ap.add_argument(
+        "--write-held-out", type=Path, metavar="DIR", help="write the --held-out meshes (mm OBJ) into DIR and stop"
+    )
     args = ap.parse_args(argv)
+    if args.write_held_out:
+        for i in args.held_out:
+            print(write_mesh(i, args.write_held_out))
+        return 0
     if args.table:
         print(table(args.table))
         return 0
