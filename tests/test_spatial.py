@@ -184,3 +184,35 @@ def test_the_gemm_nearest_distances_equal_the_exact_ones_far_from_the_origin():
     assert np.all(nearest_distances_gemm(p[:20], p) == 0.0)  # a point of the cloud: exactly 0
     with pytest.raises(ValueError, match="empty"):
         nearest_distances_gemm(q, np.zeros((0, 3)))
+
+
+def test_fraction_within_decides_every_point_as_the_exact_distances_do():
+    from dclpose.core.spatial import fraction_within
+
+    rng = np.random.default_rng(12)
+    for offset in (0.0, 0.6, 1e3):
+        p = rng.normal(size=(512, 3)) * 0.04 + offset
+        q = rng.normal(size=(400, 3)) * 0.05 + offset
+        for r in (0.001, 0.004, 0.02):
+            exact = float(np.mean(nearest_distances(q, p) <= r))
+            assert fraction_within(q, p, r) == exact
+    # points at the radius to within float64 rounding: float32 cannot tell them apart, float64 can
+    p = rng.normal(size=(300, 3)) * 0.04 + 0.5
+    d = rng.normal(size=(200, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r = 0.003
+    q = p[:200] + d * (r * (1.0 + rng.choice([-1e-9, 1e-9], size=200)))[:, None]
+    exact = float(np.mean(nearest_distances(q, p) <= r))
+    assert 0.0 < exact < 1.0
+    assert fraction_within(q, p, r) == exact
+
+
+def test_fraction_within_handles_empty_and_non_finite_queries():
+    from dclpose.core.spatial import fraction_within
+
+    p = np.array([[0.0, 0, 0], [1, 0, 0]])
+    assert fraction_within(np.zeros((0, 3)), p, 0.1) == 0.0
+    q = np.array([[0.0, 0, 0.05], [np.nan, 0, 0], [np.inf, 0, 0], [1e30, 0, 0]])
+    assert fraction_within(q, p, 0.1) == 0.25  # only the first is within; NaN is never within
+    with pytest.raises(ValueError, match="empty"):
+        fraction_within(q, np.zeros((0, 3)), 0.1)

@@ -17,7 +17,7 @@ from dclpose.core.bop.models import MM_PER_M
 from dclpose.core.icp import IcpResult, refine_pose
 from dclpose.core.preprocess import ObservedCloud, PreprocessError, denormalise_translation, preprocess_crop
 from dclpose.core.rotations import matrix_to_quat_wxyz
-from dclpose.core.spatial import nearest_distances_gemm
+from dclpose.core.spatial import fraction_within
 from dclpose.runtime.catalog import CatalogEntry
 from dclpose.runtime.config import ICP_MODES, IcpConfig, WarningLimits  # noqa: F401 (ICP_MODES re-exported)
 from dclpose.runtime.errors import PoseError, from_preprocess
@@ -178,7 +178,7 @@ def fit_score(
     posed = np.asarray(model_points_m, np.float64) @ R.T + t_m  # (N_Y, 3) camera frame
     obs = np.asarray(points_cam_m, np.float64)
     with np.errstate(over="ignore", invalid="ignore"):  # absurd (finite) inputs: no fit, not a warning
-        return float(np.mean(nearest_distances_gemm(obs, posed) <= threshold_m))
+        return fraction_within(obs, posed, threshold_m)
 
 
 def _icp_block(reason: str | None = None, res=None, source: str | None = None) -> dict:
