@@ -25,7 +25,13 @@ def check_K(K: np.ndarray) -> np.ndarray:
         raise ValueError("K has NaN or infinite entries")
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise ValueError(f"K focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
-    if K[1, 0] != 0 or K[0, 1] != 0 or not np.allclose(K[2], (0.0, 0.0, 1.0)):
+    # the last row as np.allclose(K[2], (0, 0, 1)) decides it (rtol 1e-5, atol 1e-8), without its cost
+    last = K[2].tolist()
+    if (
+        K[1, 0] != 0
+        or K[0, 1] != 0
+        or not (abs(last[0]) <= 1e-8 and abs(last[1]) <= 1e-8 and abs(last[2] - 1.0) <= 1e-8 + 1e-5)
+    ):
         raise ValueError(f"K must be [[fx,0,cx],[0,fy,cy],[0,0,1]], got {K.tolist()}")
     return K
 

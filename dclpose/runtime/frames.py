@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import functools
 import io
 import json
 import re
@@ -286,9 +287,29 @@ def float_depth_problem(depth: np.ndarray) -> str | None:
     return f"depth has {n_neg} negative values" if n_neg else None
 
 
+#: bytes a .npy header parse can read: magic + version + length field (<= 12) + max_header_size (4096)
+_NPY_HEADER_READ = 12 + 4096
+
+
 def _npy_header(data: bytes, field: str) -> tuple[tuple[int, ...], np.dtype, int]:
-    """Returns (shape, dtype, data offset) of .npy bytes from the header alone."""
-    f = io.BytesIO(data)
+    """Returns (shape, dtype, data offset) of .npy bytes from the header alone (parsed once per
+    distinct header: a request's checks and its decode ask several times, and numpy parses the
+    header's Python literal with ``ast``)."""
+    try:
+        return _npy_header_cached(bytes(data[:_NPY_HEADER_READ]))
+    except _NpyHeaderError as e:
+        raise PoseError(e.code, f"{field}: {e}", field) from None
+
+
+class _NpyHeaderError(ValueError):
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+
+
+@functools.lru_cache(maxsize=64)
+def _npy_header_cached(head: bytes) -> tuple[tuple[int, ...], np.dtype, int]:
+    f = io.BytesIO(head)
     try:
         version = npy_format.read_magic(f)
         if version == (1, 0):
@@ -298,12 +319,10 @@ def _npy_header(data: bytes, field: str) -> tuple[tuple[int, ...], np.dtype, int
         else:
             raise ValueError(f"unsupported .npy version {version}")
     except (ValueError, OSError, EOFError, SyntaxError, TypeError) as e:
-        raise PoseError("corrupt_image", f"{field}: corrupt .npy header ({e})", field) from None
+        raise _NpyHeaderError("corrupt_image", f"corrupt .npy header ({e})") from None
     if dtype.hasobject:
-        raise PoseError(
-            "bad_depth_dtype",
-            f"{field}: the .npy must hold uint16 depth units ('scaled') or float32 metres ('m'), got {dtype}",
-            field,
+        raise _NpyHeaderError(
+            "bad_depth_dtype", f"the .npy must hold uint16 depth units ('scaled') or float32 metres ('m'), got {dtype}"
         )
     return tuple(int(n) for n in shape), dtype, f.tell()
 
