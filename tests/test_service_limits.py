@@ -248,6 +248,53 @@ def test_a_pose_request_holds_its_memory_while_it_runs(tmp_path):
     engine.close()
 
 
+def test_a_pose_request_is_decoded_estimated_and_finished_in_one_pool_thread(tmp_path, monkeypatch):
+    """The pose path crosses from the event loop into the thread pool once: decode, preprocessing
+    and the ICP / fit score run in the same thread, and the graph in the batcher's."""
+    import threading
+
+    import anyio.to_thread
+
+    calls = []
+    real_run_sync = anyio.to_thread.run_sync
+
+    async def counting_run_sync(fn, *a, **k):
+        calls.append(getattr(fn, "__name__", repr(fn)))
+        return await real_run_sync(fn, *a, **k)
+
+    monkeypatch.setattr(anyio.to_thread, "run_sync", counting_run_sync)
+    app, engine = make_client(tmp_path)
+
+    async def the_engine():  # the service's get_engine is async too: a sync override is a thread hop
+        return engine
+
+    app.dependency_overrides[get_engine] = the_engine
+    rt, seen = engine.runtime, {}
+
+    def spy(name, fn):
+        def wrapped(*a, **k):
+            seen[name] = threading.get_ident()
+            return fn(*a, **k)
+
+        return wrapped
+
+    rt.decode = spy("decode", rt.decode)
+    rt.prepare_all = spy("prepare", rt.prepare_all)
+    rt.finish_all = spy("finish", rt.finish_all)
+    engine.batcher.run_batch = spy("graph", engine.batcher.run_batch)
+    with TestClient(app) as c:
+        calls.clear()
+        r = c.post("/v1/pose", files=multipart())
+        assert r.status_code == 200, r.text
+        assert len(calls) == 1, calls  # one thread-pool call for the whole request
+        loop_thread = c.portal.call(threading.get_ident)
+    assert set(seen) == {"decode", "prepare", "finish", "graph"}
+    assert seen["decode"] == seen["prepare"] == seen["finish"] != loop_thread
+    assert seen["graph"] not in (seen["decode"], loop_thread)
+    assert set(r.json()["timing_ms"]) == {"decode", "preprocess", "queue", "inference", "postprocess", "total"}
+    engine.close()
+
+
 def test_a_full_memory_pool_answers_503_memory_busy(tmp_path):
     app, engine = make_client(tmp_path, memory_pool_bytes=10**6, memory_wait_s=0.0)
     engine.memory_in_use = 10**6  # held by requests in progress

@@ -125,6 +125,51 @@ def test_a_stopped_batcher_refuses_work():
         run(b.submit([1]))
 
 
+def test_blocking_submissions_from_threads_share_batches_and_get_their_own_results():
+    """submit_blocking (the service's pose path waits there from a pool thread): results in order,
+    batches shared between threads like submit's, errors handed to the waiting thread."""
+    sizes = []
+
+    def run_batch(xs):
+        if "boom" in xs:
+            raise ValueError("bad batch")
+        sizes.append(len(xs))
+        return [x * 2 for x in xs]
+
+    b = MicroBatcher(run_batch, max_batch=4, max_delay_s=0.2)
+    out: dict[int, list] = {}
+    threads = [
+        threading.Thread(target=lambda i=i: out.__setitem__(i, b.submit_blocking([i, i + 10]))) for i in range(2)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(5)
+    assert [o.result for o in out[0]] == [0, 20] and [o.result for o in out[1]] == [2, 22]
+    assert sizes == [4]  # both threads' targets ran as one batch
+    with pytest.raises(ValueError, match="bad batch"):
+        b.submit_blocking(["boom"])
+    assert b.submit_blocking([]) == []
+    b.stop()
+    with pytest.raises(BatcherStopped):
+        b.submit_blocking([1])
+
+
+def test_a_blocking_submission_that_times_out_is_not_run():
+    gate, ran = threading.Event(), []
+    b = MicroBatcher(lambda xs: ran.extend(xs) or gate.wait(5) and xs, max_batch=1)
+    holder = threading.Thread(target=b.submit_blocking, args=(["running"],))
+    holder.start()
+    time.sleep(0.05)  # the worker holds it
+    with pytest.raises(TimeoutError):
+        b.submit_blocking(["late"], timeout_s=0.05)
+    gate.set()
+    holder.join(5)
+    time.sleep(0.05)
+    b.stop()
+    assert ran == ["running"]  # the cancelled one was dropped, never run
+
+
 # ----------------------------------------------------------------------------- metrics
 def test_counter_and_histogram_render_the_text_format():
     c = Counter("x_total", "things", ("kind",))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import concurrent.futures
 import logging
 import math
 import threading
@@ -49,8 +50,8 @@ class Outcome:
 @dataclass
 class _Job:
     payload: Any
-    future: asyncio.Future
-    loop: asyncio.AbstractEventLoop
+    future: asyncio.Future | concurrent.futures.Future
+    loop: asyncio.AbstractEventLoop | None  # None: a thread waits on a concurrent Future (submit_blocking)
     enqueued: float
 
 
@@ -64,6 +65,14 @@ def _resolve(fut: asyncio.Future, value=None, exc: BaseException | None = None) 
 
 
 def _hand_back(job: _Job, value, exc) -> None:
+    if job.loop is None:  # a waiting thread: wake it directly, no event loop in between
+        fut = job.future
+        if fut.set_running_or_notify_cancel():
+            if exc is not None:
+                fut.set_exception(exc)
+            else:
+                fut.set_result(value)
+        return
     try:
         job.loop.call_soon_threadsafe(_resolve, job.future, value, exc)
     except RuntimeError:  # the request's event loop is closed: nobody is waiting
@@ -125,13 +134,7 @@ class MicroBatcher:
         batches = math.ceil((n + 1) / self.max_batch)
         return max(1, math.ceil(batches * self._mean_batch_s))
 
-    async def submit(self, payloads: Sequence) -> list[Outcome]:
-        """Returns one Outcome per payload (in order); raises QueueFull or the batch's error."""
-        if not payloads:
-            return []
-        loop = asyncio.get_running_loop()
-        now = time.perf_counter()
-        jobs = [_Job(p, loop.create_future(), loop, now) for p in payloads]
+    def _enqueue(self, jobs: list[_Job]) -> None:
         with self._cond:
             if self._stopping:
                 raise BatcherStopped("the service is shutting down")
@@ -139,6 +142,39 @@ class MicroBatcher:
                 raise QueueFull(len(self._pending), self.retry_after_s())
             self._pending.extend(jobs)
             self._cond.notify()
+
+    def submit_blocking(self, payloads: Sequence, timeout_s: float | None = None) -> list[Outcome]:
+        """``submit`` for a worker thread (never the event loop): blocks until every payload is run.
+
+        The service's pose path runs decode, preprocessing and the ICP in one thread-pool call and
+        waits here for the graph, so a request crosses between the event loop and the threads once
+        each way instead of four times. ``timeout_s``: TimeoutError when a result takes longer
+        (jobs not yet taken are dropped)."""
+        if not payloads:
+            return []
+        now = time.perf_counter()
+        jobs = [_Job(p, concurrent.futures.Future(), None, now) for p in payloads]
+        self._enqueue(jobs)
+        deadline = None if timeout_s is None else now + timeout_s
+        try:
+            out = []
+            for j in jobs:
+                left = None if deadline is None else max(0.0, deadline - time.perf_counter())
+                out.append(j.future.result(left))
+            return out
+        except BaseException:
+            for j in jobs:  # jobs not yet taken by the worker need not run
+                j.future.cancel()
+            raise
+
+    async def submit(self, payloads: Sequence) -> list[Outcome]:
+        """Returns one Outcome per payload (in order); raises QueueFull or the batch's error."""
+        if not payloads:
+            return []
+        loop = asyncio.get_running_loop()
+        now = time.perf_counter()
+        jobs = [_Job(p, loop.create_future(), loop, now) for p in payloads]
+        self._enqueue(jobs)
         try:
             return list(await asyncio.gather(*(j.future for j in jobs)))
         except BaseException:

@@ -23,16 +23,19 @@ from dclpose.service.metrics import Metrics
 from dclpose.service.problems import ProblemError
 from dclpose.service.settings import Settings
 
+# Every dependency is ``async def``: FastAPI runs a plain ``def`` dependency in the thread pool, a
+# round trip through a worker thread for what is an attribute lookup (three per pose request).
 
-def get_app_settings(request: Request) -> Settings:
+
+async def get_app_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_metrics(request: Request) -> Metrics:
+async def get_metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 
-def get_engine(request: Request) -> Engine:
+async def get_engine(request: Request) -> Engine:
     """Returns the loaded engine; ProblemError not_ready (503 + Retry-After) while loading."""
     engine = getattr(request.app.state, "engine", None)
     if engine is None:
@@ -71,7 +74,7 @@ def _presented_key(request: Request) -> str | None:
     return request.headers.get("x-api-key")
 
 
-def require_api_key(request: Request, settings: SettingsDep) -> None:
+async def require_api_key(request: Request, settings: SettingsDep) -> None:
     """Refuses requests without a configured key (401); open when no keys are configured."""
     if not settings.api_keys:
         return

@@ -263,48 +263,69 @@ class Engine:
     def decode(self, spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes]) -> Frame:
         return self.runtime.decode(spec, rgb, depth, masks)
 
-    async def estimate(self, frame: Frame, request_id: str, instance: str, timing: dict) -> dict:
-        """Returns the PoseResponse body for a decoded frame; fills timing (ms) as it goes."""
-        spec = frame.spec
-        t0 = time.perf_counter()
-        prepared = await run_in_threadpool(self.runtime.prepare_all, frame)
+    async def estimate(
+        self,
+        spec: FrameSpec,
+        parts: tuple[bytes, bytes, dict[str, bytes]],
+        request_id: str,
+        instance: str,
+        timing: dict,
+        t0: float,
+    ) -> dict:
+        """Returns the PoseResponse body of one request's encoded parts (rgb, depth, masks); fills
+        timing (ms since ``t0``, the request's start, for the decode; each step's own time after it).
+
+        The whole request runs in ONE thread-pool call (decode, preprocessing, the graph through
+        the micro-batcher, ICP and fit score): a request crosses between the event loop and the
+        threads once each way, where a call per step crossed four times (each crossing wakes the
+        event loop; at one client that was a measurable part of the latency)."""
+        return await run_in_threadpool(self._estimate_in_thread, spec, parts, request_id, instance, timing, t0)
+
+    def _estimate_in_thread(
+        self,
+        spec: FrameSpec,
+        parts: tuple[bytes, bytes, dict[str, bytes]],
+        request_id: str,
+        instance: str,
+        timing: dict,
+        t0: float,
+    ) -> dict:
+        frame = self.runtime.decode(spec, *parts)
         t1 = time.perf_counter()
+        prepared = self.runtime.prepare_all(frame)
+        t2 = time.perf_counter()
         jobs = [p for p in prepared if isinstance(p, Prepared)]
         try:  # admitted before its body was read (pose_slot): the queue takes every target
-            outcomes = await self.batcher.submit(jobs)
+            outcomes = self.batcher.submit_blocking(jobs)
         except BatcherStopped as err:
             raise ProblemError("not_ready", str(err), headers={"Retry-After": "5"}) from None
         finally:
             self.metrics.queue_depth.set(self.batcher.waiting)
-        t2 = time.perf_counter()
-        by_index = {p.index: o.result for p, o in zip(jobs, outcomes)}
-
-        def finish() -> list[dict]:
-            results = []
-            for i, r in enumerate(self.runtime.finish_all(frame, prepared, by_index)):
-                if isinstance(r, TargetFailure):
-                    t, e = spec.targets[i], r.error
-                    self.metrics.targets.inc(outcome=e.kind)
-                    results.append(
-                        {
-                            "object_id": t.object_id,
-                            "mask": t.mask,
-                            "t_unit": spec.options.t_unit,
-                            "error": problem_body(e.kind, e.detail, instance, request_id, e.field),
-                        }
-                    )
-                else:
-                    self.metrics.targets.inc(outcome="ok")
-                    results.append(r)
-            return results
-
-        results = await run_in_threadpool(finish)
         t3 = time.perf_counter()
+        by_index = {p.index: o.result for p, o in zip(jobs, outcomes)}
+        results = []
+        for i, r in enumerate(self.runtime.finish_all(frame, prepared, by_index)):
+            if isinstance(r, TargetFailure):
+                t, e = spec.targets[i], r.error
+                self.metrics.targets.inc(outcome=e.kind)
+                results.append(
+                    {
+                        "object_id": t.object_id,
+                        "mask": t.mask,
+                        "t_unit": spec.options.t_unit,
+                        "error": problem_body(e.kind, e.detail, instance, request_id, e.field),
+                    }
+                )
+            else:
+                self.metrics.targets.inc(outcome="ok")
+                results.append(r)
+        t4 = time.perf_counter()
         timing.update(
-            preprocess=(t1 - t0) * 1e3,
+            decode=(t1 - t0) * 1e3,
+            preprocess=(t2 - t1) * 1e3,
             queue=max((o.queue_s for o in outcomes), default=0.0) * 1e3,
             inference=_distinct_batch_time(outcomes) * 1e3,
-            postprocess=(t3 - t2) * 1e3,
+            postprocess=(t4 - t3) * 1e3,
         )
         return {"request_id": request_id, "model_version": self.model_version, "results": results}
 

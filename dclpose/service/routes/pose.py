@@ -120,11 +120,9 @@ async def estimate_pose(request: Request, engine: EngineDep, slot: PoseSlotDep) 
     need = engine.frame_memory(spec, rgb, depth, masks)  # image headers only: refuses before decoding
     # the encoded parts stay held while the frame is decoded and estimated: they count against the pool too
     need += len(rgb) + len(depth) + sum(len(m) for m in masks.values())
-    async with engine.reserve_memory(need):
-        frame = await run_in_threadpool(engine.decode, spec, rgb, depth, masks)
-        timing = {"decode": (time.perf_counter() - t0) * 1e3}
-        body = await engine.estimate(frame, request.state.request_id, request.url.path, timing)
-        del frame
+    timing: dict[str, float] = {}
+    async with engine.reserve_memory(need):  # decoded, estimated and answered in one thread-pool call
+        body = await engine.estimate(spec, (rgb, depth, masks), request.state.request_id, request.url.path, timing, t0)
     timing["total"] = (time.perf_counter() - t0) * 1e3
     body["timing_ms"] = {k: round(v, 3) for k, v in timing.items()}
     return body
