@@ -49,10 +49,19 @@ class Outcome:
 
 @dataclass
 class _Job:
+    """One payload and who waits for it: a request's event loop (``future`` + ``loop``, submit) or a
+    thread (``waiter``, submit_blocking)."""
+
     payload: Any
-    future: asyncio.Future | concurrent.futures.Future
-    loop: asyncio.AbstractEventLoop | None  # None: a thread waits on a concurrent Future (submit_blocking)
     enqueued: float
+    future: asyncio.Future | None = None
+    loop: asyncio.AbstractEventLoop | None = None
+    waiter: concurrent.futures.Future | None = None
+
+    def cancelled(self) -> bool:
+        if self.future is not None:
+            return self.future.cancelled()
+        return self.waiter is not None and self.waiter.cancelled()
 
 
 def _resolve(fut: asyncio.Future, value=None, exc: BaseException | None = None) -> None:
@@ -65,14 +74,14 @@ def _resolve(fut: asyncio.Future, value=None, exc: BaseException | None = None) 
 
 
 def _hand_back(job: _Job, value, exc) -> None:
-    if job.loop is None:  # a waiting thread: wake it directly, no event loop in between
-        fut = job.future
-        if fut.set_running_or_notify_cancel():
+    if job.waiter is not None:  # a waiting thread: wake it directly, no event loop in between
+        if job.waiter.set_running_or_notify_cancel():  # False: it gave up (timeout) and cancelled
             if exc is not None:
-                fut.set_exception(exc)
+                job.waiter.set_exception(exc)
             else:
-                fut.set_result(value)
+                job.waiter.set_result(value)
         return
+    assert job.loop is not None and job.future is not None
     try:
         job.loop.call_soon_threadsafe(_resolve, job.future, value, exc)
     except RuntimeError:  # the request's event loop is closed: nobody is waiting
@@ -153,18 +162,18 @@ class MicroBatcher:
         if not payloads:
             return []
         now = time.perf_counter()
-        jobs = [_Job(p, concurrent.futures.Future(), None, now) for p in payloads]
-        self._enqueue(jobs)
+        waiters: list[concurrent.futures.Future] = [concurrent.futures.Future() for _ in payloads]
+        self._enqueue([_Job(p, now, waiter=w) for p, w in zip(payloads, waiters)])
         deadline = None if timeout_s is None else now + timeout_s
         try:
             out = []
-            for j in jobs:
+            for w in waiters:
                 left = None if deadline is None else max(0.0, deadline - time.perf_counter())
-                out.append(j.future.result(left))
+                out.append(w.result(left))
             return out
         except BaseException:
-            for j in jobs:  # jobs not yet taken by the worker need not run
-                j.future.cancel()
+            for w in waiters:  # jobs not yet taken by the worker need not run
+                w.cancel()
             raise
 
     async def submit(self, payloads: Sequence) -> list[Outcome]:
@@ -173,13 +182,13 @@ class MicroBatcher:
             return []
         loop = asyncio.get_running_loop()
         now = time.perf_counter()
-        jobs = [_Job(p, loop.create_future(), loop, now) for p in payloads]
-        self._enqueue(jobs)
+        futures = [loop.create_future() for _ in payloads]
+        self._enqueue([_Job(p, now, future=f, loop=loop) for p, f in zip(payloads, futures)])
         try:
-            return list(await asyncio.gather(*(j.future for j in jobs)))
+            return list(await asyncio.gather(*futures))
         except BaseException:
-            for j in jobs:  # jobs not yet taken by the worker need not run
-                j.future.cancel()
+            for f in futures:  # jobs not yet taken by the worker need not run
+                f.cancel()
             raise
 
     def stop(self, timeout_s: float = 5.0) -> None:
@@ -212,7 +221,7 @@ class MicroBatcher:
                 batch: list[_Job] = []
                 while self._pending and len(batch) < self.max_batch:
                     job = self._pending.popleft()
-                    if not job.future.cancelled():
+                    if not job.cancelled():
                         batch.append(job)
                 if batch:
                     return batch

@@ -1,10 +1,10 @@
 """The loaded service: the runtime (``dclpose.runtime.PoseRuntime``) with the service's micro-batcher,
 memory pool and onboarding slots around it.
 
-All inference logic is the runtime's; the Engine only schedules it: ``prepare_all`` off the event
-loop, the batched ``run`` in the batcher's thread, ``finish_all`` off the event loop. Routes hold no
-logic beyond parsing. Route tests build an Engine around a fake ``PoseNetwork`` and hand it over
-``dependency_overrides``.
+All inference logic is the runtime's; the Engine only schedules it: one thread-pool call per
+request runs ``decode``, ``prepare_all``, waits for the batched ``run`` in the batcher's thread
+(``MicroBatcher.submit_blocking``) and runs ``finish_all``. Routes hold no logic beyond parsing.
+Route tests build an Engine around a fake ``PoseNetwork`` and hand it over ``dependency_overrides``.
 
 Admission happens before a request's body is read (``pose_slot``, ``onboarding_slot``, taken by
 the routes' dependencies in ``dclpose.service.deps``): under overload a refused request costs its
@@ -27,7 +27,6 @@ from dclpose.api.models import FrameSpec
 from dclpose.runtime.catalog import ObjectCatalog
 from dclpose.runtime.config import IcpConfig, RuntimeConfig, WarningLimits
 from dclpose.runtime.estimator import PoseRuntime, TargetFailure
-from dclpose.runtime.frames import Frame
 from dclpose.runtime.network import PoseNetwork
 from dclpose.runtime.pipeline import Prepared
 from dclpose.runtime.sessions import SessionConfig
@@ -259,9 +258,6 @@ class Engine:
             yield
         finally:
             self.onboarding_in_progress -= 1
-
-    def decode(self, spec: FrameSpec, rgb: bytes, depth: bytes, masks: dict[str, bytes]) -> Frame:
-        return self.runtime.decode(spec, rgb, depth, masks)
 
     async def estimate(
         self,
