@@ -43,9 +43,6 @@ RUN set -eu; \
     /opt/venv/bin/python -m pip uninstall --yes pip setuptools wheel >/dev/null 2>&1 || true; \
     site=$(/opt/venv/bin/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])"); \
     find "$site/numpy" -depth -type d -name tests -exec rm -rf {} +; \
-    # uvloop's wheel ships its extension with debug info (13.6 of its 14 MB); where the base image
-    # has binutils' strip, drop it (the code is unchanged)
-    if command -v strip >/dev/null 2>&1; then strip --strip-debug "$site"/uvloop/*.so; fi; \
     ov="$site/openvino"; \
     rm -f "$ov"/libs/libopenvino_intel_gpu_plugin.so "$ov"/libs/libopenvino_intel_npu_plugin.so "$ov"/libs/cache.json; \
     for f in gguf jax paddle pytorch tensorflow tensorflow_lite; do \

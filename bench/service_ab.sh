@@ -7,7 +7,8 @@
 #   bash bench/service_ab.sh /tmp/base runs/ab [ROUNDS]
 #
 # Per round, for "base" (the other checkout, with uvloop hidden when it predates the uvloop
-# dependency: BASE_HIDE_UVLOOP=1), then "head" (this checkout) and "head, POSE_THREADS=1": the demo
+# dependency: BASE_HIDE_UVLOOP=1), "head" (this checkout), "head_asyncio" (this checkout with uvloop
+# hidden: asyncio's loop) and "head_t1" (this checkout, POSE_THREADS=1): the demo
 # test frame's objects one per request, cropped by the Python client (bench/load_test.py
 # --per-target), 1 client then 16 clients, 15 s each, the server started by load_test on 127.0.0.1.
 # Writes one JSON per run into OUT and prints load_test's table rows. Then the pose graph alone
@@ -30,7 +31,7 @@ run() {  # name checkout clients [env...]
     local name=$1 dir=$2 clients=$3
     shift 3
     local pp=""
-    if [ "$name" = base ] && [ "${BASE_HIDE_UVLOOP:-1}" = 1 ]; then pp=$HIDE; fi
+    if { [ "$name" = base ] && [ "${BASE_HIDE_UVLOOP:-1}" = 1 ]; } || [ "$name" = head_asyncio ]; then pp=$HIDE; fi
     (cd "$dir" && env PYTHONPATH="$pp" "$@" "$PY" bench/load_test.py --serve artifacts/demo --bop "$DATA" \
         --per-target --clients "$clients" --duration "$DURATION" --max-requests 5000 \
         --out "$OUT/${name}_c${clients}_r${ROUND}.json" | tail -1 | sed "s/^/$name c=$clients r$ROUND: /")
@@ -38,12 +39,12 @@ run() {  # name checkout clients [env...]
 
 echo "start $(date -u +%FT%TZ), load average $(cut -d' ' -f1-3 /proc/loadavg)"
 for ROUND in $(seq 1 "$ROUNDS"); do
-    run base "$BASE" 1
-    run head "$HEAD" 1
-    run head_t1 "$HEAD" 1 POSE_THREADS=1
-    run base "$BASE" 16
-    run head "$HEAD" 16
-    run head_t1 "$HEAD" 16 POSE_THREADS=1
+    for clients in 1 16; do
+        run base "$BASE" "$clients"
+        run head "$HEAD" "$clients"
+        run head_asyncio "$HEAD" "$clients"
+        run head_t1 "$HEAD" "$clients" POSE_THREADS=1
+    done
 done
 (cd "$HEAD" && "$PY" bench/infer_streams.py --artifacts artifacts/demo --seconds 4 --reps 60 | tail -6)
 echo "end $(date -u +%FT%TZ), load average $(cut -d' ' -f1-3 /proc/loadavg)"
