@@ -402,3 +402,67 @@ def test_frames_folder_and_segmenter_masks_give_the_same_rows(service, artefacts
         for r in got:  # the same inputs and seed: the same poses
             np.testing.assert_array_equal(r.R, refs[key(r)].R)
             np.testing.assert_array_equal(r.t_m, refs[key(r)].t_m)
+
+
+def _workers(pid: int) -> list[int]:
+    """Live worker processes of a service parent (its children started by multiprocessing's spawn:
+    not the resource tracker it also starts), from /proc."""
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                stat = open(f"/proc/{d}/stat").read().rsplit(")", 1)[1].split()
+                cmdline = open(f"/proc/{d}/cmdline", "rb").read()
+            except OSError:
+                continue
+            if int(stat[1]) == pid and stat[0] != "Z" and b"spawn_main" in cmdline:
+                out.append(int(d))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_two_worker_processes_answer_like_one_and_refuse_onboarding(service, artefacts, tmp_path):
+    """POSE_WORKERS=2: two service processes on one port answer what one process answers, the
+    parent restarts nothing and stops both on SIGTERM, and onboarding is refused by name."""
+    scene = BopScene(artefacts / "test" / "000000")
+    cam, rgb, depth = scene.camera(0), scene.rgb(0), scene.depth_raw(0)
+    targets = [
+        PoseTarget(g.obj_id, scene.mask_visib(0, k))
+        for k, g in enumerate(scene.gt(0))
+        if scene.mask_visib(0, k).sum() >= 100
+    ]
+    kw = dict(depth_scale_mm=cam.depth_scale_mm, seed=4)
+    with PoseClient(service.url) as c:
+        one = c.pose(rgb, depth, cam.K, targets, **kw)
+    srv = ServiceProcess(artefacts, log_path=tmp_path / "workers.log", extra_env={"POSE_WORKERS": "2"})
+    with srv:
+        assert srv.proc is not None
+        workers = _workers(srv.proc.pid)
+        assert len(workers) == 2, (workers, (tmp_path / "workers.log").read_text()[-2000:])
+        for _ in range(6):  # a new connection each: the kernel hands each to either process
+            with PoseClient(srv.url) as c:
+                two = c.pose(rgb, depth, cam.K, targets, **kw)
+            assert len(two.results) == len(one.results) == len(targets)
+            for a, b in zip(one.results, two.results):
+                np.testing.assert_allclose(b.R, a.R, atol=1e-6)
+                np.testing.assert_allclose(b.t_m, a.t_m, atol=1e-9)
+        mesh = artefacts / "models" / "obj_000001.ply"
+        r = httpx.post(
+            srv.url + "/v1/objects",
+            files={"mesh": ("m.ply", mesh.read_bytes(), "application/octet-stream")},
+            data={"mesh_unit": "mm", "object_id": "77"},
+            timeout=30,
+        )
+        assert r.status_code == 503 and r.json()["code"] == "onboarding_unavailable"
+        assert "POSE_WORKERS" in r.json()["detail"]
+    assert srv.proc.returncode is not None  # the parent stopped on SIGTERM (ServiceProcess.stop) ...
+    deadline = time.monotonic() + 15
+    while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [p for p in workers if _alive(p)]  # ... and so did both workers

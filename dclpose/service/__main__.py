@@ -6,16 +6,20 @@ Usage:
                       [--max-batch 1] [--max-queue-delay-ms 0] [--log-format json|text]
 
 Every flag overrides the matching POSE_* environment variable (dclpose/service/settings.py); one
-process holds one onnxruntime session per graph. Scale out with more processes (each loads its
-own sessions after the fork), not with uvicorn --workers inside one container of 2 cores.
+process holds one session per graph. ``--workers N`` (POSE_WORKERS) runs N such processes on one
+port (uvicorn's supervisor: the kernel hands each new connection to one of them, a process that
+dies is restarted); each loads the model itself. On 2 cores, ``--workers 2 --threads 1`` served
+1.4x the objects per second of one process with 2 graph threads (docs/BENCHMARKS.md 0.6, 0.8).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 import uvicorn
+from uvicorn.supervisors import Multiprocess
 
 from dclpose.service.logs import configure_logging
 from dclpose.service.main import create_app
@@ -31,6 +35,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--host", help="address to listen on (POSE_HOST; default 127.0.0.1)")
     p.add_argument("--port", type=int, help="TCP port (POSE_PORT; default 8080)")
     p.add_argument("--threads", type=int, help="inference intra-op threads (POSE_THREADS; 0 = all usable CPUs)")
+    p.add_argument("--workers", type=int, help="service processes on the port (POSE_WORKERS; default 1)")
     p.add_argument(
         "--backend", choices=("auto", "onnxruntime", "openvino"), help="inference backend (POSE_BACKEND; default auto)"
     )
@@ -51,7 +56,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def build_settings(args: argparse.Namespace) -> Settings:
     """Returns the environment's settings with the given flags applied on top."""
-    overrides = {k: v for k, v in vars(args).items() if v is not None}
+    overrides = build_overrides(args)
     base = get_settings()
     return Settings(**{**base.model_dump(), **overrides})
 
@@ -63,9 +68,35 @@ def main(argv: list[str] | None = None) -> int:
         print("error: no model folder: pass --model-dir or set POSE_MODEL_DIR", file=sys.stderr)
         return 2
     configure_logging(settings.log_format, settings.log_level)
+    if settings.workers > 1:
+        # each worker builds its app from the environment: hand it the flags given here
+        os.environ.update(settings_environment(build_overrides(args)))
+        config = uvicorn_config(WORKER_APP, settings, settings.host, settings.port, factory=True)
+        Multiprocess(config, sockets=[config.bind_socket()]).run()
+        return 0
     app = create_app(settings)
     uvicorn.Server(uvicorn_config(app, settings, settings.host, settings.port)).run()
     return 0
+
+
+#: what each worker process of --workers N imports (uvicorn calls it: factory=True)
+WORKER_APP = "dclpose.service.main:create_worker_app"
+
+
+def build_overrides(args: argparse.Namespace) -> dict:
+    return {k: v for k, v in vars(args).items() if v is not None}
+
+
+def settings_environment(overrides: dict) -> dict[str, str]:
+    """The POSE_* variables that give a fresh process these settings overrides."""
+    env = {}
+    for name, value in overrides.items():
+        if isinstance(value, (list, tuple)):
+            value = ",".join(str(v) for v in value)
+        elif isinstance(value, bool):
+            value = "true" if value else "false"
+        env[f"POSE_{name.upper()}"] = str(value)
+    return env
 
 
 if __name__ == "__main__":

@@ -218,3 +218,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     add_offline_docs(app)  # like FastAPI's /docs and /redoc (no API key), assets served here
     app.openapi = _openapi(app)  # type: ignore[method-assign]  # FastAPI's documented override of the schema
     return app
+
+
+def create_worker_app() -> FastAPI:
+    """The app of one worker process of ``dclpose serve --workers N`` (uvicorn imports it by name in
+    each process): the settings from the environment, which the parent exported, and the logging
+    they ask for (a fresh process has none)."""
+    from dclpose.service.logs import configure_logging
+
+    settings = get_settings()
+    configure_logging(settings.log_format, settings.log_level)
+    return create_app(settings)

@@ -85,20 +85,35 @@ class TimedH11Protocol(H11Protocol):
             self._cancel_header_timer()
 
 
+class EnvTimedH11Protocol(TimedH11Protocol):
+    """TimedH11Protocol with the header timeout of the process's settings (``POSE_HEADER_TIMEOUT_S``):
+    a module-level class, so that uvicorn can hand it to worker processes (they unpickle classes by
+    name; the class ``timed_protocol`` makes is not importable)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        from dclpose.service.settings import get_settings
+
+        super().__init__(*args, **kwargs)
+        self.header_timeout_s = get_settings().header_timeout_s
+
+
 def timed_protocol(header_timeout_s: float) -> type[TimedH11Protocol]:
     """Returns a TimedH11Protocol subclass with this header timeout (uvicorn takes a class)."""
     return type("TimedH11Protocol", (TimedH11Protocol,), {"header_timeout_s": float(header_timeout_s)})
 
 
 def uvicorn_config(app, settings: Settings, host: str = "127.0.0.1", port: int = 8080, **extra) -> uvicorn.Config:
-    """Returns the uvicorn Config of the service with the slow-client bounds of ``settings``."""
+    """Returns the uvicorn Config of the service with the slow-client bounds of ``settings``; with
+    ``settings.workers`` > 1 ``app`` must be an import string (each worker process imports it)."""
+    workers = settings.workers
     kw: dict[str, Any] = dict(
         host=host,
         port=port,
         log_config=None,
         access_log=False,
         timeout_graceful_shutdown=10,
-        http=timed_protocol(settings.header_timeout_s),
+        workers=workers,
+        http=EnvTimedH11Protocol if workers > 1 else timed_protocol(settings.header_timeout_s),
         timeout_keep_alive=settings.keep_alive_s,
         limit_concurrency=settings.limit_concurrency or None,
     )

@@ -31,6 +31,14 @@ class Settings(RuntimeSettings):
 
     host: str = Field("127.0.0.1", description="address to listen on (the container's entry point sets 0.0.0.0)")
     port: int = Field(8080, ge=0, le=65535, description="TCP port to listen on")
+    workers: int = Field(
+        1,
+        ge=1,
+        le=64,
+        description="service processes sharing the port (each loads the model and runs its own graph; "
+        "on 2 cores, 2 processes of 1 graph thread serve more objects per second than 1 of 2). With more "
+        "than 1, POST /v1/objects is refused (each process holds its own catalogue): onboard with 1",
+    )
 
     onboard_dir: Path | None = Field(
         None, description="where onboarded objects (mesh + features) are kept; default <model_dir>/onboarded"

@@ -119,6 +119,8 @@ async def onboard_object(request: Request, response: Response, engine: EngineDep
         raise ProblemError(
             "onboarding_unavailable", "this instance has no folder for onboarded objects (set POSE_ONBOARD_DIR)"
         )
+    if engine.onboarding_refusal is not None:
+        raise ProblemError("onboarding_unavailable", engine.onboarding_refusal)
     form = await read_form(request, 8)
     try:
         unknown = sorted(set(form.keys()) - ONBOARD_PARTS)
