@@ -220,12 +220,31 @@ async def phase(url: str, forms: list[dict], clients: int, args, headers: dict) 
     }
 
 
+def _stat(pid: int) -> list[str] | None:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+
+
 def process_cpu_s(pid: int | None) -> float | None:
-    """Returns the CPU seconds (user + system) process ``pid`` has used, None without one."""
+    """Returns the CPU seconds (user + system) process ``pid`` and its live descendants have used
+    (a server of several worker processes: ``dclpose serve --workers N``), None without one."""
     if pid is None:
         return None
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    stats = {int(d): _stat(int(d)) for d in os.listdir("/proc") if d.isdigit()}
+    children: dict[int, list[int]] = {}
+    for p, st in stats.items():
+        if st is not None:
+            children.setdefault(int(st[1]), []).append(p)
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        st = stats.get(p) or _stat(p)
+        if st is not None:
+            total += int(st[11]) + int(st[12])
+        todo.extend(children.get(p, []))
+    return total / os.sysconf("SC_CLK_TCK")
 
 
 def start_server(args, queue_limit: int) -> tuple[subprocess.Popen, str, Path]:

@@ -8,7 +8,8 @@
 #
 # Per round, for "base" (the other checkout, with uvloop hidden when it predates the uvloop
 # dependency: BASE_HIDE_UVLOOP=1), "head" (this checkout), "head_asyncio" (this checkout with uvloop
-# hidden: asyncio's loop) and "head_t1" (this checkout, POSE_THREADS=1): the demo
+# hidden: asyncio's loop), "head_t1" (one graph thread) and "head_w2" (POSE_WORKERS=2 processes of
+# one graph thread each; server CPU summed over the workers): the demo
 # test frame's objects one per request, cropped by the Python client (bench/load_test.py
 # --per-target), 1 client then 16 clients, 15 s each, the server started by load_test on 127.0.0.1.
 # Writes one JSON per run into OUT and prints load_test's table rows. Then the pose graph alone
@@ -27,12 +28,12 @@ HIDE=$(mktemp -d)
 printf 'raise ImportError("hidden by bench/service_ab.sh")\n' > "$HIDE/uvloop.py"
 trap 'rm -rf "$HIDE"' EXIT
 
-run() {  # name checkout clients [env...]
-    local name=$1 dir=$2 clients=$3
-    shift 3
+run() {  # name checkout clients graph-threads [env...]
+    local name=$1 dir=$2 clients=$3 threads=$4
+    shift 4
     local pp=""
     if { [ "$name" = base ] && [ "${BASE_HIDE_UVLOOP:-1}" = 1 ]; } || [ "$name" = head_asyncio ]; then pp=$HIDE; fi
-    (cd "$dir" && env PYTHONPATH="$pp" "$@" "$PY" bench/load_test.py --serve artifacts/demo --bop "$DATA" \
+    (cd "$dir" && env PYTHONPATH="$pp" "$@" "$PY" bench/load_test.py --serve artifacts/demo --threads "$threads" --bop "$DATA" \
         --per-target --clients "$clients" --duration "$DURATION" --max-requests 5000 \
         --out "$OUT/${name}_c${clients}_r${ROUND}.json" | tail -1 | sed "s/^/$name c=$clients r$ROUND: /")
 }
@@ -40,10 +41,11 @@ run() {  # name checkout clients [env...]
 echo "start $(date -u +%FT%TZ), load average $(cut -d' ' -f1-3 /proc/loadavg)"
 for ROUND in $(seq 1 "$ROUNDS"); do
     for clients in 1 16; do
-        run base "$BASE" "$clients"
-        run head "$HEAD" "$clients"
-        run head_asyncio "$HEAD" "$clients"
-        run head_t1 "$HEAD" "$clients" POSE_THREADS=1
+        run base "$BASE" "$clients" 2
+        run head "$HEAD" "$clients" 2
+        run head_asyncio "$HEAD" "$clients" 2
+        run head_t1 "$HEAD" "$clients" 1
+        run head_w2 "$HEAD" "$clients" 1 POSE_WORKERS=2
     done
 done
 (cd "$HEAD" && "$PY" bench/infer_streams.py --artifacts artifacts/demo --seconds 4 --reps 60 | tail -6)
