@@ -281,7 +281,10 @@ def start_server(args, queue_limit: int) -> tuple[subprocess.Popen, str, Path]:
 async def run(args, url: str) -> dict:
     headers = {"Authorization": f"Bearer {args.api_key}"} if args.api_key else {}
     async with httpx.AsyncClient(base_url=url, timeout=30) as client:
-        ready = await client.get("/readyz")
+        # a server of several processes (--workers) is ready per process: give them all a minute
+        deadline = time.monotonic() + 60.0
+        while (ready := await client.get("/readyz")).status_code != 200 and time.monotonic() < deadline:
+            await asyncio.sleep(0.2)
         if ready.status_code != 200:
             sys.exit(f"{url}/readyz answered {ready.status_code}: {ready.text[:200]}")
         objs = (await client.get("/v1/objects", headers=headers)).json()["objects"]

@@ -12,7 +12,7 @@
 # one graph thread each; server CPU summed over the workers): the demo
 # test frame's objects one per request, cropped by the Python client (bench/load_test.py
 # --per-target), 1 client then 16 clients, 15 s each, the server started by load_test on 127.0.0.1.
-# Writes one JSON per run into OUT and prints load_test's table rows. Then the pose graph alone
+# VARIANTS (default all five) picks some. Writes one JSON per run into OUT and prints load_test's table rows. Then the pose graph alone
 # (bench/infer_streams.py), for the end-to-end / graph ratio of the same minutes.
 set -euo pipefail
 BASE=${1:?usage: service_ab.sh BASE_CHECKOUT OUT_DIR [ROUNDS]}
@@ -39,13 +39,20 @@ run() {  # name checkout clients graph-threads [env...]
 }
 
 echo "start $(date -u +%FT%TZ), load average $(cut -d' ' -f1-3 /proc/loadavg)"
+VARIANTS=${VARIANTS:-base head head_asyncio head_t1 head_w2}
+variant() {  # name clients
+    case $1 in
+        base) run base "$BASE" "$2" 2 ;;
+        head) run head "$HEAD" "$2" 2 ;;
+        head_asyncio) run head_asyncio "$HEAD" "$2" 2 ;;
+        head_t1) run head_t1 "$HEAD" "$2" 1 ;;
+        head_w2) run head_w2 "$HEAD" "$2" 1 POSE_WORKERS=2 ;;
+        *) echo "unknown variant $1" >&2; exit 2 ;;
+    esac
+}
 for ROUND in $(seq 1 "$ROUNDS"); do
     for clients in 1 16; do
-        run base "$BASE" "$clients" 2
-        run head "$HEAD" "$clients" 2
-        run head_asyncio "$HEAD" "$clients" 2
-        run head_t1 "$HEAD" "$clients" 1
-        run head_w2 "$HEAD" "$clients" 1 POSE_WORKERS=2
+        for v in $VARIANTS; do variant "$v" "$clients"; done
     done
 done
 (cd "$HEAD" && "$PY" bench/infer_streams.py --artifacts artifacts/demo --seconds 4 --reps 60 | tail -6)
