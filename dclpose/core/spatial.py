@@ -61,6 +61,17 @@ def _as_points(x, name: str) -> np.ndarray:
     return a
 
 
+def _query_and_points(query, points) -> tuple[np.ndarray, np.ndarray]:
+    """(query, points) as float64 (M, D) and (N, D) arrays; ValueError unless D agrees and N > 0."""
+    q = _as_points(query, "query")
+    p = _as_points(points, "points")
+    if q.shape[1] != p.shape[1]:
+        raise ValueError(f"query and points must have the same dimension, got {q.shape} and {p.shape}")
+    if len(p) == 0:
+        raise ValueError("points must not be empty")
+    return q, p
+
+
 def _sq_dists(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(len(a), len(b)) squared distances, summed coordinate by coordinate (see the module doc)."""
     d = a[:, None, 0] - b[None, :, 0]
@@ -76,12 +87,7 @@ def nearest_distances(query, points, chunk_elements: int = CHUNK_ELEMENTS) -> np
 
     Exact (brute force in chunks of rows); equals ``scipy.spatial.cKDTree(points).query(query)[0]``.
     """
-    q = _as_points(query, "query")
-    p = _as_points(points, "points")
-    if q.shape[1] != p.shape[1]:
-        raise ValueError(f"query and points must have the same dimension, got {q.shape} and {p.shape}")
-    if len(p) == 0:
-        raise ValueError("points must not be empty")
+    q, p = _query_and_points(query, points)
     out = np.empty(len(q), np.float64)
     rows = max(1, int(chunk_elements) // len(p))
     for s in range(0, len(q), rows):
@@ -99,12 +105,7 @@ def nearest_distances_gemm(query, points) -> np.ndarray:
     the point chosen, which is the nearest unless two lie within rounding (~1e-15 of the cloud's
     size squared) of each other: not bit-equal to scipy, unlike :func:`nearest_distances`.
     """
-    q = _as_points(query, "query")
-    p = _as_points(points, "points")
-    if q.shape[1] != p.shape[1]:
-        raise ValueError(f"query and points must have the same dimension, got {q.shape} and {p.shape}")
-    if len(p) == 0:
-        raise ValueError("points must not be empty")
+    q, p = _query_and_points(query, points)
     c = p.mean(axis=0)
     qc, pc = q - c, p - c
     d2 = (qc * qc).sum(1)[:, None] + (pc * pc).sum(1)[None, :] - 2.0 * (qc @ pc.T)
@@ -127,12 +128,7 @@ def fraction_within(query, points, radius: float) -> float:
     radius is decided again in float64 (:func:`nearest_distances`), so no decision differs from the
     exact one. Non-finite inputs are decided in float64 too (NaN: not within). 0.0 for no query point.
     """
-    q = _as_points(query, "query")
-    p = _as_points(points, "points")
-    if q.shape[1] != p.shape[1]:
-        raise ValueError(f"query and points must have the same dimension, got {q.shape} and {p.shape}")
-    if len(p) == 0:
-        raise ValueError("points must not be empty")
+    q, p = _query_and_points(query, points)
     if len(q) == 0:
         return 0.0
     r2 = float(radius) ** 2
