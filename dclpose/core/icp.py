@@ -49,7 +49,8 @@ with the current pose instead.
 
 Cost (bench/icp_bench.py, one core, measured on a shared 2-core machine): 1.8 ms CPU per object for
 512 observed points (the demo network's N), 2.4 ms for 1000, 3.2 ms for 1500, 10 iterations at
-most (7 on average); a model takes 0.15-0.3 s CPU to build and 1-2.3 MB.
+most (7 on average with the stopping thresholds of then, 5-6.5 since they were loosened to 0.1 mm /
+0.06 deg); a model takes 0.15-0.3 s CPU to build and 1-2.3 MB.
 """
 
 from __future__ import annotations
@@ -105,8 +106,11 @@ class IcpParams:
     worse_tolerance_m: float = 5e-5  # the residual may grow by this much (float noise) before it counts
     max_residual_fraction: float = 0.03  # a refined median surface distance above this x diameter ...
     max_residual_m: float = 2e-3  # ... (and above this) is no fit: the input pose is kept
-    stop_translation_m: float = 1e-5  # stop when an update moves the points' centroid less than this ...
-    stop_rotation_rad: float = 1e-4  # ... and rotates less than this
+    # stop when an update moves the points' centroid less than this and rotates less than that: 0.1 mm
+    # and 0.06 deg, far below what any metric resolves. 10x tighter (until 2026-12-15) cost a third more
+    # iterations for the same ADD(-S) on every demo split (docs/BENCHMARKS.md 0.8)
+    stop_translation_m: float = 1e-4
+    stop_rotation_rad: float = 1e-3
 
 
 @dataclass(frozen=True)
