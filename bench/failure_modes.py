@@ -52,10 +52,11 @@ def near_turns(report: dict, mesh_name: str, near_max: float) -> list[tuple[np.n
 
 def turn_explains(R_est: np.ndarray, R_gt: np.ndarray, turns, max_deg: float = 10.0) -> float | None:
     """Returns the surface error (/ diameter) of the turn S with R_est within max_deg of R_gt S, else None."""
+    from dclpose.core.metrics import rotation_error_deg
+
     best = None
     for S, rel in turns:
-        c = (np.trace(R_est.T @ (R_gt @ S)) - 1.0) / 2.0
-        if np.degrees(np.arccos(np.clip(c, -1.0, 1.0))) <= max_deg and (best is None or rel < best):
+        if rotation_error_deg(R_est, R_gt @ S) <= max_deg and (best is None or rel < best):
             best = rel
     return best
 
