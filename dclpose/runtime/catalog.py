@@ -21,18 +21,12 @@ import numpy as np
 
 from dclpose.core.bop.models import MM_PER_M, ModelInfo
 from dclpose.core.feature_cache import ObjectFeatures, load_mesh_m, mesh_sha256
+from dclpose.core.fit import fit_threshold_m, median_spacing_m
 from dclpose.core.icp import IcpModel, build_icp_model, build_icp_model_from_points
-from dclpose.core.spatial import nearest_other_distances
 from dclpose.runtime.errors import PoseError
 
 log = logging.getLogger(__name__)
 _ICP_LOCK = threading.Lock()
-
-
-def median_spacing_m(points_m: np.ndarray) -> float:
-    """Returns the median nearest-neighbour distance between the points (their sampling spacing)."""
-    p = np.asarray(points_m, np.float64)
-    return 0.0 if len(p) < 2 else float(np.median(nearest_other_distances(p)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -113,7 +107,7 @@ class CatalogEntry:
 
     def fit_threshold_m(self) -> float:
         """Returns 0.05 x diameter, raised to the model points' spacing when that is coarser."""
-        return max(0.05 * self.diameter_m, self.spacing_m)
+        return fit_threshold_m(self.diameter_m, self.spacing_m)
 
     def describe(self) -> dict:
         """Returns the ObjectInfo body of GET /v1/objects/{id}."""
