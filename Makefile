@@ -32,7 +32,7 @@ lint: $(STAMP)
 FAST_VENV ?= .venv-fast
 FAST_STAMP := $(FAST_VENV)/.installed-test
 FAST_TESTS := tests/test_camera.py tests/test_rotations.py tests/test_preprocess.py tests/test_metrics.py \
-	tests/test_eval_exact.py tests/test_icp.py tests/test_ply.py tests/test_mesh_sampling.py \
+	tests/test_eval_exact.py tests/test_icp.py tests/test_hypotheses.py tests/test_ply.py tests/test_mesh_sampling.py \
 	tests/test_imageio_codecs.py tests/test_layering.py tests/test_api_contract.py \
 	tests/test_service_units.py tests/test_service_routes.py tests/test_service_limits.py
 

@@ -99,14 +99,14 @@ def run(tmp_path_factory):
     calls: list[tuple[str, str]] = []
     evaluated: list[tuple[str, str]] = []
 
-    def interrupted(data, split, artifacts, out, icp, threads):
+    def interrupted(data, split, artifacts, out, icp, threads, *search):
         calls.append((out.parent.name, split))
         if len(calls) == 2:
             raise KeyboardInterrupt
-        return real_eval(data, split, artifacts, out, icp, threads)
+        return real_eval(data, split, artifacts, out, icp, threads, *search)
 
-    def counting(data, split, artifacts, out, icp, threads):
-        summary = real_eval(data, split, artifacts, out, icp, threads)
+    def counting(data, split, artifacts, out, icp, threads, *search):
+        summary = real_eval(data, split, artifacts, out, icp, threads, *search)
         evaluated.append((out.parent.name, split))
         return summary
 
@@ -207,6 +207,10 @@ def test_every_stage_left_its_outputs(run):
     for when in ("before", "after"):
         for split in TEST_SPLITS:
             assert (out / "eval" / when / split / "metrics.json").is_file()
+        # evaluated as served: ICP, then the rotation search; before the fine-tune the new object is
+        # searched as an onboarded one (spread seeds), after it as a trained one
+        hyp = json.loads((out / "eval" / when / "test" / "metrics.json").read_text())["icp"]["hypotheses"]
+        assert hyp["mode"] == "auto" and hyp["unseen_objects"] == ([NEW] if when == "before" else [])
     assert (out / "log.txt").stat().st_size > 0
 
 

@@ -69,6 +69,9 @@ def server(artefacts):
         onboard_dir=artefacts / "onboarded",
         threads=1,
         log_format="text",
+        # the answers are compared with the torch network's own poses: the rotation search, which
+        # re-answers this tiny model's poor poses where another rotation fits better, is off
+        hypotheses="off",
     )
     with ThreadServer(create_app(settings)) as srv:
         wait_ready(srv.url, timeout_s=30)
@@ -135,6 +138,9 @@ def test_service_answers_a_rendered_frame_like_the_torch_model(server, artefacts
             R_ref, t_ref_m, conf_ref = torch_pose(artefacts, rgb, depth, cam, masks[t["mask"]], t["object_id"], 7)
             R = np.asarray(res["R"])
             assert res["object_id"] == t["object_id"] and res["t_unit"] == "mm"
+            # the ICP's guard rails refuse the tiny model's poses (so the answer is the network's)
+            assert res["refinement"]["icp"]["applied"] is False
+            assert res["refinement"]["hypotheses"]["reason"] == "disabled"
             assert rotation_error_deg(R, R_ref)[0] < 0.01
             assert np.abs(np.asarray(res["t"]) - t_ref_m * 1000).max() < 0.01
             assert res["confidence"] == pytest.approx(conf_ref, abs=1e-4)

@@ -26,6 +26,7 @@ from test_service_support import (
     spec,
 )
 
+from dclpose.core.hypotheses import not_searched
 from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
 from dclpose.service.deps import get_engine
 from dclpose.service.main import create_app
@@ -132,6 +133,7 @@ def test_pose_multipart_returns_the_pose_and_its_scores(client):
     icp = res["refinement"]["icp"]  # the fake pose fits already: ICP runs and moves nothing
     assert icp["applied"] is True and icp["reason"] is None and icp["source"] == "points"
     assert icp["moved_mm"] < 1e-3 and icp["moved_deg"] < 1e-3 and icp["iterations"] >= 1
+    assert res["refinement"]["hypotheses"] == not_searched("good_fit")  # fit 1.0: nothing to search
     assert set(body["timing_ms"]) == {"decode", "preprocess", "queue", "inference", "postprocess", "total"}
     assert all(v >= 0 for v in body["timing_ms"].values())
 
@@ -189,6 +191,45 @@ def test_icp_refines_the_network_pose_unless_it_is_off(tmp_path, mode):
         }
         np.testing.assert_allclose(res["t"], network_t, atol=1e-3)
         np.testing.assert_allclose(res["R"], np.eye(3), atol=1e-6)
+    hyp = res["refinement"]["hypotheses"]  # on: the refined fit is 1.0; else no model surface to search
+    assert hyp == not_searched({"on": "good_fit", "off": "icp_off", "auto": "no_mesh"}[mode])
+
+
+TURN_X_90 = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float32)
+
+
+class TurnedNetwork(FakeNetwork):
+    """The fake pose turned 90 deg about the object's x: the flat patch seen edge-on, a gross miss."""
+
+    def pose(self, points_obs, colors_obs, model_features, points_model):
+        out = super().pose(points_obs, colors_obs, model_features, points_model)
+        out["R"][:] = TURN_X_90
+        return out
+
+
+@pytest.mark.parametrize("mode", ["auto", "off"])
+def test_the_rotation_search_repairs_a_turned_pose_unless_it_is_off(tmp_path, mode):
+    from dclpose.runtime.config import HypothesisPolicy
+
+    app, engine = make_client(tmp_path, network=TurnedNetwork(), hypotheses=HypothesisPolicy(mode))
+    with TestClient(app) as c:
+        r = c.post("/v1/pose", files=multipart())
+    engine.close()
+    assert r.status_code == 200, r.text
+    (res,) = r.json()["results"]
+    hyp = res["refinement"]["hypotheses"]
+    R = np.asarray(res["R"])
+    if mode == "off":
+        assert hyp == not_searched("disabled")
+        assert res["fit_score"] < 0.5 and "low_fit" in {w["code"] for w in res["warnings"]}
+        np.testing.assert_allclose(R, TURN_X_90, atol=1e-4)
+        return
+    assert hyp["searched"] is True and hyp["improved"] is True and hyp["reason"] is None
+    assert hyp["seeds"] == 23 and hyp["refined"] == 3 and hyp["fit_before"] < 0.5
+    assert res["fit_score"] == 1.0 and "low_fit" not in {w["code"] for w in res["warnings"]}
+    assert abs(abs(R[2, 2]) - 1.0) < 1e-3  # the patch faces the camera again (its normal is the object's z)
+    assert hyp["turned_deg"] == pytest.approx(90.0, abs=1.0)  # back by the quarter turn (or its patch-symmetric twin)
+    np.testing.assert_allclose(res["t"], expected_t_m() * 1000, atol=0.5)
 
 
 def test_pose_json_with_base64_images_gives_the_multipart_answer(client):

@@ -177,8 +177,27 @@ class IcpRefinement(BaseModel):
     )
 
 
+class HypothesisSearch(BaseModel):
+    """What the rotation search after the ICP did (``POSE_HYPOTHESES``, dclpose.core.hypotheses).
+
+    Where the fit score is poor, other rotations about the object's centre are tried (the 24 cube
+    turns about the network's pose for a trained object, 72 spread rotations for an onboarded one),
+    the best-ranked ones refined by ICP; the best fit is answered. ``refinement.icp`` is always the
+    refinement of the network's own pose.
+    """
+
+    searched: bool = Field(..., description="the search ran for this target")
+    reason: str | None = Field(None, description="why not searched: disabled | good_fit | icp_off | no_model | no_mesh")
+    improved: bool = Field(..., description="the answered pose is a refined seed's, with a higher fit score")
+    seeds: int = Field(..., description="rotations ranked")
+    refined: int = Field(..., description="of them refined by ICP")
+    fit_before: float | None = Field(None, description="the fit score before the search")
+    turned_deg: float = Field(..., description="angle between the rotation before and the answered one")
+
+
 class Refinement(BaseModel):
     icp: IcpRefinement | None = None
+    hypotheses: HypothesisSearch | None = None
 
 
 class TargetPose(BaseModel):
@@ -194,7 +213,7 @@ class TargetPose(BaseModel):
     )
     fit_threshold_mm: float | None = None
     n_points: int | None = Field(None, description="masked pixels with valid depth that were used")
-    refinement: Refinement | None = Field(None, description="what ran after the network (ICP)")
+    refinement: Refinement | None = Field(None, description="what ran after the network (ICP, rotation search)")
     warnings: list[Warning_] = Field(default_factory=list)
     error: Problem | None = Field(None, description="why this target failed (options.partial only)")
 
@@ -243,7 +262,16 @@ class PoseResponse(BaseModel):
                                     "residual_before_mm": 2.1,
                                     "residual_after_mm": 0.8,
                                     "source": "mesh",
-                                }
+                                },
+                                "hypotheses": {
+                                    "searched": False,
+                                    "reason": "good_fit",
+                                    "improved": False,
+                                    "seeds": 0,
+                                    "refined": 0,
+                                    "fit_before": None,
+                                    "turned_deg": 0.0,
+                                },
                             },
                             "warnings": [],
                         }

@@ -12,6 +12,9 @@ comes from `dclpose.core.metrics`; nothing is re-implemented here.
 built from its mesh in <data>/models as the service builds it) from the observed points the network
 saw; the main tables and results.csv are then network + ICP, and metrics.md/json add the network
 alone on the same targets and what the ICP did (applied, why not, how far it moved, ms per target).
+With --icp the rotation search after the ICP (``dclpose.core.hypotheses``) runs as the service runs
+it (--hypotheses, default the service's "auto"); --unseen-objects names the objects the network was
+not trained on (the service's onboarded ones), which get the spread seeds.
 """
 
 from __future__ import annotations
@@ -81,6 +84,8 @@ def evaluate_checkpoint(
     icp: bool = False,
     icp_iterations: int | None = None,
     backend: str = "onnxruntime",
+    hypotheses: str = "auto",
+    unseen_objects: frozenset[int] = frozenset(),
 ):
     """Returns (summary dict, records, predictions) of a checkpoint (torch) or artefacts (onnxruntime).
 
@@ -114,7 +119,10 @@ def evaluate_checkpoint(
         t_b = time.perf_counter()
         models = build_icp_models(data / "models", objects)
         params = IcpParams() if icp_iterations is None else IcpParams(max_iterations=icp_iterations)
-        icp_eval = IcpEval(models, params)
+        from dclpose.core.hypotheses import HypothesisPolicy
+
+        policy = None if hypotheses == "off" else HypothesisPolicy(hypotheses)
+        icp_eval = IcpEval(models, params, policy, frozenset(int(i) for i in unseen_objects))
         build_s = time.perf_counter() - t_b
     t0 = time.perf_counter()
     records, preds = evaluate_dataset(net, dataset, objects, max_samples=max_samples, autocast_bf16=bf16, icp=icp_eval)
@@ -177,6 +185,17 @@ def write_outputs(out: Path, summary: dict, records: list, preds: list) -> None:
             f"(included in `time`); models built in {icp['models_build_s']:.1f} s.",
             "",
         ]
+        hyp = icp.get("hypotheses")
+        if hyp:
+            md += [
+                "## Rotation search after the ICP (dclpose.core.hypotheses, as served)",
+                "",
+                f"mode {hyp['mode']} (below fit {hyp['min_fit']:g}); searched {hyp['searched']} of "
+                f"{icp['targets']} targets, answered a different rotation for {hyp['improved']}; "
+                f"{hyp['ms_mean_per_search']:.1f} ms per search, {hyp['ms_mean_per_target']:.2f} ms mean per "
+                f"target (included in `time`); objects treated as unseen: {hyp['unseen_objects'] or 'none'}.",
+                "",
+            ]
     if cd:
         md += [
             "## Reconstructions (Chamfer distance, mean over targets)",
@@ -198,6 +217,13 @@ def checkpoint_command(checkpoint: Path, data: Path, split: str, out: Path, *ext
         *(sys.executable, "-m", "dclpose.model.evaluate", "--checkpoint", str(checkpoint)),
         *("--data", str(data), "--split", split, "--out", str(out), *extra),
     ]
+
+
+def _ids(text: str, ap: argparse.ArgumentParser) -> frozenset[int]:
+    try:
+        return frozenset(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        ap.error(f"--unseen-objects must be comma-separated integers, got {text!r}")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -241,6 +267,18 @@ def main(argv: list[str] | None = None) -> None:
         "--icp", action="store_true", help="refine every pose with the service's ICP (dclpose.core.icp) and report both"
     )
     ap.add_argument("--icp-iterations", type=int, default=None, help="ICP iteration budget (default: the service's)")
+    ap.add_argument(
+        "--hypotheses",
+        choices=("auto", "always", "off"),
+        default="auto",
+        help="with --icp: the rotation search after it (POSE_HYPOTHESES; auto: below fit 0.95)",
+    )
+    ap.add_argument(
+        "--unseen-objects",
+        default="",
+        help="comma-separated object ids the network was not trained on (searched with spread seeds, "
+        "as the service searches onboarded objects)",
+    )
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (default: all usable)")
     args = ap.parse_args(argv)
     if args.pose_head and args.artifacts:
@@ -261,6 +299,8 @@ def main(argv: list[str] | None = None) -> None:
         args.icp,
         args.icp_iterations,
         backend=args.backend,
+        hypotheses=args.hypotheses,
+        unseen_objects=_ids(args.unseen_objects, ap),
     )
     write_outputs(args.out, summary, records, preds)
     print((args.out / "metrics.md").read_text())

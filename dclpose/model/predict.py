@@ -16,6 +16,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from dclpose.core.evaluation import pose_error_record
+from dclpose.core.fit import fit_score, fit_threshold_m, median_spacing_m
+from dclpose.core.hypotheses import HypothesisPolicy, search_if_needed
 from dclpose.core.icp import IcpModel, IcpParams, refine_pose
 from dclpose.core.metrics import chamfer_distance_m
 from dclpose.core.objects import ObjectModel
@@ -36,20 +38,59 @@ class IcpEval:
     """ICP after the network in an evaluation: per-object models, settings, and what it did.
 
     ``records_net`` collects the network-only error records of the same targets (the returned
-    records are then the refined poses'), ``results`` every target's ``IcpResult``.
+    records are then the refined poses'), ``results`` every target's ``IcpResult``. With
+    ``hypotheses`` the rotation search of ``dclpose.core.hypotheses`` runs after the ICP as the
+    service runs it (``unseen``: the objects the network was not trained on, which get the spread
+    seeds); ``searches`` has every target's refinement.hypotheses block.
     """
 
     models: dict[int, IcpModel]
     params: IcpParams = IcpParams()
+    hypotheses: HypothesisPolicy | None = None
+    unseen: frozenset[int] = frozenset()
     records_net: list = field(default_factory=list)
     results: list = field(default_factory=list)
+    searches: list = field(default_factory=list)
+    search_seconds: list = field(default_factory=list)  # per target, 0 where the search did not run
+    _thresholds: dict = field(default_factory=dict)
+
+    def threshold_m(self, obj: ObjectModel) -> float:
+        """The fit threshold of an object (as the service's catalog computes it)."""
+        oid = int(obj.obj_id)
+        if oid not in self._thresholds:
+            self._thresholds[oid] = fit_threshold_m(obj.diameter_m, median_spacing_m(obj.points_m))
+        return self._thresholds[oid]
+
+    def search(self, obj: ObjectModel, obs_cam, R_net, t_net, res) -> tuple[np.ndarray, np.ndarray, float]:
+        """Returns the pose after the rotation search (the ICP's when there is no policy), its time."""
+        if self.hypotheses is None:
+            return res.R, res.t, 0.0
+        oid = int(obj.obj_id)
+        tau = self.threshold_m(obj)
+        fit = fit_score(obs_cam, obj.points_m, res.R, res.t, tau)
+        R, t, _, block, hres = search_if_needed(
+            self.hypotheses,
+            self.models[oid],
+            obs_cam,
+            obj.points_m,
+            tau,
+            R_net,
+            t_net,
+            res.R,
+            res.t,
+            fit,
+            oid in self.unseen,
+        )
+        self.searches.append(block)
+        self.search_seconds.append(0.0 if hres is None else hres.seconds)
+        return R, t, self.search_seconds[-1]
 
     def summary(self) -> dict:
         """Returns what the refinement did over the targets (JSON-able)."""
         res = self.results
         applied = [r for r in res if r.applied]
         ms = [r.seconds * 1e3 for r in res]
-        return {
+        out = {
             "targets": len(res),
             "applied": len(applied),
             "applied_fraction": len(applied) / len(res) if res else float("nan"),
@@ -61,6 +102,18 @@ class IcpEval:
             "ms_mean": float(np.mean(ms)) if ms else float("nan"),
             "params": {k: getattr(self.params, k) for k in self.params.__dataclass_fields__},
         }
+        if self.hypotheses is not None:
+            sr = [b for b in self.searches if b["searched"]]
+            out["hypotheses"] = {
+                "mode": self.hypotheses.mode,
+                "min_fit": self.hypotheses.min_fit,
+                "unseen_objects": sorted(self.unseen),
+                "searched": len(sr),
+                "improved": sum(b["improved"] for b in sr),
+                "ms_mean_per_target": 1e3 * float(np.mean(self.search_seconds)) if self.search_seconds else 0.0,
+                "ms_mean_per_search": 1e3 * float(np.sum(self.search_seconds)) / len(sr) if sr else 0.0,
+            }
+        return out
 
 
 def build_icp_models(models_dir, objects: dict[int, ObjectModel], **kw) -> dict[int, IcpModel]:
@@ -179,7 +232,8 @@ def evaluate_dataset(
                 )
                 res = refine_pose(icp.models[crop.obj_id], obs_cam, R_k, t_k, icp.params)
                 icp.results.append(res)
-                R_k, t_k, dt_k = res.R, res.t, dt + res.seconds
+                R_h, t_h, dt_h = icp.search(obj, obs_cam, R_k, t_k, res)
+                R_k, t_k, dt_k = R_h, t_h, dt + res.seconds + dt_h
             records.append(
                 pose_error_record(R_k, t_k, crop.R, crop.t_m, obj, crop.visib_fract, crop.K, crop.image_wh[0])
             )
@@ -195,6 +249,8 @@ def evaluate_dataset(
             }
             if icp is not None:
                 pred["icp"] = icp.results[-1].summary()
+                if icp.hypotheses is not None:
+                    pred["hypotheses"] = icp.searches[-1]
             pred.update(_reconstruction_errors(out, k, batch, crop, obj))
             preds.append(pred)
     return records, preds

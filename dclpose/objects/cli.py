@@ -104,6 +104,12 @@ def build_parser():
     t.add_argument("--use", choices=("best", "last"), default=None, help="checkpoint exported (best: validation)")
     e = tr.add_argument_group("evaluation, export and session")
     e.add_argument("--no-icp", dest="icp", action="store_false", default=None, help="score the network alone")
+    e.add_argument(
+        "--hypotheses",
+        choices=("auto", "always", "off"),
+        default=None,
+        help="the rotation search after the ICP in the evaluations (POSE_HYPOTHESES; default auto, as served)",
+    )
     e.add_argument("--workers", type=int, default=None, help="render processes (default: usable CPUs)")
     e.add_argument("--threads", type=int, default=None, help="torch / onnxruntime threads (default: usable CPUs)")
     e.add_argument("--no-progress", dest="progress", action="store_false", default=None, help="no progress bars")
@@ -143,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
             "init train_scenes train_cam_scenes replay_scenes replay_per_scene val_scenes test_scenes frames_per_scene "
             "test_frames_per_scene "
             "new_per_scene demo_per_scene distractors seed steps max_minutes batch_size lr warmup_steps val_every "
-            "val_samples bf16 use icp workers threads progress from_stage stop_after skip_broken sym_max_error"
+            "val_samples bf16 use icp hypotheses workers threads progress from_stage stop_after skip_broken "
+            "sym_max_error"
         ).split()
     }
     if args.demo_objects is not None:

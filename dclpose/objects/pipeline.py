@@ -156,6 +156,7 @@ class ObjectsConfig:
     use: str = "best"  # the checkpoint exported: best.pt (validation) or last.pt
     # --- evaluation / export
     icp: bool = True
+    hypotheses: str = "auto"  # the rotation search after the ICP (POSE_HYPOTHESES), as served
     parity_batches: tuple[int, ...] = (1, 8)
     # --- checks
     sym_max_error: float = 0.03
@@ -764,13 +765,13 @@ class Pipeline:
             info = self.init_info()
             key: dict[str, Any] = {"init_sha256": None if info is None else info["sha256"]}
             if name == "baseline":
-                return {**key, "icp": c.icp}
+                return {**key, "icp": c.icp, "hypotheses": c.hypotheses}
             keys = "steps batch_size lr warmup_steps val_every val_samples bf16 seed".split()
             return _plain({**key, **{k: getattr(c, k) for k in keys}})
         if name == "export":
             return {"use": c.use}
         if name == "evaluate":
-            return {"icp": c.icp}
+            return {"icp": c.icp, "hypotheses": c.hypotheses}
         return {}
 
     def outputs(self, name: str) -> list[Path]:
@@ -1225,12 +1226,25 @@ class Pipeline:
             "seconds": round(time.perf_counter() - t, 1),
         }
 
-    def _evaluate_all(self, ctx: StageContext, artifacts: Path, dest: Path) -> dict:
+    def _evaluate_all(
+        self, ctx: StageContext, artifacts: Path, dest: Path, unseen: frozenset[int] = frozenset()
+    ) -> dict:
+        """Evaluates every test split; ``unseen``: objects the network was not trained on (searched as
+        the service searches an onboarded object)."""
         out = {}
         splits = self._test_splits()
         for k, split in enumerate(splits):
             t = time.perf_counter()
-            summary = evaluate_split(self.data, split, artifacts, dest / split, self.cfg.icp, self.cfg.cpu_threads)
+            summary = evaluate_split(
+                self.data,
+                split,
+                artifacts,
+                dest / split,
+                self.cfg.icp,
+                self.cfg.cpu_threads,
+                self.cfg.hypotheses,
+                unseen,
+            )
             n = summary.get("n_targets", 0)
             mean = (summary.get("mean") or {}).get("add_s_lt_0_1d")
             res = "no targets" if not n else f"{n} targets, ADD(-S) < 0.1 d {mean:.1f} % (mean over objects)"
@@ -1251,7 +1265,8 @@ class Pipeline:
         else:
             self.log(ctx.name, f"exporting {info['path']} with every object's features -> {art}")
             exp = self._export(Path(info["path"]), art, f"{self.cfg.preset}-onboarded")
-        return {"export": exp, "splits": self._evaluate_all(ctx, art, self.out / "eval" / "before")}
+        unseen = frozenset(int(o["obj_id"]) for o in self.new_objects)  # onboarded only: never trained on
+        return {"export": exp, "splits": self._evaluate_all(ctx, art, self.out / "eval" / "before", unseen)}
 
     # ------------------------------------------------------------------ 6. train
     def train_argv(self) -> list[str]:
@@ -1341,7 +1356,16 @@ class Pipeline:
         return {"report": str(self.out / "report.md")}
 
 
-def evaluate_split(data: Path, split: str, artifacts: Path, out: Path, icp: bool, threads: int) -> dict:
+def evaluate_split(
+    data: Path,
+    split: str,
+    artifacts: Path,
+    out: Path,
+    icp: bool,
+    threads: int,
+    hypotheses: str = "auto",
+    unseen: frozenset[int] = frozenset(),
+) -> dict:
     """metrics.json of the artefacts on one split (kept if there already: an interrupted stage resumes)."""
     if (out / "metrics.json").is_file():
         return json.loads((out / "metrics.json").read_text())
@@ -1354,7 +1378,15 @@ def evaluate_split(data: Path, split: str, artifacts: Path, out: Path, icp: bool
         atomic_write_text(out / "metrics.json", _json(summary))
         return summary
     summary, records, preds = evaluate_checkpoint(
-        None, data, split, artifacts=artifacts, threads=threads, icp=icp, min_visib_fract=0.1
+        None,
+        data,
+        split,
+        artifacts=artifacts,
+        threads=threads,
+        icp=icp,
+        min_visib_fract=0.1,
+        hypotheses=hypotheses,
+        unseen_objects=unseen,
     )
     partial = out.with_name(f".{out.name}.partial")  # renamed into place whole: a split is done or absent
     shutil.rmtree(partial, ignore_errors=True)
@@ -1435,6 +1467,7 @@ def build_report(p: Pipeline) -> dict:
         "preset": p.cfg.preset,
         "init": None if p.init_info() is None else p.init_info(),
         "icp": p.cfg.icp,
+        "hypotheses": p.cfg.hypotheses if p.cfg.icp else "off",
         "objects": {str(i): v for i, v in sorted(objects.items())},
         "splits": splits,
         "means": means,
@@ -1485,7 +1518,12 @@ def report_markdown(r: dict) -> str:
         )
     header = ("obj", "name", "kind", "file", "diameter (mm)", "size (mm)", "colours", "centring offset (mm)", "metric")
     lines += [_table((*header, "symmetries (mm)"), rows, "llllrrllll"), ""]
-    stage_label = "network + ICP, as served" if r["icp"] else "network"
+    searched = r["icp"] and r.get("hypotheses", "off") != "off"
+    stage_label = (
+        ("network + ICP + rotation search, as served" if searched else "network + ICP, as served")
+        if r["icp"]
+        else "network"
+    )
     for key, title in (("served", stage_label), ("network", "the network alone (before ICP)")):
         if key == "network" and not r["icp"]:
             continue

@@ -16,6 +16,7 @@ from typing import Literal, cast
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from dclpose.core.hypotheses import HYPOTHESIS_MODES, HypothesisPolicy  # noqa: F401 (re-exported)
 from dclpose.core.icp import IcpParams
 from dclpose.runtime.sessions import SessionConfig
 
@@ -57,6 +58,8 @@ class RuntimeConfig:
     max_targets: int = 64  # per frame
     limits: WarningLimits = field(default_factory=WarningLimits)
     icp: IcpConfig = field(default_factory=IcpConfig)
+    # the rotation search after the ICP (dclpose.core.hypotheses; docs/OWN_OBJECTS.md measures it)
+    hypotheses: HypothesisPolicy = field(default_factory=HypothesisPolicy)
 
 
 _D = RuntimeConfig()
@@ -140,6 +143,16 @@ class RuntimeSettings(BaseSettings):
         "the object's mesh where known, else its cached points), 'auto' only objects with a "
         "mesh and only where the fit score does not drop, 'off' the network's pose",
     )
+    hypotheses: Literal["auto", "always", "off"] = Field(
+        cast(Literal["auto", "always", "off"], _D.hypotheses.mode),
+        description="rotation search after the ICP (dclpose.core.hypotheses): 'auto' for a target "
+        "whose fit score is below hypothesis_fit, 'always' every target, 'off' none; needs the ICP "
+        "(not with icp 'off'). Trained objects get the 24 cube turns about the network's pose, "
+        "onboarded ones 72 rotations spread over SO(3); the pose with the best fit score is answered",
+    )
+    hypothesis_fit: float = Field(
+        _D.hypotheses.min_fit, ge=0, le=1, description="'auto' searches targets whose fit score is below this"
+    )
     min_fit_score: float = Field(
         _D.limits.min_fit_score, ge=0, le=1, description="below this a 'low_fit' warning is added"
     )
@@ -173,6 +186,7 @@ class RuntimeSettings(BaseSettings):
             max_targets=self.max_targets,
             limits=WarningLimits(self.min_fit_score, self.depth_range_m, self.border_px),
             icp=IcpConfig(self.icp),
+            hypotheses=HypothesisPolicy(self.hypotheses, self.hypothesis_fit),
         )
 
     @property

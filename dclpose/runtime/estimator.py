@@ -128,7 +128,13 @@ class PoseRuntime:
                 continue
             results.append(
                 finish_target(
-                    p, outputs[i], spec.options.t_unit, spec.targets[i].mask, self.config.limits, self.config.icp
+                    p,
+                    outputs[i],
+                    spec.options.t_unit,
+                    spec.targets[i].mask,
+                    self.config.limits,
+                    self.config.icp,
+                    self.config.hypotheses,
                 )
             )
         return results

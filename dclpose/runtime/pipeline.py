@@ -3,8 +3,9 @@
 them off the event loop.
 
 The ICP (``dclpose.core.icp.refine_pose``, ``POSE_ICP``) refines the network's pose against the object's
-model surface with the observed points the network saw (``ObservedCloud.points_cam_m``); the fit
-score is computed on the pose that is answered, after ICP.
+model surface with the observed points the network saw (``ObservedCloud.points_cam_m``); then the
+rotation search (``dclpose.core.hypotheses``, ``POSE_HYPOTHESES``) tries other rotations where the
+fit is poor. The fit score is computed on the pose that is answered.
 """
 
 from __future__ import annotations
@@ -14,10 +15,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dclpose.core.bop.models import MM_PER_M
+from dclpose.core.fit import fit_score
+from dclpose.core.hypotheses import HypothesisPolicy, not_searched, search_if_needed
 from dclpose.core.icp import IcpResult, refine_pose
 from dclpose.core.preprocess import ObservedCloud, PreprocessError, denormalise_translation, preprocess_crop
 from dclpose.core.rotations import matrix_to_quat_wxyz
-from dclpose.core.spatial import fraction_within
 from dclpose.runtime.catalog import CatalogEntry
 from dclpose.runtime.config import ICP_MODES, IcpConfig, WarningLimits  # noqa: F401 (ICP_MODES re-exported)
 from dclpose.runtime.errors import PoseError, from_preprocess
@@ -171,16 +173,6 @@ def run_network(network: PoseNetwork, batch: list[Prepared]) -> list[dict]:
     return out
 
 
-def fit_score(
-    points_cam_m: np.ndarray, model_points_m: np.ndarray, R: np.ndarray, t_m: np.ndarray, threshold_m: float
-) -> float:
-    """Returns the fraction of observed points within threshold_m of the posed model points."""
-    posed = np.asarray(model_points_m, np.float64) @ R.T + t_m  # (N_Y, 3) camera frame
-    obs = np.asarray(points_cam_m, np.float64)
-    with np.errstate(over="ignore", invalid="ignore"):  # absurd (finite) inputs: no fit, not a warning
-        return fraction_within(obs, posed, threshold_m)
-
-
 def _icp_block(reason: str | None = None, res=None, source: str | None = None) -> dict:
     """Returns the answer's refinement.icp object."""
     if res is None:
@@ -219,8 +211,54 @@ def refine_target(
     return res.R, res.t, _icp_block(res=res, source=model.source), res
 
 
+#: refinement.icp reasons that leave the search without a model surface (or told not to use one)
+_NO_SEARCH = {"disabled": "icp_off", "no_model": "no_model", "no_mesh": "no_mesh"}
+
+
+def search_target(
+    prep: Prepared,
+    R_net: np.ndarray,
+    t_net_m: np.ndarray,
+    R: np.ndarray,
+    t_m: np.ndarray,
+    fit: float,
+    tau: float,
+    icp_info: dict,
+    policy: HypothesisPolicy,
+) -> tuple[np.ndarray, np.ndarray, float, dict]:
+    """Returns (R, t_m, fit, the refinement.hypotheses block) after the rotation search, if it runs."""
+    if policy.mode == "off":
+        return R, t_m, fit, not_searched("disabled")
+    if not icp_info["applied"] and icp_info["reason"] in _NO_SEARCH:
+        return R, t_m, fit, not_searched(_NO_SEARCH[icp_info["reason"]])
+    model = prep.entry.icp_model()
+    if model is None:
+        return R, t_m, fit, not_searched("no_model")
+    f = prep.entry.require_features()
+    R, t_m, fit, block, _ = search_if_needed(
+        policy,
+        model,
+        prep.cloud.points_cam_m,
+        f.points_m,
+        tau,
+        R_net,
+        t_net_m,
+        R,
+        t_m,
+        fit,
+        prep.entry.source == "onboarded",
+    )
+    return R, t_m, fit, block
+
+
 def finish_target(
-    prep: Prepared, result: dict, t_unit: str, mask_name: str, limits: WarningLimits, icp: IcpConfig = IcpConfig()
+    prep: Prepared,
+    result: dict,
+    t_unit: str,
+    mask_name: str,
+    limits: WarningLimits,
+    icp: IcpConfig = IcpConfig(),
+    hypotheses: HypothesisPolicy = HypothesisPolicy(),
 ) -> dict:
     """Returns the TargetPose body of one target."""
     R = np.asarray(result["R"], np.float64).reshape(3, 3)
@@ -241,7 +279,7 @@ def finish_target(
             icp_info = _icp_block("fit_worse", res, icp_info["source"])
             fit = fit_net
             R_icp, t_icp = R, t_m
-    R, t_m = R_icp, t_icp
+    R, t_m, fit, hyp_info = search_target(prep, R, t_m, R_icp, t_icp, fit, tau, icp_info, hypotheses)
     if fit < limits.min_fit_score:
         warnings.append(
             _warn(
@@ -279,6 +317,6 @@ def finish_target(
         "fit_score": fit,
         "fit_threshold_mm": tau * 1e3,
         "n_points": int(prep.cloud.n_valid),
-        "refinement": {"icp": icp_info},
+        "refinement": {"icp": icp_info, "hypotheses": hyp_info},
         "warnings": warnings,
     }

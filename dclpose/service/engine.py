@@ -25,7 +25,7 @@ from starlette.concurrency import run_in_threadpool
 
 from dclpose.api.models import FrameSpec
 from dclpose.runtime.catalog import ObjectCatalog
-from dclpose.runtime.config import IcpConfig, RuntimeConfig, WarningLimits
+from dclpose.runtime.config import HypothesisPolicy, IcpConfig, RuntimeConfig, WarningLimits
 from dclpose.runtime.estimator import PoseRuntime, TargetFailure
 from dclpose.runtime.network import PoseNetwork
 from dclpose.runtime.pipeline import Prepared
@@ -77,6 +77,7 @@ class EngineConfig:
     max_decoded_bytes: int = _R.max_decoded_bytes  # per request (POSE_MAX_DECODED_MB)
     limits: WarningLimits = _R.limits
     icp: IcpConfig = _R.icp
+    hypotheses: HypothesisPolicy = _R.hypotheses
     session: SessionConfig = _R.session
     blas_threads: int = _R.blas_threads
 
@@ -89,6 +90,7 @@ class EngineConfig:
             max_targets=self.max_targets,
             limits=self.limits,
             icp=self.icp,
+            hypotheses=self.hypotheses,
         )
 
 

@@ -35,6 +35,7 @@ def engine_config(settings: Settings) -> EngineConfig:
         max_decoded_bytes=rc.max_decoded_bytes,
         limits=rc.limits,
         icp=rc.icp,
+        hypotheses=rc.hypotheses,
         session=rc.session,
         blas_threads=rc.blas_threads,
     )

@@ -1,0 +1,188 @@
+"""The rotation search after the ICP (dclpose.core.hypotheses): its seed sets, its ranking, that it
+repairs a flipped pose the ICP cannot, and that it never answers a worse fit than it was given.
+
+Views are the ICP tests' (test_icp.view): a dense visible sample of the committed duck mesh.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_icp import demo_mesh, diameter, view
+
+from dclpose.core.fit import fit_score, fit_threshold_m, median_spacing_m
+from dclpose.core.hypotheses import (
+    HypothesisParams,
+    HypothesisPolicy,
+    cube_rotations,
+    not_searched,
+    rank_seeds,
+    search_if_needed,
+    search_rotations,
+    spread_rotations,
+)
+from dclpose.core.icp import build_icp_model, refine_pose
+from dclpose.core.mesh import sample_surface
+from dclpose.core.rotations import axis_angle_to_matrix, geodesic_angle_deg, is_rotation_matrix, random_rotations
+from dclpose.core.spatial import nearest_distances
+
+
+def _distinct(rots: np.ndarray, min_deg: float) -> bool:
+    d = geodesic_angle_deg(rots[:, None], rots[None])
+    return bool((d[~np.eye(len(rots), dtype=bool)] > min_deg).all())
+
+
+def test_cube_rotations_are_the_cube_group():
+    G = cube_rotations()
+    assert G.shape == (24, 3, 3) and is_rotation_matrix(G).all()
+    np.testing.assert_array_equal(G[0], np.eye(3))
+    assert _distinct(G, 89.0)  # the nearest two elements of the group are a quarter turn apart
+    products = np.einsum("aij,bjk->abik", G, G).reshape(-1, 9).round().astype(int)
+    members = {tuple(g) for g in G.reshape(-1, 9).round().astype(int)}
+    assert {tuple(p) for p in products} == members  # closed under composition
+    assert not G.flags.writeable  # a cached set cannot be changed by a caller
+
+
+# measured (3000 random probes): 79.9 / 54.4 / 36.5 deg; five sets of random rotations of the same
+# sizes leave 94-118 / 68-81 / 52-58 deg
+@pytest.mark.parametrize("n, bound_deg", [(24, 85.0), (72, 58.0), (200, 40.0)])
+def test_spread_rotations_cover_so3(n, bound_deg):
+    S = spread_rotations(n)
+    assert S.shape == (n, 3, 3) and is_rotation_matrix(S).all()
+    np.testing.assert_array_equal(S[0], np.eye(3))
+    assert _distinct(S, 5.0)
+    probe = random_rotations(3000, np.random.default_rng(0))
+    nearest = geodesic_angle_deg(probe[:, None], S[None]).min(axis=1)
+    assert nearest.max() < bound_deg
+    np.testing.assert_array_equal(spread_rotations(n), S)  # deterministic
+    with pytest.raises(ValueError):
+        spread_rotations(0)
+
+
+@pytest.fixture(scope="module")
+def duck():
+    v, f = demo_mesh()
+    d = diameter(v)
+    model = build_icp_model(v, f, d)
+    points_m = sample_surface(v, f, 512, np.random.default_rng(0))[0]  # the feature cache's N_Y points
+    return v, f, d, model, np.asarray(points_m, np.float64)
+
+
+def _case(duck, seed: int):
+    v, f, d, model, pts = duck
+    rng = np.random.default_rng(seed)
+    R = random_rotations(1, rng)[0]
+    t = np.array([0.01, -0.02, 0.6])
+    obs = view(v, f, R, t, rng, n_points=512)
+    tau = fit_threshold_m(d, median_spacing_m(pts))
+    return R, t, obs, tau
+
+
+def test_rank_seeds_is_the_fraction_within_the_threshold(duck):
+    _, _, _, model, pts = duck
+    R, t, obs, tau = _case(duck, 1)
+    seeds = R[None] @ cube_rotations()[:6]
+    ranks = rank_seeds(model, obs, seeds, t, tau)
+    for k, Rs in enumerate(seeds):
+        x_obj = (obs - t) @ Rs
+        exact = np.mean(nearest_distances(x_obj, model.points) <= tau)
+        assert abs(ranks[k] - exact) < 0.03  # the grid lookup is within a voxel of the exact distance
+    assert np.argmax(ranks) == 0  # the true rotation ranks first
+
+
+@pytest.mark.parametrize("seed", [2, 3, 4])
+def test_a_flipped_pose_is_repaired_where_the_icp_cannot(duck, seed):
+    _, _, d, model, pts = duck
+    R_true, t_true, obs, tau = _case(duck, seed)
+    flip = axis_angle_to_matrix(np.array([0.0, 0.0, np.pi]))  # 180 deg about the object's z
+    R_net = R_true @ flip @ axis_angle_to_matrix(np.array([0.05, -0.04, 0.03]))  # plus a few degrees
+    t_net = t_true + np.array([0.004, -0.003, 0.005])
+    icp = refine_pose(model, obs, R_net, t_net)
+    R0, t0 = (icp.R, icp.t) if icp.applied else (R_net, t_net)
+    assert geodesic_angle_deg(R0, R_true) > 90  # the ICP alone stays flipped
+    fit0 = fit_score(obs, pts, R0, t0, tau)
+
+    res = search_rotations(
+        model, obs, R_net, t_net, cube_rotations(), lambda R, t: fit_score(obs, pts, R, t, tau), tau, R0, t0, fit0
+    )
+    assert res.improved and res.fit > fit0
+    assert geodesic_angle_deg(res.R, R_true) < 2.0
+    assert np.linalg.norm(res.t - t_true) < 0.01 * d
+    assert res.seeds == 23 and res.refined == 3
+    assert res.turned_deg == pytest.approx(float(geodesic_angle_deg(R0, res.R)), abs=1e-6)
+    assert is_rotation_matrix(res.R)
+
+
+def test_a_right_pose_is_kept(duck):
+    _, _, _, model, pts = duck
+    R_true, t_true, obs, tau = _case(duck, 5)
+    icp = refine_pose(model, obs, R_true, t_true)
+    fit0 = fit_score(obs, pts, icp.R, icp.t, tau)
+
+    res = search_rotations(
+        model,
+        obs,
+        R_true,
+        t_true,
+        cube_rotations(),
+        lambda R, t: fit_score(obs, pts, R, t, tau),
+        tau,
+        icp.R,
+        icp.t,
+        fit0,
+    )
+    assert not res.improved and res.fit == fit0 and res.turned_deg == 0.0
+    np.testing.assert_array_equal(res.R, icp.R)
+    np.testing.assert_array_equal(res.t, icp.t)
+
+
+def test_the_answered_fit_never_drops(duck):
+    """Whatever the start, the search answers the pose it got or one with a strictly higher fit score."""
+    _, _, _, model, pts = duck
+    rng = np.random.default_rng(6)
+    for seed in range(7, 12):
+        _, t, obs, tau = _case(duck, seed)
+        R_start = random_rotations(1, rng)[0]
+        fit0 = fit_score(obs, pts, R_start, t, tau)
+
+        def score(R, t_, obs=obs, tau=tau):
+            return fit_score(obs, pts, R, t_, tau)
+
+        res = search_rotations(
+            model, obs, R_start, t, spread_rotations(24), score, tau, R_start, t, fit0, HypothesisParams(top_k=2)
+        )
+        assert res.fit >= fit0
+        assert res.fit == pytest.approx(fit_score(obs, pts, res.R, res.t, tau))
+        assert res.improved == (res.fit > fit0)
+
+
+def test_the_policy_picks_when_and_which_seeds():
+    p = HypothesisPolicy()
+    assert p.mode == "auto" and p.min_fit == 0.95
+    assert p.plan(0.95, unseen=False)[0] == "good_fit"
+    reason, rots, params = p.plan(0.94, unseen=False)
+    assert reason is None and rots is cube_rotations() and params.top_k == 3
+    reason, rots, params = p.plan(0.99, unseen=True)
+    assert reason == "good_fit"
+    reason, rots, params = HypothesisPolicy("always").plan(1.0, unseen=True)
+    assert reason is None and len(rots) == 72 and params.top_k == 6
+    assert HypothesisPolicy("off").plan(0.0, unseen=True)[0] == "disabled"
+    with pytest.raises(ValueError):
+        HypothesisPolicy("sometimes")
+    with pytest.raises(ValueError):
+        HypothesisPolicy("auto", 1.5)
+
+
+def test_search_if_needed_returns_the_answer_block(duck):
+    _, _, _, model, pts = duck
+    R_true, t, obs, tau = _case(duck, 13)
+    fit0 = fit_score(obs, pts, R_true, t, tau)
+    R, t2, fit, block, res = search_if_needed(
+        HypothesisPolicy("auto", min_fit=0.0), model, obs, pts, tau, R_true, t, R_true, t, fit0, False
+    )
+    assert res is None and block == not_searched("good_fit") and fit == fit0
+    R, t2, fit, block, res = search_if_needed(
+        HypothesisPolicy("always"), model, obs, pts, tau, R_true, t, R_true, t, fit0, False
+    )
+    assert res is not None and block["searched"] and block["seeds"] == 23 and block["refined"] == 3
+    assert set(block) == set(not_searched("x"))
