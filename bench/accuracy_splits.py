@@ -10,7 +10,9 @@ vertices) for every split given, unless its metrics.json is already there, and p
     ADD-S AUC, MSSD and MSPD recall            mean over objects
 
 for the network alone (the pose graph with its DCL-Net refinement iterations) and, with --icp,
-network + ICP on the same targets (dclpose.core.icp, what the service runs with POSE_ICP=on).
+network + ICP on the same targets (dclpose.core.icp, what the service runs with POSE_ICP=on), followed
+by the rotation search where the fit is poor (dclpose.core.hypotheses, POSE_HYPOTHESES=auto, the
+served default; ``--hypotheses off`` for ICP alone).
 
 Usage:
     python bench/accuracy_splits.py --artifacts artifacts/demo --data data/demo --out runs/acc_demo \\
@@ -74,7 +76,7 @@ def run_split(args, split: str) -> Path:
             str(args.threads),
         ]
         if args.icp:
-            cmd.append("--icp")
+            cmd += ["--icp", "--hypotheses", args.hypotheses]
         if args.refine_iters is not None:
             cmd += ["--refine-iters", str(args.refine_iters)]
         if not args.checkpoint:
@@ -97,6 +99,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--splits", nargs="+", default=["test", "test_noisy", "test_masks", "test_cam"])
     ap.add_argument("--out", type=Path, required=True, help="one model.evaluate folder per split goes here")
     ap.add_argument("--icp", action="store_true", help="also network + ICP (same targets)")
+    ap.add_argument(
+        "--hypotheses",
+        choices=("auto", "always", "off"),
+        default="auto",
+        help="with --icp: the rotation search after it (POSE_HYPOTHESES; auto, as served)",
+    )
     ap.add_argument("--refine-iters", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--label", default=None, help="model name in the table")
@@ -108,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
         m = json.loads(run_split(args, split).read_text())
         if m.get("icp"):
             rows.append((split, "network", headline(m["network_only"], asym)))
-            rows.append((split, "network + ICP", headline(m, asym)))
+            searched = bool((m["icp"].get("hypotheses") or {}).get("mode"))
+            rows.append((split, "network + ICP + search" if searched else "network + ICP", headline(m, asym)))
         else:
             rows.append((split, "network", headline(m, asym)))
     print(f"{label}; asymmetric objects: {asym}\n")

@@ -1,0 +1,106 @@
+"""What the rotation search after the ICP (``dclpose.core.hypotheses``, ``POSE_HYPOTHESES``) gains:
+the same artefacts on the same splits with the search off / auto / always, side by side.
+
+Usage:
+    python bench/hypotheses_ab.py --artifacts runs/own4c/artifacts --data runs/own4c/data \\
+        --splits test test_noisy test_masks test_cam --new-objects 9,10,11,12 [--unseen] \\
+        [--modes off auto] [--threads 2] [--json out.json]
+
+Each (split, mode) is ``dclpose.model.evaluate.evaluate_checkpoint(..., icp=True, hypotheses=mode)``:
+the served path (the exported graph on its cached features, the ICP, the search) scored with the
+evaluation's metrics. ``--new-objects`` splits the mean over objects into those ids and the others
+(the report of ``dclpose objects train`` does the same); ``--unseen`` searches the new objects as
+the service searches an onboarded object (72 spread seeds), for artefacts whose network was never
+trained on them (a run's ``artifacts_init``). Prints ADD(-S) < 0.1 d (%, mean over objects) per
+group, the share of targets searched and answered differently, and the search's CPU per target.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _ids(text: str) -> frozenset[int]:
+    return frozenset(int(x) for x in text.split(",") if x.strip())
+
+
+def _group_means(summary: dict, new: frozenset[int]) -> tuple[float | None, float | None]:
+    rows = summary.get("per_object", [])
+    a = [float(r["add_s_lt_0_1d"]) for r in rows if int(r["obj_id"]) in new]
+    b = [float(r["add_s_lt_0_1d"]) for r in rows if int(r["obj_id"]) not in new]
+    return (float(np.mean(a)) if a else None, float(np.mean(b)) if b else None)
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.1f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--artifacts", type=Path, required=True)
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--splits", nargs="+", default=["test"])
+    ap.add_argument("--modes", nargs="+", default=["off", "auto"], choices=("off", "auto", "always"))
+    ap.add_argument("--new-objects", default="", help="comma-separated ids reported apart (e.g. 9,10,11,12)")
+    ap.add_argument("--unseen", action="store_true", help="search the new objects as onboarded ones")
+    ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
+    ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    args = ap.parse_args(argv)
+
+    from dclpose.model.evaluate import evaluate_checkpoint
+
+    new = _ids(args.new_objects)
+    rows = []
+    print(
+        "| split | search | targets | ADD(-S) < 0.1 d, new (%) | ADD(-S) < 0.1 d, others (%) | searched (%) "
+        "| answered differently (%) | search ms / target | wall (s) |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    for split in args.splits:
+        for mode in args.modes:
+            t0 = time.perf_counter()
+            summary, _, _ = evaluate_checkpoint(
+                None,
+                args.data,
+                split,
+                artifacts=args.artifacts,
+                threads=args.threads,
+                icp=True,
+                min_visib_fract=0.1,
+                hypotheses=mode,
+                unseen_objects=new if args.unseen else frozenset(),
+            )
+            wall = time.perf_counter() - t0
+            a, b = _group_means(summary, new)
+            n = int(summary["n_targets"])
+            h = summary["icp"].get("hypotheses") or {"searched": 0, "improved": 0, "ms_mean_per_target": 0.0}
+            row = {
+                "split": split,
+                "mode": mode,
+                "targets": n,
+                "add_s_new": a,
+                "add_s_others": b,
+                "searched_pct": 100.0 * h["searched"] / n if n else 0.0,
+                "improved_pct": 100.0 * h["improved"] / n if n else 0.0,
+                "search_ms_per_target": h["ms_mean_per_target"],
+                "wall_s": wall,
+            }
+            rows.append(row)
+            print(
+                f"| {split} | {mode} | {n} | {_fmt(a)} | {_fmt(b)} | {row['searched_pct']:.1f} | "
+                f"{row['improved_pct']:.1f} | {row['search_ms_per_target']:.2f} | {wall:.0f} |",
+                flush=True,
+            )
+    if args.json:
+        args.json.write_text(json.dumps({"argv": sys.argv[1:], "rows": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
