@@ -20,6 +20,11 @@ Usage (a service on the artefact folder is started on 127.0.0.1 for the run, or 
     python bench/fit_calibration.py --serve runs/own4/artifacts_init --dataset runs/own4/data \\
         --splits test test_noisy test_masks test_cam --group new=9-12 --group demo=1-8 --out runs/fitcal_init
 
+``--onboard 9-12`` first onboards those objects' meshes of the dataset (``models/obj_*.ply``, mm, with
+their declared symmetries) through ``POST /v1/objects``, as a user onboards a new object: serve the
+demo artefacts (which do not have them) and the service answers them as onboarded objects.
+``--env POSE_X=v`` sets the started service's settings (e.g. ``POSE_HYPOTHESES=off``).
+
 Resumable: a rerun skips the images already in each split's journal (``OUT/<split>/results.jsonl``).
 """
 
@@ -200,6 +205,23 @@ def report(rows: list[dict], groups: list[tuple[str, list[int]]], thresholds) ->
     return "\n".join(out)
 
 
+def onboard(url: str, models_dir: Path, ids: list[int]) -> None:
+    """POSTs each object's BOP mesh (mm) with its declared symmetries, as a user onboards one."""
+    from dclpose.clients.client import PoseClient
+
+    info = json.loads((models_dir / "models_info.json").read_text())
+    with PoseClient(url) as client:
+        have = {o.object_id: o.source for o in client.objects()}
+        for oid in ids:
+            if have.get(oid) == "onboarded":  # a resumed run: kept in the onboarding folder
+                print(f"object {oid} is onboarded already", flush=True)
+                continue
+            e = info[str(oid)]
+            sym = {k: e[k] for k in ("symmetries_discrete", "symmetries_continuous") if e.get(k)} or None
+            o = client.onboard(models_dir / f"obj_{oid:06d}.ply", "mm", object_id=oid, symmetries=sym)
+            print(f"onboarded object {o.object_id} ({o.source}; warnings: {[w.code for w in o.warnings]})", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", type=Path, required=True, help="BOP root with models/ and the splits")
@@ -211,12 +233,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--group", type=parse_group, action="append", default=None, help="NAME=IDS, e.g. new=9-12")
     ap.add_argument("--thresholds", type=float, nargs="+", default=list(THRESHOLDS))
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--onboard", type=parse_ids, default=[], help="onboard these ids' meshes first, e.g. 9-12")
+    ap.add_argument("--env", action="append", default=[], help="--serve: POSE_X=value for the service")
     args = ap.parse_args(argv)
     if (args.serve is None) == (args.url is None):
         ap.error("give one of --serve ARTIFACTS and --url URL")
     args.out.mkdir(parents=True, exist_ok=True)
 
     def run_all(url: str) -> None:
+        if args.onboard:
+            onboard(url, args.dataset / "models", args.onboard)
         for split in args.splits:
             print(f"== {split}", flush=True)
             run_split(url, args.dataset, split, args.out / split, args.concurrency)
@@ -224,7 +250,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.serve is not None:
         from dclpose.clients.demo import running_service
 
-        with running_service(args.serve, args.threads, log=args.out / "service.log") as url:
+        env = dict(e.split("=", 1) for e in args.env)
+        if args.onboard:  # never into the artefact folder (its default onboarded/ would outlive the run)
+            env.setdefault("POSE_ONBOARD_DIR", str((args.out / "onboarded").resolve()))
+        with running_service(args.serve, args.threads, env=env, log=args.out / "service.log") as url:
             run_all(url)
     else:
         run_all(args.url)
