@@ -10,7 +10,7 @@ Each (split, mode) is ``dclpose.model.evaluate.evaluate_checkpoint(..., icp=True
 the served path (the exported graph on its cached features, the ICP, the search) scored with the
 evaluation's metrics. ``--new-objects`` splits the mean over objects into those ids and the others
 (the report of ``dclpose objects train`` does the same); ``--unseen`` searches the new objects as
-the service searches an onboarded object (72 spread seeds), for artefacts whose network was never
+the service searches an onboarded object (144 spread seeds), for artefacts whose network was never
 trained on them (a run's ``artifacts_init``). Prints ADD(-S) < 0.1 d (%, mean over objects) per
 group, the share of targets searched and answered differently, and the search's CPU per target.
 """

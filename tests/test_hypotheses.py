@@ -43,9 +43,9 @@ def test_cube_rotations_are_the_cube_group():
     assert not G.flags.writeable  # a cached set cannot be changed by a caller
 
 
-# measured (3000 random probes): 79.9 / 54.4 / 36.5 deg; five sets of random rotations of the same
-# sizes leave 94-118 / 68-81 / 52-58 deg
-@pytest.mark.parametrize("n, bound_deg", [(24, 85.0), (72, 58.0), (200, 40.0)])
+# measured (3000 random probes): 79.9 / 54.4 / 40.8 / 36.5 deg; five sets of random rotations of
+# 24 / 72 / 200 leave 94-118 / 68-81 / 52-58 deg
+@pytest.mark.parametrize("n, bound_deg", [(24, 85.0), (72, 58.0), (144, 46.0), (200, 40.0)])
 def test_spread_rotations_cover_so3(n, bound_deg):
     S = spread_rotations(n)
     assert S.shape == (n, 3, 3) and is_rotation_matrix(S).all()
@@ -165,7 +165,7 @@ def test_the_policy_picks_when_and_which_seeds():
     reason, rots, params = p.plan(0.99, unseen=True)
     assert reason == "good_fit"
     reason, rots, params = HypothesisPolicy("always").plan(1.0, unseen=True)
-    assert reason is None and len(rots) == 72 and params.top_k == 6
+    assert reason is None and len(rots) == 144 and params.top_k == 12
     assert HypothesisPolicy("off").plan(0.0, unseen=True)[0] == "disabled"
     with pytest.raises(ValueError):
         HypothesisPolicy("sometimes")

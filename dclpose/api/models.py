@@ -181,7 +181,7 @@ class HypothesisSearch(BaseModel):
     """What the rotation search after the ICP did (``POSE_HYPOTHESES``, dclpose.core.hypotheses).
 
     Where the fit score is poor, other rotations about the object's centre are tried (the 24 cube
-    turns about the network's pose for a trained object, 72 spread rotations for an onboarded one),
+    turns about the network's pose for a trained object, 144 spread rotations for an onboarded one),
     the best-ranked ones refined by ICP; the best fit is answered. ``refinement.icp`` is always the
     refinement of the network's own pose.
     """

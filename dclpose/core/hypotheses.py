@@ -10,7 +10,7 @@ search is the classic hypothesise-and-verify of model-based registration, seeded
 1. Seeds: the network's rotation composed, in the object frame, with each of a fixed set of
    rotations (``cube_rotations``: the 24 turns that map a cube onto itself, i.e. the flips and
    quarter turns about the object's axes, where a trained network's confusions lie;
-   ``spread_rotations(n)``: n rotations spread evenly over SO(3), for objects the network never saw,
+   ``spread_rotations(144)``: rotations spread evenly over SO(3), for objects the network never saw,
    whose rotation it does not know), all at the network's translation.
 2. Ranking: each seed's fraction of (a fixed, evenly spaced subset of) the observed points within the
    fit threshold of the model surface, from the ICP model's nearest-point grid: no refinement.
@@ -77,7 +77,7 @@ def spread_rotations(n: int) -> np.ndarray:
     """Returns n rotations (n, 3, 3) spread evenly over SO(3), the identity first.
 
     Super-Fibonacci spirals (Alexa, CVPR 2022): deterministic and even. With 72, every rotation is
-    within ~55 deg of one (random sets of 72 leave holes of 68-81 deg; tested). The identity is
+    within ~55 deg of one (random sets of 72 leave holes of 68-81 deg; tested), with 144 ~41 deg. The identity is
     prepended in place of the sample nearest to it, so the network's own rotation is always a seed.
     """
     if n < 1:
@@ -118,8 +118,10 @@ class HypothesisPolicy:
     mode: str = "auto"
     min_fit: float = 0.95
     seen: HypothesisParams = field(default_factory=lambda: HypothesisParams(top_k=3))
-    unseen_seeds: int = 72
-    unseen: HypothesisParams = field(default_factory=lambda: HypothesisParams(top_k=6))
+    # onboarded objects: 144 seeds, 12 refined (72 / 6 answered 64 % of four meshes' test targets
+    # right, 144 / 12 79 %, 216 / 16 82 % at 1.5x the CPU of 144 / 12; docs/OWN_OBJECTS.md)
+    unseen_seeds: int = 144
+    unseen: HypothesisParams = field(default_factory=lambda: HypothesisParams(top_k=12))
 
     def __post_init__(self):
         if self.mode not in HYPOTHESIS_MODES:

@@ -148,7 +148,7 @@ class RuntimeSettings(BaseSettings):
         description="rotation search after the ICP (dclpose.core.hypotheses): 'auto' for a target "
         "whose fit score is below hypothesis_fit, 'always' every target, 'off' none; needs the ICP "
         "(not with icp 'off'). Trained objects get the 24 cube turns about the network's pose, "
-        "onboarded ones 72 rotations spread over SO(3); the pose with the best fit score is answered",
+        "onboarded ones 144 rotations spread over SO(3); the pose with the best fit score is answered",
     )
     hypothesis_fit: float = Field(
         _D.hypotheses.min_fit, ge=0, le=1, description="'auto' searches targets whose fit score is below this"
