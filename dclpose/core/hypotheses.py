@@ -99,8 +99,9 @@ class HypothesisParams:
     top_k: int = 3  # seeds refined by ICP
     # a refined seed replaces the pose only if its fit score is higher by this much: where a loose
     # mask lets background points in, a wrong rotation can fit them a little better than the right
-    # one (on the demo model's test_masks 0.05 turned 10 right -> wrong answers of 138 changed into
-    # none, and changed nothing elsewhere; docs/OWN_OBJECTS.md, "Rotation search")
+    # one (on the demo model's test_masks, with no minimum, 10 right answers turned wrong and 10
+    # wrong ones right; 0.05 took the split from 91.0 to 91.9 % of its targets and moved no other
+    # split by more than 0.1 point; docs/OWN_OBJECTS.md, "Rotation search after the ICP")
     min_gain: float = 0.05
     icp: IcpParams = WIDE_ICP
 
