@@ -50,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--new-objects", default="", help="comma-separated ids reported apart (e.g. 9,10,11,12)")
     ap.add_argument("--unseen", action="store_true", help="search the new objects as onboarded ones")
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
+    ap.add_argument("--refine", type=int, default=None, help="seeds refined per search of a trained object")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = ap.parse_args(argv)
 
@@ -75,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
                 min_visib_fract=0.1,
                 hypotheses=mode,
                 unseen_objects=new if args.unseen else frozenset(),
+                hypothesis_refine=args.refine,
             )
             wall = time.perf_counter() - t0
             a, b = _group_means(summary, new)

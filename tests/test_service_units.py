@@ -223,6 +223,23 @@ def test_settings_come_from_the_environment(monkeypatch):
     with pytest.raises(ValueError):
         Settings()
     monkeypatch.delenv("POSE_ICP")
+    # the rotation search: defaults, then each knob from the environment into the engine's policy
+    h = engine_config(Settings()).hypotheses
+    assert (h.mode, h.min_fit, h.seen.top_k, h.unseen_seeds, h.unseen.top_k) == ("auto", 0.95, 3, 144, 12)
+    monkeypatch.setenv("POSE_HYPOTHESES", "always")
+    monkeypatch.setenv("POSE_HYPOTHESIS_FIT", "0.9")
+    monkeypatch.setenv("POSE_HYPOTHESIS_REFINE", "8")
+    h = engine_config(Settings()).hypotheses
+    assert (h.mode, h.min_fit, h.seen.top_k, h.unseen.top_k) == ("always", 0.9, 8, 12)
+    for name, bad in (
+        ("POSE_HYPOTHESES", "sometimes"),
+        ("POSE_HYPOTHESIS_FIT", "1.5"),
+        ("POSE_HYPOTHESIS_REFINE", "0"),
+    ):
+        monkeypatch.setenv(name, bad)
+        with pytest.raises(ValueError):
+            Settings()
+        monkeypatch.delenv(name)
     monkeypatch.setenv("POSE_MAX_BATCH", "0")
     with pytest.raises(ValueError):
         Settings()

@@ -86,6 +86,7 @@ def evaluate_checkpoint(
     backend: str = "onnxruntime",
     hypotheses: str = "auto",
     unseen_objects: frozenset[int] = frozenset(),
+    hypothesis_refine: int | None = None,
 ):
     """Returns (summary dict, records, predictions) of a checkpoint (torch) or artefacts (onnxruntime).
 
@@ -114,14 +115,16 @@ def evaluate_checkpoint(
     dataset = PoseDataset(crops, objects, cfg.n_obs, seed=123)
     icp_eval = None
     if icp:
+        from dclpose.core.hypotheses import HypothesisParams, HypothesisPolicy
         from dclpose.core.icp import IcpParams
 
         t_b = time.perf_counter()
         models = build_icp_models(data / "models", objects)
         params = IcpParams() if icp_iterations is None else IcpParams(max_iterations=icp_iterations)
-        from dclpose.core.hypotheses import HypothesisPolicy
-
-        policy = None if hypotheses == "off" else HypothesisPolicy(hypotheses)
+        policy = None
+        if hypotheses != "off":  # as the service runs it; hypothesis_refine: POSE_HYPOTHESIS_REFINE
+            seen = HypothesisPolicy().seen if hypothesis_refine is None else HypothesisParams(top_k=hypothesis_refine)
+            policy = HypothesisPolicy(hypotheses, seen=seen)
         icp_eval = IcpEval(models, params, policy, frozenset(int(i) for i in unseen_objects))
         build_s = time.perf_counter() - t_b
     t0 = time.perf_counter()
@@ -274,6 +277,12 @@ def main(argv: list[str] | None = None) -> None:
         help="with --icp: the rotation search after it (POSE_HYPOTHESES; auto: below fit 0.95)",
     )
     ap.add_argument(
+        "--hypothesis-refine",
+        type=int,
+        default=None,
+        help="seeds refined per search of a trained object (POSE_HYPOTHESIS_REFINE; default 3)",
+    )
+    ap.add_argument(
         "--unseen-objects",
         default="",
         help="comma-separated object ids the network was not trained on (searched with spread seeds, "
@@ -301,6 +310,7 @@ def main(argv: list[str] | None = None) -> None:
         backend=args.backend,
         hypotheses=args.hypotheses,
         unseen_objects=_ids(args.unseen_objects, ap),
+        hypothesis_refine=args.hypothesis_refine,
     )
     write_outputs(args.out, summary, records, preds)
     print((args.out / "metrics.md").read_text())

@@ -16,7 +16,7 @@ from typing import Literal, cast
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from dclpose.core.hypotheses import HYPOTHESIS_MODES, HypothesisPolicy  # noqa: F401 (re-exported)
+from dclpose.core.hypotheses import HYPOTHESIS_MODES, HypothesisParams, HypothesisPolicy  # noqa: F401 (re-exported)
 from dclpose.core.icp import IcpParams
 from dclpose.runtime.sessions import SessionConfig
 
@@ -153,6 +153,13 @@ class RuntimeSettings(BaseSettings):
     hypothesis_fit: float = Field(
         _D.hypotheses.min_fit, ge=0, le=1, description="'auto' searches targets whose fit score is below this"
     )
+    hypothesis_refine: int = Field(
+        _D.hypotheses.seen.top_k,
+        ge=1,
+        le=23,
+        description="seeds refined by ICP per search of a trained object (of 23): more finds more of "
+        "the right poses at more CPU (docs/BENCHMARKS.md 0.9)",
+    )
     min_fit_score: float = Field(
         _D.limits.min_fit_score, ge=0, le=1, description="below this a 'low_fit' warning is added"
     )
@@ -186,7 +193,9 @@ class RuntimeSettings(BaseSettings):
             max_targets=self.max_targets,
             limits=WarningLimits(self.min_fit_score, self.depth_range_m, self.border_px),
             icp=IcpConfig(self.icp),
-            hypotheses=HypothesisPolicy(self.hypotheses, self.hypothesis_fit),
+            hypotheses=HypothesisPolicy(
+                self.hypotheses, self.hypothesis_fit, seen=HypothesisParams(top_k=self.hypothesis_refine)
+            ),
         )
 
     @property
