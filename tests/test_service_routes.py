@@ -147,16 +147,22 @@ class OffsetNetwork(FakeNetwork):
         return out
 
 
-@pytest.mark.parametrize("mode", ["on", "off", "auto"])
-def test_icp_refines_the_network_pose_unless_it_is_off(tmp_path, mode):
-    from dclpose.runtime.pipeline import IcpConfig
-
-    app, engine = make_client(tmp_path, network=OffsetNetwork(), icp=IcpConfig(mode))
+def pose_one_target(tmp_path, network, **engine_kw) -> dict:
+    """The one target's answer to the standard multipart request, from an engine with these settings."""
+    app, engine = make_client(tmp_path, network=network, **engine_kw)
     with TestClient(app) as c:
         r = c.post("/v1/pose", files=multipart())
     engine.close()
     assert r.status_code == 200, r.text
     (res,) = r.json()["results"]
+    return res
+
+
+@pytest.mark.parametrize("mode", ["on", "off", "auto"])
+def test_icp_refines_the_network_pose_unless_it_is_off(tmp_path, mode):
+    from dclpose.runtime.pipeline import IcpConfig
+
+    res = pose_one_target(tmp_path, OffsetNetwork(), icp=IcpConfig(mode))
     icp = res["refinement"]["icp"]
     network_t = expected_t_m() * 1000 + [0, 0, 3.0]
     keys = {
@@ -211,12 +217,7 @@ class TurnedNetwork(FakeNetwork):
 def test_the_rotation_search_repairs_a_turned_pose_unless_it_is_off(tmp_path, mode):
     from dclpose.runtime.config import HypothesisPolicy
 
-    app, engine = make_client(tmp_path, network=TurnedNetwork(), hypotheses=HypothesisPolicy(mode))
-    with TestClient(app) as c:
-        r = c.post("/v1/pose", files=multipart())
-    engine.close()
-    assert r.status_code == 200, r.text
-    (res,) = r.json()["results"]
+    res = pose_one_target(tmp_path, TurnedNetwork(), hypotheses=HypothesisPolicy(mode))
     hyp = res["refinement"]["hypotheses"]
     R = np.asarray(res["R"])
     if mode == "off":
