@@ -4,7 +4,8 @@ the same artefacts on the same splits with the search off / auto / always, side 
 Usage:
     python bench/hypotheses_ab.py --artifacts runs/own4c/artifacts --data runs/own4c/data \\
         --splits test test_noisy test_masks test_cam --new-objects 9,10,11,12 [--unseen] \\
-        [--modes off auto] [--threads 2] [--json out.json]
+        [--modes off auto] [--threads 2] [--json out.json] \\
+        [--fit 0.95] [--min-gain 0.05] [--refine 3] [--spread 144:12]   # the service's defaults
 
 Each (split, mode) is ``dclpose.model.evaluate.evaluate_checkpoint(..., icp=True, hypotheses=mode)``:
 the served path (the exported graph on its cached features, the ICP, the search) scored with the
@@ -50,11 +51,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--new-objects", default="", help="comma-separated ids reported apart (e.g. 9,10,11,12)")
     ap.add_argument("--unseen", action="store_true", help="search the new objects as onboarded ones")
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
-    ap.add_argument("--refine", type=int, default=None, help="seeds refined per search of a trained object")
+    ap.add_argument("--refine", type=int, default=3, help="seeds refined per search of a trained object")
+    ap.add_argument("--fit", type=float, default=0.95, help="auto searches below this fit score")
+    ap.add_argument("--min-gain", type=float, default=0.05, help="fit a refined seed must gain to be answered")
+    ap.add_argument(
+        "--spread", default="144:12", help="SEEDS:REFINED of an unseen object's search (the default 144:12)"
+    )
     ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = ap.parse_args(argv)
 
+    from dclpose.core.hypotheses import HypothesisParams, HypothesisPolicy
     from dclpose.model.evaluate import evaluate_checkpoint
+
+    n_spread, k_spread = (int(x) for x in args.spread.split(":"))
 
     new = _ids(args.new_objects)
     rows = []
@@ -74,9 +83,16 @@ def main(argv: list[str] | None = None) -> int:
                 threads=args.threads,
                 icp=True,
                 min_visib_fract=0.1,
-                hypotheses=mode,
+                hypotheses="off"
+                if mode == "off"
+                else HypothesisPolicy(
+                    mode,
+                    args.fit,
+                    seen=HypothesisParams(top_k=args.refine, min_gain=args.min_gain),
+                    unseen_seeds=n_spread,
+                    unseen=HypothesisParams(top_k=k_spread, min_gain=args.min_gain),
+                ),
                 unseen_objects=new if args.unseen else frozenset(),
-                hypothesis_refine=args.refine,
             )
             wall = time.perf_counter() - t0
             a, b = _group_means(summary, new)

@@ -4,7 +4,8 @@ rotations about the object's centre, refine the most promising ones, keep the be
 Why: the network's misses on weakly textured objects are gross rotation errors, not small ones
 (``bench/failure_modes.py``: 88-100 % of the misses of four fine-tuned meshes are >= 30 deg off,
 often near 180 deg), which ICP cannot repair from where it starts; the observed points do say that
-the pose is wrong (a fit score below 0.95 flags 78-84 % of those misses and 3 % of the hits). The
+the pose is wrong (a low fit score: on the demo objects it ranks a right answer above a wrong one
+with AUROC 0.875, ``bench/fit_calibration.py``, docs/OWN_OBJECTS.md). The
 search is the classic hypothesise-and-verify of model-based registration, seeded by the network:
 
 1. Seeds: the network's rotation composed, in the object frame, with each of a fixed set of
@@ -99,9 +100,8 @@ class HypothesisParams:
     top_k: int = 3  # seeds refined by ICP
     # a refined seed replaces the pose only if its fit score is higher by this much: where a loose
     # mask lets background points in, a wrong rotation can fit them a little better than the right
-    # one (on the demo model's test_masks, with no minimum, 10 right answers turned wrong and 10
-    # wrong ones right; 0.05 took the split from 91.0 to 91.9 % of its targets and moved no other
-    # split by more than 0.1 point; docs/OWN_OBJECTS.md, "Rotation search after the ICP")
+    # one (the demo model's test_masks: 91.9 % without a minimum, 92.7 % with 0.05; the other
+    # splits within 0.3 point; bench/hypotheses_ab.py --min-gain, docs/OWN_OBJECTS.md)
     min_gain: float = 0.05
     icp: IcpParams = WIDE_ICP
 
@@ -119,8 +119,8 @@ class HypothesisPolicy:
     mode: str = "auto"
     min_fit: float = 0.95
     seen: HypothesisParams = field(default_factory=lambda: HypothesisParams(top_k=3))
-    # onboarded objects: 144 seeds, 12 refined (72 / 6 answered 64 % of four meshes' test targets
-    # right, 144 / 12 79 %, 216 / 16 82 % at 1.5x the CPU of 144 / 12; docs/OWN_OBJECTS.md)
+    # onboarded objects: 144 seeds, 12 refined (four meshes' test split: 72 / 6 64.1 %, 144 / 12
+    # 78.3 %, 216 / 16 81.6 % at 1.4x the CPU of 144 / 12; bench/hypotheses_ab.py --spread)
     unseen_seeds: int = 144
     unseen: HypothesisParams = field(default_factory=lambda: HypothesisParams(top_k=12))
 

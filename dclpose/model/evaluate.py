@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from dclpose.core.bop.results import PoseResult, write_results_csv
+from dclpose.core.hypotheses import HypothesisParams, HypothesisPolicy
 from dclpose.core.metrics import SummaryTable, format_markdown, summarize
 from dclpose.core.objects import load_object_models
 from dclpose.model.checkpoint import load_model_checkpoint
@@ -84,7 +85,7 @@ def evaluate_checkpoint(
     icp: bool = False,
     icp_iterations: int | None = None,
     backend: str = "onnxruntime",
-    hypotheses: str = "auto",
+    hypotheses: str | HypothesisPolicy = "auto",
     unseen_objects: frozenset[int] = frozenset(),
     hypothesis_refine: int | None = None,
 ):
@@ -115,14 +116,15 @@ def evaluate_checkpoint(
     dataset = PoseDataset(crops, objects, cfg.n_obs, seed=123)
     icp_eval = None
     if icp:
-        from dclpose.core.hypotheses import HypothesisParams, HypothesisPolicy
         from dclpose.core.icp import IcpParams
 
         t_b = time.perf_counter()
         models = build_icp_models(data / "models", objects)
         params = IcpParams() if icp_iterations is None else IcpParams(max_iterations=icp_iterations)
         policy = None
-        if hypotheses != "off":  # as the service runs it; hypothesis_refine: POSE_HYPOTHESIS_REFINE
+        if isinstance(hypotheses, HypothesisPolicy):  # a policy of its own (bench/hypotheses_ab.py)
+            policy = hypotheses
+        elif hypotheses != "off":  # as the service runs it; hypothesis_refine: POSE_HYPOTHESIS_REFINE
             seen = HypothesisPolicy().seen if hypothesis_refine is None else HypothesisParams(top_k=hypothesis_refine)
             policy = HypothesisPolicy(hypotheses, seen=seen)
         icp_eval = IcpEval(models, params, policy, frozenset(int(i) for i in unseen_objects))
