@@ -5,13 +5,14 @@ Usage:
     python bench/hypotheses_ab.py --artifacts runs/own4c/artifacts --data runs/own4c/data \\
         --splits test test_noisy test_masks test_cam --new-objects 9,10,11,12 [--unseen] \\
         [--modes off auto] [--threads 2] [--json out.json] \\
-        [--fit 0.95] [--min-gain 0.05] [--refine 3] [--spread 144:12]   # the service's defaults
+        [--fit 0.95] [--min-gain 0.05] [--seeds 144] [--refine 48] [--coarse 32:5] \\
+        [--final 2] [--final-unseen 4]   # the service's defaults
 
 Each (split, mode) is ``dclpose.model.evaluate.evaluate_checkpoint(..., icp=True, hypotheses=mode)``:
 the served path (the exported graph on its cached features, the ICP, the search) scored with the
 evaluation's metrics. ``--new-objects`` splits the mean over objects into those ids and the others
 (the report of ``dclpose objects train`` does the same); ``--unseen`` searches the new objects as
-the service searches an onboarded object (144 spread seeds), for artefacts whose network was never
+the service searches an onboarded object (more poses verified), for artefacts whose network was never
 trained on them (a run's ``artifacts_init``). Prints ADD(-S) < 0.1 d (%, mean over objects) per
 group, the share of targets searched and answered differently, and the search's CPU per target.
 """
@@ -51,19 +52,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--new-objects", default="", help="comma-separated ids reported apart (e.g. 9,10,11,12)")
     ap.add_argument("--unseen", action="store_true", help="search the new objects as onboarded ones")
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
-    ap.add_argument("--refine", type=int, default=3, help="seeds refined per search of a trained object")
     ap.add_argument("--fit", type=float, default=0.95, help="auto searches below this fit score")
     ap.add_argument("--min-gain", type=float, default=0.05, help="fit a refined seed must gain to be answered")
+    ap.add_argument("--seeds", type=int, default=144, help="rotations spread over SO(3) about the network's pose")
+    ap.add_argument("--refine", type=int, default=48, help="best-ranked seeds refined (coarse)")
     ap.add_argument(
-        "--spread", default="144:12", help="SEEDS:REFINED of an unseen object's search (the default 144:12)"
+        "--coarse", default="32:5", help="POINTS:ITERATIONS of the coarse refinement (0:1: none, on all points)"
     )
+    ap.add_argument("--final", type=int, default=2, help="coarse poses refined on all points, trained objects")
+    ap.add_argument("--final-unseen", type=int, default=4, help="the same, onboarded (--unseen) objects")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = ap.parse_args(argv)
 
     from dclpose.core.hypotheses import HypothesisParams, HypothesisPolicy
     from dclpose.model.evaluate import evaluate_checkpoint
 
-    n_spread, k_spread = (int(x) for x in args.spread.split(":"))
+    c_points, c_iter = (int(x) for x in args.coarse.split(":"))
+
+    def params(final: int) -> HypothesisParams:
+        return HypothesisParams(
+            top_k=args.refine, coarse_points=c_points, coarse_iterations=c_iter, final_k=final, min_gain=args.min_gain
+        )
 
     new = _ids(args.new_objects)
     rows = []
@@ -85,13 +94,7 @@ def main(argv: list[str] | None = None) -> int:
                 min_visib_fract=0.1,
                 hypotheses="off"
                 if mode == "off"
-                else HypothesisPolicy(
-                    mode,
-                    args.fit,
-                    seen=HypothesisParams(top_k=args.refine, min_gain=args.min_gain),
-                    unseen_seeds=n_spread,
-                    unseen=HypothesisParams(top_k=k_spread, min_gain=args.min_gain),
-                ),
+                else HypothesisPolicy(mode, args.fit, args.seeds, params(args.final), params(args.final_unseen)),
                 unseen_objects=new if args.unseen else frozenset(),
             )
             wall = time.perf_counter() - t0

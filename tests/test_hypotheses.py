@@ -1,5 +1,6 @@
-"""The rotation search after the ICP (dclpose.core.hypotheses): its seed sets, its ranking, that it
-repairs a flipped pose the ICP cannot, and that it never answers a worse fit than it was given.
+"""The rotation search after the ICP (dclpose.core.hypotheses): its seed set, its ranking, that it
+repairs a flipped pose the ICP cannot (coarse to fine, and refining on all points), and that it
+never answers a worse fit than it was given.
 
 Views are the ICP tests' (test_icp.view): a dense visible sample of the committed duck mesh.
 """
@@ -14,7 +15,6 @@ from dclpose.core.fit import fit_score, fit_threshold_m, median_spacing_m
 from dclpose.core.hypotheses import (
     HypothesisParams,
     HypothesisPolicy,
-    cube_rotations,
     not_searched,
     rank_seeds,
     search_if_needed,
@@ -30,17 +30,6 @@ from dclpose.core.spatial import nearest_distances
 def _distinct(rots: np.ndarray, min_deg: float) -> bool:
     d = geodesic_angle_deg(rots[:, None], rots[None])
     return bool((d[~np.eye(len(rots), dtype=bool)] > min_deg).all())
-
-
-def test_cube_rotations_are_the_cube_group():
-    G = cube_rotations()
-    assert G.shape == (24, 3, 3) and is_rotation_matrix(G).all()
-    np.testing.assert_array_equal(G[0], np.eye(3))
-    assert _distinct(G, 89.0)  # the nearest two elements of the group are a quarter turn apart
-    products = np.einsum("aij,bjk->abik", G, G).reshape(-1, 9).round().astype(int)
-    members = {tuple(g) for g in G.reshape(-1, 9).round().astype(int)}
-    assert {tuple(p) for p in products} == members  # closed under composition
-    assert not G.flags.writeable  # a cached set cannot be changed by a caller
 
 
 # measured (3000 random probes): 79.9 / 54.4 / 40.8 / 36.5 deg; five sets of random rotations of
@@ -81,17 +70,31 @@ def _case(duck, seed: int):
 def test_rank_seeds_is_the_fraction_within_the_threshold(duck):
     _, _, _, model, pts = duck
     R, t, obs, tau = _case(duck, 1)
-    seeds = R[None] @ cube_rotations()[:6]
+    seeds = R[None] @ spread_rotations(8)
     ranks = rank_seeds(model, obs, seeds, t, tau)
     for k, Rs in enumerate(seeds):
         x_obj = (obs - t) @ Rs
         exact = np.mean(nearest_distances(x_obj, model.points) <= tau)
         assert abs(ranks[k] - exact) < 0.03  # the grid lookup is within a voxel of the exact distance
     assert np.argmax(ranks) == 0  # the true rotation ranks first
+    # one translation per seed: a seed moved off by 3 x the threshold loses its points
+    ts = np.repeat(t[None], len(seeds), axis=0)
+    ts[0] += [3 * tau, 0.0, 0.0]
+    moved = rank_seeds(model, obs, seeds, ts, tau)
+    np.testing.assert_array_equal(moved[1:], ranks[1:])
+    assert moved[0] < 0.5 * ranks[0]
 
 
-@pytest.mark.parametrize("seed", [2, 3, 4])
-def test_a_flipped_pose_is_repaired_where_the_icp_cannot(duck, seed):
+@pytest.mark.parametrize(
+    "seed, params",
+    [
+        (2, HypothesisParams()),  # the default: 48 seeds coarse on 32 points, the best 2 on all
+        (3, HypothesisParams()),
+        (4, HypothesisParams()),
+        (2, HypothesisParams(top_k=8, coarse_points=0)),  # no coarse stage: 8 seeds on all points
+    ],
+)
+def test_a_flipped_pose_is_repaired_where_the_icp_cannot(duck, seed, params):
     _, _, d, model, pts = duck
     R_true, t_true, obs, tau = _case(duck, seed)
     flip = axis_angle_to_matrix(np.array([0.0, 0.0, np.pi]))  # 180 deg about the object's z
@@ -103,12 +106,22 @@ def test_a_flipped_pose_is_repaired_where_the_icp_cannot(duck, seed):
     fit0 = fit_score(obs, pts, R0, t0, tau)
 
     res = search_rotations(
-        model, obs, R_net, t_net, cube_rotations(), lambda R, t: fit_score(obs, pts, R, t, tau), tau, R0, t0, fit0
+        model,
+        obs,
+        R_net,
+        t_net,
+        spread_rotations(144),
+        lambda R, t: fit_score(obs, pts, R, t, tau),
+        tau,
+        R0,
+        t0,
+        fit0,
+        params,
     )
     assert res.improved and res.fit > fit0
     assert geodesic_angle_deg(res.R, R_true) < 2.0
     assert np.linalg.norm(res.t - t_true) < 0.01 * d
-    assert res.seeds == 23 and res.refined == 3
+    assert res.seeds == 143 and res.refined == params.top_k
     assert res.turned_deg == pytest.approx(float(geodesic_angle_deg(R0, res.R)), abs=1e-6)
     assert is_rotation_matrix(res.R)
 
@@ -124,7 +137,7 @@ def test_a_right_pose_is_kept(duck):
         obs,
         R_true,
         t_true,
-        cube_rotations(),
+        spread_rotations(144),
         lambda R, t: fit_score(obs, pts, R, t, tau),
         tau,
         icp.R,
@@ -161,16 +174,24 @@ def test_the_policy_picks_when_and_which_seeds():
     assert p.mode == "auto" and p.min_fit == 0.95
     assert p.plan(0.95, unseen=False)[0] == "good_fit"
     reason, rots, params = p.plan(0.94, unseen=False)
-    assert reason is None and rots is cube_rotations() and params.top_k == 3
+    assert reason is None and rots is spread_rotations(144) and (params.top_k, params.final_k) == (48, 2)
+    assert (params.coarse_points, params.coarse_iterations) == (32, 5)
     reason, rots, params = p.plan(0.99, unseen=True)
     assert reason == "good_fit"
     reason, rots, params = HypothesisPolicy("always").plan(1.0, unseen=True)
-    assert reason is None and len(rots) == 144 and params.top_k == 12
+    assert reason is None and len(rots) == 144 and (params.top_k, params.final_k) == (48, 4)
     assert HypothesisPolicy("off").plan(0.0, unseen=True)[0] == "disabled"
-    with pytest.raises(ValueError):
-        HypothesisPolicy("sometimes")
-    with pytest.raises(ValueError):
-        HypothesisPolicy("auto", 1.5)
+    for bad in (
+        lambda: HypothesisPolicy("sometimes"),
+        lambda: HypothesisPolicy("auto", 1.5),
+        lambda: HypothesisPolicy(seeds=1),
+        lambda: HypothesisParams(top_k=0),
+        lambda: HypothesisParams(final_k=0),
+        lambda: HypothesisParams(coarse_points=-1),
+        lambda: HypothesisParams(coarse_iterations=0),
+    ):
+        with pytest.raises(ValueError):
+            bad()
 
 
 def test_search_if_needed_returns_the_answer_block(duck):
@@ -184,5 +205,5 @@ def test_search_if_needed_returns_the_answer_block(duck):
     R, t2, fit, block, res = search_if_needed(
         HypothesisPolicy("always"), model, obs, pts, tau, R_true, t, R_true, t, fit0, False
     )
-    assert res is not None and block["searched"] and block["seeds"] == 23 and block["refined"] == 3
+    assert res is not None and block["searched"] and block["seeds"] == 143 and block["refined"] == 48
     assert set(block) == set(not_searched("x"))

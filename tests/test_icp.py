@@ -17,7 +17,14 @@ import numpy as np
 import pytest
 from mesh_fixtures import box_mesh_mm
 
-from dclpose.core.icp import REASONS, IcpParams, build_icp_model, build_icp_model_from_points, refine_pose
+from dclpose.core.icp import (
+    REASONS,
+    IcpParams,
+    build_icp_model,
+    build_icp_model_from_points,
+    refine_pose,
+    refine_poses,
+)
 from dclpose.core.mesh import triangle_areas
 from dclpose.core.rotations import axis_angle_to_matrix, geodesic_angle_deg
 from dclpose.core.spatial import nearest_distances
@@ -271,6 +278,42 @@ def test_guard_rails_keep_the_input_pose(models):
         }
         and s["applied"] is True
     )
+
+
+@pytest.mark.parametrize("params", [IcpParams(), IcpParams(max_rotation_deg=90.0, max_move_fraction=0.5)])
+def test_many_poses_at_once_are_each_the_single_refinement(models, params):
+    """refine_poses vectorises the ICP over K starts of the same points: each of its results must be
+    what refine_pose gives from that start alone, whichever way and whenever each start stops
+    (converged, out of iterations, refused by a guard rail, invalid)."""
+    v, f, m = models["duck"]
+    rng = np.random.default_rng(21)
+    R, t = scene(rng)
+    pts = with_outliers(view(v, f, R, t, rng, n_points=600), "side_bleed", 0.15, rng)
+    starts = [perturb(R, t, rng, deg=d, mm=mm) for d, mm in ((1, 1), (4, 4), (12, 8), (35, 10), (70, 20), (150, 5))]
+    starts += [(R, t + [0.5, 0.0, 0.0]), (2 * R, t), (R, t)]  # few inliers, not a rotation, the truth
+    Rs, ts = np.stack([s[0] for s in starts]), np.stack([s[1] for s in starts])
+    batch = refine_poses(m, pts, Rs, ts, params)
+    assert len(batch) == len(starts)
+    reasons, iterations = set(), set()
+    for k, (R0, t0) in enumerate(starts):
+        one = refine_pose(m, pts, R0, t0, params)
+        b = batch[k]
+        assert (b.applied, b.reason, b.iterations, b.converged) == (
+            one.applied,
+            one.reason,
+            one.iterations,
+            one.converged,
+        )
+        np.testing.assert_allclose(b.R, one.R, atol=1e-12)
+        np.testing.assert_allclose(b.t, one.t, atol=1e-12)
+        for name in ("moved_mm", "moved_deg", "inlier_fraction", "residual_before_mm", "residual_after_mm"):
+            np.testing.assert_allclose(getattr(b, name), getattr(one, name), atol=1e-9, equal_nan=True)
+        reasons.add(b.reason)
+        iterations.add(b.iterations)
+    assert {None, "few_inliers", "invalid_input"} <= reasons and len(iterations) >= 3  # the cases differ
+    assert refine_poses(m, pts, Rs[:0], ts[:0], params) == []
+    with pytest.raises(ValueError):
+        refine_poses(m, pts, Rs, ts[:2], params)
 
 
 def test_deterministic_and_sized_per_object(models):

@@ -226,10 +226,14 @@ def test_the_rotation_search_repairs_a_turned_pose_unless_it_is_off(tmp_path, mo
         np.testing.assert_allclose(R, TURN_X_90, atol=1e-4)
         return
     assert hyp["searched"] is True and hyp["improved"] is True and hyp["reason"] is None
-    assert hyp["seeds"] == 23 and hyp["refined"] == 3 and hyp["fit_before"] < 0.5
+    assert hyp["seeds"] == 143 and hyp["refined"] == 48 and hyp["fit_before"] < 0.5
     assert res["fit_score"] == 1.0 and "low_fit" not in {w["code"] for w in res["warnings"]}
     assert abs(abs(R[2, 2]) - 1.0) < 1e-3  # the patch faces the camera again (its normal is the object's z)
-    assert hyp["turned_deg"] == pytest.approx(90.0, abs=1.0)  # back by the quarter turn (or its patch-symmetric twin)
+    # back by at least the quarter turn: any rotation that brings the patch's normal from the image
+    # plane onto the camera axis turns by >= 90 deg; which of the patch's in-plane twins it answers
+    # is the search's choice (they fit alike)
+    turned = float(np.degrees(np.arccos(np.clip((np.trace(R @ TURN_X_90.T) - 1) / 2, -1, 1))))
+    assert hyp["turned_deg"] == pytest.approx(turned, abs=0.01) and hyp["turned_deg"] >= 89.0
     np.testing.assert_allclose(res["t"], expected_t_m() * 1000, atol=0.5)
 
 

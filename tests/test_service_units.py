@@ -225,16 +225,19 @@ def test_settings_come_from_the_environment(monkeypatch):
     monkeypatch.delenv("POSE_ICP")
     # the rotation search: defaults, then each knob from the environment into the engine's policy
     h = engine_config(Settings()).hypotheses
-    assert (h.mode, h.min_fit, h.seen.top_k, h.unseen_seeds, h.unseen.top_k) == ("auto", 0.95, 3, 144, 12)
+    assert (h.mode, h.min_fit, h.seeds, h.seen.top_k, h.unseen.top_k) == ("auto", 0.95, 144, 48, 48)
+    assert (h.seen.final_k, h.unseen.final_k) == (2, 4)
     monkeypatch.setenv("POSE_HYPOTHESES", "always")
     monkeypatch.setenv("POSE_HYPOTHESIS_FIT", "0.9")
     monkeypatch.setenv("POSE_HYPOTHESIS_REFINE", "8")
     h = engine_config(Settings()).hypotheses
-    assert (h.mode, h.min_fit, h.seen.top_k, h.unseen.top_k) == ("always", 0.9, 8, 12)
+    assert (h.mode, h.min_fit, h.seen.top_k, h.unseen.top_k) == ("always", 0.9, 8, 8)
+    assert (h.seen.final_k, h.unseen.final_k, h.seen.coarse_points) == (2, 4, 32)
     for name, bad in (
         ("POSE_HYPOTHESES", "sometimes"),
         ("POSE_HYPOTHESIS_FIT", "1.5"),
         ("POSE_HYPOTHESIS_REFINE", "0"),
+        ("POSE_HYPOTHESIS_REFINE", "144"),
     ):
         monkeypatch.setenv(name, bad)
         with pytest.raises(ValueError):

@@ -180,9 +180,9 @@ class IcpRefinement(BaseModel):
 class HypothesisSearch(BaseModel):
     """What the rotation search after the ICP did (``POSE_HYPOTHESES``, dclpose.core.hypotheses).
 
-    Where the fit score is poor, other rotations about the object's centre are tried (the 24 cube
-    turns about the network's pose for a trained object, 144 spread rotations for an onboarded one),
-    the best-ranked ones refined by ICP; the best fit is answered. ``refinement.icp`` is always the
+    Where the fit score is poor, other rotations about the object's centre are tried (144 rotations
+    spread over SO(3) about the network's pose), the best-ranked ones refined by ICP on a few observed
+    points and the best of those on all of them; the best fit is answered. ``refinement.icp`` is always the
     refinement of the network's own pose.
     """
 
@@ -190,7 +190,7 @@ class HypothesisSearch(BaseModel):
     reason: str | None = Field(None, description="why not searched: disabled | good_fit | icp_off | no_model | no_mesh")
     improved: bool = Field(..., description="the answered pose is a refined seed's, with a higher fit score")
     seeds: int = Field(..., description="rotations ranked")
-    refined: int = Field(..., description="of them refined by ICP")
+    refined: int = Field(..., description="of them refined by ICP (coarse, on a subset of the observed points)")
     fit_before: float | None = Field(None, description="the fit score before the search")
     turned_deg: float = Field(..., description="angle between the rotation before and the answered one")
 

@@ -8,17 +8,21 @@ the pose is wrong (a low fit score: on the demo objects it ranks a right answer 
 with AUROC 0.875, ``bench/fit_calibration.py``, docs/OWN_OBJECTS.md). The
 search is the classic hypothesise-and-verify of model-based registration, seeded by the network:
 
-1. Seeds: the network's rotation composed, in the object frame, with each of a fixed set of
-   rotations (``cube_rotations``: the 24 turns that map a cube onto itself, i.e. the flips and
-   quarter turns about the object's axes, where a trained network's confusions lie;
-   ``spread_rotations(144)``: rotations spread evenly over SO(3), for objects the network never saw,
-   whose rotation it does not know), all at the network's translation.
+1. Seeds: the network's rotation composed, in the object frame, with each of 144 rotations spread
+   evenly over SO(3) (``spread_rotations``: every rotation within ~41 deg of one), all at the
+   network's translation: the flips and turns a trained network confuses on weakly textured objects,
+   and the unknown rotation of an object it never saw (onboarded only), alike.
 2. Ranking: each seed's fraction of (a fixed, evenly spaced subset of) the observed points within the
    fit threshold of the model surface, from the ICP model's nearest-point grid: no refinement.
-3. Verification: the ``top_k`` best seeds are refined by ICP with wider guard rails (a seed may be
-   up to ~60 deg off, ``WIDE_ICP``); a refinement the guard rails refuse is dropped; each survivor's
-   fit score is measured as the answer's is (``score_fn``: all observed points, the posed model points).
-4. The best survivor replaces the pose only if its fit score is higher than the pose's by at least
+3. Coarse refinement: the ``top_k`` (48) best seeds are refined together (``refine_poses``, one
+   vectorised ICP) on ``coarse_points`` (32) evenly spaced observed points for at most
+   ``coarse_iterations`` (5) updates, with wider guard rails (``WIDE_ICP``: up to 90 deg and half
+   the diameter from the seed), and ranked again by their fit on those points. A seed's first rank says little
+   about where it ends: the right rotation is often not among the best few unrefined ones.
+4. Verification: the ``final_k`` (2; 4 for an onboarded object) best coarse poses are refined on all
+   observed points; a refinement the guard rails refuse is dropped; each survivor's fit score is
+   measured as the answer's is (``score_fn``: all observed points, the posed model points).
+5. The best survivor replaces the pose only if its fit score is higher than the pose's by at least
    ``min_gain`` (0.05).
 
 A pose whose fit is not improved is returned unchanged: the search can only raise the fit score. It
@@ -30,14 +34,13 @@ poses map object -> camera, ``X_cam = R @ X_obj + t``.
 from __future__ import annotations
 
 import functools
-import itertools
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from dclpose.core.icp import IcpModel, IcpParams, refine_pose
+from dclpose.core.icp import IcpModel, IcpParams, refine_poses
 from dclpose.core.rotations import geodesic_angle_deg, quat_wxyz_to_matrix
 
 #: the ICP a seed is refined with: up to 90 deg and half the diameter from its seed, the first
@@ -53,24 +56,6 @@ HYPOTHESIS_MODES = ("auto", "always", "off")
 def _frozen(a: np.ndarray) -> np.ndarray:
     a.setflags(write=False)
     return a
-
-
-@functools.cache
-def cube_rotations() -> np.ndarray:
-    """Returns the 24 rotations (24, 3, 3) of the cube's rotation group, the identity first.
-
-    The signed permutation matrices of determinant +1: identity, 9 quarter / half turns about the
-    axes, 6 half turns about the face diagonals, 8 third turns about the body diagonals.
-    """
-    out = []
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((1.0, -1.0), repeat=3):
-            M = np.zeros((3, 3))
-            M[range(3), perm] = signs
-            if np.linalg.det(M) > 0:
-                out.append(M)
-    out.sort(key=lambda M: -np.trace(M))  # identity (trace 3) first
-    return _frozen(np.array(out))
 
 
 @functools.cache
@@ -94,16 +79,28 @@ def spread_rotations(n: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class HypothesisParams:
-    """How many seeds are ranked on how many points, and how many of them are refined."""
+    """How many seeds are ranked on how many points, and how many of them are refined on how many."""
 
     score_points: int = 128  # observed points the seeds are ranked on (evenly spaced subset)
-    top_k: int = 3  # seeds refined by ICP
+    top_k: int = 48  # best-ranked seeds refined (coarse, or on all points where coarse_points is 0)
+    # coarse to fine: the top_k seeds are refined together on this many observed points (evenly
+    # spaced) for at most coarse_iterations updates, ranked again by their fit on those, and the
+    # best final_k refined on all points; 0: the top_k seeds are refined on all points
+    coarse_points: int = 32
+    coarse_iterations: int = 5
+    final_k: int = 2
     # a refined seed replaces the pose only if its fit score is higher by this much: where a loose
     # mask lets background points in, a wrong rotation can fit them a little better than the right
-    # one (the demo model's test_masks: 91.9 % without a minimum, 92.7 % with 0.05; the other
-    # splits within 0.3 point; bench/hypotheses_ab.py --min-gain, docs/OWN_OBJECTS.md)
+    # one (the demo model's test_masks: 91.9 % without a minimum, 92.7 % with 0.05, under the search
+    # of 2026-12-15 morning; bench/hypotheses_ab.py --min-gain, docs/OWN_OBJECTS.md)
     min_gain: float = 0.05
     icp: IcpParams = WIDE_ICP
+
+    def __post_init__(self):
+        if min(self.score_points, self.top_k, self.final_k) < 1 or self.coarse_points < 0:
+            raise ValueError(f"score_points, top_k and final_k must be >= 1 and coarse_points >= 0: {self}")
+        if self.coarse_iterations < 1:
+            raise ValueError(f"coarse_iterations must be >= 1, got {self.coarse_iterations}")
 
 
 @dataclass(frozen=True)
@@ -111,24 +108,24 @@ class HypothesisPolicy:
     """When the search runs and with which seeds.
 
     ``mode`` (``POSE_HYPOTHESES``): "auto" searches a target whose fit score is below ``min_fit``,
-    "always" every target, "off" none. An object the network was trained on gets the 24 cube turns
-    about its pose (``seen``: its confusions are flips); an object it never saw (onboarded only)
-    ``unseen_seeds`` rotations spread over SO(3) (``unseen``: its rotation is a guess).
+    "always" every target, "off" none. Every object gets ``seeds`` rotations spread over SO(3) about
+    the network's pose; an object the network was trained on is searched with ``seen``, one it
+    never saw (onboarded only) with ``unseen`` (more poses verified: its rotation is a guess).
     """
 
     mode: str = "auto"
     min_fit: float = 0.95
-    seen: HypothesisParams = field(default_factory=lambda: HypothesisParams(top_k=3))
-    # onboarded objects: 144 seeds, 12 refined (four meshes' test split: 72 / 6 64.1 %, 144 / 12
-    # 78.3 %, 216 / 16 81.6 % at 1.4x the CPU of 144 / 12; bench/hypotheses_ab.py --spread)
-    unseen_seeds: int = 144
-    unseen: HypothesisParams = field(default_factory=lambda: HypothesisParams(top_k=12))
+    seeds: int = 144
+    seen: HypothesisParams = field(default_factory=lambda: HypothesisParams(final_k=2))
+    unseen: HypothesisParams = field(default_factory=lambda: HypothesisParams(final_k=4))
 
     def __post_init__(self):
         if self.mode not in HYPOTHESIS_MODES:
             raise ValueError(f"hypotheses mode must be one of {HYPOTHESIS_MODES}, got {self.mode!r}")
         if not 0.0 <= self.min_fit <= 1.0:
             raise ValueError(f"min_fit must be within [0, 1], got {self.min_fit}")
+        if self.seeds < 2:
+            raise ValueError(f"seeds must be >= 2 (the first is the network's own rotation), got {self.seeds}")
 
     def plan(self, fit: float, unseen: bool) -> tuple[str | None, np.ndarray | None, HypothesisParams | None]:
         """Returns (reason not to search or None, the seed rotations, their params) for a pose's fit."""
@@ -136,9 +133,7 @@ class HypothesisPolicy:
             return "disabled", None, None
         if self.mode == "auto" and fit >= self.min_fit:
             return "good_fit", None, None
-        if unseen:
-            return None, spread_rotations(self.unseen_seeds), self.unseen
-        return None, cube_rotations(), self.seen
+        return None, spread_rotations(self.seeds), self.unseen if unseen else self.seen
 
 
 def not_searched(reason: str) -> dict:
@@ -190,11 +185,13 @@ def _evenly_spaced(points: np.ndarray, n: int) -> np.ndarray:
 def rank_seeds(model: IcpModel, points_cam_m: np.ndarray, R_seeds: np.ndarray, t_m: np.ndarray, radius_m: float):
     """Returns each seed's fraction (S,) of the points within radius_m of the model surface.
 
-    The points go into the object frame of each seed (``(x - t) @ R``) and are looked up in the ICP
-    model's grid (its nearest-point distance: within a voxel of the exact one, enough to rank).
+    ``t_m`` is one translation (3,) for every seed or one per seed (S, 3). The points go into the
+    object frame of each seed (``(x - t) @ R``) and are looked up in the ICP model's grid (its
+    nearest-point distance: within a voxel of the exact one, enough to rank).
     """
-    x = np.asarray(points_cam_m, np.float64) - np.asarray(t_m, np.float64)
-    obj = np.einsum("nj,sjk->snk", x, R_seeds)  # (S, n, 3): x @ R for each seed
+    x = np.asarray(points_cam_m, np.float64)
+    t = np.asarray(t_m, np.float64).reshape(-1, 3)
+    obj = np.einsum("snj,sjk->snk", x[None] - t[:, None], R_seeds)  # (S, n, 3): (x - t) @ R for each seed
     _, d2 = model.nearest(obj.reshape(-1, 3))
     return (d2.reshape(len(R_seeds), -1) <= radius_m * radius_m).mean(axis=1)
 
@@ -232,9 +229,20 @@ def search_rotations(
     refined, improved = 0, False
     if len(R_seeds) and len(x):
         ranks = rank_seeds(model, _evenly_spaced(x, params.score_points), R_seeds, t_net, radius_m)
-        for k in np.argsort(-ranks, kind="stable")[: params.top_k]:
-            res = refine_pose(model, x, R_seeds[k], t_net, params.icp)
-            refined += 1
+        top = np.argsort(-ranks, kind="stable")[: params.top_k]
+        R_try, t_try = R_seeds[top], np.repeat(t_net[None], len(top), axis=0)
+        refined = len(top)
+        if params.coarse_points and len(x) > params.coarse_points:
+            xs = _evenly_spaced(x, params.coarse_points)
+            icp_coarse = replace(params.icp, max_iterations=params.coarse_iterations)
+            coarse = [r for r in refine_poses(model, xs, R_try, t_try, icp_coarse) if r.applied]
+            if coarse:
+                Rc, tc = np.stack([r.R for r in coarse]), np.stack([r.t for r in coarse])
+                keep = np.argsort(-rank_seeds(model, xs, Rc, tc, radius_m), kind="stable")[: params.final_k]
+                R_try, t_try = Rc[keep], tc[keep]
+            else:
+                R_try = R_try[:0]
+        for res in refine_poses(model, x, R_try, t_try, params.icp) if len(R_try) else []:
             if not res.applied:
                 continue
             f = float(score_fn(res.R, res.t))

@@ -55,6 +55,7 @@ most (7 on average with the stopping thresholds of then, 5-6.5 since they were l
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -69,6 +70,7 @@ __all__ = [
     "build_icp_model",
     "build_icp_model_from_points",
     "refine_pose",
+    "refine_poses",
     "REASONS",
 ]
 
@@ -83,6 +85,8 @@ REASONS = (
     "poor_fit",
 )
 
+_DIAG = np.arange(3)
+_ALL = slice(None)  # every active pose (refine_poses)
 _SEED_RADIUS = 1  # cells: every model point seeds the exact nearest of the (2r+1)^3 block around it
 _CLEANUP_PASSES = 1
 _CLEANUP_OFFSETS = [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)]
@@ -510,21 +514,45 @@ def build_icp_model_from_points(
 
 # ----------------------------------------------------------------------------- fitting
 def _rodrigues(w: np.ndarray) -> np.ndarray:
-    th = float(np.sqrt(w @ w))
-    if th < 1e-12:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(th) * K + (1.0 - np.cos(th)) * (K @ K)
+    """(K, 3) rotation vectors -> (K, 3, 3) rotation matrices."""
+    if len(w) == 1:  # the served ICP's case: scalars are cheaper than the stacked arithmetic below
+        th1 = math.sqrt(float(w[0] @ w[0]))
+        if th1 < 1e-12:
+            return np.eye(3)[None]
+        kx, ky, kz = w[0] / th1
+        Kx = np.array([[0.0, -kz, ky], [kz, 0.0, -kx], [-ky, kx, 0.0]])
+        return (np.eye(3) + math.sin(th1) * Kx + (1.0 - math.cos(th1)) * (Kx @ Kx))[None]
+    th = np.sqrt((w * w).sum(axis=1))
+    small = th < 1e-12
+    k = w / np.where(small, 1.0, th)[:, None]
+    s, c1 = np.sin(th), 1.0 - np.cos(th)
+    # R = I + sin(th) [k]x + (1 - cos(th)) [k]x^2, with [k]x^2 = k k^T - I
+    out = (c1[:, None, None] * k[:, :, None]) * k[:, None, :]
+    sk = s[:, None] * k
+    out[:, 0, 1] -= sk[:, 2]
+    out[:, 0, 2] += sk[:, 1]
+    out[:, 1, 2] -= sk[:, 0]
+    out[:, 1, 0] += sk[:, 2]
+    out[:, 2, 0] -= sk[:, 1]
+    out[:, 2, 1] += sk[:, 0]
+    out[:, _DIAG, _DIAG] += (1.0 - c1)[:, None]
+    if small.any():
+        out[small] = np.eye(3)
+    return out
 
 
-def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    c = (float(np.sum(Ra * Rb)) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(min(1.0, max(-1.0, c)))))
+def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
+    """(K,) angles between (K, 3, 3) rotations, degrees."""
+    c = (np.einsum("kij,kij->k", Ra, Rb) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
 class _Pairs:
-    """Correspondences of the observed points at one pose, with their weights; arrays are (3, N)."""
+    """Correspondences of the observed points at K poses, with their weights.
+
+    Arrays are (3, K, N) (coordinates first, so the K x N queries are one (3, K*N) lookup) or
+    (K, N); ``c`` (K,) is each pose's trim distance.
+    """
 
     __slots__ = ("y", "n", "r", "surf", "w", "c")
 
@@ -538,38 +566,50 @@ class _Pairs:
         params: IcpParams,
         half_spacing: float,
         trims: tuple[float, float],
-        c_prev: float,
+        c_prev: np.ndarray,
     ):
-        xr = R.T @ xT  # R^T x
-        y = xr - (t @ R)[:, None]  # object frame: R^T (x - t)
-        idx, e2 = model._nearest_T(y)
-        p, n = model._PT.take(idx, axis=1), model._NT.take(idx, axis=1)
-        r = np.einsum("ij,ij->j", y - p, n)  # point-to-plane
-        tang = np.sqrt(np.maximum(e2 - r * r, 0.0))
+        K, N = len(R), xT.shape[1]
+        # R^T x for every pose in one product: row (i, k) of the (3K, 3) left factor is R_k[:, i]
+        xr = (R.transpose(2, 0, 1).reshape(3 * K, 3) @ xT).reshape(3, K, N)
+        y = xr - np.einsum("kj,kji->ik", t, R)[:, :, None]  # object frame: R^T (x - t)
+        idx, e2 = model._nearest_T(y.reshape(3, K * N))
+        p, n = model._PT.take(idx, axis=1).reshape(3, K, N), model._NT.take(idx, axis=1).reshape(3, K, N)
+        r = np.einsum("ikn,ikn->kn", y - p, n)  # point-to-plane
+        tang = np.sqrt(np.maximum(e2.reshape(K, N) - r * r, 0.0))
         tang -= half_spacing
         np.maximum(tang, 0.0, out=tang)
         surf = np.sqrt(r * r + tang * tang)  # distance to the surfel
-        k = len(surf) // 2
+        m = N // 2
         # the trim distance: trim_k x the median, shrinking from the widest (max_trim) by at most half per
         # iteration, so the first steps see every plausible pair (a small face a few mm off included)
-        c = min(max(params.trim_k * float(np.partition(surf, k)[k]), 0.5 * c_prev, trims[0]), trims[1])
-        u = surf * (1.0 / c)
+        med = np.partition(surf, m, axis=1)[:, m]
+        c = np.minimum(np.maximum(np.maximum(params.trim_k * med, 0.5 * c_prev), trims[0]), trims[1])
+        u = surf * (1.0 / c)[:, None]
         u *= u
         w = 1.0 - u
         np.maximum(w, 0.0, out=w)
         w *= w  # Tukey biweight, zero beyond c
         if inv_range is not None:
             # the camera ray of each point in the object frame is R^T x: a seen point lies on a front face
-            cos = np.einsum("ij,ij->j", n, xr) * inv_range
+            cos = np.einsum("ikn,ikn->kn", n, xr) * inv_range
             w *= np.clip((params.facing_cos + 0.2 - cos) * 5.0, 0.0, 1.0)  # 1 up to facing_cos, 0 from +0.2
         self.y, self.n, self.r, self.surf, self.w, self.c = y, n, r, surf, w, c
 
+    def subset(self, keep: np.ndarray) -> _Pairs:
+        """The pairs of the poses ``keep`` (indices or a mask over K)."""
+        out = object.__new__(_Pairs)
+        out.y, out.n = self.y[:, keep], self.n[:, keep]
+        out.r, out.surf, out.w, out.c = self.r[keep], self.surf[keep], self.w[keep], self.c[keep]
+        return out
+
 
 def _step(
-    pairs: _Pairs, lever: float, damping: float, null_ratio: float
-) -> tuple[np.ndarray, np.ndarray, float] | None:
-    """One damped Gauss-Newton update (dR, dt, how far the weighted centroid moved) of the object-frame
-    points, y' = dR y + dt, or None if no pair has a weight.
+    pairs: _Pairs, lever: np.ndarray, damping: float, null_ratio: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One damped Gauss-Newton update per pose of the object-frame points, y' = dR y + dt.
+
+    Returns (ok (K,) bool: a pair has a weight and the equations a scale, dR (K, 3, 3), dt (K, 3),
+    how far the weighted centroid moved (K,)); where ``ok`` is False the update is the identity.
 
     The normal equations are solved in their eigenbasis: directions with an eigenvalue below
     ``null_ratio`` x the largest are ones the surface does not pin down (the in-plane motion of a
@@ -579,31 +619,36 @@ def _step(
     one such direction on its own rather than a mix of rotation and translation.
     """
     w = pairs.w
-    ws = float(w.sum())
-    if not ws > 0:
-        return None
+    ws = w.sum(axis=1)
     y, n = pairs.y, pairs.n
-    a = y * (1.0 / lever)
-    A = np.empty((6, len(w)))
-    np.multiply(a[1], n[2], out=A[0])  # y x n, in units of length
-    A[0] -= a[2] * n[1]
-    np.multiply(a[2], n[0], out=A[1])
-    A[1] -= a[0] * n[2]
-    np.multiply(a[0], n[1], out=A[2])
-    A[2] -= a[1] * n[0]
-    A[3:] = n
-    Aw = A * w
-    H = Aw @ A.T
-    vals, vecs = np.linalg.eigh(H)
-    top = float(vals[-1])
-    if not top > 0:
-        return None
-    keep = vals > null_ratio * top  # the directions the surface constrains
-    g = vecs[:, keep].T @ (Aw @ pairs.r)
-    x = -(vecs[:, keep] @ (g / (vals[keep] + damping * top)))
-    dR = _rodrigues(x[:3] / lever)
-    ybar = (y @ w) / ws
-    return dR, x[3:], float(np.linalg.norm(dR @ ybar + x[3:] - ybar))
+    K, N = w.shape
+    a = y * (1.0 / lever)[:, None]
+    A = np.empty((K, 7, N))  # the 6 Jacobian rows and the residual: one product gives H and A r
+    np.multiply(a[1], n[2], out=A[:, 0])  # y x n, in units of length
+    A[:, 0] -= a[2] * n[1]
+    np.multiply(a[2], n[0], out=A[:, 1])
+    A[:, 1] -= a[0] * n[2]
+    np.multiply(a[0], n[1], out=A[:, 2])
+    A[:, 2] -= a[1] * n[0]
+    A[:, 3:6] = n.transpose(1, 0, 2)
+    A[:, 6] = pairs.r
+    Aw = A[:, :6] * w[:, None, :]
+    HB = Aw @ A.transpose(0, 2, 1)  # (K, 6, 7): H = A W A^T and A W r
+    vals, vecs = np.linalg.eigh(HB[:, :, :6])
+    top = vals[:, -1]
+    ok = (ws > 0) & (top > 0)
+    # the directions the surface constrains get a damped step, the others none
+    keep = vals > null_ratio * top[:, None]
+    inv = np.divide(1.0, vals + damping * top[:, None], out=np.zeros_like(vals), where=keep)
+    g = (HB[:, None, :, 6] @ vecs)[:, 0]  # the gradient in the eigenbasis
+    x = -(vecs @ (g * inv)[:, :, None])[:, :, 0]
+    if not ok.all():
+        x[~ok] = 0.0
+        ws = np.where(ok, ws, 1.0)
+    dR = _rodrigues(x[:, :3] / lever[:, None])
+    ybar = np.einsum("ikn,kn->ki", y, w) / ws[:, None]
+    moved = np.linalg.norm((dR @ ybar[:, :, None])[:, :, 0] + x[:, 3:] - ybar, axis=1)
+    return ok, dR, x[:, 3:], moved
 
 
 def refine_pose(model: IcpModel, points_cam_m, R, t_m, params: IcpParams = IcpParams()) -> IcpResult:
@@ -612,103 +657,162 @@ def refine_pose(model: IcpModel, points_cam_m, R, t_m, params: IcpParams = IcpPa
     The input pose comes back unchanged, with ``applied=False`` and a ``reason``, when the guard
     rails say the refinement cannot be trusted (see the module docstring).
     """
+    R = np.asarray(R, np.float64).reshape(1, 3, 3)
+    t = np.asarray(t_m, np.float64).reshape(1, 3)
+    return refine_poses(model, points_cam_m, R, t, params)[0]
+
+
+def refine_poses(model: IcpModel, points_cam_m, R, t_m, params: IcpParams = IcpParams()) -> list[IcpResult]:
+    """Returns :func:`refine_pose` of the same observed points from each of K initial poses at once.
+
+    ``R`` (K, 3, 3), ``t_m`` (K, 3). Each result is what ``refine_pose`` gives for its pose (the
+    same arithmetic, vectorised over the poses: equal to rounding, tested); the poses still
+    iterating share every numpy call, so K poses cost far less than K calls. ``seconds`` of each
+    result is the wall time of the whole call.
+    """
     t_start = time.perf_counter()
-    R0 = np.asarray(R, np.float64).reshape(3, 3)
-    t0 = np.asarray(t_m, np.float64).reshape(3)
+    R0 = np.asarray(R, np.float64).reshape(-1, 3, 3)
+    t0 = np.asarray(t_m, np.float64).reshape(-1, 3)
+    if len(R0) != len(t0):
+        raise ValueError(f"{len(R0)} rotations for {len(t0)} translations")
     x = np.asarray(points_cam_m, np.float64).reshape(-1, 3)
-    nan = float("nan")
+    K = len(R0)
+    nan = np.full(K, np.nan)
+    before, after, inliers = nan.copy(), nan.copy(), nan.copy()
+    iterations = np.zeros(K, np.int64)
+    converged = np.zeros(K, bool)
+    reasons: list[str | None] = [None] * K
 
-    def keep(
-        reason: str,
-        iterations: int = 0,
-        inl: float = nan,
-        before: float = nan,
-        after: float = nan,
-        converged: bool = False,
-    ) -> IcpResult:
-        return IcpResult(
-            R0.copy(),
-            t0.copy(),
-            iterations,
-            0.0,
-            0.0,
-            inl,
-            before,
-            after,
-            False,
-            reason,
-            converged,
-            time.perf_counter() - t_start,
-        )
-
-    if (
-        not (np.isfinite(R0).all() and np.isfinite(t0).all() and np.isfinite(x).all())
-        or abs(np.linalg.det(R0) - 1.0) > 1e-3
-    ):
-        return keep("invalid_input")
-    if len(x) < params.min_points:
-        return keep("too_few_points")
-    d = model.diameter_m
-    trims = (max(params.min_trim_m, 0.01 * d), max(params.max_trim_fraction * d, params.min_trim_m))
-    h = 0.5 * model.spacing_m
-    # rotations are scaled by the points' RMS distance from the object's origin (at the input pose)
-    lever = max(float(np.sqrt((((x - t0) @ R0) ** 2).sum(1).mean())), 1e-3)
-
-    xT = np.ascontiguousarray(x.T)
-    inv_range = None
-    if model.oriented and params.facing_cos < 1.0:
-        inv_range = 1.0 / np.maximum(np.sqrt(np.einsum("ij,ij->i", x, x)), 1e-12)
-    Rc, tc = R0, t0
-    pairs = _Pairs(model, xT, inv_range, Rc, tc, params, h, trims, 2.0 * trims[1])
-    before = float(np.median(pairs.surf))
-    iterations, converged = 0, False
-    for _ in range(params.max_iterations):
-        upd = _step(pairs, lever, params.damping, params.null_ratio)
-        if upd is None:
-            break
-        dR, dt, moved = upd
-        iterations += 1
-        Rn = Rc @ dR.T
-        tc = tc - Rn @ dt
-        Rc = Rn
-        pairs = _Pairs(model, xT, inv_range, Rc, tc, params, h, trims, pairs.c)
-        # 3 - trace(dR) = 2 (1 - cos angle) ~ angle^2
-        if moved < params.stop_translation_m and (3.0 - np.trace(dR)) < params.stop_rotation_rad**2:
-            converged = True
-            break
-    # re-orthonormalise (a product of exact rotations; this only removes rounding)
-    u, _, vt = np.linalg.svd(Rc)
-    Rc = u @ vt
-    after = float(np.median(pairs.surf))
-    inliers = float(np.mean(pairs.w > 0))
-    moved_mm = float(np.linalg.norm(tc - t0)) * 1e3
-    moved_deg = _angle_deg(R0, Rc)
-    if not (np.isfinite(Rc).all() and np.isfinite(tc).all()):
-        return keep("invalid_input", iterations)
-    reason = None
-    if inliers < params.min_inlier_fraction:
-        reason = "few_inliers"
-    elif moved_mm > params.max_move_fraction * d * 1e3:
-        reason = "moved_too_far"
-    elif moved_deg > params.max_rotation_deg:
-        reason = "rotated_too_far"
-    elif after > before + params.worse_tolerance_m:
-        reason = "residual_worse"
-    elif after > max(params.max_residual_fraction * d, params.max_residual_m):
-        reason = "poor_fit"
-    if reason is not None:
-        return keep(reason, iterations, inliers, before * 1e3, after * 1e3, converged)
-    return IcpResult(
-        Rc,
-        tc,
-        iterations,
-        moved_mm,
-        moved_deg,
-        inliers,
-        before * 1e3,
-        after * 1e3,
-        True,
-        None,
-        converged,
-        time.perf_counter() - t_start,
+    pose_ok = (
+        np.isfinite(R0).all(axis=(1, 2))
+        & np.isfinite(t0).all(axis=1)
+        & (np.abs(np.linalg.det(R0) - 1.0) <= 1e-3 if K else np.zeros(0, bool))
     )
+    if not np.isfinite(x).all():
+        pose_ok[:] = False
+    for k in np.flatnonzero(~pose_ok):
+        reasons[k] = "invalid_input"
+    live = np.flatnonzero(pose_ok)
+    if len(live) and len(x) < params.min_points:
+        for k in live:
+            reasons[k] = "too_few_points"
+        live = live[:0]
+    Rc, tc = R0.copy(), t0.copy()
+    if len(live):
+        d = model.diameter_m
+        trims = (max(params.min_trim_m, 0.01 * d), max(params.max_trim_fraction * d, params.min_trim_m))
+        h = 0.5 * model.spacing_m
+        # rotations are scaled by the points' RMS distance from the object's origin (at the input pose)
+        xo = np.einsum("nj,kji->kni", x, R0[live]) - np.einsum("kj,kji->ki", t0[live], R0[live])[:, None]
+        lever = np.zeros(K)
+        lever[live] = np.maximum(np.sqrt(np.einsum("kni,kni->kn", xo, xo).mean(axis=1)), 1e-3)
+        xT = np.ascontiguousarray(x.T)
+        inv_range = None
+        if model.oriented and params.facing_cos < 1.0:
+            inv_range = 1.0 / np.maximum(np.sqrt(np.einsum("ij,ij->i", x, x)), 1e-12)
+
+        # the poses still iterating, compacted: their indices, rotations, translations, levers, pairs
+        act, Ra, ta, la = live, R0[live], t0[live], lever[live]
+        pairs = _Pairs(model, xT, inv_range, Ra, ta, params, h, trims, np.full(len(act), 2.0 * trims[1]))
+        before[act] = np.median(pairs.surf, axis=1)
+
+        def stop(sel, n_iter: int) -> None:
+            """Records the poses ``sel`` (of the active ones) as stopped where they are, after n_iter updates."""
+            ks, P = act[sel], pairs.subset(sel) if sel is not _ALL else pairs
+            Rc[ks], tc[ks], iterations[ks] = Ra[sel], ta[sel], n_iter
+            after[ks] = np.median(P.surf, axis=1)
+            inliers[ks] = np.mean(P.w > 0, axis=1)
+
+        it = 0
+        while True:
+            if it == params.max_iterations:
+                stop(_ALL, it)  # the iteration budget ran out
+                break
+            ok, dR, dt, moved = _step(pairs, la, params.damping, params.null_ratio)
+            if not ok.all():  # a pose whose update failed (no weighted pair) stops where it is
+                stop(~ok, it)
+                act, Ra, ta, la, pairs = act[ok], Ra[ok], ta[ok], la[ok], pairs.subset(ok)
+                dR, dt, moved = dR[ok], dt[ok], moved[ok]
+                if not len(act):
+                    break
+            it += 1
+            Ra = Ra @ dR.transpose(0, 2, 1)
+            ta = ta - (Ra @ dt[:, :, None])[:, :, 0]
+            pairs = _Pairs(model, xT, inv_range, Ra, ta, params, h, trims, pairs.c)
+            # 3 - trace(dR) = 2 (1 - cos angle) ~ angle^2
+            done = (moved < params.stop_translation_m) & (
+                (3.0 - np.trace(dR, axis1=1, axis2=2)) < params.stop_rotation_rad**2
+            )
+            if done.all():
+                converged[act] = True
+                stop(_ALL, it)
+                break
+            if done.any():
+                converged[act[done]] = True
+                stop(done, it)
+                act, Ra, ta, la, pairs = act[~done], Ra[~done], ta[~done], la[~done], pairs.subset(~done)
+        # re-orthonormalise (a product of exact rotations; this only removes rounding)
+        u, _, vt = np.linalg.svd(Rc[live])
+        Rc[live] = u @ vt
+    moved_mm = np.linalg.norm(tc - t0, axis=1) * 1e3
+    moved_deg = _angle_deg(R0, Rc)
+    seconds = time.perf_counter() - t_start
+    out = []
+    for k in range(K):
+        reason = reasons[k]
+        if reason is None:
+            reason = _refused(
+                params, model.diameter_m, Rc[k], tc[k], inliers[k], moved_mm[k], moved_deg[k], before[k], after[k]
+            )
+        if reason is not None:
+            out.append(
+                IcpResult(
+                    R0[k].copy(),
+                    t0[k].copy(),
+                    int(iterations[k]),
+                    0.0,
+                    0.0,
+                    float(inliers[k]),
+                    float(before[k]) * 1e3,
+                    float(after[k]) * 1e3,
+                    False,
+                    reason,
+                    bool(converged[k]),
+                    seconds,
+                )
+            )
+        else:
+            out.append(
+                IcpResult(
+                    Rc[k],
+                    tc[k],
+                    int(iterations[k]),
+                    float(moved_mm[k]),
+                    float(moved_deg[k]),
+                    float(inliers[k]),
+                    float(before[k]) * 1e3,
+                    float(after[k]) * 1e3,
+                    True,
+                    None,
+                    bool(converged[k]),
+                    seconds,
+                )
+            )
+    return out
+
+
+def _refused(params: IcpParams, d: float, R, t, inliers, moved_mm, moved_deg, before, after) -> str | None:
+    """The guard rail a refined pose fails (one of REASONS), or None."""
+    if not (np.isfinite(R).all() and np.isfinite(t).all()):
+        return "invalid_input"
+    if inliers < params.min_inlier_fraction:
+        return "few_inliers"
+    if moved_mm > params.max_move_fraction * d * 1e3:
+        return "moved_too_far"
+    if moved_deg > params.max_rotation_deg:
+        return "rotated_too_far"
+    if after > before + params.worse_tolerance_m:
+        return "residual_worse"
+    if after > max(params.max_residual_fraction * d, params.max_residual_m):
+        return "poor_fit"
+    return None

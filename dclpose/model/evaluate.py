@@ -14,12 +14,13 @@ saw; the main tables and results.csv are then network + ICP, and metrics.md/json
 alone on the same targets and what the ICP did (applied, why not, how far it moved, ms per target).
 With --icp the rotation search after the ICP (``dclpose.core.hypotheses``) runs as the service runs
 it (--hypotheses, default the service's "auto"); --unseen-objects names the objects the network was
-not trained on (the service's onboarded ones), which get the spread seeds.
+not trained on (the service's onboarded ones), whose searches verify more poses.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -30,7 +31,7 @@ import numpy as np
 import torch
 
 from dclpose.core.bop.results import PoseResult, write_results_csv
-from dclpose.core.hypotheses import HypothesisParams, HypothesisPolicy
+from dclpose.core.hypotheses import HypothesisPolicy
 from dclpose.core.metrics import SummaryTable, format_markdown, summarize
 from dclpose.core.objects import load_object_models
 from dclpose.model.checkpoint import load_model_checkpoint
@@ -125,8 +126,11 @@ def evaluate_checkpoint(
         if isinstance(hypotheses, HypothesisPolicy):  # a policy of its own (bench/hypotheses_ab.py)
             policy = hypotheses
         elif hypotheses != "off":  # as the service runs it; hypothesis_refine: POSE_HYPOTHESIS_REFINE
-            seen = HypothesisPolicy().seen if hypothesis_refine is None else HypothesisParams(top_k=hypothesis_refine)
-            policy = HypothesisPolicy(hypotheses, seen=seen)
+            d = HypothesisPolicy()
+            k = d.seen.top_k if hypothesis_refine is None else hypothesis_refine
+            policy = HypothesisPolicy(
+                hypotheses, seen=dataclasses.replace(d.seen, top_k=k), unseen=dataclasses.replace(d.unseen, top_k=k)
+            )
         icp_eval = IcpEval(models, params, policy, frozenset(int(i) for i in unseen_objects))
         build_s = time.perf_counter() - t_b
     t0 = time.perf_counter()
@@ -282,13 +286,13 @@ def main(argv: list[str] | None = None) -> None:
         "--hypothesis-refine",
         type=int,
         default=None,
-        help="seeds refined per search of a trained object (POSE_HYPOTHESIS_REFINE; default 3)",
+        help="seeds refined (coarse) per search (POSE_HYPOTHESIS_REFINE; default 48)",
     )
     ap.add_argument(
         "--unseen-objects",
         default="",
-        help="comma-separated object ids the network was not trained on (searched with spread seeds, "
-        "as the service searches onboarded objects)",
+        help="comma-separated object ids the network was not trained on (searched as the service "
+        "searches onboarded objects)",
     )
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (default: all usable)")
     args = ap.parse_args(argv)

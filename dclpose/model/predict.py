@@ -40,8 +40,8 @@ class IcpEval:
     ``records_net`` collects the network-only error records of the same targets (the returned
     records are then the refined poses'), ``results`` every target's ``IcpResult``. With
     ``hypotheses`` the rotation search of ``dclpose.core.hypotheses`` runs after the ICP as the
-    service runs it (``unseen``: the objects the network was not trained on, which get the spread
-    seeds); ``searches`` has every target's refinement.hypotheses block.
+    service runs it (``unseen``: the objects the network was not trained on, whose searches verify
+    more poses); ``searches`` has every target's refinement.hypotheses block.
     """
 
     models: dict[int, IcpModel]

@@ -9,7 +9,7 @@ defaults.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal, cast
 
@@ -147,8 +147,9 @@ class RuntimeSettings(BaseSettings):
         cast(Literal["auto", "always", "off"], _D.hypotheses.mode),
         description="rotation search after the ICP (dclpose.core.hypotheses): 'auto' for a target "
         "whose fit score is below hypothesis_fit, 'always' every target, 'off' none; needs the ICP "
-        "(not with icp 'off'). Trained objects get the 24 cube turns about the network's pose, "
-        "onboarded ones 144 rotations spread over SO(3); the pose with the best fit score is answered",
+        "(not with icp 'off'). 144 rotations spread over SO(3) about the network's pose are ranked, the "
+        "best hypothesis_refine refined coarse and the best 2 of those (4 for an onboarded object) on "
+        "all points; the pose with the best fit score is answered",
     )
     hypothesis_fit: float = Field(
         _D.hypotheses.min_fit, ge=0, le=1, description="'auto' searches targets whose fit score is below this"
@@ -156,9 +157,9 @@ class RuntimeSettings(BaseSettings):
     hypothesis_refine: int = Field(
         _D.hypotheses.seen.top_k,
         ge=1,
-        le=23,
-        description="seeds refined by ICP per search of a trained object (of 23): more finds more of "
-        "the right poses at more CPU (docs/BENCHMARKS.md 0.9)",
+        le=143,
+        description="seeds refined (coarse, on 32 observed points) per search, of 143: more finds more "
+        "of the right poses at more CPU (docs/BENCHMARKS.md 0.9)",
     )
     min_fit_score: float = Field(
         _D.limits.min_fit_score, ge=0, le=1, description="below this a 'low_fit' warning is added"
@@ -194,7 +195,10 @@ class RuntimeSettings(BaseSettings):
             limits=WarningLimits(self.min_fit_score, self.depth_range_m, self.border_px),
             icp=IcpConfig(self.icp),
             hypotheses=HypothesisPolicy(
-                self.hypotheses, self.hypothesis_fit, seen=HypothesisParams(top_k=self.hypothesis_refine)
+                self.hypotheses,
+                self.hypothesis_fit,
+                seen=replace(_D.hypotheses.seen, top_k=self.hypothesis_refine),
+                unseen=replace(_D.hypotheses.unseen, top_k=self.hypothesis_refine),
             ),
         )
 
