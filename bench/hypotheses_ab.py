@@ -5,7 +5,7 @@ Usage:
     python bench/hypotheses_ab.py --artifacts runs/own4c/artifacts --data runs/own4c/data \\
         --splits test test_noisy test_masks test_cam --new-objects 9,10,11,12 [--unseen] \\
         [--modes off auto] [--threads 2] [--json out.json] \\
-        [--fit 0.95] [--min-gain 0.05] [--seeds 144] [--refine 48] [--coarse 32:5] \\
+        [--fit 0.95] [--min-gain 0.05] [--seeds 144] [--refine 48] [--coarse 64:5] \\
         [--final 2] [--final-unseen 4]   # the service's defaults
 
 Each (split, mode) is ``dclpose.model.evaluate.evaluate_checkpoint(..., icp=True, hypotheses=mode)``:
@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=144, help="rotations spread over SO(3) about the network's pose")
     ap.add_argument("--refine", type=int, default=48, help="best-ranked seeds refined (coarse)")
     ap.add_argument(
-        "--coarse", default="32:5", help="POINTS:ITERATIONS of the coarse refinement (0:1: none, on all points)"
+        "--coarse", default="64:5", help="POINTS:ITERATIONS of the coarse refinement (0:1: none, on all points)"
     )
     ap.add_argument("--final", type=int, default=2, help="coarse poses refined on all points, trained objects")
     ap.add_argument("--final-unseen", type=int, default=4, help="the same, onboarded (--unseen) objects")

@@ -88,7 +88,7 @@ def test_rank_seeds_is_the_fraction_within_the_threshold(duck):
 @pytest.mark.parametrize(
     "seed, params",
     [
-        (2, HypothesisParams()),  # the default: 48 seeds coarse on 32 points, the best 2 on all
+        (2, HypothesisParams()),  # the default: 48 seeds coarse on 64 points, the best 2 on all
         (3, HypothesisParams()),
         (4, HypothesisParams()),
         (2, HypothesisParams(top_k=8, coarse_points=0)),  # no coarse stage: 8 seeds on all points
@@ -175,7 +175,7 @@ def test_the_policy_picks_when_and_which_seeds():
     assert p.plan(0.95, unseen=False)[0] == "good_fit"
     reason, rots, params = p.plan(0.94, unseen=False)
     assert reason is None and rots is spread_rotations(144) and (params.top_k, params.final_k) == (48, 2)
-    assert (params.coarse_points, params.coarse_iterations) == (32, 5)
+    assert (params.coarse_points, params.coarse_iterations) == (64, 5)
     reason, rots, params = p.plan(0.99, unseen=True)
     assert reason == "good_fit"
     reason, rots, params = HypothesisPolicy("always").plan(1.0, unseen=True)

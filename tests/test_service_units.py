@@ -232,7 +232,7 @@ def test_settings_come_from_the_environment(monkeypatch):
     monkeypatch.setenv("POSE_HYPOTHESIS_REFINE", "8")
     h = engine_config(Settings()).hypotheses
     assert (h.mode, h.min_fit, h.seen.top_k, h.unseen.top_k) == ("always", 0.9, 8, 8)
-    assert (h.seen.final_k, h.unseen.final_k, h.seen.coarse_points) == (2, 4, 32)
+    assert (h.seen.final_k, h.unseen.final_k, h.seen.coarse_points) == (2, 4, 64)
     for name, bad in (
         ("POSE_HYPOTHESES", "sometimes"),
         ("POSE_HYPOTHESIS_FIT", "1.5"),

@@ -15,7 +15,7 @@ search is the classic hypothesise-and-verify of model-based registration, seeded
 2. Ranking: each seed's fraction of (a fixed, evenly spaced subset of) the observed points within the
    fit threshold of the model surface, from the ICP model's nearest-point grid: no refinement.
 3. Coarse refinement: the ``top_k`` (48) best seeds are refined together (``refine_poses``, one
-   vectorised ICP) on ``coarse_points`` (32) evenly spaced observed points for at most
+   vectorised ICP) on ``coarse_points`` (64) evenly spaced observed points for at most
    ``coarse_iterations`` (5) updates, with wider guard rails (``WIDE_ICP``: up to 90 deg and half
    the diameter from the seed), and ranked again by their fit on those points. A seed's first rank says little
    about where it ends: the right rotation is often not among the best few unrefined ones.
@@ -86,7 +86,7 @@ class HypothesisParams:
     # coarse to fine: the top_k seeds are refined together on this many observed points (evenly
     # spaced) for at most coarse_iterations updates, ranked again by their fit on those, and the
     # best final_k refined on all points; 0: the top_k seeds are refined on all points
-    coarse_points: int = 32
+    coarse_points: int = 64
     coarse_iterations: int = 5
     final_k: int = 2
     # a refined seed replaces the pose only if its fit score is higher by this much: where a loose

@@ -158,7 +158,7 @@ class RuntimeSettings(BaseSettings):
         _D.hypotheses.seen.top_k,
         ge=1,
         le=143,
-        description="seeds refined (coarse, on 32 observed points) per search, of 143: more finds more "
+        description="seeds refined (coarse, on 64 observed points) per search, of 143: more finds more "
         "of the right poses at more CPU (docs/BENCHMARKS.md 0.9)",
     )
     min_fit_score: float = Field(
