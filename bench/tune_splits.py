@@ -70,7 +70,10 @@ def main(argv: list[str] | None = None) -> int:
             if (data / split / f"{s:06d}" / "scene_gt_info.json").exists():
                 continue
             n_frames += _render_job((split, s, seed, scfg, comp[s]))[1]
-            print(f"{split}: scene {s + 1}/{args.scenes} ({n_frames} frames, {time.perf_counter() - t0:.0f} s)", flush=True)
+            print(
+                f"{split}: scene {s + 1}/{args.scenes} ({n_frames} frames, {time.perf_counter() - t0:.0f} s)",
+                flush=True,
+            )
         print(f"{split}: {args.scenes} scenes as {AS_TEST[split]}, seed {seed}, {n_frames} frames rendered now")
     return 0
 
