@@ -47,6 +47,11 @@ with the current pose instead.
   median surface distance (``residual_*_mm``) that got worse, or one still over
   ``max_residual_fraction`` x diameter (at least ``max_residual_m``) after the refinement: no fit.
 
+- Many starts at once (:func:`refine_poses`, the rotation search's): the K poses share every numpy
+  call, as (3, K, N) arrays, and a pose leaves the batch when it stops; each result equals what
+  :func:`refine_pose` gives from its start alone (to rounding; tested). ``refine_pose`` is the
+  batch of one.
+
 Cost (bench/icp_bench.py, one core, measured on a shared 2-core machine): 1.8 ms CPU per object for
 512 observed points (the demo network's N), 2.4 ms for 1000, 3.2 ms for 1500, 10 iterations at
 most (7 on average with the stopping thresholds of then, 5-6.5 since they were loosened to 0.1 mm /
