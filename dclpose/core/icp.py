@@ -695,12 +695,12 @@ def refine_poses(model: IcpModel, points_cam_m, R, t_m, params: IcpParams = IcpP
     )
     if not np.isfinite(x).all():
         pose_ok[:] = False
-    for k in np.flatnonzero(~pose_ok):
-        reasons[k] = "invalid_input"
+    for i in np.flatnonzero(~pose_ok):
+        reasons[i] = "invalid_input"
     live = np.flatnonzero(pose_ok)
     if len(live) and len(x) < params.min_points:
-        for k in live:
-            reasons[k] = "too_few_points"
+        for i in live:
+            reasons[i] = "too_few_points"
         live = live[:0]
     Rc, tc = R0.copy(), t0.copy()
     if len(live):
