@@ -769,40 +769,23 @@ def refine_poses(model: IcpModel, points_cam_m, R, t_m, params: IcpParams = IcpP
             reason = _refused(
                 params, model.diameter_m, Rc[k], tc[k], inliers[k], moved_mm[k], moved_deg[k], before[k], after[k]
             )
-        if reason is not None:
-            out.append(
-                IcpResult(
-                    R0[k].copy(),
-                    t0[k].copy(),
-                    int(iterations[k]),
-                    0.0,
-                    0.0,
-                    float(inliers[k]),
-                    float(before[k]) * 1e3,
-                    float(after[k]) * 1e3,
-                    False,
-                    reason,
-                    bool(converged[k]),
-                    seconds,
-                )
+        applied = reason is None  # the refined pose; else the input pose, unmoved
+        out.append(
+            IcpResult(
+                Rc[k] if applied else R0[k].copy(),
+                tc[k] if applied else t0[k].copy(),
+                int(iterations[k]),
+                float(moved_mm[k]) if applied else 0.0,
+                float(moved_deg[k]) if applied else 0.0,
+                float(inliers[k]),
+                float(before[k]) * 1e3,
+                float(after[k]) * 1e3,
+                applied,
+                reason,
+                bool(converged[k]),
+                seconds,
             )
-        else:
-            out.append(
-                IcpResult(
-                    Rc[k],
-                    tc[k],
-                    int(iterations[k]),
-                    float(moved_mm[k]),
-                    float(moved_deg[k]),
-                    float(inliers[k]),
-                    float(before[k]) * 1e3,
-                    float(after[k]) * 1e3,
-                    True,
-                    None,
-                    bool(converged[k]),
-                    seconds,
-                )
-            )
+        )
     return out
 
 
