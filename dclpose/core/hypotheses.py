@@ -127,6 +127,13 @@ class HypothesisPolicy:
         if self.seeds < 2:
             raise ValueError(f"seeds must be >= 2 (the first is the network's own rotation), got {self.seeds}")
 
+    def refining(self, top_k: int | None) -> HypothesisPolicy:
+        """This policy with ``top_k`` seeds refined per search, trained and onboarded objects alike
+        (``POSE_HYPOTHESIS_REFINE``; None: unchanged)."""
+        if top_k is None:
+            return self
+        return replace(self, seen=replace(self.seen, top_k=top_k), unseen=replace(self.unseen, top_k=top_k))
+
     def plan(self, fit: float, unseen: bool) -> tuple[str | None, np.ndarray | None, HypothesisParams | None]:
         """Returns (reason not to search or None, the seed rotations, their params) for a pose's fit."""
         if self.mode == "off":

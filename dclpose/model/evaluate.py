@@ -20,7 +20,6 @@ not trained on (the service's onboarded ones), whose searches verify more poses.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -126,11 +125,7 @@ def evaluate_checkpoint(
         if isinstance(hypotheses, HypothesisPolicy):  # a policy of its own (bench/hypotheses_ab.py)
             policy = hypotheses
         elif hypotheses != "off":  # as the service runs it; hypothesis_refine: POSE_HYPOTHESIS_REFINE
-            d = HypothesisPolicy()
-            k = d.seen.top_k if hypothesis_refine is None else hypothesis_refine
-            policy = HypothesisPolicy(
-                hypotheses, seen=dataclasses.replace(d.seen, top_k=k), unseen=dataclasses.replace(d.unseen, top_k=k)
-            )
+            policy = HypothesisPolicy(hypotheses).refining(hypothesis_refine)
         icp_eval = IcpEval(models, params, policy, frozenset(int(i) for i in unseen_objects))
         build_s = time.perf_counter() - t_b
     t0 = time.perf_counter()

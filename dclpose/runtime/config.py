@@ -9,7 +9,7 @@ defaults.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, cast
 
@@ -194,12 +194,7 @@ class RuntimeSettings(BaseSettings):
             max_targets=self.max_targets,
             limits=WarningLimits(self.min_fit_score, self.depth_range_m, self.border_px),
             icp=IcpConfig(self.icp),
-            hypotheses=HypothesisPolicy(
-                self.hypotheses,
-                self.hypothesis_fit,
-                seen=replace(_D.hypotheses.seen, top_k=self.hypothesis_refine),
-                unseen=replace(_D.hypotheses.unseen, top_k=self.hypothesis_refine),
-            ),
+            hypotheses=HypothesisPolicy(self.hypotheses, self.hypothesis_fit).refining(self.hypothesis_refine),
         )
 
     @property
