@@ -73,7 +73,7 @@ def build_parser():
     d.add_argument("--train-scenes", type=int, default=None, help="mixed training scenes (200)")
     d.add_argument("--train-cam-scenes", type=int, default=None, help="training scenes with other cameras (30)")
     d.add_argument(
-        "--replay-scenes", type=int, default=None, help="training scenes of demo objects only, against forgetting (60)"
+        "--replay-scenes", type=int, default=None, help="training scenes of demo objects only, against forgetting (120)"
     )
     d.add_argument(
         "--replay-per-scene",

@@ -129,7 +129,7 @@ class ObjectsConfig:
     # --- render
     train_scenes: int = 200
     train_cam_scenes: int = 30
-    replay_scenes: int = 60
+    replay_scenes: int = 120
     replay_per_scene: tuple[int, int] = (3, 6)
     val_scenes: int = 4
     test_scenes: int = 16
