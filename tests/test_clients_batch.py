@@ -427,24 +427,25 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def test_two_worker_processes_answer_like_one_and_refuse_onboarding(service, artefacts, tmp_path):
-    """POSE_WORKERS=2: two service processes on one port answer what one process answers, the
-    parent restarts nothing and stops both on SIGTERM, and onboarding is refused by name."""
+def test_two_worker_processes_answer_like_one_and_share_onboarded_objects(service, artefacts, tmp_path):
+    """POSE_WORKERS=2: two service processes on one port answer what one process answers, an object
+    onboarded through one is answered by both (the shared onboarding folder), the parent restarts
+    nothing and stops both on SIGTERM."""
     scene = BopScene(artefacts / "test" / "000000")
     cam, rgb, depth = scene.camera(0), scene.rgb(0), scene.depth_raw(0)
-    targets = [
-        PoseTarget(g.obj_id, scene.mask_visib(0, k))
-        for k, g in enumerate(scene.gt(0))
-        if scene.mask_visib(0, k).sum() >= 100
-    ]
+    gts = [(g, scene.mask_visib(0, k)) for k, g in enumerate(scene.gt(0)) if scene.mask_visib(0, k).sum() >= 100]
+    targets = [PoseTarget(g.obj_id, m) for g, m in gts]
     kw = dict(depth_scale_mm=cam.depth_scale_mm, seed=4)
     with PoseClient(service.url) as c:
         one = c.pose(rgb, depth, cam.K, targets, **kw)
-    srv = ServiceProcess(artefacts, log_path=tmp_path / "workers.log", extra_env={"POSE_WORKERS": "2"})
+    log = tmp_path / "workers.log"
+    srv = ServiceProcess(
+        artefacts, log_path=log, extra_env={"POSE_WORKERS": "2", "POSE_ONBOARD_DIR": str(tmp_path / "onboarded")}
+    )
     with srv:
         assert srv.proc is not None
         workers = _workers(srv.proc.pid)
-        assert len(workers) == 2, (workers, (tmp_path / "workers.log").read_text()[-2000:])
+        assert len(workers) == 2, (workers, log.read_text()[-2000:])
         for _ in range(6):  # a new connection each: the kernel hands each to either process
             with PoseClient(srv.url) as c:
                 two = c.pose(rgb, depth, cam.K, targets, **kw)
@@ -452,15 +453,33 @@ def test_two_worker_processes_answer_like_one_and_refuse_onboarding(service, art
             for a, b in zip(one.results, two.results):
                 np.testing.assert_allclose(b.R, a.R, atol=1e-6)
                 np.testing.assert_allclose(b.t_m, a.t_m, atol=1e-9)
-        mesh = artefacts / "models" / "obj_000001.ply"
+        # object 77: the mesh of the first target's object, onboarded through one of the two
+        g0, m0 = gts[0]
+        mesh = artefacts / "models" / f"obj_{g0.obj_id:06d}.ply"
         r = httpx.post(
             srv.url + "/v1/objects",
             files={"mesh": ("m.ply", mesh.read_bytes(), "application/octet-stream")},
             data={"mesh_unit": "mm", "object_id": "77"},
-            timeout=30,
+            timeout=60,
         )
-        assert r.status_code == 503 and r.json()["code"] == "onboarding_unavailable"
-        assert "POSE_WORKERS" in r.json()["detail"]
+        assert r.status_code == 201, r.text
+        # new connections until the process that did not onboard it has answered for it (its log says
+        # it read the object from the folder): every answer, from either process, knows object 77
+        deadline, answers = time.monotonic() + 60, 0
+        while "objects onboarded by another process: [77]" not in log.read_text() or answers < 4:
+            assert time.monotonic() < deadline and answers < 40, log.read_text()[-3000:]
+            with PoseClient(srv.url) as c:
+                assert c.object(77).source == "onboarded"
+                res = c.pose(rgb, depth, cam.K, [PoseTarget(77, m0)], **kw).results[0]
+            assert res.object_id == 77 and res.error is None and np.isfinite(res.R).all()
+            answers += 1
+        r = httpx.post(  # a second onboarding, through either process: the next id, no clash
+            srv.url + "/v1/objects",
+            files={"mesh": ("m.ply", mesh.read_bytes(), "application/octet-stream")},
+            data={"mesh_unit": "mm"},
+            timeout=60,
+        )
+        assert r.status_code == 201 and r.json()["object_id"] == 78, r.text
     assert srv.proc.returncode is not None  # the parent stopped on SIGTERM (ServiceProcess.stop) ...
     deadline = time.monotonic() + 15
     while any(_alive(p) for p in workers) and time.monotonic() < deadline:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -145,13 +146,24 @@ class CatalogEntry:
 
 
 class ObjectCatalog:
-    """obj_id -> CatalogEntry, safe to read while onboarding adds entries."""
+    """obj_id -> CatalogEntry, safe to read while onboarding adds entries.
 
-    def __init__(self, entries: list[CatalogEntry] | None = None):
+    ``refresher`` (None, or a callable that adds entries: the onboarding folder's ``sync``, where
+    other processes onboard into the same folder) runs before an id is reported unknown and on
+    ``refresh()``.
+    """
+
+    def __init__(self, entries: list[CatalogEntry] | None = None, refresher: Callable[[], object] | None = None):
         self._lock = threading.Lock()
         self._entries: dict[int, CatalogEntry] = {}
+        self.refresher = refresher
         for e in entries or []:
             self._entries[e.obj_id] = e
+
+    def refresh(self) -> None:
+        """Picks up entries added elsewhere (the refresher's), if there is a refresher."""
+        if self.refresher is not None:
+            self.refresher()
 
     def __contains__(self, obj_id: int) -> bool:
         return obj_id in self._entries
@@ -167,8 +179,11 @@ class ObjectCatalog:
             return [self._entries[i] for i in sorted(self._entries)]
 
     def get(self, obj_id: int, field_name: str | None = None) -> CatalogEntry:
-        """Returns the entry; PoseError unknown_object if there is none."""
+        """Returns the entry; PoseError unknown_object if there is none (after a refresh)."""
         e = self._entries.get(int(obj_id))
+        if e is None and self.refresher is not None:
+            self.refresher()
+            e = self._entries.get(int(obj_id))
         if e is None:
             raise PoseError(
                 "unknown_object",

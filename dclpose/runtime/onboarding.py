@@ -10,15 +10,25 @@ A crash mid-onboarding leaves at most an orphan PLY / npz, which the next onboar
 overwrites; at start-up the objects listed in models_info.json are re-verified with
 ``FeatureCache.ensure`` (rebuilt if the encoder changed).
 
+Several service processes may share one folder (``dclpose serve --workers N``): an onboarding holds
+an exclusive ``flock`` on ``<onboard_dir>/.onboard.lock`` from choosing the id to writing
+models_info.json, after reading in what the other processes committed (so ids never collide and
+nothing is overwritten), and every process picks up the others' objects from models_info.json when
+a request names an id it does not know or lists the objects (``OnboardStore.sync``: a ``stat``
+when nothing changed).
+
 The network is trained per object (instance-level pose): objects it never saw during training get
 poses, but of lower accuracy; every answer for them says so.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import tempfile
 import threading
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -198,7 +208,8 @@ class OnboardStore:
         self.root = Path(root)
         self.models_dir = self.root / "models"
         self.cache = cache
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # this process's threads; other processes: _interprocess_lock
+        self._seen: tuple[int, int, int] | None = None  # models_info.json's stat when last read
         self.on_entry = None  # called with each new entry before it is added (the engine builds its ICP model)
 
     @property
@@ -208,15 +219,38 @@ class OnboardStore:
     def _infos(self) -> dict[int, ModelInfo]:
         return read_models_info(self.info_path) if self.info_path.is_file() else {}
 
-    def load(self) -> list[CatalogEntry]:
-        """Returns the onboarded objects, each verified (and rebuilt if stale) against its mesh."""
-        out: list[CatalogEntry] = []
+    def _signature(self) -> tuple[int, int, int] | None:
+        """models_info.json's (inode, mtime ns, size), None while there is none: it is replaced, never
+        edited in place (atomic_write_text), so a commit by any process changes the inode."""
         try:
-            infos = self._infos()
-        except ValueError as e:
-            log.error("onboarded objects not loaded: %s", e)
-            return out
+            st = os.stat(self.info_path)
+        except FileNotFoundError:
+            return None
+        return (st.st_ino, st.st_mtime_ns, st.st_size)
+
+    @contextlib.contextmanager
+    def _interprocess_lock(self) -> Iterator[None]:
+        """Holds an exclusive flock on <root>/.onboard.lock (blocking): one onboarding at a time over
+        every process sharing the folder. The lock goes with the file descriptor, so a process that
+        dies releases it."""
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: one process per folder (the thread lock still holds)
+            yield
+            return
+        self.root.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.root / ".onboard.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)  # releases the lock
+
+    def _entries(self, infos: dict[int, ModelInfo], skip=frozenset()) -> list[CatalogEntry]:
+        out: list[CatalogEntry] = []
         for obj_id, info in infos.items():
+            if obj_id in skip:
+                continue
             mesh = model_path(self.models_dir, obj_id)
             try:
                 feats, tag = self.cache.ensure(obj_id, mesh, info)
@@ -230,6 +264,40 @@ class OnboardStore:
                 )
             out.append(CatalogEntry(obj_id, "onboarded", tag, feats, feats.diameter_m, info, mesh_path=mesh))
         return out
+
+    def load(self) -> list[CatalogEntry]:
+        """Returns the onboarded objects, each verified (and rebuilt if stale) against its mesh."""
+        with self._lock:
+            sig = self._signature()
+            try:
+                infos = self._infos()
+            except ValueError as e:
+                log.error("onboarded objects not loaded: %s", e)
+                return []
+            self._seen = sig
+            return self._entries(infos)
+
+    def sync(self, catalog: ObjectCatalog) -> list[int]:
+        """Adds to `catalog` the objects other processes onboarded into this folder since it was last
+        read; returns their ids. Costs one ``stat`` when models_info.json has not changed. An id the
+        catalogue already holds (an exported object, or one of this process's) is left as it is."""
+        with self._lock:
+            sig = self._signature()
+            if sig == self._seen:
+                return []
+            try:
+                infos = self._infos()
+            except ValueError as e:  # not ours to repair here; the next change is read again
+                log.error("onboarded objects not re-read: %s", e)
+                return []
+            self._seen = sig
+            new = self._entries(infos, skip=frozenset(catalog.ids()))
+            for entry in new:
+                catalog.add(entry, replace=False)
+            ids = [entry.obj_id for entry in new]
+            if ids:
+                log.info("objects onboarded by another process: %s", ids)
+            return ids
 
     def onboard(
         self,
@@ -245,7 +313,8 @@ class OnboardStore:
         to_m = UNIT_TO_M[mesh_unit]
         mesh_m = mesh.scaled(to_m)
         diameter_m, warnings = check_mesh_m(mesh_m, mesh_unit)
-        with self._lock:
+        with self._lock, self._interprocess_lock():
+            self.sync(catalog)  # what the other processes committed: their ids are taken
             if obj_id is None:
                 obj_id = max(catalog.next_id(), max(self._infos(), default=0) + 1)
             if obj_id in catalog:
@@ -263,6 +332,7 @@ class OnboardStore:
                 infos = self._infos()
                 infos[obj_id] = info
                 write_models_info(self.info_path, infos)
+                self._seen = self._signature()  # ours: nothing for sync to read back
             except ValueError as e:  # sampling or encoding refused the mesh
                 raise PoseError("bad_mesh", str(e), "mesh") from None
             except OSError as e:

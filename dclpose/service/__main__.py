@@ -8,8 +8,10 @@ Usage:
 Every flag overrides the matching POSE_* environment variable (dclpose/service/settings.py); one
 process holds one session per graph. ``--workers N`` (POSE_WORKERS) runs N such processes on one
 port (uvicorn's supervisor: the kernel hands each new connection to one of them, a process that
-dies is restarted); each loads the model itself. On 2 cores, ``--workers 2 --threads 1`` served
-1.4x the objects per second of one process with 2 graph threads (docs/BENCHMARKS.md 0.6, 0.8).
+dies is restarted); each loads the model itself, and they share the onboarding folder (an object
+onboarded through any of them is answered by all: dclpose.runtime.onboarding). On 2 cores,
+``--workers 2 --threads 1`` served 1.4x the objects per second of one process with 2 graph
+threads (docs/BENCHMARKS.md 0.6, 0.8).
 """
 
 from __future__ import annotations

@@ -110,7 +110,6 @@ class Engine:
         self.config = config
         self.metrics = metrics or Metrics()
         self.onboarding = onboarding  # service.onboarding.OnboardStore or None
-        self.onboarding_refusal: str | None = None  # why POST /v1/objects is refused here (POSE_WORKERS > 1)
         self.info = info or {}
         self.batcher = MicroBatcher(  # unbounded: pose_slot bounds the work in progress, before the body
             self._run_batch,

@@ -66,12 +66,6 @@ def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
             "icp": settings.icp,
         },
     )
-    if settings.workers > 1:
-        engine.onboarding_refusal = (
-            f"this instance runs {settings.workers} service processes (POSE_WORKERS), each with its own "
-            "catalogue: onboard objects on an instance with POSE_WORKERS=1 (they are kept in the onboarding "
-            "folder and every process loads them when it starts)"
-        )
     entries = opened.catalog.entries()
     n_ok = sum(e.available for e in entries)
     log.info(

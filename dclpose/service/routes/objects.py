@@ -56,6 +56,7 @@ ONBOARD_BODY = {
     "/v1/objects", response_model=ObjectList, summary="List the objects the service knows", responses=problems(401, 503)
 )
 def list_objects(engine: EngineDep) -> dict:
+    engine.catalog.refresh()  # objects the other worker processes onboarded
     return {"objects": [e.describe() for e in engine.catalog.entries()]}
 
 
@@ -119,8 +120,6 @@ async def onboard_object(request: Request, response: Response, engine: EngineDep
         raise ProblemError(
             "onboarding_unavailable", "this instance has no folder for onboarded objects (set POSE_ONBOARD_DIR)"
         )
-    if engine.onboarding_refusal is not None:
-        raise ProblemError("onboarding_unavailable", engine.onboarding_refusal)
     form = await read_form(request, 8)
     try:
         unknown = sorted(set(form.keys()) - ONBOARD_PARTS)
