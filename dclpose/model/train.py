@@ -160,7 +160,7 @@ def _parser(defaults: bool = True) -> argparse.ArgumentParser:
         help="stop this session after this wall time (the schedule still spans --epochs)",
     )
     opt("--max-steps", type=int, default=d.max_steps, help="schedule length in steps (overrides --epochs)")
-    opt("--bf16", action="store_true", default=False, help="bfloat16 autocast (AMX on these CPUs)")
+    opt("--bf16", action="store_true", default=False, help="bfloat16 autocast (for CPUs with AMX / AVX512-BF16; emulated, and far slower, elsewhere)")
     opt("--threads", type=int, default=None, help="torch intra-op threads (default: usable CPUs / processes)")
     opt("--log-every", type=int, default=20, help="steps between log rows")
     opt("--no-progress", action="store_true", default=False, help="no progress bars (building the crop caches)")
@@ -307,6 +307,13 @@ def main(argv: list[str] | None = None) -> None:
             f"{world} process(es), {steps_per_epoch} steps/epoch, {total_steps} steps scheduled, "
             f"starting at step {step}"
         )
+        from dclpose.runtime.sessions import cpu_has_native_bf16
+
+        if train.bf16 and not cpu_has_native_bf16():
+            print(
+                "warning: --bf16 on a CPU without AMX-BF16 or AVX512-BF16: torch emulates bf16 here, "
+                "~50x slower than fp32 (measured on an AVX2-only CPU); drop --bf16"
+            )
 
     log_path = out / "log.csv"
     fields = [

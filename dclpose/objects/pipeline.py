@@ -152,7 +152,7 @@ class ObjectsConfig:
     val_every: int = 500
     val_samples: int = 150
     max_minutes: float | None = 58.0
-    bf16: bool = True
+    bf16: bool | None = None  # None: bf16 where the CPU multiplies it natively (AMX / AVX512-BF16), else fp32
     use: str = "best"  # the checkpoint exported: best.pt (validation) or last.pt
     # --- evaluation / export
     icp: bool = True
@@ -197,6 +197,17 @@ class ObjectsConfig:
     @property
     def render_workers(self) -> int:
         return self.workers or len(os.sched_getaffinity(0))
+
+    @property
+    def train_bf16(self) -> bool:
+        """Whether the fine-tune autocasts to bf16: as set, else where the CPU has native bf16. Without
+        it torch emulates bf16: on an AVX2-only CPU (AMD EPYC, 2026-12-22) a step of 16 took ~50 s
+        against well under a second in fp32."""
+        if self.bf16 is not None:
+            return bool(self.bf16)
+        from dclpose.runtime.sessions import cpu_has_native_bf16
+
+        return cpu_has_native_bf16()
 
     @property
     def cpu_threads(self) -> int:
@@ -766,8 +777,8 @@ class Pipeline:
             key: dict[str, Any] = {"init_sha256": None if info is None else info["sha256"]}
             if name == "baseline":
                 return {**key, "icp": c.icp, "hypotheses": c.hypotheses}
-            keys = "steps batch_size lr warmup_steps val_every val_samples bf16 seed".split()
-            return _plain({**key, **{k: getattr(c, k) for k in keys}})
+            keys = "steps batch_size lr warmup_steps val_every val_samples seed".split()
+            return _plain({**key, **{k: getattr(c, k) for k in keys}, "bf16": c.train_bf16})
         if name == "export":
             return {"use": c.use}
         if name == "evaluate":
@@ -1292,7 +1303,7 @@ class Pipeline:
         argv += ["--batch-size", str(c.batch_size), "--lr", str(c.lr), "--warmup-steps", str(c.warmup_steps)]
         argv += ["--max-steps", str(c.steps), "--val-every", str(c.val_every), "--val-samples", str(c.val_samples)]
         argv += ["--augment", "realistic", "--val-masks", "segmenter", "--seed", str(c.seed)]
-        return argv + (["--bf16"] if c.bf16 else [])
+        return argv + (["--bf16"] if c.train_bf16 else [])
 
     def stage_train(self, ctx: StageContext) -> dict:
         from dclpose.model.checkpoint import load_checkpoint
