@@ -160,7 +160,12 @@ def _parser(defaults: bool = True) -> argparse.ArgumentParser:
         help="stop this session after this wall time (the schedule still spans --epochs)",
     )
     opt("--max-steps", type=int, default=d.max_steps, help="schedule length in steps (overrides --epochs)")
-    opt("--bf16", action="store_true", default=False, help="bfloat16 autocast (for CPUs with AMX / AVX512-BF16; emulated, and far slower, elsewhere)")
+    opt(
+        "--bf16",
+        action="store_true",
+        default=False,
+        help="bf16 autocast (AMX / AVX512-BF16 CPUs; far slower elsewhere)",
+    )
     opt("--threads", type=int, default=None, help="torch intra-op threads (default: usable CPUs / processes)")
     opt("--log-every", type=int, default=20, help="steps between log rows")
     opt("--no-progress", action="store_true", default=False, help="no progress bars (building the crop caches)")
@@ -312,7 +317,7 @@ def main(argv: list[str] | None = None) -> None:
         if train.bf16 and not cpu_has_native_bf16():
             print(
                 "warning: --bf16 on a CPU without AMX-BF16 or AVX512-BF16: torch emulates bf16 here, "
-                "~50x slower than fp32 (measured on an AVX2-only CPU); drop --bf16"
+                "~35x slower than fp32 (51 against 1.4 s a step of 16 on an AVX2-only AMD EPYC); drop --bf16"
             )
 
     log_path = out / "log.csv"

@@ -201,8 +201,8 @@ class ObjectsConfig:
     @property
     def train_bf16(self) -> bool:
         """Whether the fine-tune autocasts to bf16: as set, else where the CPU has native bf16. Without
-        it torch emulates bf16: on an AVX2-only CPU (AMD EPYC, 2026-12-22) a step of 16 took ~50 s
-        against well under a second in fp32."""
+        it torch emulates bf16: on an AVX2-only AMD EPYC (2026-12-22) a step of 16 took 51 s against
+        1.4 s in fp32."""
         if self.bf16 is not None:
             return bool(self.bf16)
         from dclpose.runtime.sessions import cpu_has_native_bf16
