@@ -9,7 +9,8 @@
 # Per round, for "base" (the other checkout, with uvloop hidden when it predates the uvloop
 # dependency: BASE_HIDE_UVLOOP=1), "head" (this checkout), "head_asyncio" (this checkout with uvloop
 # hidden: asyncio's loop), "head_t1" (one graph thread) and "head_w2" (POSE_WORKERS=2 processes of
-# one graph thread each; server CPU summed over the workers): the demo
+# one graph thread each; server CPU summed over the workers), "head_ov" / "head_ort" (this checkout
+# with the pose graph on OpenVINO fp32 / onnxruntime fp32, whatever auto picks here): the demo
 # test frame's objects one per request, cropped by the Python client (bench/load_test.py
 # --per-target), 1 client then 16 clients, 15 s each, the server started by load_test on 127.0.0.1.
 # VARIANTS (default all five) picks some. Writes one JSON per run into OUT and prints load_test's table rows. Then the pose graph alone
@@ -47,6 +48,8 @@ variant() {  # name clients
         head_asyncio) run head_asyncio "$HEAD" "$2" 2 ;;
         head_t1) run head_t1 "$HEAD" "$2" 1 ;;
         head_w2) run head_w2 "$HEAD" "$2" 1 POSE_WORKERS=2 ;;
+        head_ov) run head_ov "$HEAD" "$2" 2 POSE_BACKEND=openvino POSE_PRECISION=fp32 ;;
+        head_ort) run head_ort "$HEAD" "$2" 2 POSE_BACKEND=onnxruntime POSE_PRECISION=fp32 ;;
         *) echo "unknown variant $1" >&2; exit 2 ;;
     esac
 }
