@@ -118,3 +118,12 @@ def test_processes_onboarding_at_once_get_distinct_ids(tmp_path):
     assert sorted(map(int, info)) == ids  # every commit kept: none overwrote another's models_info.json
     _, catalog = open_store(root)
     assert [e.obj_id for e in catalog.entries() if e.available] == ids
+
+
+def test_a_folder_that_cannot_be_written_is_onboarding_unavailable_not_a_crash(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("a file where the folder should be")
+    store, catalog = open_store(blocker / "onboarded")  # cannot be created: its parent is a file
+    with pytest.raises(PoseError) as err:
+        onboard(store, catalog, mesh_bytes(tmp_path))
+    assert err.value.code == "onboarding_unavailable" and len(catalog) == 0

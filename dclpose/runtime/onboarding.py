@@ -224,7 +224,7 @@ class OnboardStore:
         edited in place (atomic_write_text), so a commit by any process changes the inode."""
         try:
             st = os.stat(self.info_path)
-        except FileNotFoundError:
+        except OSError:  # none yet (or no folder: onboarding says why when it is tried)
             return None
         return (st.st_ino, st.st_mtime_ns, st.st_size)
 
@@ -238,8 +238,12 @@ class OnboardStore:
         except ImportError:  # not POSIX: one process per folder (the thread lock still holds)
             yield
             return
-        self.root.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.root / ".onboard.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.root / ".onboard.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:  # a read-only or missing volume: nothing can be stored there either
+            log.error("onboarding folder %s unusable: %s", self.root, e)
+            raise PoseError("onboarding_unavailable", f"could not store the object: {e.strerror or e}") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX)
             yield
