@@ -1,6 +1,6 @@
 """Is one small pose graph cheaper on all the cores, or two calls side by side on one core each?
 
-The pose graph alone (the artefact folder's, the service's backend and precision; random inputs
+The pose graph alone (the artefact folder's, the service's backend and precision by default; random inputs
 of the manifest's sizes, batch 1): the latency of a lone call on 1 and on all threads, then the
 calls per second that ``callers`` threads calling at once get with ``POSE_INFER_STREAMS`` 1 (one
 stream of every thread: the calls take turns) and 2 (overlapping calls on a second compiled model,
@@ -77,13 +77,15 @@ def calls_per_s(graph, feeds, callers: int, seconds: float) -> tuple[float, floa
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--artifacts", type=Path, default=Path("artifacts/demo"))
-    ap.add_argument("--backend", default="openvino")
-    ap.add_argument("--precision", default="bf16")
+    ap.add_argument("--backend", default="auto", help="auto (the service's default), onnxruntime or openvino")
+    ap.add_argument("--precision", default="auto", help="auto (the service's default), fp32, bf16 or int8")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--callers", type=int, default=2)
     ap.add_argument("--reps", type=int, default=50)
     ap.add_argument("--seconds", type=float, default=5.0)
     args = ap.parse_args(argv)
+    resolved = SessionConfig(backend=args.backend, precision=args.precision).resolved()  # what auto is here
+    args.backend, args.precision = resolved.backend, resolved.precision
     m = read_manifest(args.artifacts)
     path = m.path(m.pose_files[pose_file_key(args.precision)])
     feeds = inputs(m)
