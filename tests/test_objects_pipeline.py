@@ -471,3 +471,19 @@ def test_presets_and_settings_are_checked(tmp_path):
         mixed = pipeline.scene_objects(0, "train", scene, [9, 10, 11], list(range(1, 9)), cfg)
         assert {9, 10, 11} <= set(mixed) and 1 <= len(set(mixed) - {9, 10, 11}) <= 3
     shutil.rmtree(tmp_path / "o", ignore_errors=True)
+
+
+def test_the_fine_tune_is_bf16_only_where_the_cpu_has_it(tmp_path, monkeypatch):
+    """The demo preset's default precision follows the CPU (torch emulates bf16 without AMX /
+    AVX512-BF16: 51 s a step against 1.4 s in fp32 on an AVX2-only EPYC); --bf16 / --no-bf16 win."""
+    from dclpose.runtime import sessions
+
+    for native in (True, False):
+        monkeypatch.setattr(sessions, "cpu_has_native_bf16", lambda native=native: native)
+        cfg = make_config(tmp_path, tmp_path / "o", "mm", "demo")
+        assert cfg.bf16 is None and cfg.train_bf16 is native
+        assert ("--bf16" in pipeline.Pipeline(cfg).train_argv()) is native
+        assert pipeline.Pipeline(cfg).stage_key("train")["bf16"] is native  # a resumed run on another CPU redoes it
+        for forced in (True, False):
+            assert make_config(tmp_path, tmp_path / "o", "mm", "demo", bf16=forced).train_bf16 is forced
+    assert make_config(tmp_path, tmp_path / "o", "mm", "tiny").train_bf16 is False
