@@ -217,6 +217,9 @@ def main(argv: list[str] | None = None) -> None:
     peak = max(peak, ov_peaks.get("fp32", 0.0))
     peak_bf16 = ov_peaks.get("bf16", float("nan"))
     flops = graph_flops(graphs["ort fp32"], batch=1)
+    from dclpose.runtime.sessions import cpu_summary
+
+    print(cpu_summary())
     print(
         f"threads {args.threads}; MatMul peaks fp32 {peak:.0f}, bf16 {peak_bf16:.0f} GFLOP/s; pose graph "
         f"{flops / 1e9:.3f} GFLOP/sample (MatMul/Gemm/Conv); N_X={m.n_obs}, N_Y={m.n_model}, {m.model_version}"

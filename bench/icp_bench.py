@@ -51,6 +51,7 @@ from dclpose.core.feature_cache import load_mesh_m  # noqa: E402
 from dclpose.core.icp import IcpParams, build_icp_model, refine_pose  # noqa: E402
 from dclpose.core.mesh import triangle_areas  # noqa: E402
 from dclpose.core.rotations import axis_angle_to_matrix, random_rotations  # noqa: E402
+from dclpose.runtime.sessions import cpu_summary  # noqa: E402
 
 K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
 W, H = 640, 480
@@ -141,7 +142,7 @@ def main(argv=None) -> int:
     ids = args.objects or sorted(infos)
     rng = np.random.default_rng(args.seed)
     print(
-        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; BLAS threads pinned to 1"
+        f"{cpu_summary()}; load average {os.getloadavg()[0]:.2f}; BLAS threads pinned to 1"
         f"{' (threadpoolctl)' if limits is not None else ' (environment)'}\n"
     )
 

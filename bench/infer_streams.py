@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dclpose.core.artifacts import read_manifest  # noqa: E402
 from dclpose.runtime.loading import pose_file_key  # noqa: E402
-from dclpose.runtime.sessions import SessionConfig, open_graph  # noqa: E402
+from dclpose.runtime.sessions import SessionConfig, cpu_summary, open_graph  # noqa: E402
 
 
 def inputs(m, seed: int = 0) -> dict[str, np.ndarray]:
@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         g = open_graph(path, SessionConfig(threads, backend=args.backend, precision=args.precision, streams=streams))
         return g, {k: feeds[k] for k in g.input_names}
 
-    print(f"{path.name} on {args.backend}/{args.precision}, batch 1, {args.threads} threads")
+    print(f"{path.name} on {args.backend}/{args.precision}, batch 1, {args.threads} threads; {cpu_summary()}")
     print(f"| configuration | lone call p50 (ms) | calls/s, {args.callers} callers | CPU ms per call |")
     print("|---|---:|---:|---:|")
     g1, f1 = graph(1, 1)

@@ -55,6 +55,7 @@ import httpx
 import numpy as np
 
 from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
+from dclpose.runtime.sessions import cpu_summary
 
 MAX_DURATION_S = 600.0
 MAX_REQUESTS = 100_000
@@ -409,6 +410,7 @@ def main(argv=None) -> int:
     if proc is not None:
         summary["server"] = {"queue_limit": limit, "threads": args.threads, "artifacts": str(args.serve)}
     summary["load_average"] = os.getloadavg()
+    summary["machine"] = cpu_summary()
     print(json.dumps(summary, indent=2))
     print(table(summary))
     if args.out:

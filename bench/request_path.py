@@ -281,14 +281,14 @@ def main(argv=None) -> int:
     if not 1 <= args.repeats <= 100_000:
         ap.error("--repeats must be in 1..100000")
     from dclpose.core.bop.models import read_models_info
+    from dclpose.runtime.sessions import cpu_summary
 
     info = read_models_info(args.artifacts / "models" / "models_info.json")
     reqs = requests_of(args.bop, args.im, set(info))
     t0 = time.time()
     res = {
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "machine": f"{platform.node()} ({os.cpu_count()} CPUs, {platform.machine()}, "
-        f"Python {platform.python_version()})",
+        "machine": f"{platform.node()} ({cpu_summary()}, {platform.machine()}, Python {platform.python_version()})",
         "load_average_before": os.getloadavg(),
         "requests": len(reqs),
         "repeats": args.repeats,

@@ -292,3 +292,16 @@ def test_opening_a_model_caps_numpys_blas_threads():
         assert blas() == [1] * len(before)
     finally:
         threadpool_limits(max(before), user_api="blas")
+
+
+def test_the_cpu_summary_names_what_the_backends_depend_on():
+    """Every timing script records it (docs/BENCHMARKS.md 0.11: one VM type ran on an Intel host
+    with AMX one day and on an AVX2-only AMD EPYC another, and the fastest graph differs)."""
+    amd = sessions.cpu_summary(frozenset({"avx", "avx2", "fma"}), "AMD EPYC")
+    assert amd.startswith("AMD EPYC, ") and "AVX2, no AVX-512, no AMX (no native bf16)" in amd
+    intel = sessions.cpu_summary(
+        frozenset({"avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16"}), "Intel(R) Xeon(R) Processor"
+    )
+    assert "AVX2, AVX-512, VNNI, AVX512-BF16, AMX (native bf16)" in intel and "no " not in intel
+    assert f"{sessions.available_cpus()} CPUs" in sessions.cpu_summary()
+    assert sessions.cpu_summary(frozenset(), "x").endswith("no AVX2, no AVX-512, no AMX (no native bf16)")

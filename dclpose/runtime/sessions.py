@@ -67,6 +67,36 @@ def cpu_has_native_bf16() -> bool:
     return bool({"amx_bf16", "avx512_bf16"} & cpu_flags())
 
 
+@functools.cache
+def cpu_model() -> str:
+    """Returns the CPU's model name of /proc/cpuinfo ("unknown CPU" where there is none)."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return " ".join(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return "unknown CPU"
+
+
+#: the CPU features the backends' speed depends on, in the order cpu_summary names them
+_FEATURES = (("avx2", "AVX2"), ("avx512f", "AVX-512"), ("avx512_vnni", "VNNI"), ("avx512_bf16", "AVX512-BF16"))
+
+
+def cpu_summary(flags: frozenset[str] | None = None, model: str | None = None) -> str:
+    """One line saying which machine a figure was measured on, e.g. ``AMD EPYC, 2 CPUs: AVX2, no
+    AVX-512, no AMX (no native bf16)``: hosts of one VM type differ (docs/BENCHMARKS.md 0.11), and
+    the pose graph's fastest path with them."""
+    flags = cpu_flags() if flags is None else flags
+    have = [name for flag, name in _FEATURES if flag in flags or (flag == "avx512_vnni" and "avx_vnni" in flags)]
+    missing = [name for flag, name in _FEATURES[:2] if name not in have]
+    amx = "AMX" if "amx_bf16" in flags else "no AMX"
+    bf16 = "native bf16" if {"amx_bf16", "avx512_bf16"} & flags else "no native bf16"
+    parts = [*have, *(f"no {m}" for m in missing), amx]
+    return f"{model or cpu_model()}, {available_cpus()} CPUs: {', '.join(parts)} ({bf16})"
+
+
 def _installed(module: str) -> bool:
     try:
         return importlib.util.find_spec(module) is not None

@@ -12,6 +12,7 @@ import time
 
 from dclpose.core.artifacts import ArtifactError
 from dclpose.runtime.loading import open_model
+from dclpose.runtime.sessions import cpu_summary
 from dclpose.service.engine import Engine, EngineConfig
 from dclpose.service.metrics import Metrics
 from dclpose.service.settings import Settings
@@ -69,11 +70,12 @@ def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
     entries = opened.catalog.entries()
     n_ok = sum(e.available for e in entries)
     log.info(
-        "loaded %s on %s/%s: %d/%d objects usable, %d threads, warm-up %.0f ms, ICP %s "
+        "loaded %s on %s/%s (%s): %d/%d objects usable, %d threads, warm-up %.0f ms, ICP %s "
         "(models building in the background), %.1f s in all",
         network.model_version,
         network.backend,
         network.precision,
+        cpu_summary(),
         n_ok,
         len(entries),
         threads,
@@ -86,6 +88,7 @@ def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
             "precision": network.precision,
             "objects": n_ok,
             "threads": threads,
+            "cpu": cpu_summary(),
         },
     )
     return engine
