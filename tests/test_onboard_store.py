@@ -37,9 +37,7 @@ def open_store(root: Path) -> tuple[OnboardStore, ObjectCatalog]:
     """What dclpose.runtime.loading.open_model makes of an onboarding folder: the store, and a
     catalogue that refreshes from it."""
     store = OnboardStore(root, FeatureCache(root / "features", "enc-a", fake_encoder(), N, 0))
-    catalog = ObjectCatalog(store.load())
-    catalog.refresher = lambda: store.sync(catalog)
-    return store, catalog
+    return store, store.attach(ObjectCatalog(store.load()))
 
 
 def onboard(store, catalog, data: bytes, obj_id=None):

@@ -191,6 +191,5 @@ def open_model(
         entries += [e for e in onboarding.load() if e.obj_id not in {x.obj_id for x in entries}]
     catalog = ObjectCatalog(entries)
     if onboarding is not None:
-        store = onboarding
-        catalog.refresher = lambda: store.sync(catalog)  # objects other processes onboard into the folder
+        onboarding.attach(catalog)  # objects other processes onboard into the folder
     return OpenedModel(manifest, network, catalog, onboarding)

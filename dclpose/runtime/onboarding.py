@@ -281,6 +281,12 @@ class OnboardStore:
             self._seen = sig
             return self._entries(infos)
 
+    def attach(self, catalog: ObjectCatalog) -> ObjectCatalog:
+        """Makes `catalog` refresh from this folder (``sync``) before it reports an id unknown and
+        when it lists its objects; returns it."""
+        catalog.refresher = lambda: self.sync(catalog)
+        return catalog
+
     def sync(self, catalog: ObjectCatalog) -> list[int]:
         """Adds to `catalog` the objects other processes onboarded into this folder since it was last
         read; returns their ids. Costs one ``stat`` when models_info.json has not changed. An id the

@@ -50,16 +50,24 @@ def available_cpus() -> int:
 
 
 @functools.cache
-def cpu_flags() -> frozenset[str]:
-    """Returns the CPU feature flags of /proc/cpuinfo (empty where there is none)."""
+def _cpuinfo() -> dict[str, str]:
+    """The first processor's fields of /proc/cpuinfo (empty where there is none)."""
+    out: dict[str, str] = {}
     try:
         with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
             for line in f:
-                if line.startswith("flags"):
-                    return frozenset(line.split(":", 1)[1].split())
+                if not line.strip():
+                    break  # the end of the first processor's block
+                key, _, value = line.partition(":")
+                out.setdefault(key.strip(), value.strip())
     except OSError:
         pass
-    return frozenset()
+    return out
+
+
+def cpu_flags() -> frozenset[str]:
+    """Returns the CPU feature flags of /proc/cpuinfo (empty where there is none)."""
+    return frozenset(_cpuinfo().get("flags", "").split())
 
 
 def cpu_has_native_bf16() -> bool:
@@ -67,17 +75,9 @@ def cpu_has_native_bf16() -> bool:
     return bool({"amx_bf16", "avx512_bf16"} & cpu_flags())
 
 
-@functools.cache
 def cpu_model() -> str:
     """Returns the CPU's model name of /proc/cpuinfo ("unknown CPU" where there is none)."""
-    try:
-        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return " ".join(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return "unknown CPU"
+    return " ".join(_cpuinfo().get("model name", "").split()) or "unknown CPU"
 
 
 #: the CPU features the backends' speed depends on, in the order cpu_summary names them

@@ -69,13 +69,14 @@ def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
     )
     entries = opened.catalog.entries()
     n_ok = sum(e.available for e in entries)
+    cpu = cpu_summary()
     log.info(
         "loaded %s on %s/%s (%s): %d/%d objects usable, %d threads, warm-up %.0f ms, ICP %s "
         "(models building in the background), %.1f s in all",
         network.model_version,
         network.backend,
         network.precision,
-        cpu_summary(),
+        cpu,
         n_ok,
         len(entries),
         threads,
@@ -88,7 +89,7 @@ def load_engine(settings: Settings, metrics: Metrics | None = None) -> Engine:
             "precision": network.precision,
             "objects": n_ok,
             "threads": threads,
-            "cpu": cpu_summary(),
+            "cpu": cpu,
         },
     )
     return engine
