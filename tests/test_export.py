@@ -297,6 +297,59 @@ def test_flops_scale_with_batch(exported):
     assert graph_flops(pose, batch=8) == pytest.approx(8 * graph_flops(pose, batch=1), rel=1e-9)
 
 
+def test_fewer_refinement_iterations_are_exported_with_parity(exported, tmp_path, capsys):
+    """--refine-iters K unrolls K of the trained iterations: the graph equals the torch network with
+    K (export's parity is strict), is cheaper by whole iterations, answers differently from the
+    trained number, and is recorded; more than were trained is refused and writes nothing."""
+    trained = exported["net"].refine_iters
+    assert trained >= 1
+    out = tmp_path / "k0"
+    rc = cli.main(
+        ["--checkpoint", str(exported["ckpt"]), "--models", str(exported["models"]), "--out", str(out)]
+        + ["--refine-iters", "0", "-q"]
+    )
+    assert rc == 0
+    m = read_manifest(out)
+    assert m.extra["refine_iters"] == 0 and exported["manifest"].extra["refine_iters"] == trained
+    assert m.extra["parity"]["fp32"]["passed"]
+    assert graph_flops(m.path("pose.onnx"), batch=1) < graph_flops(exported["manifest"].path("pose.onnx"), batch=1)
+    assert m.model_version != exported["manifest"].model_version  # another pose graph, another version
+    e = read_features(m.path(m.objects[5]["file"]))
+    rng = np.random.default_rng(1)
+    obs = (e.points_norm @ random_rotations(1, rng)[0].T)[rng.choice(m.n_model, m.n_obs)].astype(np.float32)
+    obs -= obs.mean(0)
+    args = (obs[None], e.colors[None, : m.n_obs], e.features[None], e.points_norm[None])
+    poses = []
+    for man in (m, exported["manifest"]):
+        net = OnnxNetwork(
+            man.path(man.encoder_file),
+            man.path(man.pose_files["fp32"]),
+            man.model_version,
+            man.n_obs,
+            man.n_model,
+            man.model_feature_dim,
+            SessionConfig(threads=1),
+        )
+        poses.append(net.pose(*args)["R"])
+    assert rotation_error_deg(poses[0], poses[1]).max() > TOL.R_deg  # the refiner did move the pose
+    capsys.readouterr()
+    rc = cli.main(
+        [
+            "--checkpoint",
+            str(exported["ckpt"]),
+            "--models",
+            str(exported["models"]),
+            "--out",
+            str(tmp_path / "too_many"),
+            "--refine-iters",
+            str(trained + 1),
+            "-q",
+        ]
+    )
+    assert rc == 2 and not (tmp_path / "too_many").exists()
+    assert f"refine_iters must be 0..{trained}" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("mode", ["full", "largest"])
 def test_int8_quantisation_runs(exported, tmp_path, mode):
     m = exported["manifest"]

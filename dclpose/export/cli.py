@@ -69,6 +69,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--calib-split", default="val", help="split of --calib-data (default val)")
     ap.add_argument("--calib-samples", type=int, default=64, help="calibration samples (default 64)")
+    ap.add_argument(
+        "--refine-iters",
+        type=int,
+        default=None,
+        metavar="K",
+        help="DCL-Net refinement iterations in pose.onnx, 0 up to the trained number (default: the trained number)",
+    )
     ap.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
     args = ap.parse_args(argv)
 
@@ -98,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
             calibration_data=(args.calib_data, args.calib_split) if args.calib_data else None,
             calibration_samples=args.calib_samples,
             overwrite=args.overwrite,
+            refine_iters=args.refine_iters,
         )
     except ParityError as err:
         print(f"error: {err}", file=sys.stderr)

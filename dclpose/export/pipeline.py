@@ -98,6 +98,7 @@ def export_artifacts(
     calibration_data: tuple[Path, str] | None = None,
     calibration_samples: int = 64,
     overwrite: bool = False,
+    refine_iters: int | None = None,
 ) -> Manifest:
     """Exports a DCLNet checkpoint to an artefact folder and returns its (verified) Manifest.
 
@@ -117,6 +118,9 @@ def export_artifacts(
         int8: None, "full" or "largest": also write pose_int8.onnx (``dclpose.export.quantize``); its
             parity is recorded, never enforced.
         calibration_data: (BOP root, split) for int8 calibration; synthetic views if None.
+        refine_iters: DCL-Net refinement iterations unrolled in pose.onnx, 0 up to the trained
+            number (None: the trained number). Each one is ~11 % of the demo graph's FLOPs; fewer
+            is an inference-time choice (the weights are the same), recorded in ``extra``.
     """
     checkpoint, models_dir, out_dir = Path(checkpoint), Path(models_dir), Path(out_dir)
     if out_dir.exists() and not overwrite:
@@ -129,6 +133,12 @@ def export_artifacts(
 
     net, cfg, ckpt = load_model_checkpoint(checkpoint)
     check_exportable(net)
+    if refine_iters is not None:
+        if not 0 <= int(refine_iters) <= cfg.refine_iters:
+            raise ValueError(
+                f"refine_iters must be 0..{cfg.refine_iters} (the checkpoint's trained number), got {refine_iters}"
+            )
+        net.refine_iters = int(refine_iters)
     name = name or preset_name(cfg, ckpt)
     log.info(
         "checkpoint %s: %s config, N_X=%d, N_Y=%d, grid %d^3, %d refinement steps",
