@@ -2,16 +2,17 @@
 
 Usage:
     python bench/train_throughput.py --preset demo --batch-size 16 --steps 15 --rounds 3
+    python bench/train_throughput.py --batch-size 8 16 --precisions fp32 --steps 6 --rounds 3
 
 Times forward + loss + backward + Adam step on fixed random inputs (data loading excluded),
-alternating fp32 and bf16 rounds so machine noise hits both alike. Prints a markdown table.
+alternating every (batch size, precision) within each round so machine noise hits all alike.
+Prints a markdown table; samples / s is what a time-budgeted fine-tune turns into progress.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 from datetime import date
 
@@ -62,32 +63,34 @@ def time_steps(net, opt, cfg, batch, steps: int, bf16: bool) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", choices=("tiny", "demo", "paper"), default="demo")
-    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--batch-size", type=int, nargs="+", default=[16], help="one or more batch sizes")
+    ap.add_argument("--precisions", nargs="+", choices=("fp32", "bf16"), default=["fp32", "bf16"])
     ap.add_argument("--steps", type=int, default=15)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    from dclpose.runtime.sessions import cpu_summary
+
     cfg = getattr(DCLConfig, args.preset)()
     net = DCLNet(cfg).train()
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
-    batch = make_batch(cfg, args.batch_size)
-    times = {False: [], True: []}
+    batches = {b: make_batch(cfg, b) for b in args.batch_size}
+    cases = [(b, p) for b in args.batch_size for p in args.precisions]
+    times: dict[tuple[int, str], list[float]] = {c: [] for c in cases}
     for _ in range(args.rounds):
-        for bf16 in (False, True):
-            times[bf16].append(time_steps(net, opt, cfg, batch, args.steps, bf16))
+        for b, p in cases:
+            times[(b, p)].append(time_steps(net, opt, cfg, batches[b], args.steps, p == "bf16"))
     print(
-        f"{args.preset} preset, batch {args.batch_size}, {args.threads} threads, torch {torch.__version__}, "
-        f"{platform.processor() or platform.machine()}, {date.today()}; "
-        f"median of {args.rounds} rounds x {args.steps} steps"
+        f"{args.preset} preset, {args.threads} threads, torch {torch.__version__}, {cpu_summary()}, "
+        f"{date.today()}; median of {args.rounds} rounds x {args.steps} steps"
     )
-    print("\n| precision | s / step | samples / s | speed-up |\n|---|---:|---:|---:|")
-    base = np.median(times[False])
-    for bf16 in (False, True):
-        med = float(np.median(times[bf16]))
-        print(
-            f"| {'bf16 autocast' if bf16 else 'fp32'} | {med:.3f} | {args.batch_size / med:.1f} | {base / med:.2f}x |"
-        )
+    print("\n| batch | precision | s / step | samples / s | speed-up |\n|---:|---|---:|---:|---:|")
+    base = args.batch_size[0] / float(np.median(times[cases[0]]))
+    for b, p in cases:
+        med = float(np.median(times[(b, p)]))
+        label = "bf16 autocast" if p == "bf16" else "fp32"
+        print(f"| {b} | {label} | {med:.3f} | {b / med:.1f} | {b / med / base:.2f}x |")
 
 
 if __name__ == "__main__":
