@@ -11,6 +11,7 @@ import numpy as np
 import onnx
 import pytest
 import torch
+from bench_support import load_bench
 from test_feature_cache import write_models
 
 from dclpose.core.artifacts import ArtifactError, read_manifest, sha256_file, verify_files, write_manifest
@@ -332,7 +333,17 @@ def test_fewer_refinement_iterations_are_exported_with_parity(exported, tmp_path
         )
         poses.append(net.pose(*args)["R"])
     assert rotation_error_deg(poses[0], poses[1]).max() > TOL.R_deg  # the refiner did move the pose
+    # bench/graph_ab.py times the two side by side: one row per folder, the first its own reference
     capsys.readouterr()
+    load_bench("graph_ab").main(
+        [str(exported["art"]), str(out), "--threads", "1", "--reps", "3", "--warmup", "1"]
+        + ["--json", str(tmp_path / "ab.json")]
+    )
+    table = [line for line in capsys.readouterr().out.splitlines() if line.startswith(f"| {exported['art']}")]
+    rows = json.loads((tmp_path / "ab.json").read_text())["rows"]
+    assert len(table) == 1 and [r["refine_iters"] for r in rows] == [trained, 0]
+    assert rows[0]["ratio"] == 1.0 and rows[1]["gflop_per_sample"] < rows[0]["gflop_per_sample"]
+    assert all(r["median_ms"] > 0 and r["batch"] == 1 for r in rows)
     rc = cli.main(
         [
             "--checkpoint",
