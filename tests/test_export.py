@@ -36,10 +36,13 @@ from dclpose.export.runtime import export_network
 from dclpose.model.checkpoint import load_model_checkpoint, save_checkpoint
 from dclpose.model.config import DCLConfig
 from dclpose.model.network import DCLNet
-from dclpose.runtime.network import OnnxNetwork
+from dclpose.runtime.loading import load_network
 from dclpose.runtime.sessions import SessionConfig
 
 TOL = Tolerances()  # R 0.01 deg, t 0.01 mm, confidences 1e-4
+
+
+ORT_FP32 = SessionConfig(threads=1, backend="onnxruntime", precision="fp32")  # what parity is defined on
 
 
 def tiny_checkpoint(path, seed=0):
@@ -146,15 +149,7 @@ def test_served_chain_matches_torch_on_cached_features(exported):
     obs = np.stack([(e.points_norm @ r.T)[rng.choice(m.n_model, m.n_obs)] for r in R]).astype(np.float32)
     obs -= obs.mean(1, keepdims=True)
     cols = np.repeat(e.colors[None, : m.n_obs], 3, 0)
-    network = OnnxNetwork(
-        m.path(m.encoder_file),
-        m.path(m.pose_files["fp32"]),
-        m.model_version,
-        m.n_obs,
-        m.n_model,
-        m.model_feature_dim,
-        SessionConfig(threads=1),
-    )
+    network = load_network(m, ORT_FP32)  # the served graphs
     got = network.pose(obs, cols, np.repeat(e.features[None], 3, 0), np.repeat(e.points_norm[None], 3, 0))
     with torch.no_grad():
         pm = torch.from_numpy(np.repeat(e.points_norm[None], 3, 0))
@@ -322,16 +317,7 @@ def test_fewer_refinement_iterations_are_exported_with_parity(exported, tmp_path
     args = (obs[None], e.colors[None, : m.n_obs], e.features[None], e.points_norm[None])
     poses = []
     for man in (m, exported["manifest"]):
-        net = OnnxNetwork(
-            man.path(man.encoder_file),
-            man.path(man.pose_files["fp32"]),
-            man.model_version,
-            man.n_obs,
-            man.n_model,
-            man.model_feature_dim,
-            SessionConfig(threads=1),
-        )
-        poses.append(net.pose(*args)["R"])
+        poses.append(load_network(man, ORT_FP32).pose(*args)["R"])
     assert rotation_error_deg(poses[0], poses[1]).max() > TOL.R_deg  # the refiner did move the pose
     # bench/graph_ab.py times the two side by side: one row per folder, the first its own reference
     capsys.readouterr()
