@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Protocol
 
@@ -56,8 +57,13 @@ class OnnxNetwork:
         session: SessionConfig = SessionConfig(),
     ):
         self.session_config = session = session.resolved()
-        self.encoder = open_graph(encoder_path, session, fp32=True)
-        self.pose_graph = open_graph(pose_path, session)
+        # Both graphs compile at once: each backend's compile releases the GIL, and the two are
+        # most of a service's start (OpenVINO on the 2-core AMD host: 0.40 s together against 0.67
+        # one after the other). A failure of either raises here, as it would one at a time.
+        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="open-graph") as pool:
+            encoder = pool.submit(open_graph, encoder_path, session, fp32=True)
+            pose_graph = pool.submit(open_graph, pose_path, session)
+            self.encoder, self.pose_graph = encoder.result(), pose_graph.result()
         self.backend, self.precision = session.backend, session.precision
         self.model_version = model_version
         self.n_obs, self.n_model, self.feature_dim = n_obs, n_model, feature_dim
