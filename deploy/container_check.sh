@@ -216,6 +216,9 @@ CTR=$("${B[@]}" from --pull=never --quiet --name "dclpose-check-$$" "$IMAGE")
 # container only, and run ENTRYPOINT + CMD as the image's user.
 "${B[@]}" config --env POSE_HOST=127.0.0.1 --env POSE_PORT="$PORT" --env POSE_LOG_FORMAT=text "$CTR"
 SERVER_LOG="$WORK/server.log"
+# Flush what the build just wrote (the image's layers, hundreds of MB) before the clock starts: the
+# cold start measured is the container's, not the container's competing with the build's writeback.
+sync
 log "(f) starting '${ENTRY_CMD[*]}' as user $RUN_USER on 127.0.0.1:$PORT"
 "${B[@]}" run --isolation chroot --network host --user "$RUN_USER" "$CTR" -- "${ENTRY_CMD[@]}" \
     >"$SERVER_LOG" 2>&1 &
