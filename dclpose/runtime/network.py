@@ -58,8 +58,8 @@ class OnnxNetwork:
     ):
         self.session_config = session = session.resolved()
         # Both graphs compile at once: each backend's compile releases the GIL, and the two are
-        # most of a service's start (OpenVINO on the 2-core AMD host: 0.40 s together against 0.67
-        # one after the other). A failure of either raises here, as it would one at a time.
+        # most of a service's start (measured in commit dafbf8d's message). A failure of either
+        # raises here, as it would one at a time.
         with ThreadPoolExecutor(max_workers=2, thread_name_prefix="open-graph") as pool:
             encoder = pool.submit(open_graph, encoder_path, session, fp32=True)
             pose_graph = pool.submit(open_graph, pose_path, session)
