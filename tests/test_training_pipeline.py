@@ -156,6 +156,39 @@ def test_train_resume_and_evaluate_cli(data, tmp_path):
     assert summary["n_targets"] == json.loads((out / "metrics.json").read_text())["n_targets"]
 
 
+def test_a_frozen_model_encoder_keeps_the_init_features_and_trains_the_rest(data, tmp_path):
+    common = ["--data", str(data), "--preset", "tiny", "--threads", "1", "--batch-size", "4", "--val-split", ""]
+    train_main([*common, "--out", str(tmp_path / "init"), "--max-steps", "2"])
+    with pytest.raises(SystemExit, match="--init"):
+        train_main([*common, "--out", str(tmp_path / "no_init"), "--max-steps", "1", "--freeze-model-encoder"])
+    run = tmp_path / "frozen"
+    init = tmp_path / "init" / "last.pt"
+    train_main([*common, "--out", str(run), "--max-steps", "3", "--init", str(init), "--freeze-model-encoder"])
+    before, _, _ = load_model_checkpoint(init)
+    after, cfg, ckpt = load_model_checkpoint(run / "last.pt")
+    assert ckpt["train"]["freeze_model_encoder"] is True
+    encoder = {id(p) for m in after.model_encoder_modules() for p in m.parameters()}
+    encoder |= {id(b) for m in after.model_encoder_modules() for b in m.buffers()}
+    b_state = before.state_dict()
+    kept = changed = 0
+    for name, v in after.state_dict(keep_vars=True).items():
+        if id(v) in encoder:  # weights and batch-norm statistics of the CAD side: bit for bit the init's
+            assert torch.equal(v, b_state[name]), name
+            kept += 1
+        elif v.is_floating_point() and not torch.equal(v, b_state[name]):
+            changed += 1
+    assert kept > 10 and changed > 10
+    # so the features the export caches for the service are the init's
+    objects = load_object_models(data / "models", cfg.n_model, seed=0)
+    o = objects[1]
+    from dclpose.core.preprocess import normalise_model_points
+
+    pts = torch.as_tensor(normalise_model_points(o.points_m, o.diameter_m), dtype=torch.float32)[None]
+    col = torch.as_tensor(o.colors, dtype=torch.float32)[None]
+    with torch.no_grad():
+        assert torch.equal(before.eval().encode_model(pts, col), after.eval().encode_model(pts, col))
+
+
 def test_schedule_warms_up_decays_and_follows_a_time_budget():
     from dclpose.model.train import lr_at
 
@@ -290,3 +323,23 @@ def test_an_unreadable_crop_cache_is_rebuilt(tmp_path, monkeypatch):
         pickle.loads(cache.read_bytes())
     assert C.load_or_build_crops(tmp_path, "test") == ["crop"] and built == ["test"]
     assert C.load_or_build_crops(tmp_path, "test") == ["crop"] and built == ["test"]  # now from the new cache
+
+
+def test_the_throughput_bench_times_a_frozen_encoder_as_training_freezes_it():
+    from dclpose.model.config import DCLConfig
+    from dclpose.model.network import DCLNet
+    from tests.bench_support import load_bench
+
+    bench = load_bench("train_throughput")
+    cfg = DCLConfig.tiny()
+    net = DCLNet(cfg).train()
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    names = ("backbone_model", "p2p.key", "c2c.query")  # what DCLNet.model_encoder_modules lists
+    encoder = {f"{n}.{k}" for n in names for k in net.get_submodule(n).state_dict()}
+    assert bench.time_steps(net, opt, cfg, bench.make_batch(cfg, 2), 1, bf16=False, frozen=True) > 0
+    after = net.state_dict()
+    assert all(torch.equal(after[k], before[k]) for k in encoder)
+    assert any(not torch.equal(after[k], before[k]) for k in after if k not in encoder and after[k].is_floating_point())
+    bench.time_steps(net, opt, cfg, bench.make_batch(cfg, 2), 1, bf16=False, frozen=False)
+    assert any(not torch.equal(net.state_dict()[k], before[k]) for k in encoder if before[k].is_floating_point())

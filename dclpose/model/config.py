@@ -206,6 +206,9 @@ class TrainConfig:
     seed: int = 0
     augment: str = "realistic"  # "realistic" | "classic" | "none"
     bf16: bool = False  # bfloat16 autocast
+    # Keep the CAD-side encoder (DCLNet.model_encoder_modules) as initialised, in eval mode, with each
+    # object's features computed once: a fine-tune's step skips the model branch's forward and backward.
+    freeze_model_encoder: bool = False
 
     # A resumed run may change these (extend its schedule, add training data, validate differently);
     # any other option given with --resume must equal the run's.
@@ -286,7 +289,7 @@ def _coerce(name: str, v: Any) -> Any:
         return int(v)
     if name in _FLOAT_FIELDS:
         return float(v)
-    if name == "bf16":
+    if name in ("bf16", "freeze_model_encoder"):
         return _bool(v)
     if name == "overrides":
         return tuple(str(x) for x in v)

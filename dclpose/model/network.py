@@ -99,6 +99,19 @@ class DCLNet(nn.Module):
             parts += [p for p in self.split_model(f) if p is not None]
         return torch.cat(parts, dim=-1)  # (B, N_Y, C_mf)
 
+    def model_encoder_modules(self) -> list[nn.Module]:
+        """The modules ``encode_model`` runs: the model-side backbone and the model halves of the
+        FDA modules (P2P's key, C2C's query) or of the baseline's split. Freezing them (training
+        with ``TrainConfig.freeze_model_encoder``) keeps every object's cached features fixed."""
+        mods: list[nn.Module] = [self.backbone_model]
+        if self.p2p is not None:
+            mods.append(self.p2p.key)
+        if self.c2c is not None:
+            mods.append(self.c2c.query)
+        if self.split_model is not None:
+            mods.append(self.split_model)
+        return mods
+
     def _unpack(self, model_features: torch.Tensor) -> dict[str, torch.Tensor]:
         chunks = torch.split(model_features, [d for _, d in self.model_feature_layout], dim=-1)
         return {name: c for (name, _), c in zip(self.model_feature_layout, chunks)}
@@ -241,10 +254,13 @@ class DCLNet(nn.Module):
         colors_obs: torch.Tensor,
         points_model: torch.Tensor,
         colors_model: torch.Tensor,
+        model_features: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor | None]:
         """``forward_with_model_features(points_obs, colors_obs, encode_model(...), points_model)``.
 
-        Shapes and units as in ``encode_model`` and ``forward_with_model_features``.
+        Shapes and units as in ``encode_model`` and ``forward_with_model_features``;
+        ``model_features`` given (e.g. cached for a frozen model encoder) skips ``encode_model``.
         """
-        model_features = self.encode_model(points_model, colors_model)  # (B, N_Y, C_mf)
+        if model_features is None:
+            model_features = self.encode_model(points_model, colors_model)  # (B, N_Y, C_mf)
         return self.forward_with_model_features(points_obs, colors_obs, model_features, points_model)

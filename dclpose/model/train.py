@@ -30,6 +30,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, DistributedSampler, RandomSampler, Sampler
@@ -128,6 +129,23 @@ def fixed_budget_command(data: Path, out: Path, max_steps: int, batch_size: int,
     ]
 
 
+@torch.no_grad()
+def encode_objects(net: DCLNet, dataset: PoseDataset) -> dict[int, torch.Tensor]:
+    """Every object's ``encode_model`` features (N_Y, model_feature_dim), float32, the encoder in eval
+    mode (a frozen encoder's features, what ``dclpose export`` caches for the service)."""
+    modes = [(m, m.training) for m in net.model_encoder_modules()]
+    for m, _ in modes:
+        m.eval()
+    feats = {}
+    for obj_id, points_norm in dataset.model_norm.items():
+        points = torch.as_tensor(np.asarray(points_norm, np.float32))[None]
+        colors = torch.as_tensor(np.asarray(dataset.objects[obj_id].colors, np.float32))[None]
+        feats[obj_id] = net.encode_model(points, colors)[0].float()
+    for m, was_training in modes:
+        m.train(was_training)
+    return feats
+
+
 def _parser(defaults: bool = True) -> argparse.ArgumentParser:
     """The CLI; ``defaults=False`` leaves out every option not given (what a resume was asked to change)."""
     d = TrainConfig()
@@ -165,6 +183,13 @@ def _parser(defaults: bool = True) -> argparse.ArgumentParser:
         action="store_true",
         default=False,
         help="bf16 autocast (AMX / AVX512-BF16 CPUs; far slower elsewhere)",
+    )
+    opt(
+        "--freeze-model-encoder",
+        action="store_true",
+        default=False,
+        help="keep the CAD-side encoder as initialised (with --init): each object's features are computed "
+        "once, so a step skips the model branch (a fine-tune's option; the served features do not change)",
     )
     opt("--threads", type=int, default=None, help="torch intra-op threads (default: usable CPUs / processes)")
     opt("--log-every", type=int, default=20, help="steps between log rows")
@@ -274,9 +299,25 @@ def main(argv: list[str] | None = None) -> None:
         )
     if ckpt is not None:
         net.load_state_dict(ckpt["model"])
+    frozen: list[torch.nn.Module] = []
+    if train.freeze_model_encoder:
+        if train.init is None:
+            raise SystemExit("--freeze-model-encoder keeps the encoder of --init: give --init")
+        frozen = net.model_encoder_modules()
+        for m in frozen:
+            m.requires_grad_(False)
     # DDP broadcasts rank 0's parameters and buffers here, so every rank starts from the same weights.
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
-    opt = torch.optim.Adam(model.parameters(), lr=train.lr)
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=train.lr)
+    # With a frozen encoder each object's CAD features are fixed (the dataset's model points are the
+    # same for every sample of an object): computed once, in eval mode, as the export caches them.
+    object_features = encode_objects(net, train_set) if frozen else None
+
+    def train_mode() -> None:
+        model.train()
+        for m in frozen:
+            m.eval()
+
     # Batches per rank and epoch: DistributedSampler pads the epoch to a multiple of the world size.
     per_rank = math.ceil(len(train_set) / world)
     steps_per_epoch = per_rank // train.batch_size
@@ -363,7 +404,7 @@ def main(argv: list[str] | None = None) -> None:
     def validate() -> None:
         nonlocal best
         records, _ = evaluate_dataset(net, val_set, objects, max_samples=train.val_samples, autocast_bf16=train.bf16)
-        net.train()
+        train_mode()
         mean = summarize(records).mean
         row = {
             "kind": "val",
@@ -402,7 +443,7 @@ def main(argv: list[str] | None = None) -> None:
             f = float(agreed)
         return f
 
-    model.train()
+    train_mode()
     bar = tqdm(total=total_steps, initial=step, unit="step", disable=not bars, smoothing=0.05)
     acc = {k: 0.0 for k in LOSS_KEYS}
     n_acc, t_log = 0, time.perf_counter()
@@ -423,7 +464,12 @@ def main(argv: list[str] | None = None) -> None:
             for group in opt.param_groups:
                 group["lr"] = lr
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=train.bf16):
-                out_net = model(batch["points_obs"], batch["colors_obs"], batch["points_model"], batch["colors_model"])
+                feats = None
+                if object_features is not None:
+                    feats = torch.stack([object_features[int(i)] for i in batch["obj_id"]])
+                out_net = model(
+                    batch["points_obs"], batch["colors_obs"], batch["points_model"], batch["colors_model"], feats
+                )
             out_net = {
                 k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in out_net.items()
             }
