@@ -3,12 +3,12 @@
 Usage:
     python bench/train_throughput.py --preset demo --batch-size 16 --steps 15 --rounds 3
     python bench/train_throughput.py --batch-size 8 16 --precisions fp32 --steps 6 --rounds 3
-    python bench/train_throughput.py --batch-size 16 --precisions fp32 --encoder trained frozen --steps 6 --rounds 3
+    python bench/train_throughput.py --batch-size 16 --precisions fp32 --freeze none model_backbone model_encoder
 
 Times forward + loss + backward + Adam step on fixed random inputs (data loading excluded),
-alternating every (batch size, precision, encoder) within each round so machine noise hits all alike.
-``--encoder frozen`` times the fine-tune option ``--freeze-model-encoder``: the CAD-side encoder's
-features computed once (no_grad, eval mode) and only the observation side trained.
+alternating every (batch size, precision, freeze) within each round so machine noise hits all alike.
+``--freeze`` times the fine-tune option of that name: the frozen part of the CAD side (its model
+backbone, or all of ``encode_model``) run once before the clock starts, as training caches it.
 Prints a markdown table; samples / s is what a time-budgeted fine-tune turns into progress.
 """
 
@@ -44,20 +44,26 @@ def make_batch(cfg: DCLConfig, B: int, seed: int = 0) -> dict:
     }
 
 
-def time_steps(net, opt, cfg, batch, steps: int, bf16: bool, frozen: bool = False) -> float:
-    """Returns seconds per step over `steps` steps (after one untimed warm-up step); ``frozen``: the
-    model encoder frozen, its features computed before the clock starts (as training caches them)."""
+def time_steps(net, opt, cfg, batch, steps: int, bf16: bool, freeze: str = "none") -> float:
+    """Returns seconds per step over `steps` steps (after one untimed warm-up step); ``freeze`` as
+    ``dclpose train --freeze``: that part frozen, its output computed before the clock starts."""
+    frozen = {"none": [], "model_backbone": [net.backbone_model], "model_encoder": net.model_encoder_modules()}
     for m in net.model_encoder_modules():
-        m.requires_grad_(not frozen)
-        m.train(not frozen)
-    feats = None
-    if frozen:
-        with torch.no_grad():
-            feats = net.encode_model(batch["points_model"], batch["colors_model"])
+        m.requires_grad_(True)
+        m.train()
+    for m in frozen[freeze]:
+        m.requires_grad_(False)
+        m.eval()
+    kw = {}
+    with torch.no_grad():
+        if freeze == "model_encoder":
+            kw["model_features"] = net.encode_model(batch["points_model"], batch["colors_model"])
+        elif freeze == "model_backbone":
+            kw["model_backbone_features"] = net.backbone_model(batch["points_model"], batch["colors_model"])
 
     def step():
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out = net(batch["points_obs"], batch["colors_obs"], batch["points_model"], batch["colors_model"], feats)
+            out = net(batch["points_obs"], batch["colors_obs"], batch["points_model"], batch["colors_model"], **kw)
         out = {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in out.items()}
         loss = dcl_loss(out, batch["points_obs"], batch["points_model"], batch["R_gt"], batch["t_gt_norm"], cfg)["loss"]
         opt.zero_grad(set_to_none=True)
@@ -76,7 +82,7 @@ def main() -> None:
     ap.add_argument("--preset", choices=("tiny", "demo", "paper"), default="demo")
     ap.add_argument("--batch-size", type=int, nargs="+", default=[16], help="one or more batch sizes")
     ap.add_argument("--precisions", nargs="+", choices=("fp32", "bf16"), default=["fp32", "bf16"])
-    ap.add_argument("--encoder", nargs="+", choices=("trained", "frozen"), default=["trained"])
+    ap.add_argument("--freeze", nargs="+", choices=("none", "model_backbone", "model_encoder"), default=["none"])
     ap.add_argument("--steps", type=int, default=15)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
@@ -88,16 +94,16 @@ def main() -> None:
     net = DCLNet(cfg).train()
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
     batches = {b: make_batch(cfg, b) for b in args.batch_size}
-    cases = [(b, p, e) for b in args.batch_size for p in args.precisions for e in args.encoder]
+    cases = [(b, p, e) for b in args.batch_size for p in args.precisions for e in args.freeze]
     times: dict[tuple[int, str, str], list[float]] = {c: [] for c in cases}
     for _ in range(args.rounds):
         for b, p, e in cases:
-            times[(b, p, e)].append(time_steps(net, opt, cfg, batches[b], args.steps, p == "bf16", e == "frozen"))
+            times[(b, p, e)].append(time_steps(net, opt, cfg, batches[b], args.steps, p == "bf16", e))
     print(
         f"{args.preset} preset, {args.threads} threads, torch {torch.__version__}, {cpu_summary()}, "
         f"{date.today()}; median of {args.rounds} rounds x {args.steps} steps"
     )
-    print("\n| batch | precision | CAD encoder | s / step | samples / s | speed-up |\n|---:|---|---|---:|---:|---:|")
+    print("\n| batch | precision | frozen | s / step | samples / s | speed-up |\n|---:|---|---|---:|---:|---:|")
     base = args.batch_size[0] / float(np.median(times[cases[0]]))
     for b, p, e in cases:
         med = float(np.median(times[(b, p, e)]))

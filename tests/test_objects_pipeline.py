@@ -465,13 +465,16 @@ def test_presets_and_settings_are_checked(tmp_path):
     assert cfg.init == pipeline.DEFAULT_INIT and cfg.steps == 5000 and cfg.demo_objects == tuple(range(1, 9))
     with pytest.raises(PipelineError, match="replay-per-scene"):
         make_config(tmp_path, tmp_path / "o", "mm", "tiny", replay_per_scene=(0, 2))
-    with pytest.raises(PipelineError, match="freeze-model-encoder"):  # nothing to keep without an init
-        make_config(tmp_path, tmp_path / "o", "mm", "demo", init="none", freeze_model_encoder=True)
-    frozen = pipeline.Pipeline(make_config(tmp_path, tmp_path / "o", "mm", "demo", freeze_model_encoder=True))
-    assert frozen.stage_key("train")["freeze_model_encoder"] is True  # a changed choice redoes the fine-tune
-    assert "--freeze-model-encoder" in frozen.train_argv()
-    assert "freeze_model_encoder" not in pipeline.Pipeline(cfg).stage_key("train")  # older runs' keys kept
-    assert "--freeze-model-encoder" not in pipeline.Pipeline(cfg).train_argv()
+    with pytest.raises(PipelineError, match="--freeze"):  # nothing to keep without an init
+        make_config(tmp_path, tmp_path / "o", "mm", "demo", init="none", freeze="model_backbone")
+    with pytest.raises(PipelineError, match="--freeze"):
+        make_config(tmp_path, tmp_path / "o", "mm", "demo", freeze="everything")
+    frozen = pipeline.Pipeline(make_config(tmp_path, tmp_path / "o", "mm", "demo", freeze="model_backbone"))
+    assert frozen.stage_key("train")["freeze"] == "model_backbone"  # a changed choice redoes the fine-tune
+    argv = frozen.train_argv()
+    assert argv[argv.index("--freeze") + 1] == "model_backbone"
+    assert "freeze" not in pipeline.Pipeline(cfg).stage_key("train")  # older runs' keys kept
+    assert "--freeze" not in pipeline.Pipeline(cfg).train_argv()
     for scene in range(20):  # replay scenes: demo objects only, as many as asked
         ids = pipeline.scene_objects(0, "train_replay", scene, [9, 10, 11], list(range(1, 9)), cfg)
         assert set(ids) <= set(range(1, 9)) and 3 <= len(ids) <= 6

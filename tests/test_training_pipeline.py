@@ -156,29 +156,33 @@ def test_train_resume_and_evaluate_cli(data, tmp_path):
     assert summary["n_targets"] == json.loads((out / "metrics.json").read_text())["n_targets"]
 
 
-def test_a_frozen_model_encoder_keeps_the_init_features_and_trains_the_rest(data, tmp_path):
+@pytest.mark.parametrize("freeze", ["model_encoder", "model_backbone"])
+def test_a_frozen_model_side_keeps_the_init_weights_and_trains_the_rest(data, tmp_path, freeze):
     common = ["--data", str(data), "--preset", "tiny", "--threads", "1", "--batch-size", "4", "--val-split", ""]
     train_main([*common, "--out", str(tmp_path / "init"), "--max-steps", "2"])
     with pytest.raises(SystemExit, match="--init"):
-        train_main([*common, "--out", str(tmp_path / "no_init"), "--max-steps", "1", "--freeze-model-encoder"])
+        train_main([*common, "--out", str(tmp_path / "no_init"), "--max-steps", "1", "--freeze", freeze])
     run = tmp_path / "frozen"
     init = tmp_path / "init" / "last.pt"
-    train_main([*common, "--out", str(run), "--max-steps", "3", "--init", str(init), "--freeze-model-encoder"])
+    train_main([*common, "--out", str(run), "--max-steps", "3", "--init", str(init), "--freeze", freeze])
     before, _, _ = load_model_checkpoint(init)
     after, cfg, ckpt = load_model_checkpoint(run / "last.pt")
-    assert ckpt["train"]["freeze_model_encoder"] is True
-    encoder = {id(p) for m in after.model_encoder_modules() for p in m.parameters()}
-    encoder |= {id(b) for m in after.model_encoder_modules() for b in m.buffers()}
+    assert ckpt["train"]["freeze"] == freeze
+    modules = after.model_encoder_modules() if freeze == "model_encoder" else [after.backbone_model]
+    kept_ids = {id(t) for m in modules for t in [*m.parameters(), *m.buffers()]}
+    heads = {id(t) for m in after.model_encoder_modules()[1:] for t in m.parameters()}  # the FDA model halves
     b_state = before.state_dict()
-    kept = changed = 0
+    kept = changed = heads_changed = 0
     for name, v in after.state_dict(keep_vars=True).items():
-        if id(v) in encoder:  # weights and batch-norm statistics of the CAD side: bit for bit the init's
+        if id(v) in kept_ids:  # weights and batch-norm statistics of the frozen part: bit for bit the init's
             assert torch.equal(v, b_state[name]), name
             kept += 1
         elif v.is_floating_point() and not torch.equal(v, b_state[name]):
             changed += 1
+            heads_changed += id(v) in heads
     assert kept > 10 and changed > 10
-    # so the features the export caches for the service are the init's
+    assert (heads_changed > 0) == (freeze == "model_backbone")
+    # with the whole encoder frozen, the features the export caches for the service are the init's
     objects = load_object_models(data / "models", cfg.n_model, seed=0)
     o = objects[1]
     from dclpose.core.preprocess import normalise_model_points
@@ -186,7 +190,8 @@ def test_a_frozen_model_encoder_keeps_the_init_features_and_trains_the_rest(data
     pts = torch.as_tensor(normalise_model_points(o.points_m, o.diameter_m), dtype=torch.float32)[None]
     col = torch.as_tensor(o.colors, dtype=torch.float32)[None]
     with torch.no_grad():
-        assert torch.equal(before.eval().encode_model(pts, col), after.eval().encode_model(pts, col))
+        same = torch.equal(before.eval().encode_model(pts, col), after.eval().encode_model(pts, col))
+    assert same == (freeze == "model_encoder")
 
 
 def test_schedule_warms_up_decays_and_follows_a_time_budget():
@@ -325,7 +330,7 @@ def test_an_unreadable_crop_cache_is_rebuilt(tmp_path, monkeypatch):
     assert C.load_or_build_crops(tmp_path, "test") == ["crop"] and built == ["test"]  # now from the new cache
 
 
-def test_the_throughput_bench_times_a_frozen_encoder_as_training_freezes_it():
+def test_the_throughput_bench_freezes_as_training_does():
     from dclpose.model.config import DCLConfig
     from dclpose.model.network import DCLNet
     from tests.bench_support import load_bench
@@ -334,12 +339,12 @@ def test_the_throughput_bench_times_a_frozen_encoder_as_training_freezes_it():
     cfg = DCLConfig.tiny()
     net = DCLNet(cfg).train()
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
-    before = {k: v.clone() for k, v in net.state_dict().items()}
-    names = ("backbone_model", "p2p.key", "c2c.query")  # what DCLNet.model_encoder_modules lists
-    encoder = {f"{n}.{k}" for n in names for k in net.get_submodule(n).state_dict()}
-    assert bench.time_steps(net, opt, cfg, bench.make_batch(cfg, 2), 1, bf16=False, frozen=True) > 0
-    after = net.state_dict()
-    assert all(torch.equal(after[k], before[k]) for k in encoder)
-    assert any(not torch.equal(after[k], before[k]) for k in after if k not in encoder and after[k].is_floating_point())
-    bench.time_steps(net, opt, cfg, bench.make_batch(cfg, 2), 1, bf16=False, frozen=False)
-    assert any(not torch.equal(net.state_dict()[k], before[k]) for k in encoder if before[k].is_floating_point())
+    backbone = {f"backbone_model.{k}" for k in net.backbone_model.state_dict()}
+    heads = {f"{n}.{k}" for n in ("p2p.key", "c2c.query") for k in net.get_submodule(n).state_dict()}
+    for freeze, kept in (("model_encoder", backbone | heads), ("model_backbone", backbone), ("none", set())):
+        before = {k: v.clone() for k, v in net.state_dict().items()}
+        assert bench.time_steps(net, opt, cfg, bench.make_batch(cfg, 2), 1, bf16=False, freeze=freeze) > 0
+        after = net.state_dict()
+        moved = {k for k in after if after[k].is_floating_point() and not torch.equal(after[k], before[k])}
+        assert not moved & kept, (freeze, moved & kept)
+        assert (backbone | heads) - kept <= moved | {k for k in backbone | heads if not after[k].is_floating_point()}

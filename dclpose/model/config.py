@@ -172,6 +172,7 @@ class DCLConfig:
 # ===================================================================== training
 AUGMENTS = ("realistic", "classic", "none")
 VAL_MASKS = ("exact", "segmenter")
+FREEZES = ("none", "model_backbone", "model_encoder")  # TrainConfig.freeze
 _INT_FIELDS = ("val_samples", "val_every", "batch_size", "warmup_steps", "seed")
 _FLOAT_FIELDS = ("lr", "epochs")
 _OPTIONAL_FIELDS = ("data", "init", "max_steps")
@@ -206,9 +207,11 @@ class TrainConfig:
     seed: int = 0
     augment: str = "realistic"  # "realistic" | "classic" | "none"
     bf16: bool = False  # bfloat16 autocast
-    # Keep the CAD-side encoder (DCLNet.model_encoder_modules) as initialised, in eval mode, with each
-    # object's features computed once: a fine-tune's step skips the model branch's forward and backward.
-    freeze_model_encoder: bool = False
+    # What of the CAD side keeps the init's weights, in eval mode, its output computed once per object
+    # (a fine-tune's step then skips it): "none"; "model_backbone" (the model-side voxel backbone; the
+    # FDA modules' model halves still train); "model_encoder" (all of DCLNet.model_encoder_modules:
+    # the served CAD features stay the init's).
+    freeze: str = "none"
 
     # A resumed run may change these (extend its schedule, add training data, validate differently);
     # any other option given with --resume must equal the run's.
@@ -217,6 +220,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.augment not in AUGMENTS:
             raise ValueError(f"augment must be one of {AUGMENTS}, got {self.augment!r}")
+        if self.freeze not in FREEZES:
+            raise ValueError(f"freeze must be one of {FREEZES}, got {self.freeze!r}")
         if self.val_masks not in VAL_MASKS:
             raise ValueError(f"val_masks must be one of {VAL_MASKS}, got {self.val_masks!r}")
         if self.preset not in ("tiny", "demo", "paper"):
@@ -289,7 +294,7 @@ def _coerce(name: str, v: Any) -> Any:
         return int(v)
     if name in _FLOAT_FIELDS:
         return float(v)
-    if name in ("bf16", "freeze_model_encoder"):
+    if name == "bf16":
         return _bool(v)
     if name == "overrides":
         return tuple(str(x) for x in v)

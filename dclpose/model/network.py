@@ -89,7 +89,10 @@ class DCLNet(nn.Module):
         """
         _check_points("points_model", points_model)
         _check_points("colors_model", colors_model, points_model.shape[0], points_model.shape[1])
-        f = self.backbone_model(points_model, colors_model)  # (B, N_Y, C)
+        return self.model_features_from_backbone(self.backbone_model(points_model, colors_model))
+
+    def model_features_from_backbone(self, f: torch.Tensor) -> torch.Tensor:
+        """``encode_model``'s features (B, N_Y, model_feature_dim) from the model backbone's (B, N_Y, C)."""
         parts: list[torch.Tensor] = []
         if self.p2p is not None:
             parts += list(self.p2p.split_key(f))
@@ -102,7 +105,7 @@ class DCLNet(nn.Module):
     def model_encoder_modules(self) -> list[nn.Module]:
         """The modules ``encode_model`` runs: the model-side backbone and the model halves of the
         FDA modules (P2P's key, C2C's query) or of the baseline's split. Freezing them (training
-        with ``TrainConfig.freeze_model_encoder``) keeps every object's cached features fixed."""
+        with ``TrainConfig.freeze = "model_encoder"``) keeps every object's cached features fixed."""
         mods: list[nn.Module] = [self.backbone_model]
         if self.p2p is not None:
             mods.append(self.p2p.key)
@@ -255,12 +258,16 @@ class DCLNet(nn.Module):
         points_model: torch.Tensor,
         colors_model: torch.Tensor,
         model_features: torch.Tensor | None = None,
+        model_backbone_features: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor | None]:
         """``forward_with_model_features(points_obs, colors_obs, encode_model(...), points_model)``.
 
-        Shapes and units as in ``encode_model`` and ``forward_with_model_features``;
-        ``model_features`` given (e.g. cached for a frozen model encoder) skips ``encode_model``.
+        Shapes and units as in ``encode_model`` and ``forward_with_model_features``. Given (cached
+        while training with a frozen model side): ``model_features`` skips ``encode_model``, or
+        ``model_backbone_features`` (B, N_Y, C) skips only the model backbone.
         """
         if model_features is None:
-            model_features = self.encode_model(points_model, colors_model)  # (B, N_Y, C_mf)
+            if model_backbone_features is None:
+                model_backbone_features = self.backbone_model(points_model, colors_model)  # (B, N_Y, C)
+            model_features = self.model_features_from_backbone(model_backbone_features)  # (B, N_Y, C_mf)
         return self.forward_with_model_features(points_obs, colors_obs, model_features, points_model)

@@ -130,17 +130,19 @@ def fixed_budget_command(data: Path, out: Path, max_steps: int, batch_size: int,
 
 
 @torch.no_grad()
-def encode_objects(net: DCLNet, dataset: PoseDataset) -> dict[int, torch.Tensor]:
-    """Every object's ``encode_model`` features (N_Y, model_feature_dim), float32, the encoder in eval
-    mode (a frozen encoder's features, what ``dclpose export`` caches for the service)."""
+def encode_objects(net: DCLNet, dataset: PoseDataset, backbone_only: bool = False) -> dict[int, torch.Tensor]:
+    """Every object's ``encode_model`` features (N_Y, model_feature_dim), or with ``backbone_only``
+    its model backbone's (N_Y, C); float32, in eval mode (as ``dclpose export`` computes the served
+    features)."""
     modes = [(m, m.training) for m in net.model_encoder_modules()]
     for m, _ in modes:
         m.eval()
+    encode = net.backbone_model if backbone_only else net.encode_model
     feats = {}
     for obj_id, points_norm in dataset.model_norm.items():
         points = torch.as_tensor(np.asarray(points_norm, np.float32))[None]
         colors = torch.as_tensor(np.asarray(dataset.objects[obj_id].colors, np.float32))[None]
-        feats[obj_id] = net.encode_model(points, colors)[0].float()
+        feats[obj_id] = encode(points, colors)[0].float()
     for m, was_training in modes:
         m.train(was_training)
     return feats
@@ -185,11 +187,12 @@ def _parser(defaults: bool = True) -> argparse.ArgumentParser:
         help="bf16 autocast (AMX / AVX512-BF16 CPUs; far slower elsewhere)",
     )
     opt(
-        "--freeze-model-encoder",
-        action="store_true",
-        default=False,
-        help="keep the CAD-side encoder as initialised (with --init): each object's features are computed "
-        "once, so a step skips the model branch (a fine-tune's option; the served features do not change)",
+        "--freeze",
+        choices=("none", "model_backbone", "model_encoder"),
+        default=d.freeze,
+        help="keep part of the CAD side as --init has it, its output computed once per object so a step "
+        "skips it: model_backbone (the model-side backbone; its FDA heads still train) or model_encoder "
+        "(all of encode_model: the served CAD features do not change); a fine-tune's option",
     )
     opt("--threads", type=int, default=None, help="torch intra-op threads (default: usable CPUs / processes)")
     opt("--log-every", type=int, default=20, help="steps between log rows")
@@ -300,18 +303,18 @@ def main(argv: list[str] | None = None) -> None:
     if ckpt is not None:
         net.load_state_dict(ckpt["model"])
     frozen: list[torch.nn.Module] = []
-    if train.freeze_model_encoder:
+    if train.freeze != "none":
         if train.init is None:
-            raise SystemExit("--freeze-model-encoder keeps the encoder of --init: give --init")
-        frozen = net.model_encoder_modules()
+            raise SystemExit(f"--freeze {train.freeze} keeps the weights of --init: give --init")
+        frozen = net.model_encoder_modules() if train.freeze == "model_encoder" else [net.backbone_model]
         for m in frozen:
             m.requires_grad_(False)
     # DDP broadcasts rank 0's parameters and buffers here, so every rank starts from the same weights.
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=train.lr)
-    # With a frozen encoder each object's CAD features are fixed (the dataset's model points are the
-    # same for every sample of an object): computed once, in eval mode, as the export caches them.
-    object_features = encode_objects(net, train_set) if frozen else None
+    # The frozen part's output per object is fixed (the dataset's model points are the same for every
+    # sample of an object): computed once, in eval mode, as the export computes the served features.
+    cached = encode_objects(net, train_set, backbone_only=train.freeze == "model_backbone") if frozen else None
 
     def train_mode() -> None:
         model.train()
@@ -464,11 +467,15 @@ def main(argv: list[str] | None = None) -> None:
             for group in opt.param_groups:
                 group["lr"] = lr
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=train.bf16):
-                feats = None
-                if object_features is not None:
-                    feats = torch.stack([object_features[int(i)] for i in batch["obj_id"]])
+                feats = None if cached is None else torch.stack([cached[int(i)] for i in batch["obj_id"]])
+                encoded = train.freeze == "model_encoder"
                 out_net = model(
-                    batch["points_obs"], batch["colors_obs"], batch["points_model"], batch["colors_model"], feats
+                    batch["points_obs"],
+                    batch["colors_obs"],
+                    batch["points_model"],
+                    batch["colors_model"],
+                    model_features=feats if encoded else None,
+                    model_backbone_features=None if encoded else feats,
                 )
             out_net = {
                 k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in out_net.items()

@@ -102,10 +102,10 @@ def build_parser():
     t.add_argument("--bf16", action="store_true", default=None, help="bf16 (default on AMX / AVX512-BF16)")
     t.add_argument("--no-bf16", dest="bf16", action="store_false", help="fp32 training (default elsewhere)")
     t.add_argument(
-        "--freeze-model-encoder",
-        action="store_true",
+        "--freeze",
+        choices=("none", "model_backbone", "model_encoder"),
         default=None,
-        help="train the observation side only: the CAD-side encoder keeps the demo weights (cheaper steps)",
+        help="keep part of the CAD side as the demo weights have it, for cheaper steps (none)",
     )
     t.add_argument("--use", choices=("best", "last"), default=None, help="checkpoint exported (best: validation)")
     e = tr.add_argument_group("evaluation, export and session")
@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
             "init train_scenes train_cam_scenes replay_scenes replay_per_scene val_scenes test_scenes frames_per_scene "
             "test_frames_per_scene "
             "new_per_scene demo_per_scene distractors seed steps max_minutes batch_size lr warmup_steps val_every "
-            "val_samples bf16 freeze_model_encoder use icp hypotheses workers threads progress from_stage stop_after "
+            "val_samples bf16 freeze use icp hypotheses workers threads progress from_stage stop_after "
             "skip_broken sym_max_error"
         ).split()
     }

@@ -153,7 +153,7 @@ class ObjectsConfig:
     val_samples: int = 150
     max_minutes: float | None = 58.0
     bf16: bool | None = None  # None: bf16 where the CPU multiplies it natively (AMX / AVX512-BF16), else fp32
-    freeze_model_encoder: bool = False  # fine-tune the observation side only (the CAD encoder stays the demo's)
+    freeze: str = "none"  # none | model_backbone | model_encoder: what of the CAD side keeps the init's weights
     use: str = "best"  # the checkpoint exported: best.pt (validation) or last.pt
     # --- evaluation / export
     icp: bool = True
@@ -179,8 +179,10 @@ class ObjectsConfig:
             v = getattr(self, name)
             if v is not None and v not in STAGES:
                 raise PipelineError(f"--{name.replace('_', '-')} must be one of {', '.join(STAGES)}, got {v!r}")
-        if self.freeze_model_encoder and self.init is None:
-            raise PipelineError("--freeze-model-encoder keeps the encoder of --init: it needs --init (not none)")
+        if self.freeze not in ("none", "model_backbone", "model_encoder"):
+            raise PipelineError(f"--freeze must be none, model_backbone or model_encoder, got {self.freeze!r}")
+        if self.freeze != "none" and self.init is None:
+            raise PipelineError(f"--freeze {self.freeze} keeps weights of --init: it needs --init (not none)")
         if self.use not in ("best", "last"):
             raise PipelineError(f"--use must be best or last, got {self.use!r}")
         counts = ("train_scenes", "frames_per_scene", "test_frames_per_scene", "test_scenes", "steps", "batch_size")
@@ -781,7 +783,7 @@ class Pipeline:
             if name == "baseline":
                 return {**key, "icp": c.icp, "hypotheses": c.hypotheses}
             keys = "steps batch_size lr warmup_steps val_every val_samples seed".split()
-            frozen = {"freeze_model_encoder": True} if c.freeze_model_encoder else {}  # older runs' keys unchanged
+            frozen = {"freeze": c.freeze} if c.freeze != "none" else {}  # older runs' keys unchanged
             return _plain({**key, **{k: getattr(c, k) for k in keys}, "bf16": c.train_bf16, **frozen})
         if name == "export":
             return {"use": c.use}
@@ -1307,7 +1309,7 @@ class Pipeline:
         argv += ["--batch-size", str(c.batch_size), "--lr", str(c.lr), "--warmup-steps", str(c.warmup_steps)]
         argv += ["--max-steps", str(c.steps), "--val-every", str(c.val_every), "--val-samples", str(c.val_samples)]
         argv += ["--augment", "realistic", "--val-masks", "segmenter", "--seed", str(c.seed)]
-        argv += ["--freeze-model-encoder"] if c.freeze_model_encoder else []
+        argv += ["--freeze", c.freeze] if c.freeze != "none" else []
         return argv + (["--bf16"] if c.train_bf16 else [])
 
     def stage_train(self, ctx: StageContext) -> dict:
