@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from dclpose.core.rotations import random_rotations
-from dclpose.model.config import DCLConfig
+from dclpose.model.config import FREEZES, DCLConfig
 from dclpose.model.losses import dcl_loss
 from dclpose.model.network import DCLNet
 
@@ -47,19 +47,14 @@ def make_batch(cfg: DCLConfig, B: int, seed: int = 0) -> dict:
 def time_steps(net, opt, cfg, batch, steps: int, bf16: bool, freeze: str = "none") -> float:
     """Returns seconds per step over `steps` steps (after one untimed warm-up step); ``freeze`` as
     ``dclpose train --freeze``: that part frozen, its output computed before the clock starts."""
-    frozen = {"none": [], "model_backbone": [net.backbone_model], "model_encoder": net.model_encoder_modules()}
     for m in net.model_encoder_modules():
         m.requires_grad_(True)
         m.train()
-    for m in frozen[freeze]:
+    for m in net.frozen_modules(freeze):
         m.requires_grad_(False)
         m.eval()
-    kw = {}
     with torch.no_grad():
-        if freeze == "model_encoder":
-            kw["model_features"] = net.encode_model(batch["points_model"], batch["colors_model"])
-        elif freeze == "model_backbone":
-            kw["model_backbone_features"] = net.backbone_model(batch["points_model"], batch["colors_model"])
+        kw = net.frozen_features(freeze, batch["points_model"], batch["colors_model"])
 
     def step():
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
@@ -82,7 +77,7 @@ def main() -> None:
     ap.add_argument("--preset", choices=("tiny", "demo", "paper"), default="demo")
     ap.add_argument("--batch-size", type=int, nargs="+", default=[16], help="one or more batch sizes")
     ap.add_argument("--precisions", nargs="+", choices=("fp32", "bf16"), default=["fp32", "bf16"])
-    ap.add_argument("--freeze", nargs="+", choices=("none", "model_backbone", "model_encoder"), default=["none"])
+    ap.add_argument("--freeze", nargs="+", choices=FREEZES, default=["none"])
     ap.add_argument("--steps", type=int, default=15)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))

@@ -469,6 +469,9 @@ def test_presets_and_settings_are_checked(tmp_path):
         make_config(tmp_path, tmp_path / "o", "mm", "demo", init="none", freeze="model_backbone")
     with pytest.raises(PipelineError, match="--freeze"):
         make_config(tmp_path, tmp_path / "o", "mm", "demo", freeze="everything")
+    from dclpose.model.config import FREEZES
+
+    assert pipeline.FREEZES == FREEZES  # the values dclpose train accepts
     frozen = pipeline.Pipeline(make_config(tmp_path, tmp_path / "o", "mm", "demo", freeze="model_backbone"))
     assert frozen.stage_key("train")["freeze"] == "model_backbone"  # a changed choice redoes the fine-tune
     argv = frozen.train_argv()

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from .backbone import VoxelBackbone
-from .config import DCLConfig
+from .config import FREEZES, DCLConfig
 from .fda import FDA, Disengage
 from .heads import ConfidenceHead, DirectPoseHead, Refiner
 from .lsq import weighted_kabsch
@@ -114,6 +114,24 @@ class DCLNet(nn.Module):
         if self.split_model is not None:
             mods.append(self.split_model)
         return mods
+
+    def frozen_modules(self, freeze: str) -> list[nn.Module]:
+        """What ``TrainConfig.freeze`` keeps as initialised: nothing ("none"), the model backbone
+        ("model_backbone") or every module of ``encode_model`` ("model_encoder")."""
+        if freeze not in FREEZES:
+            raise ValueError(f"freeze must be one of {FREEZES}, got {freeze!r}")
+        if freeze == "none":
+            return []
+        return [self.backbone_model] if freeze == "model_backbone" else self.model_encoder_modules()
+
+    def frozen_features(self, freeze: str, points_model: torch.Tensor, colors_model: torch.Tensor) -> dict:
+        """The frozen part's output as ``forward``'s keyword ({} for "none"): ``model_features`` or
+        ``model_backbone_features``. Run it without grad and with ``frozen_modules`` in eval mode."""
+        if freeze == "model_encoder":
+            return {"model_features": self.encode_model(points_model, colors_model)}
+        if freeze == "model_backbone":
+            return {"model_backbone_features": self.backbone_model(points_model, colors_model)}
+        return {}
 
     def _unpack(self, model_features: torch.Tensor) -> dict[str, torch.Tensor]:
         chunks = torch.split(model_features, [d for _, d in self.model_feature_layout], dim=-1)

@@ -45,7 +45,7 @@ from dclpose.model.checkpoint import (
     save_checkpoint,
     train_config,
 )
-from dclpose.model.config import DCLConfig, TrainConfig
+from dclpose.model.config import FREEZES, DCLConfig, TrainConfig
 from dclpose.model.crops import load_or_build_crops
 from dclpose.model.dataset import Augment, PoseDataset
 from dclpose.model.losses import dcl_loss
@@ -130,21 +130,16 @@ def fixed_budget_command(data: Path, out: Path, max_steps: int, batch_size: int,
 
 
 @torch.no_grad()
-def encode_objects(net: DCLNet, dataset: PoseDataset, backbone_only: bool = False) -> dict[int, torch.Tensor]:
-    """Every object's ``encode_model`` features (N_Y, model_feature_dim), or with ``backbone_only``
-    its model backbone's (N_Y, C); float32, in eval mode (as ``dclpose export`` computes the served
-    features)."""
-    modes = [(m, m.training) for m in net.model_encoder_modules()]
-    for m, _ in modes:
+def encode_objects(net: DCLNet, dataset: PoseDataset, freeze: str) -> dict[int, dict[str, torch.Tensor]]:
+    """Every object's ``DCLNet.frozen_features`` (one (N_Y, C) float32 tensor under ``forward``'s
+    keyword), the frozen modules in eval mode (as ``dclpose export`` computes the served features)."""
+    for m in net.frozen_modules(freeze):
         m.eval()
-    encode = net.backbone_model if backbone_only else net.encode_model
     feats = {}
     for obj_id, points_norm in dataset.model_norm.items():
         points = torch.as_tensor(np.asarray(points_norm, np.float32))[None]
         colors = torch.as_tensor(np.asarray(dataset.objects[obj_id].colors, np.float32))[None]
-        feats[obj_id] = encode(points, colors)[0].float()
-    for m, was_training in modes:
-        m.train(was_training)
+        feats[obj_id] = {k: v[0].float() for k, v in net.frozen_features(freeze, points, colors).items()}
     return feats
 
 
@@ -188,7 +183,7 @@ def _parser(defaults: bool = True) -> argparse.ArgumentParser:
     )
     opt(
         "--freeze",
-        choices=("none", "model_backbone", "model_encoder"),
+        choices=FREEZES,
         default=d.freeze,
         help="keep part of the CAD side as --init has it, its output computed once per object so a step "
         "skips it: model_backbone (the model-side backbone; its FDA heads still train) or model_encoder "
@@ -302,19 +297,17 @@ def main(argv: list[str] | None = None) -> None:
         )
     if ckpt is not None:
         net.load_state_dict(ckpt["model"])
-    frozen: list[torch.nn.Module] = []
-    if train.freeze != "none":
-        if train.init is None:
-            raise SystemExit(f"--freeze {train.freeze} keeps the weights of --init: give --init")
-        frozen = net.model_encoder_modules() if train.freeze == "model_encoder" else [net.backbone_model]
-        for m in frozen:
-            m.requires_grad_(False)
+    if train.freeze != "none" and train.init is None:
+        raise SystemExit(f"--freeze {train.freeze} keeps the weights of --init: give --init")
+    frozen = net.frozen_modules(train.freeze)
+    for m in frozen:
+        m.requires_grad_(False)
     # DDP broadcasts rank 0's parameters and buffers here, so every rank starts from the same weights.
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=train.lr)
     # The frozen part's output per object is fixed (the dataset's model points are the same for every
     # sample of an object): computed once, in eval mode, as the export computes the served features.
-    cached = encode_objects(net, train_set, backbone_only=train.freeze == "model_backbone") if frozen else None
+    cached = encode_objects(net, train_set, train.freeze) if frozen else None
 
     def train_mode() -> None:
         model.train()
@@ -467,15 +460,10 @@ def main(argv: list[str] | None = None) -> None:
             for group in opt.param_groups:
                 group["lr"] = lr
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=train.bf16):
-                feats = None if cached is None else torch.stack([cached[int(i)] for i in batch["obj_id"]])
-                encoded = train.freeze == "model_encoder"
+                ids = [int(i) for i in batch["obj_id"]]
+                kw = {} if cached is None else {k: torch.stack([cached[i][k] for i in ids]) for k in cached[ids[0]]}
                 out_net = model(
-                    batch["points_obs"],
-                    batch["colors_obs"],
-                    batch["points_model"],
-                    batch["colors_model"],
-                    model_features=feats if encoded else None,
-                    model_backbone_features=None if encoded else feats,
+                    batch["points_obs"], batch["colors_obs"], batch["points_model"], batch["colors_model"], **kw
                 )
             out_net = {
                 k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in out_net.items()

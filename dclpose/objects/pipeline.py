@@ -91,6 +91,7 @@ STAGE_HELP = {
 }
 TEST_SPLITS = ("test", "test_noisy", "test_masks", "test_cam")
 TRAIN_SPLITS = ("train", "train_cam", "train_replay")
+FREEZES = ("none", "model_backbone", "model_encoder")  # dclpose.model.config.FREEZES (torch-free here)
 #: the first id of a new object: after every demo object's (dclpose.synth.objects.DEMO_OBJECTS)
 FIRST_NEW_ID = 9
 STATE_FORMAT = 1
@@ -179,7 +180,7 @@ class ObjectsConfig:
             v = getattr(self, name)
             if v is not None and v not in STAGES:
                 raise PipelineError(f"--{name.replace('_', '-')} must be one of {', '.join(STAGES)}, got {v!r}")
-        if self.freeze not in ("none", "model_backbone", "model_encoder"):
+        if self.freeze not in FREEZES:
             raise PipelineError(f"--freeze must be none, model_backbone or model_encoder, got {self.freeze!r}")
         if self.freeze != "none" and self.init is None:
             raise PipelineError(f"--freeze {self.freeze} keeps weights of --init: it needs --init (not none)")
