@@ -4,11 +4,14 @@ Usage:
     python bench/train_throughput.py --preset demo --batch-size 16 --steps 15 --rounds 3
     python bench/train_throughput.py --batch-size 8 16 --precisions fp32 --steps 6 --rounds 3
     python bench/train_throughput.py --batch-size 16 --precisions fp32 --freeze none model_backbone model_encoder
+    python bench/train_throughput.py --batch-size 16 --precisions fp32 --freeze none model_backbone backbones \
+        --refine-iters 2 1
 
 Times forward + loss + backward + Adam step on fixed random inputs (data loading excluded),
-alternating every (batch size, precision, freeze) within each round so machine noise hits all alike.
+alternating every (batch size, precision, freeze, iterations) within each round so machine noise hits all alike.
 ``--freeze`` times the fine-tune option of that name: the frozen part of the CAD side (its model
-backbone, or all of ``encode_model``) run once before the clock starts, as training caches it.
+backbone, or all of ``encode_model``) run once before the clock starts, as training caches it;
+``--refine-iters`` the model's DCL-Net refinement iterations (``dclpose train --set refine_iters=K``).
 Prints a markdown table; samples / s is what a time-budgeted fine-tune turns into progress.
 """
 
@@ -44,12 +47,14 @@ def make_batch(cfg: DCLConfig, B: int, seed: int = 0) -> dict:
     }
 
 
-def time_steps(net, opt, cfg, batch, steps: int, bf16: bool, freeze: str = "none") -> float:
+def time_steps(
+    net, opt, cfg, batch, steps: int, bf16: bool, freeze: str = "none", refine_iters: int | None = None
+) -> float:
     """Returns seconds per step over `steps` steps (after one untimed warm-up step); ``freeze`` as
-    ``dclpose train --freeze``: that part frozen, its output computed before the clock starts."""
-    for m in net.model_encoder_modules():
-        m.requires_grad_(True)
-        m.train()
+    ``dclpose train --freeze``: that part frozen, its output computed before the clock starts;
+    ``refine_iters`` the network's refinement iterations (None: the preset's)."""
+    net.refine_iters = cfg.refine_iters if refine_iters is None else refine_iters
+    net.requires_grad_(True).train()  # whatever the previous case froze
     for m in net.frozen_modules(freeze):
         m.requires_grad_(False)
         m.eval()
@@ -78,6 +83,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, nargs="+", default=[16], help="one or more batch sizes")
     ap.add_argument("--precisions", nargs="+", choices=("fp32", "bf16"), default=["fp32", "bf16"])
     ap.add_argument("--freeze", nargs="+", choices=FREEZES, default=["none"])
+    ap.add_argument("--refine-iters", type=int, nargs="+", default=[None], help="(default: the preset's)")
     ap.add_argument("--steps", type=int, default=15)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
@@ -89,21 +95,27 @@ def main() -> None:
     net = DCLNet(cfg).train()
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
     batches = {b: make_batch(cfg, b) for b in args.batch_size}
-    cases = [(b, p, e) for b in args.batch_size for p in args.precisions for e in args.freeze]
-    times: dict[tuple[int, str, str], list[float]] = {c: [] for c in cases}
+    cases = [
+        (b, p, e, k) for b in args.batch_size for p in args.precisions for e in args.freeze for k in args.refine_iters
+    ]
+    times: dict[tuple[int, str, str, int | None], list[float]] = {c: [] for c in cases}
     for _ in range(args.rounds):
-        for b, p, e in cases:
-            times[(b, p, e)].append(time_steps(net, opt, cfg, batches[b], args.steps, p == "bf16", e))
+        for b, p, e, k in cases:
+            times[(b, p, e, k)].append(time_steps(net, opt, cfg, batches[b], args.steps, p == "bf16", e, k))
     print(
         f"{args.preset} preset, {args.threads} threads, torch {torch.__version__}, {cpu_summary()}, "
         f"{date.today()}; median of {args.rounds} rounds x {args.steps} steps"
     )
-    print("\n| batch | precision | frozen | s / step | samples / s | speed-up |\n|---:|---|---|---:|---:|---:|")
+    print(
+        "\n| batch | precision | frozen | refinement iterations | s / step | samples / s | speed-up |"
+        "\n|---:|---|---|---:|---:|---:|---:|"
+    )
     base = args.batch_size[0] / float(np.median(times[cases[0]]))
-    for b, p, e in cases:
-        med = float(np.median(times[(b, p, e)]))
+    for b, p, e, k in cases:
+        med = float(np.median(times[(b, p, e, k)]))
         label = "bf16 autocast" if p == "bf16" else "fp32"
-        print(f"| {b} | {label} | {e} | {med:.3f} | {b / med:.1f} | {b / med / base:.2f}x |")
+        iters = cfg.refine_iters if k is None else k
+        print(f"| {b} | {label} | {e} | {iters} | {med:.3f} | {b / med:.1f} | {b / med / base:.2f}x |")
 
 
 if __name__ == "__main__":

@@ -156,7 +156,7 @@ def test_train_resume_and_evaluate_cli(data, tmp_path):
     assert summary["n_targets"] == json.loads((out / "metrics.json").read_text())["n_targets"]
 
 
-@pytest.mark.parametrize("freeze", ["model_encoder", "model_backbone"])
+@pytest.mark.parametrize("freeze", ["model_encoder", "model_backbone", "backbones"])
 def test_a_frozen_model_side_keeps_the_init_weights_and_trains_the_rest(data, tmp_path, freeze):
     common = ["--data", str(data), "--preset", "tiny", "--threads", "1", "--batch-size", "4", "--val-split", ""]
     train_main([*common, "--out", str(tmp_path / "init"), "--max-steps", "2"])
@@ -168,7 +168,11 @@ def test_a_frozen_model_side_keeps_the_init_weights_and_trains_the_rest(data, tm
     before, _, _ = load_model_checkpoint(init)
     after, cfg, ckpt = load_model_checkpoint(run / "last.pt")
     assert ckpt["train"]["freeze"] == freeze
-    modules = after.model_encoder_modules() if freeze == "model_encoder" else [after.backbone_model]
+    modules = {
+        "model_encoder": after.model_encoder_modules(),
+        "model_backbone": [after.backbone_model],
+        "backbones": [after.backbone_model, after.backbone_obs],
+    }[freeze]
     kept_ids = {id(t) for m in modules for t in [*m.parameters(), *m.buffers()]}
     heads = {id(t) for m in after.model_encoder_modules()[1:] for t in m.parameters()}  # the FDA model halves
     b_state = before.state_dict()
@@ -181,7 +185,10 @@ def test_a_frozen_model_side_keeps_the_init_weights_and_trains_the_rest(data, tm
             changed += 1
             heads_changed += id(v) in heads
     assert kept > 10 and changed > 10
-    assert (heads_changed > 0) == (freeze == "model_backbone")
+    assert (heads_changed > 0) == (freeze != "model_encoder")
+    obs_backbone = {id(t) for t in after.backbone_obs.parameters()}
+    obs_changed = [n for n, v in after.named_parameters() if id(v) in obs_backbone and not torch.equal(v, b_state[n])]
+    assert bool(obs_changed) == (freeze != "backbones")
     # with the whole encoder frozen, the features the export caches for the service are the init's
     objects = load_object_models(data / "models", cfg.n_model, seed=0)
     o = objects[1]
@@ -192,6 +199,38 @@ def test_a_frozen_model_side_keeps_the_init_weights_and_trains_the_rest(data, tm
     with torch.no_grad():
         same = torch.equal(before.eval().encode_model(pts, col), after.eval().encode_model(pts, col))
     assert same == (freeze == "model_encoder")
+
+
+def test_a_fine_tune_with_fewer_refinement_iterations_trains_and_validates_with_them(data, tmp_path, monkeypatch):
+    # `--set refine_iters=K` with `--init`: the refiner's weights are shared over iterations, so the init
+    # loads as is; every forward, training and validation alike, runs K, and the checkpoint says K
+    from dclpose.model.heads import Refiner
+    from dclpose.model.network import DCLNet
+
+    common = ["--data", str(data), "--preset", "tiny", "--threads", "1", "--batch-size", "4"]
+    train_main([*common, "--val-split", "", "--out", str(tmp_path / "init"), "--max-steps", "1"])
+    init = tmp_path / "init" / "last.pt"
+    before, init_cfg, _ = load_model_checkpoint(init)
+    assert init_cfg.refine_iters == 2
+    calls: list[tuple[str, bool]] = []  # (what, was the network training?) per network / refiner call
+    for cls, what in ((Refiner, "refiner"), (DCLNet, "network")):
+        method = "forward" if cls is Refiner else "forward_with_model_features"
+
+        def spy(self, *a, _f=getattr(cls, method), _w=what, **k):
+            calls.append((_w, self.training))
+            return _f(self, *a, **k)
+
+        monkeypatch.setattr(cls, method, spy)
+    run = tmp_path / "k1"
+    val = ["--val-split", "val", "--val-every", "100", "--val-samples", "4"]
+    train_main([*common, *val, "--out", str(run), "--max-steps", "3", "--init", str(init), "--set", "refine_iters=1"])
+    assert calls.count(("network", True)) == 3 and calls.count(("refiner", True)) == 3  # 3 steps, 1 iteration each
+    n_val = calls.count(("network", False))
+    assert n_val > 0 and calls.count(("refiner", False)) == n_val  # validation: one iteration as well
+    after, cfg, _ = load_model_checkpoint(run / "last.pt")
+    assert cfg.refine_iters == 1 and after.refine_iters == 1  # exported, and evaluated, with one
+    b = before.state_dict()
+    assert any(not torch.equal(v, b[n]) for n, v in after.state_dict().items() if n.startswith("refiner."))
 
 
 def test_schedule_warms_up_decays_and_follows_a_time_budget():
@@ -341,10 +380,17 @@ def test_the_throughput_bench_freezes_as_training_does():
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     backbone = {f"backbone_model.{k}" for k in net.backbone_model.state_dict()}
     heads = {f"{n}.{k}" for n in ("p2p.key", "c2c.query") for k in net.get_submodule(n).state_dict()}
-    for freeze, kept in (("model_encoder", backbone | heads), ("model_backbone", backbone), ("none", set())):
+    obs = {f"backbone_obs.{k}" for k in net.backbone_obs.state_dict()}
+    cases = (
+        ("backbones", backbone | obs),
+        ("model_encoder", backbone | heads),
+        ("model_backbone", backbone),
+        ("none", set()),
+    )
+    for freeze, kept in cases:
         before = {k: v.clone() for k, v in net.state_dict().items()}
         assert bench.time_steps(net, opt, cfg, bench.make_batch(cfg, 2), 1, bf16=False, freeze=freeze) > 0
         after = net.state_dict()
         moved = {k for k in after if after[k].is_floating_point() and not torch.equal(after[k], before[k])}
         assert not moved & kept, (freeze, moved & kept)
-        assert (backbone | heads) - kept <= moved | {k for k in backbone | heads if not after[k].is_floating_point()}
+        assert {k for k, v in after.items() if v.is_floating_point()} - kept == moved, freeze  # the rest all trains

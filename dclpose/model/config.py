@@ -172,7 +172,7 @@ class DCLConfig:
 # ===================================================================== training
 AUGMENTS = ("realistic", "classic", "none")
 VAL_MASKS = ("exact", "segmenter")
-FREEZES = ("none", "model_backbone", "model_encoder")  # TrainConfig.freeze
+FREEZES = ("none", "model_backbone", "backbones", "model_encoder")  # TrainConfig.freeze
 _INT_FIELDS = ("val_samples", "val_every", "batch_size", "warmup_steps", "seed")
 _FLOAT_FIELDS = ("lr", "epochs")
 _OPTIONAL_FIELDS = ("data", "init", "max_steps")
@@ -209,8 +209,9 @@ class TrainConfig:
     bf16: bool = False  # bfloat16 autocast
     # What of the CAD side keeps the init's weights, in eval mode, its output computed once per object
     # (a fine-tune's step then skips it): "none"; "model_backbone" (the model-side voxel backbone; the
-    # FDA modules' model halves still train); "model_encoder" (all of DCLNet.model_encoder_modules:
-    # the served CAD features stay the init's).
+    # FDA modules' model halves still train); "backbones" (both voxel backbones: the model side's is
+    # cached, the observation side's runs every step but without its backward); "model_encoder" (all
+    # of DCLNet.model_encoder_modules: the served CAD features stay the init's).
     freeze: str = "none"
 
     # A resumed run may change these (extend its schedule, add training data, validate differently);

@@ -117,19 +117,26 @@ class DCLNet(nn.Module):
 
     def frozen_modules(self, freeze: str) -> list[nn.Module]:
         """What ``TrainConfig.freeze`` keeps as initialised: nothing ("none"), the model backbone
-        ("model_backbone") or every module of ``encode_model`` ("model_encoder")."""
+        ("model_backbone"), both voxel backbones ("backbones": the observation's still runs every
+        step, without a backward) or every module of ``encode_model`` ("model_encoder")."""
         if freeze not in FREEZES:
             raise ValueError(f"freeze must be one of {FREEZES}, got {freeze!r}")
-        if freeze == "none":
-            return []
-        return [self.backbone_model] if freeze == "model_backbone" else self.model_encoder_modules()
+        modes: dict[str, list[nn.Module]] = {
+            "none": [],
+            "model_backbone": [self.backbone_model],
+            "backbones": [self.backbone_model, self.backbone_obs],
+            "model_encoder": self.model_encoder_modules(),
+        }
+        return modes[freeze]
 
     def frozen_features(self, freeze: str, points_model: torch.Tensor, colors_model: torch.Tensor) -> dict:
-        """The frozen part's output as ``forward``'s keyword ({} for "none"): ``model_features`` or
-        ``model_backbone_features``. Run it without grad and with ``frozen_modules`` in eval mode."""
+        """The frozen part of the CAD side's output as ``forward``'s keyword ({} for "none"):
+        ``model_features`` or ``model_backbone_features`` (the observation backbone, frozen with
+        "backbones", depends on the sample and is not cached). Run it without grad and with
+        ``frozen_modules`` in eval mode."""
         if freeze == "model_encoder":
             return {"model_features": self.encode_model(points_model, colors_model)}
-        if freeze == "model_backbone":
+        if freeze in ("model_backbone", "backbones"):
             return {"model_backbone_features": self.backbone_model(points_model, colors_model)}
         return {}
 

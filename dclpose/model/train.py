@@ -185,8 +185,9 @@ def _parser(defaults: bool = True) -> argparse.ArgumentParser:
         "--freeze",
         choices=FREEZES,
         default=d.freeze,
-        help="keep part of the CAD side as --init has it, its output computed once per object so a step "
-        "skips it: model_backbone (the model-side backbone; its FDA heads still train) or model_encoder "
+        help="keep part of the network as --init has it, what of the CAD side is frozen computed once per "
+        "object so a step skips it: model_backbone (the model-side backbone; its FDA heads still train), "
+        "backbones (both voxel backbones; the observation's runs without a backward) or model_encoder "
         "(all of encode_model: the served CAD features do not change); a fine-tune's option",
     )
     opt("--threads", type=int, default=None, help="torch intra-op threads (default: usable CPUs / processes)")
