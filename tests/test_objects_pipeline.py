@@ -478,6 +478,16 @@ def test_presets_and_settings_are_checked(tmp_path):
     assert argv[argv.index("--freeze") + 1] == "model_backbone"
     assert "freeze" not in pipeline.Pipeline(cfg).stage_key("train")  # older runs' keys kept
     assert "--freeze" not in pipeline.Pipeline(cfg).train_argv()
+    with pytest.raises(PipelineError, match="--refine-iters"):
+        make_config(tmp_path, tmp_path / "o", "mm", "demo", refine_iters=-1)
+    with pytest.raises(PipelineError, match="--refine-iters 3: 1 up to the 2"):  # the init's refiner: 2 iterations
+        pipeline.Pipeline(make_config(tmp_path, tmp_path / "o", "mm", "demo", refine_iters=3)).train_argv()
+    cheap = pipeline.Pipeline(make_config(tmp_path, tmp_path / "o", "mm", "demo", freeze="backbones", refine_iters=1))
+    assert cheap.stage_key("train")["refine_iters"] == 1 and cheap.stage_key("train")["freeze"] == "backbones"
+    argv = cheap.train_argv()
+    assert "refine_iters=1" in argv[argv.index("--set") :] and argv[argv.index("--freeze") + 1] == "backbones"
+    assert "refine_iters" not in pipeline.Pipeline(cfg).stage_key("train")
+    assert not any(a.startswith("refine_iters=") for a in pipeline.Pipeline(cfg).train_argv())
     for scene in range(20):  # replay scenes: demo objects only, as many as asked
         ids = pipeline.scene_objects(0, "train_replay", scene, [9, 10, 11], list(range(1, 9)), cfg)
         assert set(ids) <= set(range(1, 9)) and 3 <= len(ids) <= 6

@@ -40,7 +40,7 @@ def _pair(kind):
 
 
 def build_parser():
-    from dclpose.objects.pipeline import PRESETS, STAGES
+    from dclpose.objects.pipeline import FREEZES, PRESETS, STAGES
 
     ap = parser_from_doc("dclpose objects", __doc__)
     sub = ap.add_subparsers(dest="command", required=True, metavar="{train,status}")
@@ -103,9 +103,16 @@ def build_parser():
     t.add_argument("--no-bf16", dest="bf16", action="store_false", help="fp32 training (default elsewhere)")
     t.add_argument(
         "--freeze",
-        choices=("none", "model_backbone", "model_encoder"),
+        choices=FREEZES,
         default=None,
-        help="keep part of the CAD side as the demo weights have it, for cheaper steps (none)",
+        help="keep part of the network as the demo weights have it, for cheaper steps (none)",
+    )
+    t.add_argument(
+        "--refine-iters",
+        type=int,
+        default=None,
+        help="DCL-Net refinement iterations of the fine-tuned model: trained, validated and served with "
+        "this many, 1 up to the init's (the init's: 2); fewer make a step cheaper",
     )
     t.add_argument("--use", choices=("best", "last"), default=None, help="checkpoint exported (best: validation)")
     e = tr.add_argument_group("evaluation, export and session")
@@ -155,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
             "init train_scenes train_cam_scenes replay_scenes replay_per_scene val_scenes test_scenes frames_per_scene "
             "test_frames_per_scene "
             "new_per_scene demo_per_scene distractors seed steps max_minutes batch_size lr warmup_steps val_every "
-            "val_samples bf16 freeze use icp hypotheses workers threads progress from_stage stop_after "
+            "val_samples bf16 freeze refine_iters use icp hypotheses workers threads progress from_stage stop_after "
             "skip_broken sym_max_error"
         ).split()
     }

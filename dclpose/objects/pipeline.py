@@ -91,7 +91,7 @@ STAGE_HELP = {
 }
 TEST_SPLITS = ("test", "test_noisy", "test_masks", "test_cam")
 TRAIN_SPLITS = ("train", "train_cam", "train_replay")
-FREEZES = ("none", "model_backbone", "model_encoder")  # dclpose.model.config.FREEZES (torch-free here)
+FREEZES = ("none", "model_backbone", "backbones", "model_encoder")  # dclpose.model.config.FREEZES (torch-free here)
 #: the first id of a new object: after every demo object's (dclpose.synth.objects.DEMO_OBJECTS)
 FIRST_NEW_ID = 9
 STATE_FORMAT = 1
@@ -154,7 +154,9 @@ class ObjectsConfig:
     val_samples: int = 150
     max_minutes: float | None = 58.0
     bf16: bool | None = None  # None: bf16 where the CPU multiplies it natively (AMX / AVX512-BF16), else fp32
-    freeze: str = "none"  # none | model_backbone | model_encoder: what of the CAD side keeps the init's weights
+    freeze: str = "none"  # none | model_backbone | backbones | model_encoder: what keeps the init's weights
+    # DCL-Net refinement iterations of the fine-tuned model, trained, validated and served (None: the init's)
+    refine_iters: int | None = None
     use: str = "best"  # the checkpoint exported: best.pt (validation) or last.pt
     # --- evaluation / export
     icp: bool = True
@@ -181,9 +183,11 @@ class ObjectsConfig:
             if v is not None and v not in STAGES:
                 raise PipelineError(f"--{name.replace('_', '-')} must be one of {', '.join(STAGES)}, got {v!r}")
         if self.freeze not in FREEZES:
-            raise PipelineError(f"--freeze must be none, model_backbone or model_encoder, got {self.freeze!r}")
+            raise PipelineError(f"--freeze must be one of {', '.join(FREEZES)}, got {self.freeze!r}")
         if self.freeze != "none" and self.init is None:
             raise PipelineError(f"--freeze {self.freeze} keeps weights of --init: it needs --init (not none)")
+        if self.refine_iters is not None and self.refine_iters < 0:
+            raise PipelineError(f"--refine-iters must be >= 0, got {self.refine_iters}")
         if self.use not in ("best", "last"):
             raise PipelineError(f"--use must be best or last, got {self.use!r}")
         counts = ("train_scenes", "frames_per_scene", "test_frames_per_scene", "test_scenes", "steps", "batch_size")
@@ -784,8 +788,10 @@ class Pipeline:
             if name == "baseline":
                 return {**key, "icp": c.icp, "hypotheses": c.hypotheses}
             keys = "steps batch_size lr warmup_steps val_every val_samples seed".split()
-            frozen = {"freeze": c.freeze} if c.freeze != "none" else {}  # older runs' keys unchanged
-            return _plain({**key, **{k: getattr(c, k) for k in keys}, "bf16": c.train_bf16, **frozen})
+            # Options newer than the first runs enter the key only when set: older runs' keys unchanged.
+            newer: dict[str, Any] = {"freeze": c.freeze} if c.freeze != "none" else {}
+            newer |= {"refine_iters": c.refine_iters} if c.refine_iters is not None else {}
+            return _plain({**key, **{k: getattr(c, k) for k in keys}, "bf16": c.train_bf16, **newer})
         if name == "export":
             return {"use": c.use}
         if name == "evaluate":
@@ -1302,10 +1308,19 @@ class Pipeline:
             ckpt = load_checkpoint(info["path"])
             preset = (ckpt.get("train") or {}).get("preset") or preset
             base = build_config(preset, {}).to_dict()
-            sets = [f"{k}={json.dumps(v)}" for k, v in ckpt["config"].items() if base.get(k) != v]
+            trained = int(ckpt["config"].get("refine_iters", base["refine_iters"]))
+            if c.refine_iters is not None and not 1 <= c.refine_iters <= trained:
+                raise PipelineError(
+                    f"--refine-iters {c.refine_iters}: 1 up to the {trained} refinement iterations of --init "
+                    "(its refiner's weights)"
+                )
+            model = {**ckpt["config"], **({} if c.refine_iters is None else {"refine_iters": c.refine_iters})}
+            sets = [f"{k}={json.dumps(v)}" for k, v in model.items() if base.get(k) != v]
             argv += ["--init", info["path"]]
             if sets:
                 argv += ["--set", *sets]
+        elif c.refine_iters is not None:  # from scratch: any number, 0 builds no refiner
+            argv += ["--set", f"refine_iters={c.refine_iters}"]
         argv += ["--preset", preset]
         argv += ["--batch-size", str(c.batch_size), "--lr", str(c.lr), "--warmup-steps", str(c.warmup_steps)]
         argv += ["--max-steps", str(c.steps), "--val-every", str(c.val_every), "--val-samples", str(c.val_samples)]
