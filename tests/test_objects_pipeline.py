@@ -482,6 +482,9 @@ def test_presets_and_settings_are_checked(tmp_path):
         make_config(tmp_path, tmp_path / "o", "mm", "demo", refine_iters=-1)
     with pytest.raises(PipelineError, match="--refine-iters 3: 1 up to the 2"):  # the init's refiner: 2 iterations
         pipeline.Pipeline(make_config(tmp_path, tmp_path / "o", "mm", "demo", refine_iters=3)).train_argv()
+    with pytest.raises(PipelineError, match="--refine-iters 3"):  # refused before any stage runs
+        pipeline.Pipeline(make_config(tmp_path, tmp_path / "early", "mm", "demo", refine_iters=3)).run()
+    assert not (tmp_path / "early").exists()
     cheap = pipeline.Pipeline(make_config(tmp_path, tmp_path / "o", "mm", "demo", freeze="backbones", refine_iters=1))
     assert cheap.stage_key("train")["refine_iters"] == 1 and cheap.stage_key("train")["freeze"] == "backbones"
     argv = cheap.train_argv()

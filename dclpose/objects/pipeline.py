@@ -823,6 +823,7 @@ class Pipeline:
     # ------------------------------------------------------------------ driver
     def run(self) -> RunResult:
         c = self.cfg
+        self.check_refine_iters()  # before the first stage, not after the render an hour later
         self.out.mkdir(parents=True, exist_ok=True)
         self.state = self._load_state()
         stages: dict = self.state.setdefault("stages", {})
@@ -1308,12 +1309,7 @@ class Pipeline:
             ckpt = load_checkpoint(info["path"])
             preset = (ckpt.get("train") or {}).get("preset") or preset
             base = build_config(preset, {}).to_dict()
-            trained = int(ckpt["config"].get("refine_iters", base["refine_iters"]))
-            if c.refine_iters is not None and not 1 <= c.refine_iters <= trained:
-                raise PipelineError(
-                    f"--refine-iters {c.refine_iters}: 1 up to the {trained} refinement iterations of --init "
-                    "(its refiner's weights)"
-                )
+            self.check_refine_iters(ckpt["config"].get("refine_iters", base["refine_iters"]))
             model = {**ckpt["config"], **({} if c.refine_iters is None else {"refine_iters": c.refine_iters})}
             sets = [f"{k}={json.dumps(v)}" for k, v in model.items() if base.get(k) != v]
             argv += ["--init", info["path"]]
@@ -1327,6 +1323,22 @@ class Pipeline:
         argv += ["--augment", "realistic", "--val-masks", "segmenter", "--seed", str(c.seed)]
         argv += ["--freeze", c.freeze] if c.freeze != "none" else []
         return argv + (["--bf16"] if c.train_bf16 else [])
+
+    def check_refine_iters(self, trained: int | None = None) -> None:
+        """Refuses a --refine-iters the init cannot give: 1 up to its trained number (``trained``; read
+        from the init checkpoint when None). From scratch any number goes."""
+        k, info = self.cfg.refine_iters, self.init_info()
+        if k is None or info is None:
+            return
+        if trained is None:
+            from dclpose.model.checkpoint import load_checkpoint
+            from dclpose.model.config import DCLConfig
+
+            trained = load_checkpoint(info["path"])["config"].get("refine_iters", DCLConfig.refine_iters)
+        if not 1 <= k <= int(trained):
+            raise PipelineError(
+                f"--refine-iters {k}: 1 up to the {trained} refinement iterations of --init (its refiner's weights)"
+            )
 
     def stage_train(self, ctx: StageContext) -> dict:
         from dclpose.model.checkpoint import load_checkpoint
