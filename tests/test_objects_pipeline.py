@@ -62,14 +62,14 @@ def write_ascii_ply(path, v, f, colors=None):
     path.write_text("\n".join(lines) + "\n")
 
 
-def tiny_init(path):
+def tiny_init(path, **overrides):
     """A random-init tiny network saved as a checkpoint (stands in for the demo weights)."""
     from dclpose.model.checkpoint import save_checkpoint
     from dclpose.model.config import DCLConfig, TrainConfig
     from dclpose.model.network import DCLNet
 
     torch.manual_seed(0)
-    cfg = DCLConfig.tiny()
+    cfg = DCLConfig.tiny(**overrides)
     save_checkpoint(path, DCLNet(cfg), cfg, train=TrainConfig(preset="tiny"), schedule={"step": 0})
     return path
 
@@ -264,6 +264,9 @@ def test_the_report_has_numbers_before_and_after(run):
     assert set(report["stages"]) >= set(STAGES[:-1])  # the report's own time is in state.json
     assert all(report["stages"][s]["seconds"] >= 0 for s in STAGES[:-1]) and report["total_s"] > 0
     assert report["train"]["steps"] == 4 and report["init"]["sha256"]
+    # the defaults of a fine-tune from an init: model backbone frozen, one refinement iteration, served so
+    assert report["train"]["freeze"] == "model_backbone" and report["train"]["refine_iters"] == 1
+    assert json.loads((out / "artifacts" / "manifest.json").read_text())["config"]["refine_iters"] == 1
     md = (out / "report.md").read_text()
     assert "l_block" in md and "before -> after" in md and "Wall time per stage" in md and "->" in md
 
@@ -472,12 +475,28 @@ def test_presets_and_settings_are_checked(tmp_path):
     from dclpose.model.config import FREEZES
 
     assert pipeline.FREEZES == FREEZES  # the values dclpose train accepts
-    frozen = pipeline.Pipeline(make_config(tmp_path, tmp_path / "o", "mm", "demo", freeze="model_backbone"))
-    assert frozen.stage_key("train")["freeze"] == "model_backbone"  # a changed choice redoes the fine-tune
-    argv = frozen.train_argv()
-    assert argv[argv.index("--freeze") + 1] == "model_backbone"
-    assert "freeze" not in pipeline.Pipeline(cfg).stage_key("train")  # older runs' keys kept
-    assert "--freeze" not in pipeline.Pipeline(cfg).train_argv()
+    # The defaults with an init: the model backbone frozen, one refinement iteration (a cheaper step)
+    default = pipeline.Pipeline(cfg)
+    assert cfg.freeze is None and cfg.train_freeze == "model_backbone" and default.train_refine_iters() == 1
+    assert default.stage_key("train")["freeze"] == "model_backbone" and default.stage_key("train")["refine_iters"] == 1
+    argv = default.train_argv()
+    assert argv[argv.index("--freeze") + 1] == "model_backbone" and "refine_iters=1" in argv[argv.index("--set") :]
+    # The earlier defaults, given: the keys of the runs made with them (a changed choice redoes the fine-tune)
+    earlier = pipeline.Pipeline(make_config(tmp_path, tmp_path / "o", "mm", "demo", freeze="none", refine_iters=2))
+    assert "freeze" not in earlier.stage_key("train") and "refine_iters" not in earlier.stage_key("train")
+    assert "--freeze" not in earlier.train_argv()
+    assert not any(a.startswith("refine_iters=") for a in earlier.train_argv())
+    # From scratch: nothing to freeze, the network's own iterations
+    scratch = pipeline.Pipeline(make_config(tmp_path, tmp_path / "o", "mm", "demo", init="none"))
+    assert scratch.cfg.train_freeze == "none" and scratch.train_refine_iters() is None
+    assert "freeze" not in scratch.stage_key("train") and "refine_iters" not in scratch.stage_key("train")
+    # An init without a refiner keeps none by default (and refuses one asked for)
+    bare = tiny_init(tmp_path / "bare.pt", refine_iters=0)
+    no_refiner = pipeline.Pipeline(make_config(tmp_path, tmp_path / "o", "mm", "tiny", init=bare))
+    no_refiner.check_refine_iters()
+    assert no_refiner.train_refine_iters() is None and "refine_iters" not in no_refiner.stage_key("train")
+    with pytest.raises(PipelineError, match="--refine-iters 1: 1 up to the 0"):
+        pipeline.Pipeline(make_config(tmp_path, tmp_path / "o", "mm", "tiny", init=bare, refine_iters=1)).train_argv()
     with pytest.raises(PipelineError, match="--refine-iters"):
         make_config(tmp_path, tmp_path / "o", "mm", "demo", refine_iters=-1)
     with pytest.raises(PipelineError, match="--refine-iters 3: 1 up to the 2"):  # the init's refiner: 2 iterations
@@ -489,8 +508,6 @@ def test_presets_and_settings_are_checked(tmp_path):
     assert cheap.stage_key("train")["refine_iters"] == 1 and cheap.stage_key("train")["freeze"] == "backbones"
     argv = cheap.train_argv()
     assert "refine_iters=1" in argv[argv.index("--set") :] and argv[argv.index("--freeze") + 1] == "backbones"
-    assert "refine_iters" not in pipeline.Pipeline(cfg).stage_key("train")
-    assert not any(a.startswith("refine_iters=") for a in pipeline.Pipeline(cfg).train_argv())
     for scene in range(20):  # replay scenes: demo objects only, as many as asked
         ids = pipeline.scene_objects(0, "train_replay", scene, [9, 10, 11], list(range(1, 9)), cfg)
         assert set(ids) <= set(range(1, 9)) and 3 <= len(ids) <= 6

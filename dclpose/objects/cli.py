@@ -105,14 +105,16 @@ def build_parser():
         "--freeze",
         choices=FREEZES,
         default=None,
-        help="keep part of the network as the demo weights have it, for cheaper steps (none)",
+        help="keep part of the network as the init has it, for cheaper steps (model_backbone with an init; "
+        "none from scratch)",
     )
     t.add_argument(
         "--refine-iters",
         type=int,
         default=None,
         help="DCL-Net refinement iterations of the fine-tuned model: trained, validated and served with "
-        "this many, 1 up to the init's (the init's: 2); fewer make a step cheaper",
+        "this many, 1 up to the init's (1 with an init; fewer make a step cheaper; the demo weights have 2); "
+        "from scratch any number (the network's: 2)",
     )
     t.add_argument("--use", choices=("best", "last"), default=None, help="checkpoint exported (best: validation)")
     e = tr.add_argument_group("evaluation, export and session")

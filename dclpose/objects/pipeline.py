@@ -154,8 +154,11 @@ class ObjectsConfig:
     val_samples: int = 150
     max_minutes: float | None = 58.0
     bf16: bool | None = None  # None: bf16 where the CPU multiplies it natively (AMX / AVX512-BF16), else fp32
-    freeze: str = "none"  # none | model_backbone | backbones | model_encoder: what keeps the init's weights
-    # DCL-Net refinement iterations of the fine-tuned model, trained, validated and served (None: the init's)
+    # none | model_backbone | backbones | model_encoder: what keeps the init's weights (None: the default,
+    # FINETUNE_DEFAULTS with an init, none from scratch)
+    freeze: str | None = None
+    # DCL-Net refinement iterations of the fine-tuned model, trained, validated and served (None: the default,
+    # FINETUNE_DEFAULTS with an init, at most the init's; from scratch the preset network's)
     refine_iters: int | None = None
     use: str = "best"  # the checkpoint exported: best.pt (validation) or last.pt
     # --- evaluation / export
@@ -182,9 +185,9 @@ class ObjectsConfig:
             v = getattr(self, name)
             if v is not None and v not in STAGES:
                 raise PipelineError(f"--{name.replace('_', '-')} must be one of {', '.join(STAGES)}, got {v!r}")
-        if self.freeze not in FREEZES:
+        if self.freeze is not None and self.freeze not in FREEZES:
             raise PipelineError(f"--freeze must be one of {', '.join(FREEZES)}, got {self.freeze!r}")
-        if self.freeze != "none" and self.init is None:
+        if self.freeze not in (None, "none") and self.init is None:
             raise PipelineError(f"--freeze {self.freeze} keeps weights of --init: it needs --init (not none)")
         if self.refine_iters is not None and self.refine_iters < 0:
             raise PipelineError(f"--refine-iters must be >= 0, got {self.refine_iters}")
@@ -220,9 +223,25 @@ class ObjectsConfig:
         return cpu_has_native_bf16()
 
     @property
+    def train_freeze(self) -> str:
+        """What the fine-tune keeps of the init: as set, else FINETUNE_DEFAULTS's with an init and none
+        from scratch (nothing to keep)."""
+        if self.freeze is not None:
+            return self.freeze
+        return FINETUNE_DEFAULTS["freeze"] if self.init is not None else "none"
+
+    @property
     def cpu_threads(self) -> int:
         return self.threads or len(os.sched_getaffinity(0))
 
+
+#: The fine-tune's defaults where it starts from an init (a run from scratch has nothing to freeze and
+#: keeps its network's iterations). Both make a step cheaper, and so buy more steps of the time budget
+#: (the fine-tune is budget-bound on a 2-core CPU): a step of 16 in fp32 1.45x cheaper on an AVX2-only
+#: AMD EPYC, and more accurate on held-out renders of four new objects with the demo objects kept
+#: (docs/OWN_OBJECTS.md, "One refinement iteration, model backbone frozen"). ``refine_iters`` is at most
+#: the init's (an init without a refiner keeps none).
+FINETUNE_DEFAULTS: dict[str, Any] = {"freeze": "model_backbone", "refine_iters": 1}
 
 #: preset -> defaults (the ObjectsConfig fields); "tiny" makes every size tiny (tests: a minute or two)
 PRESETS: dict[str, dict[str, Any]] = {
@@ -708,6 +727,7 @@ class Pipeline:
         self.state_path = self.out / "state.json"
         self.state: dict = {}
         self._init_info: dict | None = None
+        self._init_refine_iters: int | None = None
 
     # ------------------------------------------------------------------ logging
     def log(self, stage: str, msg: str) -> None:
@@ -788,9 +808,11 @@ class Pipeline:
             if name == "baseline":
                 return {**key, "icp": c.icp, "hypotheses": c.hypotheses}
             keys = "steps batch_size lr warmup_steps val_every val_samples seed".split()
-            # Options newer than the first runs enter the key only when set: older runs' keys unchanged.
-            newer: dict[str, Any] = {"freeze": c.freeze} if c.freeze != "none" else {}
-            newer |= {"refine_iters": c.refine_iters} if c.refine_iters is not None else {}
+            # Options newer than the first runs enter the key only where they differ from what those runs
+            # did (nothing frozen, the init's iterations): `--freeze none --refine-iters 2` resumes them.
+            k = self.train_refine_iters()
+            newer: dict[str, Any] = {"freeze": c.train_freeze} if c.train_freeze != "none" else {}
+            newer |= {"refine_iters": k} if k is not None and k != self.init_refine_iters() else {}
             return _plain({**key, **{k: getattr(c, k) for k in keys}, "bf16": c.train_bf16, **newer})
         if name == "export":
             return {"use": c.use}
@@ -1309,8 +1331,10 @@ class Pipeline:
             ckpt = load_checkpoint(info["path"])
             preset = (ckpt.get("train") or {}).get("preset") or preset
             base = build_config(preset, {}).to_dict()
-            self.check_refine_iters(ckpt["config"].get("refine_iters", base["refine_iters"]))
-            model = {**ckpt["config"], **({} if c.refine_iters is None else {"refine_iters": c.refine_iters})}
+            trained = ckpt["config"].get("refine_iters", base["refine_iters"])
+            self.check_refine_iters(trained)
+            k = self.train_refine_iters(trained)
+            model = {**ckpt["config"], **({} if k is None else {"refine_iters": k})}
             sets = [f"{k}={json.dumps(v)}" for k, v in model.items() if base.get(k) != v]
             argv += ["--init", info["path"]]
             if sets:
@@ -1321,8 +1345,31 @@ class Pipeline:
         argv += ["--batch-size", str(c.batch_size), "--lr", str(c.lr), "--warmup-steps", str(c.warmup_steps)]
         argv += ["--max-steps", str(c.steps), "--val-every", str(c.val_every), "--val-samples", str(c.val_samples)]
         argv += ["--augment", "realistic", "--val-masks", "segmenter", "--seed", str(c.seed)]
-        argv += ["--freeze", c.freeze] if c.freeze != "none" else []
+        argv += ["--freeze", c.train_freeze] if c.train_freeze != "none" else []
         return argv + (["--bf16"] if c.train_bf16 else [])
+
+    def init_refine_iters(self) -> int | None:
+        """The refinement iterations the init was trained with (None: no init)."""
+        info = self.init_info()
+        if info is None:
+            return None
+        if self._init_refine_iters is None:
+            from dclpose.model.checkpoint import load_checkpoint
+            from dclpose.model.config import DCLConfig
+
+            cfg = load_checkpoint(info["path"])["config"]
+            self._init_refine_iters = int(cfg.get("refine_iters", DCLConfig.refine_iters))
+        return self._init_refine_iters
+
+    def train_refine_iters(self, trained: int | None = None) -> int | None:
+        """The fine-tuned model's refinement iterations: as set, else FINETUNE_DEFAULTS's with an init
+        (at most the init's ``trained``, read from it when None); None: the network's own (from scratch,
+        or an init without a refiner)."""
+        c = self.cfg
+        if c.refine_iters is not None or self.init_info() is None:
+            return c.refine_iters
+        n = self.init_refine_iters() if trained is None else trained
+        return min(int(FINETUNE_DEFAULTS["refine_iters"]), n or 0) or None
 
     def check_refine_iters(self, trained: int | None = None) -> None:
         """Refuses a --refine-iters the init cannot give: 1 up to its trained number (``trained``; read
@@ -1330,12 +1377,8 @@ class Pipeline:
         k, info = self.cfg.refine_iters, self.init_info()
         if k is None or info is None:
             return
-        if trained is None:
-            from dclpose.model.checkpoint import load_checkpoint
-            from dclpose.model.config import DCLConfig
-
-            trained = load_checkpoint(info["path"])["config"].get("refine_iters", DCLConfig.refine_iters)
-        if not 1 <= k <= int(trained):
+        trained = self.init_refine_iters() if trained is None else trained
+        if not 1 <= k <= (trained or 0):
             raise PipelineError(
                 f"--refine-iters {k}: 1 up to the {trained} refinement iterations of --init (its refiner's weights)"
             )
@@ -1373,6 +1416,8 @@ class Pipeline:
             "samples": sched.get("samples"),
             "train_s": round(float(sched.get("elapsed_s", 0.0)), 1),
             "best_val_add_01d": sched.get("best"),
+            "freeze": c.train_freeze,
+            "refine_iters": ckpt["config"].get("refine_iters"),
             "command": "dclpose train " + " ".join(self.train_argv()),
         }
 
@@ -1605,7 +1650,9 @@ def report_markdown(r: dict) -> str:
             "",
             f"{t.get('steps')} of {t.get('steps_scheduled')} steps, {t.get('samples')} samples, "
             f"{_fmt_s(t.get('train_s'))} of training; best validation ADD(-S) < 0.1 d {t.get('best_val_add_01d')} % "
-            f"(segmenter-like masks). Command: `{t.get('command')}` (run folder `train/`: log.csv, curve.png).",
+            f"(segmenter-like masks). Frozen (kept as the init has it): {t.get('freeze', 'none')}; refinement "
+            f"iterations of the fine-tuned model: {t.get('refine_iters', '-')}. Command: `{t.get('command')}` "
+            "(run folder `train/`: log.csv, curve.png).",
             "",
         ]
     lines += ["## Wall time per stage", ""]
