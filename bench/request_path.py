@@ -238,11 +238,12 @@ def whole_app(args, reqs: list[tuple[str, bytes]]) -> dict:
                 if k >= 5:
                     walls.append(wall)
                     cpus.append(cpu)
-                    server.append(json.loads(out)["timing_ms"]["total"])
+                    server.append(json.loads(out)["timing_ms"])
             return {
                 "wall_ms": 1e3 * float(np.median(walls)),
                 "cpu_ms": 1e3 * float(np.median(cpus)),
-                "route_total_ms": float(np.median(server)),
+                "route_total_ms": float(np.median([t["total"] for t in server])),
+                "route_timing_ms": {k: float(np.median([t[k] for t in server])) for k in server[0]},
             }
 
     return asyncio.run(go())

@@ -55,7 +55,10 @@ with the current pose instead.
 Cost (bench/icp_bench.py, one core, measured on a shared 2-core machine): 1.8 ms CPU per object for
 512 observed points (the demo network's N), 2.4 ms for 1000, 3.2 ms for 1500, 10 iterations at
 most (7 on average with the stopping thresholds of then, 5-6.5 since they were loosened to 0.1 mm /
-0.06 deg); a model takes 0.15-0.3 s CPU to build and 1-2.3 MB.
+0.06 deg); a model takes 0.15-0.3 s CPU to build and 1-2.3 MB. At 512 points the loop is bound by
+numpy's per-call cost, not by arithmetic, so the hot loop counts calls: one gather for the three
+coordinates of the candidates, one for points and normals, no reduction over an axis of 3 (2.79 ->
+2.35 ms CPU per object on the AVX2-only EPYC, 2026-12-24, results equal to the last bit).
 """
 
 from __future__ import annotations
@@ -199,15 +202,18 @@ class IcpModel:
     _inv_voxel: float = field(init=False, repr=False)
     _PT: np.ndarray = field(init=False, repr=False)  # (3, M) for the hot loop
     _NT: np.ndarray = field(init=False, repr=False)
-    _PT32: np.ndarray = field(init=False, repr=False)  # for ranking the candidates
+    _PNT: np.ndarray = field(init=False, repr=False)  # (6, M): points over normals, one take for both
+    _PT32: np.ndarray = field(init=False, repr=False)  # (3, M) float32, for ranking the candidates
 
     def __post_init__(self):
         g = self.grid
         object.__setattr__(self, "_flat", np.ascontiguousarray(g).reshape(-1))
         object.__setattr__(self, "_inv_voxel", 1.0 / float(self.voxel))
-        object.__setattr__(self, "_PT", np.ascontiguousarray(self.points.T))  # (3, M) for the hot loop
-        object.__setattr__(self, "_NT", np.ascontiguousarray(self.normals.T))
-        object.__setattr__(self, "_PT32", self._PT.astype(np.float32))  # for ranking the candidates
+        pn = np.ascontiguousarray(np.concatenate([self.points.T, self.normals.T]))
+        object.__setattr__(self, "_PNT", pn)
+        object.__setattr__(self, "_PT", pn[:3])  # views of one (6, M) array
+        object.__setattr__(self, "_NT", pn[3:])
+        object.__setattr__(self, "_PT32", pn[:3].astype(np.float32))
 
     @property
     def nbytes(self) -> int:
@@ -223,26 +229,28 @@ class IcpModel:
         The cell's point and its K nearest model points are compared: exact in practice near the
         surface, within a fraction of the voxel elsewhere (``tests/test_icp.py``).
         """
-        return self._nearest_T(np.ascontiguousarray(np.asarray(query, np.float64).T))
+        qT = np.ascontiguousarray(np.asarray(query, np.float64).T)
+        idx = self._nearest_T(qT)
+        d = self._PT.take(idx, axis=1) - qT
+        return idx, np.einsum("ij,ij->j", d, d)
 
     def _cells(self, qT: np.ndarray) -> np.ndarray:
         g = ((qT - self.origin[:, None]) * self._inv_voxel).astype(np.intp)
         # truncation rounds (-1, 0) up to 0, where the clip would put it anyway
         return self._flat.take(np.ravel_multi_index(g, self.grid.shape, mode="clip"))
 
-    def _nearest_T(self, qT: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """nearest() of (3, N) queries."""
+    def _nearest_T(self, qT: np.ndarray) -> np.ndarray:
+        """The nearest model point's index (N,) of (3, N) queries; the candidates are ranked in
+        float32 (half the traffic): the caller measures the winner in float64."""
         cand = self.neighbours.take(self._cells(qT), axis=0)  # (N, K)
-        P, q = self._PT32, qT.astype(np.float32)  # rank in float32 (half the traffic) ...
-        d = P[0].take(cand) - q[0][:, None]
-        d2 = d * d
-        d = P[1].take(cand) - q[1][:, None]
-        d2 += d * d
-        d = P[2].take(cand) - q[2][:, None]
-        d2 += d * d
-        idx = np.take_along_axis(cand, d2.argmin(axis=1)[:, None], 1)[:, 0]
-        d = self._PT.take(idx, axis=1) - qT  # ... and measure the winner in float64
-        return idx, np.einsum("ij,ij->j", d, d)
+        d = self._PT32.take(cand, axis=1)  # (3, N, K): one gather for the three coordinates
+        d -= qT.astype(np.float32)[:, :, None]
+        d *= d
+        d2 = d[0] + d[1]  # (a summed over the axis of 3 costs 10x more in numpy)
+        d2 += d[2]
+        # the row-wise argmin picked out of the flat candidates (take_along_axis costs more in Python)
+        n, k = cand.shape
+        return cand.take(d2.argmin(axis=1) + np.arange(0, n * k, k))
 
 
 # ----------------------------------------------------------------------------- building
@@ -546,6 +554,16 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
     return out
 
 
+def _row_medians(a: np.ndarray) -> np.ndarray:
+    """``np.median(a, axis=1)`` of a (K, N) array, equal to the last bit, for a quarter of its Python
+    overhead (it runs twice per ICP call)."""
+    m = a.shape[1] // 2
+    if a.shape[1] % 2:
+        return np.partition(a, m, axis=1)[:, m]
+    q = np.partition(a, (m - 1, m), axis=1)
+    return (q[:, m - 1] + q[:, m]) * 0.5
+
+
 def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
     """(K,) angles between (K, 3, 3) rotations, degrees."""
     c = (np.einsum("kij,kij->k", Ra, Rb) - 1.0) / 2.0
@@ -577,27 +595,40 @@ class _Pairs:
         # R^T x for every pose in one product: row (i, k) of the (3K, 3) left factor is R_k[:, i]
         xr = (R.transpose(2, 0, 1).reshape(3 * K, 3) @ xT).reshape(3, K, N)
         y = xr - np.einsum("kj,kji->ik", t, R)[:, :, None]  # object frame: R^T (x - t)
-        idx, e2 = model._nearest_T(y.reshape(3, K * N))
-        p, n = model._PT.take(idx, axis=1).reshape(3, K, N), model._NT.take(idx, axis=1).reshape(3, K, N)
-        r = np.einsum("ikn,ikn->kn", y - p, n)  # point-to-plane
-        tang = np.sqrt(np.maximum(e2.reshape(K, N) - r * r, 0.0))
+        pn = model._PNT.take(model._nearest_T(y.reshape(3, K * N)), axis=1).reshape(6, K, N)
+        n = pn[3:]  # the nearest model points' normals (and pn[:3] the points)
+        yp = y - pn[:3]
+        r = np.einsum("ikn,ikn->kn", yp, n)  # point-to-plane
+        rr = r * r
+        tang = np.einsum("ikn,ikn->kn", yp, yp)
+        tang -= rr
+        np.maximum(tang, 0.0, out=tang)
+        np.sqrt(tang, out=tang)
         tang -= half_spacing
         np.maximum(tang, 0.0, out=tang)
-        surf = np.sqrt(r * r + tang * tang)  # distance to the surfel
+        tang *= tang
+        tang += rr
+        surf = np.sqrt(tang, out=tang)  # distance to the surfel
         m = N // 2
         # the trim distance: trim_k x the median, shrinking from the widest (max_trim) by at most half per
         # iteration, so the first steps see every plausible pair (a small face a few mm off included)
         med = np.partition(surf, m, axis=1)[:, m]
         c = np.minimum(np.maximum(np.maximum(params.trim_k * med, 0.5 * c_prev), trims[0]), trims[1])
-        u = surf * (1.0 / c)[:, None]
-        u *= u
-        w = 1.0 - u
+        w = surf * (1.0 / c)[:, None]
+        w *= w
+        np.subtract(1.0, w, out=w)
         np.maximum(w, 0.0, out=w)
         w *= w  # Tukey biweight, zero beyond c
         if inv_range is not None:
-            # the camera ray of each point in the object frame is R^T x: a seen point lies on a front face
-            cos = np.einsum("ikn,ikn->kn", n, xr) * inv_range
-            w *= np.clip((params.facing_cos + 0.2 - cos) * 5.0, 0.0, 1.0)  # 1 up to facing_cos, 0 from +0.2
+            # the camera ray of each point in the object frame is R^T x: a seen point lies on a front face;
+            # the factor is 1 up to facing_cos and 0 from facing_cos + 0.2 (np.clip costs more in Python)
+            f = np.einsum("ikn,ikn->kn", n, xr)
+            f *= inv_range
+            np.subtract(params.facing_cos + 0.2, f, out=f)
+            f *= 5.0
+            np.maximum(f, 0.0, out=f)
+            np.minimum(f, 1.0, out=f)
+            w *= f
         self.y, self.n, self.r, self.surf, self.w, self.c = y, n, r, surf, w, c
 
     def subset(self, keep: np.ndarray) -> _Pairs:
@@ -652,8 +683,8 @@ def _step(
         ws = np.where(ok, ws, 1.0)
     dR = _rodrigues(x[:, :3] / lever[:, None])
     ybar = np.einsum("ikn,kn->ki", y, w) / ws[:, None]
-    moved = np.linalg.norm((dR @ ybar[:, :, None])[:, :, 0] + x[:, 3:] - ybar, axis=1)
-    return ok, dR, x[:, 3:], moved
+    dm = (dR @ ybar[:, :, None])[:, :, 0] + x[:, 3:] - ybar
+    return ok, dR, x[:, 3:], np.sqrt(np.einsum("ki,ki->k", dm, dm))
 
 
 def refine_pose(model: IcpModel, points_cam_m, R, t_m, params: IcpParams = IcpParams()) -> IcpResult:
@@ -719,13 +750,13 @@ def refine_poses(model: IcpModel, points_cam_m, R, t_m, params: IcpParams = IcpP
         # the poses still iterating, compacted: their indices, rotations, translations, levers, pairs
         act, Ra, ta, la = live, R0[live], t0[live], lever[live]
         pairs = _Pairs(model, xT, inv_range, Ra, ta, params, h, trims, np.full(len(act), 2.0 * trims[1]))
-        before[act] = np.median(pairs.surf, axis=1)
+        before[act] = _row_medians(pairs.surf)
 
         def stop(sel, n_iter: int) -> None:
             """Records the poses ``sel`` (of the active ones) as stopped where they are, after n_iter updates."""
             ks, P = act[sel], pairs.subset(sel) if sel is not _ALL else pairs
             Rc[ks], tc[ks], iterations[ks] = Ra[sel], ta[sel], n_iter
-            after[ks] = np.median(P.surf, axis=1)
+            after[ks] = _row_medians(P.surf)
             inliers[ks] = np.mean(P.w > 0, axis=1)
 
         it = 0
@@ -745,9 +776,7 @@ def refine_poses(model: IcpModel, points_cam_m, R, t_m, params: IcpParams = IcpP
             ta = ta - (Ra @ dt[:, :, None])[:, :, 0]
             pairs = _Pairs(model, xT, inv_range, Ra, ta, params, h, trims, pairs.c)
             # 3 - trace(dR) = 2 (1 - cos angle) ~ angle^2
-            done = (moved < params.stop_translation_m) & (
-                (3.0 - np.trace(dR, axis1=1, axis2=2)) < params.stop_rotation_rad**2
-            )
+            done = (moved < params.stop_translation_m) & ((3.0 - np.einsum("kii->k", dR)) < params.stop_rotation_rad**2)
             if done.all():
                 converged[act] = True
                 stop(_ALL, it)
