@@ -1,25 +1,27 @@
-"""Depth on the wire: what each format costs the client to encode, the service to decode, and the
-network to carry, per crop size. It picks the client's default ``depth_format``.
+"""Depth and colour on the wire: what each format costs the client to encode, the service to decode,
+and the network to carry, per crop size. It picks the client's defaults ``depth_format`` and
+``rgb_format``.
 
 Usage:
     nice -n 15 python bench/decode_bench.py                       # the demo test split's first frame
     python bench/decode_bench.py --data data/demo --split test --repeats 200 --json runs/decode_bench.json
 
 For each crop size (default 100x100, 200x200 and the whole 640x480 frame), cut around the first
-object of a real test frame (noise-free rendered depth, ``clean``) and the same crop with sensor-like
-noise (σ 1.5 mm, 2 % dropouts, ``noisy``: it compresses worse), it times (median of --repeats calls,
-after a warm-up):
+object of a real test frame (noise-free rendered depth and colour, ``clean``) and the same crop with
+sensor-like noise (depth σ 1.5 mm and 2 % dropouts, colour σ 2 grey levels, ``noisy``: it
+compresses worse, as a camera's does), it times (median of --repeats calls, after a warm-up):
 
 - service decode: ``dclpose.runtime.frames.decode_depth_part``, the function the service runs, on a
-  16-bit PNG ('scaled'), a raw uint16 .npy ('scaled') and a float32 .npy in metres ('m');
-- client encode: ``dclpose.core.imageio.encode_depth`` (16-bit PNG, each installed codec: OpenCV's
-  where it is installed, which the client uses, and Pillow's) and ``np.save`` (.npy);
+  16-bit PNG ('scaled'), a raw uint16 .npy ('scaled') and a float32 .npy in metres ('m'), and
+  ``decode_rgb_part`` on a colour PNG and a raw uint8 (H, W, 3) .npy;
+- client encode: ``dclpose.core.imageio.encode_depth`` / ``encode_rgb`` (PNG, each installed codec:
+  OpenCV's where it is installed, which the client uses, and Pillow's) and ``np.save`` (.npy);
 - service body read: Starlette's multipart parser (what ``request.form()`` runs in the service) on a
   body holding the part, so the larger uncompressed formats are charged for their extra bytes;
 - bytes on the wire, and what they take at 1 Gbit/s and 100 Mbit/s (bytes x 8 / rate; no protocol
   overhead, which is the same for every format);
 
-and for context the same crop's colour PNG and mask PNG decode (the rest of what the service decodes).
+and for context the same crop's mask PNG decode (the rest of what the service decodes).
 Single process, single thread; the numbers are only as steady as the machine (say how loaded it was).
 """
 
@@ -150,71 +152,77 @@ def crop_around(mask: np.ndarray, w: int, h: int) -> tuple[slice, slice]:
     return slice(r0, r0 + h), slice(c0, c0 + w)
 
 
+def noisy_rgb(rgb: np.ndarray, seed: int = 0) -> np.ndarray:
+    """Camera-like colour: Gaussian noise of 2 grey levels (a rendered crop compresses far better than
+    a camera's)."""
+    rng = np.random.default_rng(seed)
+    return np.clip(rgb + rng.normal(0.0, 2.0, rgb.shape), 0, 255).astype(np.uint8)
+
+
+def _row(size: str, px: int, content: str, name: str, data: bytes, enc: str, dec_ms: float, read_ms) -> dict:
+    return {
+        "size": size,
+        "pixels": px,
+        "content": content,
+        "format": name,
+        "client_encode_ms": enc,
+        "service_decode_ms": round(dec_ms, 4),
+        "service_read_ms": None if read_ms is None else round(read_ms, 4),
+        "bytes": len(data),
+        "wire_ms_1gbit": round(len(data) * 8 / 1e9 * 1e3, 3),
+        "wire_ms_100mbit": round(len(data) * 8 / 1e8 * 1e3, 3),
+    }
+
+
+def _read_ms(data: bytes, repeats: int) -> float:
+    ctype, body = multipart_body(data)
+    assert read_form(ctype, body) == len(data)
+    return timed_ms(lambda: read_form(ctype, body), repeats)
+
+
 def measure(rgb, depth, scale_mm, mask, size: str, content: str, repeats: int) -> list[dict]:
     w, h = (int(x) for x in size.split("x"))
     cut = crop_around(mask, w, h)
     d = np.ascontiguousarray(depth[cut])
+    c = np.ascontiguousarray(rgb[cut])
     if content == "noisy":
-        d = noisy(d, scale_mm)
+        d, c = noisy(d, scale_mm), noisy_rgb(c)
     metres = (d.astype(np.float32) * np.float32(scale_mm / 1000.0)).astype(np.float32)
-    px = d.size
+    px, shape = d.size, f"{d.shape[1]}x{d.shape[0]}"
     rows = []
-    codecs = [c for c in ("cv2", "pillow") if c in available_codecs()]
-    png = encode_depth(d)  # what the client sends: OpenCV's encoder where it is installed
-    encodes = {c: timed_ms(lambda c=c: encode_depth(d, codec=c), repeats) for c in codecs}
-    formats = [
-        ("16-bit PNG", "scaled", png, " / ".join(f"{encodes[c]:.3f} ({c})" for c in codecs)),
+    codecs = [k for k in ("cv2", "pillow") if k in available_codecs()]
+
+    def encodes(fn) -> str:  # each installed PNG codec; the client uses OpenCV's where it is installed
+        return " / ".join(f"{timed_ms(lambda k=k: fn(codec=k), repeats):.3f} ({k})" for k in codecs)
+
+    depth_formats = [
+        ("16-bit PNG", "scaled", encode_depth(d), encodes(lambda codec: encode_depth(d, codec=codec))),
         ("uint16 .npy", "scaled", npy(d), f"{timed_ms(lambda: npy(d), repeats):.3f}"),
         ("float32 .npy", "m", npy(metres), f"{timed_ms(lambda: npy(metres), repeats):.3f}"),
     ]
-    for name, unit, data, enc in formats:
-        out = decode_depth_part(data, unit, MAX_PIXELS)
-        assert out.shape == d.shape
+    for name, unit, data, enc in depth_formats:
+        assert decode_depth_part(data, unit, MAX_PIXELS).shape == d.shape
         dec = timed_ms(lambda data=data, unit=unit: decode_depth_part(data, unit, MAX_PIXELS), repeats)
-        ctype, body = multipart_body(data)
-        assert read_form(ctype, body) == len(data)
-        read = timed_ms(lambda ctype=ctype, body=body: read_form(ctype, body), repeats)
-        rows.append(
-            {
-                "size": f"{d.shape[1]}x{d.shape[0]}",
-                "pixels": px,
-                "content": content,
-                "format": name,
-                "client_encode_ms": enc,
-                "service_decode_ms": round(dec, 4),
-                "service_read_ms": round(read, 4),
-                "bytes": len(data),
-                "wire_ms_1gbit": round(len(data) * 8 / 1e9 * 1e3, 3),
-                "wire_ms_100mbit": round(len(data) * 8 / 1e8 * 1e3, 3),
-            }
-        )
-    if content == "clean":  # the other parts of the same crop, for scale
-        rgb_png, mask_png = encode_rgb(np.ascontiguousarray(rgb[cut])), encode_mask(np.ascontiguousarray(mask[cut]))
-        for name, data, fn in (
-            ("rgb PNG (context)", rgb_png, lambda: decode_rgb_part(rgb_png, MAX_PIXELS)),
-            ("mask PNG (context)", mask_png, lambda: decode_mask_part(mask_png, MAX_PIXELS, "mask")),
-        ):
-            rows.append(
-                {
-                    "size": f"{d.shape[1]}x{d.shape[0]}",
-                    "pixels": px,
-                    "content": content,
-                    "format": name,
-                    "client_encode_ms": "",
-                    "service_decode_ms": round(timed_ms(fn, repeats), 4),
-                    "service_read_ms": None,
-                    "bytes": len(data),
-                    "wire_ms_1gbit": round(len(data) * 8 / 1e9 * 1e3, 3),
-                    "wire_ms_100mbit": round(len(data) * 8 / 1e8 * 1e3, 3),
-                }
-            )
+        rows.append(_row(shape, px, content, name, data, enc, dec, _read_ms(data, repeats)))
+    rgb_formats = [
+        ("rgb PNG", encode_rgb(c), encodes(lambda codec: encode_rgb(c, codec=codec))),
+        ("rgb uint8 .npy", npy(c), f"{timed_ms(lambda: npy(c), repeats):.3f}"),
+    ]
+    for name, data, enc in rgb_formats:
+        assert np.array_equal(decode_rgb_part(data, MAX_PIXELS), c)  # both lossless
+        dec = timed_ms(lambda data=data: decode_rgb_part(data, MAX_PIXELS), repeats)
+        rows.append(_row(shape, px, content, name, data, enc, dec, _read_ms(data, repeats)))
+    if content == "clean":  # the mask of the same crop, for scale
+        mask_png = encode_mask(np.ascontiguousarray(mask[cut]))
+        dec = timed_ms(lambda: decode_mask_part(mask_png, MAX_PIXELS, "mask"), repeats)
+        rows.append(_row(shape, px, content, "mask PNG (context)", mask_png, "", dec, None))
     return rows
 
 
 def md_table(rows: list[dict]) -> str:
     head = [
         "crop",
-        "depth",
+        "content",
         "format",
         "client encode (ms)",
         "service decode (ms)",

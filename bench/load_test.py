@@ -18,7 +18,8 @@ request, or one request per object with --per-target, sent round robin).
 
 Requests are built once, before the clock starts, by the Python client's ``build_pose_request``:
 by default cut to the targets' union box + 16 px with ``crop_offset_xy`` and raw uint16 depth
-(``--no-crop`` sends the whole frame, ``--depth-format png`` a 16-bit PNG). The client-side encoding
+(``--no-crop`` sends the whole frame, ``--depth-format png`` a 16-bit PNG, ``--rgb-format png`` a
+colour PNG). The client-side encoding
 is therefore not in the figures (bench/decode_bench.py measures it).
 
 A client answered 503 waits the answer's Retry-After, at most --retry-cap-s, and sends again (what
@@ -126,7 +127,7 @@ def client_forms(args, usable: list[dict]) -> list[dict]:
     """Returns the multipart forms the clients send (round robin), built by the Python client."""
     from dclpose.clients.client import PoseTarget, build_pose_request
 
-    kw = dict(t_unit="mm", crop=args.crop, depth_format=args.depth_format)
+    kw = dict(t_unit="mm", crop=args.crop, depth_format=args.depth_format, rgb_format=args.rgb_format)
     if args.bop:
         rgb, depth, cam, targets = bop_targets(Path(args.bop), args.im, args.min_px, {o["object_id"] for o in usable})
         groups = [[t] for t in targets] if args.per_target else [targets]
@@ -303,6 +304,7 @@ async def run(args, url: str) -> dict:
         "url": url,
         "crop": args.crop,
         "depth_format": args.depth_format,
+        "rgb_format": args.rgb_format,
         "requests": len(forms),
         "targets_per_request": n_targets,
         "image_bytes_per_request": sizes,
@@ -364,6 +366,7 @@ def parse_args(argv=None):
     p.add_argument("--per-target", action="store_true", help="--bop: one request per object, round robin")
     p.add_argument("--no-crop", dest="crop", action="store_false", help="send the whole frame (no crop)")
     p.add_argument("--depth-format", choices=("npy", "png"), default="npy", help="uint16 depth as .npy or PNG")
+    p.add_argument("--rgb-format", choices=("npy", "png", "jpg"), default="npy", help="colour: uint8 .npy, PNG or JPEG")
     p.add_argument("--retry-cap-s", type=float, default=1.0, help="longest wait on a 503's Retry-After")
     p.add_argument("--api-key")
     p.add_argument("--out", help="also write the summary as JSON here")

@@ -71,7 +71,10 @@ def test_a_cropped_request_answers_exactly_as_the_whole_frame(service, artefacts
     x0, y0 = spec["crop_offset_xy"]
     sent = np.load(__import__("io").BytesIO(cropped["depth"][1]))
     assert sent.dtype == np.uint16 and spec["depth_unit"] == "scaled"  # raw uint16 .npy by default
+    sent_rgb = np.load(__import__("io").BytesIO(cropped["rgb"][1]))  # and raw uint8 (H, W, 3) colour
+    assert cropped["rgb"][0] == "rgb.npy" and sent_rgb.dtype == np.uint8 and sent_rgb.shape == (*sent.shape, 3)
     h, w = sent.shape
+    assert np.array_equal(sent_rgb, rgb[int(y0) : int(y0) + h, int(x0) : int(x0) + w])
     assert h * w < depth.size  # really cut
     # the union box of the masks + 16 px, clipped to the image
     rows = np.flatnonzero(np.any([t.mask.any(axis=1) for t in targets], axis=0))
@@ -81,7 +84,8 @@ def test_a_cropped_request_answers_exactly_as_the_whole_frame(service, artefacts
     with PoseClient(service) as c:
         whole = c.pose(rgb, depth, cam.K, targets, crop=False, **kw)
         crop = c.pose(rgb, depth, cam.K, targets, **kw)  # the default
-        crop_png = c.pose(rgb, depth, cam.K, targets, depth_format="png", **kw)
+        crop_png = c.pose(rgb, depth, cam.K, targets, depth_format="png", rgb_format="png", **kw)
+        whole_npy = c.pose(rgb, depth, cam.K, targets, crop=False, rgb_format=".NPY", **kw)
         as_bytes = c.pose(
             encode_rgb(rgb),
             encode_depth(depth),
@@ -89,8 +93,12 @@ def test_a_cropped_request_answers_exactly_as_the_whole_frame(service, artefacts
             [PoseTarget(t.object_id, encode_mask(t.mask)) for t in targets],
             **kw,
         )  # encoded inputs: decoded and cut by the client
-    for other in (crop, crop_png, as_bytes):
+    for other in (crop, crop_png, whole_npy, as_bytes):
         assert_same_answer(whole, other)
+    png = build_pose_request(rgb, depth, cam.K, targets, rgb_format="png", **kw)["rgb"]
+    assert png[0] == "rgb.png" and png[1].startswith(b"\x89PNG")
+    with pytest.raises(ValueError, match="rgb_format"):
+        build_pose_request(rgb, depth, cam.K, targets, rgb_format="tiff", **kw)
     assert "crop_offset_xy" not in request_spec(build_pose_request(rgb, depth, cam.K, targets, crop=False, **kw))
 
 

@@ -8,11 +8,12 @@ import socket
 import time
 
 import httpx
+import numpy as np
 import pytest
 from clients_support import ThreadServer, wait_ready
 from fastapi.testclient import TestClient
 from test_service_routes import assert_problem, make_client
-from test_service_support import box_ply_bytes, fake_engine, json_body, multipart, spec
+from test_service_support import box_ply_bytes, fake_engine, frame_arrays, json_body, multipart, npy_bytes, spec
 
 from dclpose.service.deps import get_engine
 from dclpose.service.main import create_app
@@ -73,6 +74,30 @@ def test_an_npy_header_declaring_a_huge_array_is_refused_before_allocating(clien
     assert_problem(r, 422, "image_too_large", "depth")
     r = client.post("/v1/pose", files=multipart(depth=npy_header_only((48, 64), ">u2")))
     assert_problem(r, 422, "corrupt_image", "depth")
+    still_answers(client)
+
+
+def test_raw_rgb_npy_is_decoded_as_the_png_and_refused_by_name_when_wrong(client):
+    a_rgb = frame_arrays()[0]
+    png = client.post("/v1/pose", files=multipart())
+    raw = client.post("/v1/pose", files=multipart(rgb=npy_bytes(a_rgb)))
+    assert raw.status_code == png.status_code == 200
+    assert raw.json()["results"] == png.json()["results"]
+    h, w, _ = a_rgb.shape
+    for data, code in (
+        (npy_header_only((10**6, 10**6, 3), "|u1"), "image_too_large"),  # before allocating
+        (npy_header_only((h, w, 3), "|u1"), "corrupt_image"),  # a header that lies about its data
+        (npy_bytes(a_rgb.astype("<u2")), "bad_dtype"),
+        (npy_bytes(a_rgb.astype("<f4") / 255), "bad_dtype"),
+        (npy_bytes(a_rgb[..., 0]), "shape_mismatch"),  # grey
+        (npy_bytes(np.dstack([a_rgb, a_rgb[..., :1]])), "shape_mismatch"),  # RGBA
+        (npy_bytes(a_rgb[:0]), "corrupt_image"),  # zero size
+        (npy_header_only((h, w, 3), "|O"), "bad_dtype"),  # pickled objects: never loaded
+    ):
+        assert_problem(client.post("/v1/pose", files=multipart(rgb=data)), 422, code, "rgb")
+    # not the depth's size: named on the depth, as for a PNG (the colour image is the reference)
+    r = client.post("/v1/pose", files=multipart(rgb=npy_bytes(a_rgb[: h // 2])))
+    assert_problem(r, 422, "shape_mismatch", "depth")
     still_answers(client)
 
 

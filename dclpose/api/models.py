@@ -107,7 +107,7 @@ class FrameSpec(Strict):
 class JsonPoseRequest(FrameSpec):
     """The application/json form: FrameSpec plus base64 images."""
 
-    rgb: str = Field(..., description="base64 PNG or JPEG, 8-bit RGB")
+    rgb: str = Field(..., description="base64 PNG or JPEG, 8-bit RGB, or a raw uint8 (H, W, 3) .npy in RGB order")
     depth: str = Field(..., description="base64 16-bit PNG or uint16 .npy ('scaled'), or float32 .npy ('m')")
     masks: dict[str, str] = Field(..., description="mask name -> base64 PNG (non-zero = object)")
 

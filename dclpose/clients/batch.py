@@ -63,7 +63,9 @@ from dclpose.clients.balancer import STRATEGIES, EndpointPool
 from dclpose.clients.client import (
     DEFAULT_CROP_MARGIN_PX,
     DEFAULT_DEPTH_FORMAT,
+    DEFAULT_RGB_FORMAT,
     DEPTH_FORMATS,
+    RGB_FORMATS,
     ObjectInfo,
     PoseAnswer,
     PoseClient,
@@ -116,9 +118,9 @@ def estimate_frame(job: FrameJob, pool: EndpointPool, seed: int = 0, request_opt
     """Sends one frame and returns the outcome; never raises for service or file errors.
 
     ``request_options``: more keywords of ``PoseClient.pose`` (``crop``, ``crop_margin_px``,
-    ``depth_format``). By default the client cuts the images and masks to the targets' union box
-    (decoding the files here) and sends that crop; with ``crop=False`` the files' bytes go as they
-    are on disk."""
+    ``depth_format``, ``rgb_format``). By default the client cuts the images and masks to the
+    targets' union box (decoding the files here) and sends that crop; with ``crop=False`` the files'
+    bytes go as they are on disk."""
     try:
         rgb, depth = job.rgb_path.read_bytes(), job.depth_path.read_bytes()
         targets = [PoseTarget(t.obj_id, t.mask_path.read_bytes()) for t in job.targets]
@@ -319,10 +321,16 @@ class BatchConfig:
     crop: bool = True  # send each image cut to its targets' union box + crop_margin_px (PoseClient.pose)
     crop_margin_px: int = DEFAULT_CROP_MARGIN_PX
     depth_format: str = DEFAULT_DEPTH_FORMAT  # how cut depth goes on the wire: raw uint16 .npy or PNG
+    rgb_format: str = DEFAULT_RGB_FORMAT  # how cut colour goes on the wire: raw uint8 .npy, PNG or JPEG
 
     def request_options(self) -> dict:
         """The keywords of ``PoseClient.pose`` these settings give."""
-        return {"crop": self.crop, "crop_margin_px": self.crop_margin_px, "depth_format": self.depth_format}
+        return {
+            "crop": self.crop,
+            "crop_margin_px": self.crop_margin_px,
+            "depth_format": self.depth_format,
+            "rgb_format": self.rgb_format,
+        }
 
 
 def _check_resume(plan: Plan, journal: ResultJournal, stats: Stats) -> None:
@@ -647,6 +655,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=d.depth_format,
         help="how cropped depth is sent: raw uint16 .npy (nothing to decode) or 16-bit PNG (fewer bytes)",
     )
+    svc.add_argument(
+        "--rgb-format",
+        choices=RGB_FORMATS,
+        default=d.rgb_format,
+        help="how cropped colour is sent: raw uint8 .npy (nothing to decode), PNG (fewer bytes: slow links) or JPEG",
+    )
 
     out = ap.add_argument_group("output")
     out.add_argument("--out", type=Path, default=None, help="folder for results.csv and results.jsonl")
@@ -805,6 +819,7 @@ _SAME_NAME_OPTIONS = (
     "crop",
     "crop_margin_px",
     "depth_format",
+    "rgb_format",
     "max_consecutive_failures",
 )
 

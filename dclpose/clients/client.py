@@ -545,17 +545,29 @@ def _depth_part(depth, depth_scale_mm: float | None, depth_format: str = "npy") 
     return unit, scale, _depth_file(depth, depth_format)
 
 
+def _rgb_format(rgb_format: str) -> str:
+    """The RGB_FORMATS name of ``rgb_format`` (a leading dot and the case are ignored); ValueError otherwise."""
+    fmt = str(rgb_format).lower().lstrip(".")
+    fmt = "jpg" if fmt == "jpeg" else fmt
+    if fmt not in RGB_FORMATS:
+        raise ValueError(f"rgb_format must be one of {RGB_FORMATS}, got {rgb_format!r}")
+    return fmt
+
+
 def _rgb_part(rgb, rgb_format: str) -> tuple:
     if isinstance(rgb, (bytes, bytearray, memoryview)):
         data = bytes(rgb)
+        if data.startswith(NPY_MAGIC):
+            return ("rgb.npy", data, "application/octet-stream")
         kind = "image/jpeg" if data[:3] == b"\xff\xd8\xff" else "image/png"
         return ("rgb.jpg" if kind == "image/jpeg" else "rgb.png", data, kind)
-    ext = rgb_format if rgb_format.startswith(".") else "." + rgb_format
+    fmt = _rgb_format(rgb_format)
     a = np.asarray(rgb)
     if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
         raise ValueError(f"rgb must be (H, W, 3) uint8 in RGB order, got {a.dtype} {a.shape}")
-    kind = "image/jpeg" if ext.lower() in (".jpg", ".jpeg") else "image/png"
-    return ("rgb" + ext, encode_rgb(a, ext), kind)
+    if fmt == "npy":
+        return ("rgb.npy", _npy(a), "application/octet-stream")
+    return ("rgb." + fmt, encode_rgb(a, "." + fmt), "image/jpeg" if fmt == "jpg" else "image/png")
 
 
 # ----------------------------------------------------------------------------- cropping
@@ -566,6 +578,10 @@ DEFAULT_CROP_MARGIN_PX = 16
 #: chosen with bench/decode_bench.py (docs/API.md, "Depth formats")
 DEFAULT_DEPTH_FORMAT = "npy"
 DEPTH_FORMATS = ("npy", "png")
+#: how an RGB array goes on the wire: "npy" (raw uint8 (H, W, 3), nothing to decode), "png" or "jpg"
+#: (lossy); chosen with bench/decode_bench.py like the depth's (docs/API.md, "Image formats")
+DEFAULT_RGB_FORMAT = "npy"
+RGB_FORMATS = ("npy", "png", "jpg")
 _MAX_COORD_PX = 65536.0  # the service's bound on crop offsets and boxes (dclpose.runtime.frames)
 
 
@@ -581,9 +597,15 @@ def _is_bytes(x) -> bool:
 def _decoded_rgb(rgb) -> np.ndarray:
     if not _is_bytes(rgb):
         return np.asarray(rgb)
+    data = bytes(rgb)
     try:
-        return decode_rgb(bytes(rgb))
-    except (ValueError, OSError) as e:
+        if data.startswith(NPY_MAGIC):
+            a = np.load(io.BytesIO(data), allow_pickle=False)
+            if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
+                raise ValueError(f"a {a.dtype} {a.shape} .npy")  # the service names what it wants
+            return a
+        return decode_rgb(data)
+    except (ValueError, OSError, EOFError) as e:
         raise _NoCrop(f"rgb: {e}") from None
 
 
@@ -731,7 +753,7 @@ def build_pose_request(
     seed: int = 0,
     partial: bool = False,
     t_unit: str = "m",
-    rgb_format: str = ".png",
+    rgb_format: str = DEFAULT_RGB_FORMAT,
     crop: bool = True,
     crop_margin_px: int = DEFAULT_CROP_MARGIN_PX,
     depth_format: str = DEFAULT_DEPTH_FORMAT,
@@ -752,10 +774,17 @@ def build_pose_request(
     nothing for the service to decode; the default, measured in bench/decode_bench.py) or ``"png"``
     (16-bit PNG: fewer bytes, more CPU on both ends). Float depth is always a float32 .npy in metres;
     encoded depth bytes are sent as they are unless cropped.
+
+    ``rgb_format``: how an RGB array goes on the wire, ``"npy"`` (raw uint8 (H, W, 3), nothing for the
+    service to decode; the default, for the same reason as the depth's), ``"png"`` (lossless, fewer
+    bytes: for links of 100 Mbit/s or slower) or ``"jpg"`` (lossy). Encoded colour bytes are sent as
+    they are unless cropped; cut, they go in ``rgb_format``, PNG where that is ``"jpg"`` (a JPEG is
+    not compressed twice).
     """
     options = api.Options(t_unit=t_unit, seed=seed, partial=partial)  # refuses a bad option before any encoding
     if depth_format not in DEPTH_FORMATS:
         raise ValueError(f"depth_format must be one of {DEPTH_FORMATS}, got {depth_format!r}")
+    rgb_format = _rgb_format(rgb_format)
     unit, scale = _depth_unit(depth, depth_scale_mm)
     spec_targets, mask_data, boxes = [], {}, []
     for i, t in enumerate(_as_target(x) for x in targets):
@@ -786,8 +815,8 @@ def build_pose_request(
         except _NoCrop:
             cut = None
         if cut is not None:
-            if _is_bytes(rgb):  # encoded colour was decoded to be cut: re-encode it losslessly
-                rgb_format = ".png"
+            if _is_bytes(rgb) and rgb_format == "jpg":  # decoded to be cut: not compressed a second time
+                rgb_format = "png"
             rgb, depth, mask_data, offset = cut
     spec = build_frame_spec(
         K,
@@ -965,7 +994,7 @@ class PoseClient(_Base):
         """Returns the poses of the targets in one RGB-D frame (``POST /v1/pose``, multipart).
 
         Args:
-            rgb: (H, W, 3) uint8 RGB, or PNG / JPEG bytes.
+            rgb: (H, W, 3) uint8 RGB, or PNG / JPEG / uint8 (H, W, 3) .npy bytes.
             depth: (H, W) uint16 with ``depth_scale_mm``, (H, W) float32/64 metres, or PNG / .npy bytes.
             K: (3, 3) or (9,) intrinsics of the full image, pixels.
             targets: PoseTarget (or {"object_id", "mask"} / (object_id, mask)) per object.
@@ -982,6 +1011,8 @@ class PoseClient(_Base):
                 ``crop=False`` sends the images as given.
             depth_format: ``"npy"`` (default: raw uint16, nothing to decode) or ``"png"`` for a
                 uint16 depth array.
+            rgb_format: ``"npy"`` (default: raw uint8, nothing to decode), ``"png"`` or ``"jpg"``
+                for an RGB array (and for cut colour bytes).
         """
         files = build_pose_request(rgb, depth, K, targets, **options)
         resp, attempts, elapsed = self._call("POST", "/v1/pose", files=files, request_id=request_id)

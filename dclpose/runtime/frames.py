@@ -167,10 +167,11 @@ def _check_pixels(h: ImageHeader, field: str, max_pixels: int) -> None:
 
 
 def decode_rgb_part(data: bytes, max_pixels: int, field: str = "rgb") -> np.ndarray:
-    """Returns (H, W, 3) uint8 RGB from PNG or JPEG bytes."""
+    """Returns (H, W, 3) uint8 RGB from PNG, JPEG or raw ``.npy`` bytes (uint8 (H, W, 3), RGB order:
+    nothing to decode)."""
     h = sniff(data, field)
     if h.format == "npy":
-        raise PoseError("bad_dtype", f"{field} must be a PNG or JPEG image, got a .npy", field)
+        return _decode_npy_rgb(data, max_pixels, field)
     if h.bit_depth != 8:
         raise PoseError("bad_dtype", f"{field} must be 8-bit, got {h.bit_depth}-bit", field)
     _check_pixels(h, field, max_pixels)
@@ -192,6 +193,40 @@ def decode_mask_part(data: bytes, max_pixels: int, field: str) -> np.ndarray:
         return decode_mask(data)
     except ValueError as e:
         raise PoseError("corrupt_image", f"{field}: {e}", field) from None
+
+
+def _is_uint8(dtype: np.dtype) -> bool:
+    return dtype.kind == "u" and dtype.itemsize == 1 and dtype.fields is None and dtype.subdtype is None
+
+
+def _rgb_npy_shape(shape: tuple[int, ...], dtype: np.dtype, field: str) -> tuple[int, int]:
+    """(width, height) of an RGB .npy's header; PoseError unless it is uint8 (H, W, 3) of nonzero size."""
+    if not _is_uint8(dtype):
+        raise PoseError("bad_dtype", f"{field}: an RGB .npy must hold uint8 (H, W, 3) in RGB order, got {dtype}", field)
+    if len(shape) != 3 or shape[2] != 3:
+        raise PoseError("shape_mismatch", f"{field}: an RGB .npy must be (H, W, 3) in RGB order, got {shape}", field)
+    if shape[0] == 0 or shape[1] == 0:
+        raise PoseError("corrupt_image", f"{field} has zero size {shape[1]}x{shape[0]}", field)
+    return shape[1], shape[0]
+
+
+def _decode_npy_rgb(data: bytes, max_pixels: int, field: str) -> np.ndarray:
+    """Returns (H, W, 3) uint8 of raw .npy bytes; the header (dtype, shape, data length) is checked
+    before anything is allocated."""
+    shape, dtype, offset = _npy_header(data, field, "bad_dtype", "uint8 (H, W, 3) RGB")
+    w, h = _rgb_npy_shape(shape, dtype, field)
+    if w * h > max_pixels:
+        raise PoseError(
+            "image_too_large", f"{field} is {w}x{h} ({w * h} pixels), over the limit of {max_pixels} pixels", field
+        )
+    if len(data) - offset < w * h * 3:
+        got = len(data) - offset
+        raise PoseError("corrupt_image", f"{field}: the .npy is truncated ({got} data bytes for shape {shape})", field)
+    try:
+        arr = np.load(io.BytesIO(data), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise PoseError("corrupt_image", f"{field}: corrupt .npy ({e})", field) from None
+    return np.ascontiguousarray(arr, np.uint8)
 
 
 def _is_uint16(dtype: np.dtype) -> bool:
@@ -291,14 +326,23 @@ def float_depth_problem(depth: np.ndarray) -> str | None:
 _NPY_HEADER_READ = 12 + 4096
 
 
-def _npy_header(data: bytes, field: str) -> tuple[tuple[int, ...], np.dtype, int]:
+def _npy_header(
+    data: bytes,
+    field: str,
+    dtype_code: str = "bad_depth_dtype",
+    wanted: str = "uint16 depth units ('scaled') or float32 metres ('m')",
+) -> tuple[tuple[int, ...], np.dtype, int]:
     """Returns (shape, dtype, data offset) of .npy bytes from the header alone (parsed once per
     distinct header: a request's checks and its decode ask several times, and numpy parses the
-    header's Python literal with ``ast``)."""
+    header's Python literal with ``ast``). An object dtype (pickled data) is ``dtype_code``, naming
+    what the part must hold (``wanted``)."""
     try:
-        return _npy_header_cached(bytes(data[:_NPY_HEADER_READ]))
+        shape, dtype, offset = _npy_header_cached(bytes(data[:_NPY_HEADER_READ]))
     except _NpyHeaderError as e:
         raise PoseError(e.code, f"{field}: {e}", field) from None
+    if dtype.hasobject:
+        raise PoseError(dtype_code, f"{field}: the .npy must hold {wanted}, got {dtype}", field)
+    return shape, dtype, offset
 
 
 class _NpyHeaderError(ValueError):
@@ -320,10 +364,6 @@ def _npy_header_cached(head: bytes) -> tuple[tuple[int, ...], np.dtype, int]:
             raise ValueError(f"unsupported .npy version {version}")
     except (ValueError, OSError, EOFError, SyntaxError, TypeError) as e:
         raise _NpyHeaderError("corrupt_image", f"corrupt .npy header ({e})") from None
-    if dtype.hasobject:
-        raise _NpyHeaderError(
-            "bad_depth_dtype", f"the .npy must hold uint16 depth units ('scaled') or float32 metres ('m'), got {dtype}"
-        )
     return tuple(int(n) for n in shape), dtype, f.tell()
 
 
@@ -437,10 +477,13 @@ RGB_BYTES_PX, DEPTH_PNG_BYTES_PX, DEPTH_NPY_BYTES_PX, MASK_BYTES_PX = 3, 2, 4, 1
 
 
 def _header_size(data: bytes, field: str) -> tuple[int, int]:
-    """Returns (width, height) from an image's header alone (PNG IHDR, JPEG SOF, .npy header)."""
+    """Returns (width, height) from an image's header alone (PNG IHDR, JPEG SOF, .npy header: (H, W, 3)
+    uint8 for rgb, (H, W) for depth)."""
     h = sniff(data, field)
     if h.format != "npy":
         return h.width, h.height
+    if field == "rgb":
+        return _rgb_npy_shape(*_npy_header(data, field, "bad_dtype", "uint8 (H, W, 3) RGB")[:2], field)
     shape, _, _ = _npy_header(data, field)
     if len(shape) != 2:
         raise PoseError("shape_mismatch", f"{field}: the .npy must be (H, W), got {shape}", field)

@@ -38,7 +38,11 @@ OPENAPI_BODY = {
                     "required": ["request", "rgb", "depth"],
                     "properties": {
                         "request": {"$ref": "#/components/schemas/FrameSpec"},
-                        "rgb": {"type": "string", "format": "binary", "description": "PNG or JPEG, 8-bit"},
+                        "rgb": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "PNG or JPEG, 8-bit, or a raw uint8 (H, W, 3) .npy in RGB order",
+                        },
                         "depth": {
                             "type": "string",
                             "format": "binary",
