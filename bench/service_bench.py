@@ -9,7 +9,9 @@ Usage:
 Everything stays on 127.0.0.1 and is bounded: each load point runs for a fixed number of seconds
 and at most --max-requests requests; every server this script starts is stopped at the end.
 The requests are real test frames: for each object the first target of the split with at least
---min-px visible pixels, one target per request. Each server runs in its own process (as
+--min-px visible pixels, one target per request, as the Python client sends it by default (cut to
+the target's box + 16 px with ``crop_offset_xy``, raw uint16 depth and uint8 colour; ``--no-crop``:
+the whole frame as PNGs, what this script sent before 2026-12-24). Each server runs in its own process (as
 deployed: ``python -m dclpose.service``); the load generator is one asyncio process on the same 2 cores,
 so the figures include its cost, as any loopback benchmark does.
 
@@ -38,14 +40,15 @@ import httpx
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from load_test import check_local, multipart  # noqa: E402
+from load_test import check_local  # noqa: E402
 
+from dclpose.clients.client import PoseTarget, build_pose_request  # noqa: E402
 from dclpose.clients.demo import free_port, service_command, stop_process  # noqa: E402
 from dclpose.core.artifacts import read_manifest  # noqa: E402
 from dclpose.core.bop.scene import BopSplit  # noqa: E402
 from dclpose.core.feature_cache import feature_path, read_features  # noqa: E402
-from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb  # noqa: E402
 from dclpose.core.preprocess import preprocess_crop  # noqa: E402
+from dclpose.runtime.sessions import cpu_summary  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MAX_DURATION_S = 120.0
@@ -53,8 +56,10 @@ CONCURRENCY = (1, 4, 16)
 STAGES = ("decode", "preprocess", "queue", "inference", "postprocess", "total")
 
 
-def object_frames(data: Path, split: str, obj_ids: list[int], min_px: int) -> dict[int, dict]:
-    """Returns {obj_id: {"spec", "files", "arrays"}}: the first target of each object in the split."""
+def object_frames(data: Path, split: str, obj_ids: list[int], min_px: int, crop: bool = True) -> dict[int, dict]:
+    """Returns {obj_id: {"form", "arrays"}}: the first target of each object in the split, its form as
+    the Python client builds it (``build_pose_request``: cut to the target's box + 16 px, raw uint16
+    depth and uint8 colour) or, with ``crop=False``, the whole frame as PNGs."""
     found: dict[int, dict] = {}
     split_ = BopSplit(data, split)
     for sid in split_.scene_ids():
@@ -69,15 +74,11 @@ def object_frames(data: Path, split: str, obj_ids: list[int], min_px: int) -> di
                     continue
                 cam = scene.camera(im)
                 rgb, depth = scene.rgb(im), scene.depth_raw(im)
-                spec = {
-                    "K": cam.K.reshape(-1).tolist(),
-                    "depth_unit": "scaled",
-                    "depth_scale_mm": cam.depth_scale_mm,
-                    "options": {"t_unit": "mm"},
-                    "targets": [{"object_id": gt.obj_id, "mask": "mask"}],
-                }
-                files = {"rgb": encode_rgb(rgb), "depth": encode_depth(depth), "mask": encode_mask(mask)}
-                found[gt.obj_id] = {"spec": spec, "form": multipart(spec, files), "arrays": (rgb, depth, cam, mask)}
+                kw = {} if crop else {"crop": False, "rgb_format": "png", "depth_format": "png"}
+                target = [PoseTarget(gt.obj_id, mask)]
+                scale = cam.depth_scale_mm
+                form = build_pose_request(rgb, depth, cam.K, target, depth_scale_mm=scale, t_unit="mm", **kw)
+                found[gt.obj_id] = {"form": form, "arrays": (rgb, depth, cam, mask)}
             if len(found) == len(obj_ids):
                 return found
     missing = sorted(set(obj_ids) - set(found))
@@ -92,7 +93,8 @@ def raw_onnxruntime(artifacts: Path, frames: dict[int, dict], threads: int, repe
     from dclpose.runtime.sessions import SessionConfig
 
     manifest = read_manifest(artifacts)
-    net = load_network(manifest, "fp32", SessionConfig(threads))  # the service's session settings
+    # the service's session settings (threads, spinning off), pinned to onnxruntime fp32
+    net = load_network(manifest, SessionConfig(threads, backend="onnxruntime", precision="fp32"))
     out = {}
     for oid, fr in frames.items():
         feats = read_features(feature_path(manifest.path(manifest.features_dir), oid))
@@ -267,6 +269,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=50, help="timed raw onnxruntime calls per object")
     ap.add_argument("--min-px", type=int, default=400, help="visible pixels of the chosen target per object")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "service_bench")
+    ap.add_argument(
+        "--no-crop",
+        dest="crop",
+        action="store_false",
+        help="send whole frames as PNGs (the figures before 2026-12-24) instead of what the Python client "
+        "sends by default (the target's box + 16 px, raw uint16 depth and uint8 colour)",
+    )
     args = ap.parse_args(argv)
     if not (
         0 < args.duration <= MAX_DURATION_S
@@ -280,8 +289,9 @@ def main(argv: list[str] | None = None) -> int:
 
     manifest = read_manifest(args.artifacts)
     obj_ids = sorted(manifest.objects)
-    print(f"frames: one target per object from {args.data / args.split}", flush=True)
-    frames = object_frames(args.data, args.split, obj_ids, args.min_px)
+    sent = "the Python client's default request (crop, raw arrays)" if args.crop else "whole frames as PNGs"
+    print(f"frames: one target per object from {args.data / args.split}, sent as {sent}", flush=True)
+    frames = object_frames(args.data, args.split, obj_ids, args.min_px, args.crop)
     forms = [(oid, frames[oid]["form"]) for oid in obj_ids]
 
     print(f"raw onnxruntime, {args.threads} threads, {args.repeats} calls per object", flush=True)
@@ -293,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": {
             "node": platform.node(),
             "cpus": len(os.sched_getaffinity(0)),
+            "cpu": cpu_summary(),
             "processor": platform.processor() or platform.machine(),
             "python": platform.python_version(),
         },
@@ -459,8 +470,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     m = results["machine"]
     head = (
-        f"{results['date_utc']}, {m['node']} ({m['cpus']} CPUs, {m['processor']}, Python {m['python']}), "
-        f"server threads {args.threads}; command: `python bench/service_bench.py "
+        f"{results['date_utc']}, {m['node']} ({m['cpu']}; {m['cpus']} CPUs, {m['processor']}, Python "
+        f"{m['python']}), server threads {args.threads}; requests: {sent}; command: `python bench/service_bench.py "
         f"{' '.join(argv if argv is not None else sys.argv[1:])}`"
     )
     stages = md_table(
