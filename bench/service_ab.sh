@@ -34,6 +34,9 @@ run() {  # name checkout clients graph-threads [env...]
     shift 4
     local pp=""
     if { [ "$name" = base ] && [ "${BASE_HIDE_UVLOOP:-1}" = 1 ]; } || [ "$name" = head_asyncio ]; then pp=$HIDE; fi
+    # each checkout's own dclpose for the load generator too (its client builds the requests: the
+    # installed package is this checkout's, whose requests an older service may refuse)
+    pp="$dir${pp:+:$pp}"
     (cd "$dir" && env PYTHONPATH="$pp" "$@" "$PY" bench/load_test.py --serve artifacts/demo --threads "$threads" --bop "$DATA" \
         --per-target --clients "$clients" --duration "$DURATION" --max-requests 5000 \
         --out "$OUT/${name}_c${clients}_r${ROUND}.json" | tail -1 | sed "s/^/$name c=$clients r$ROUND: /")

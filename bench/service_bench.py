@@ -18,7 +18,9 @@ so the figures include its cost, as any loopback benchmark does.
 Steps, in order: (1) raw onnxruntime pose graph and preprocessing on the same crops, in this
 process, with the server's thread count; (2) for each --configs entry MAX_BATCH:DELAY_MS, start
 a server, time its cold start (spawn to /readyz 200), run concurrency 1, 4 and 16, read its
-peak RSS (VmHWM), stop it; (3) overload: a server with --overload-queue-limit, 48 clients.
+peak RSS (VmHWM), stop it; the first entry also times the raw graph again right after its
+concurrency-1 point, and the end-to-end / raw ratio divides by the mean of the two (a shared host's
+speed drifts within minutes; both are printed); (3) overload: a server with --overload-queue-limit, 48 clients.
 Prints markdown tables and writes them with the raw numbers to --out (tables.md, results.json).
 """
 
@@ -341,6 +343,8 @@ def main(argv: list[str] | None = None) -> int:
                     f"status {point['status_counts']}",
                     flush=True,
                 )
+                if c == 1 and not results["configs"]:  # the raw graph again, right after (the server idles)
+                    results["raw_after_c1"] = raw_onnxruntime(args.artifacts, frames, args.threads, args.repeats)
             entry.update(srv.rss_mb())
         finally:
             srv.stop()
@@ -461,12 +465,16 @@ def main(argv: list[str] | None = None) -> int:
         ],
     )
     c1_p50 = c1["p50_ms"]
+    # a shared host drifts within minutes: the ratio takes the raw graph measured just before the
+    # servers started and just after the concurrency-1 point, and says how far the two were apart
+    raw_after = float(np.median([r["pose_graph_ms"] for r in results["raw_after_c1"].values()]))
+    raw_mean = 0.5 * (raw_pose + raw_after)
     overhead = (
         f"HTTP overhead at concurrency 1 (max batch {base['max_batch']}, spinning {base['spinning']}): "
-        f"p50 {c1_p50} ms end to end vs "
-        f"{raw_pose:.2f} ms raw pose graph + {raw_pre:.2f} ms preprocessing (medians over objects) in "
-        f"this process: end-to-end / pose graph = {c1_p50 / raw_pose:.2f}, "
-        f"end-to-end / (preprocessing + pose graph) = {c1_p50 / (raw_pose + raw_pre):.2f}."
+        f"p50 {c1_p50} ms end to end vs {raw_mean:.2f} ms raw pose graph (the mean of {raw_pose:.2f} before "
+        f"and {raw_after:.2f} after, medians over objects) + {raw_pre:.2f} ms preprocessing in "
+        f"this process: end-to-end / pose graph = {c1_p50 / raw_mean:.2f}, "
+        f"end-to-end / (preprocessing + pose graph) = {c1_p50 / (raw_mean + raw_pre):.2f}."
     )
     m = results["machine"]
     head = (
