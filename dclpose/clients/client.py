@@ -839,6 +839,15 @@ def build_pose_request(
     return files
 
 
+def encode_multipart(files: Mapping[str, tuple]) -> tuple[bytes, str]:
+    """Returns (body, Content-Type) of the multipart form of httpx ``files`` (``build_pose_request``'s),
+    encoded once by httpx's own encoder: a call sends it as one ``content`` (httpx's streamed
+    ``files=`` costs the client a third more CPU a request here, a write per part) and every retry
+    sends the same bytes."""
+    req = httpx.Request("POST", "http://localhost/", files=files)
+    return req.read(), req.headers["Content-Type"]
+
+
 def _onboard_parts(
     mesh, mesh_unit: str, object_id: int | None = None, symmetries: Mapping | None = None, filename: str | None = None
 ) -> tuple[dict, dict]:
@@ -974,14 +983,24 @@ class PoseClient(_Base):
         self.close()
 
     def _call(
-        self, method: str, path: str, *, ok=(200,), idempotent: bool = True, request_id: str | None = None, **kw
+        self,
+        method: str,
+        path: str,
+        *,
+        ok=(200,),
+        idempotent: bool = True,
+        request_id: str | None = None,
+        headers: Mapping[str, str] | None = None,
+        **kw,
     ) -> tuple[httpx.Response, int, float]:
-        """Returns (response, attempts, seconds of the last attempt); raises PoseServiceError."""
+        """Returns (response, attempts, seconds of the last attempt); raises PoseServiceError.
+        ``headers`` go with the client's own (key, X-Request-ID) on every attempt."""
         tries = _Attempts(self, request_id, idempotent)
+        sent = {**tries.headers, **(headers or {})}
         while True:
             t0 = tries.start()
             try:
-                outcome: _Outcome = self._http.request(method, path, headers=tries.headers, **kw)
+                outcome: _Outcome = self._http.request(method, path, headers=sent, **kw)
             except httpx.TransportError as exc:
                 outcome = exc
             if isinstance(outcome, httpx.Response) and outcome.status_code in ok:
@@ -1014,8 +1033,10 @@ class PoseClient(_Base):
             rgb_format: ``"npy"`` (default: raw uint8, nothing to decode), ``"png"`` or ``"jpg"``
                 for an RGB array (and for cut colour bytes).
         """
-        files = build_pose_request(rgb, depth, K, targets, **options)
-        resp, attempts, elapsed = self._call("POST", "/v1/pose", files=files, request_id=request_id)
+        body, ctype = encode_multipart(build_pose_request(rgb, depth, K, targets, **options))
+        resp, attempts, elapsed = self._call(
+            "POST", "/v1/pose", content=body, headers={"Content-Type": ctype}, request_id=request_id
+        )
         return _read(lambda d: PoseAnswer.from_json(d, attempts, elapsed), resp, attempts)
 
     def objects(self) -> list[ObjectInfo]:
@@ -1097,14 +1118,23 @@ class AsyncPoseClient(_Base):
         await self.aclose()
 
     async def _call(
-        self, method: str, path: str, *, ok=(200,), idempotent: bool = True, request_id: str | None = None, **kw
+        self,
+        method: str,
+        path: str,
+        *,
+        ok=(200,),
+        idempotent: bool = True,
+        request_id: str | None = None,
+        headers: Mapping[str, str] | None = None,
+        **kw,
     ) -> tuple[httpx.Response, int, float]:
         """See ``PoseClient._call``."""
         tries = _Attempts(self, request_id, idempotent)
+        sent = {**tries.headers, **(headers or {})}
         while True:
             t0 = tries.start()
             try:
-                outcome: _Outcome = await self._http.request(method, path, headers=tries.headers, **kw)
+                outcome: _Outcome = await self._http.request(method, path, headers=sent, **kw)
             except httpx.TransportError as exc:
                 outcome = exc
             if isinstance(outcome, httpx.Response) and outcome.status_code in ok:
@@ -1115,8 +1145,10 @@ class AsyncPoseClient(_Base):
     async def pose(self, *args, **kw) -> PoseAnswer:
         """See ``PoseClient.pose``."""
         request_id = kw.pop("request_id", None)
-        files = build_pose_request(*args, **kw)
-        resp, attempts, elapsed = await self._call("POST", "/v1/pose", files=files, request_id=request_id)
+        body, ctype = encode_multipart(build_pose_request(*args, **kw))
+        resp, attempts, elapsed = await self._call(
+            "POST", "/v1/pose", content=body, headers={"Content-Type": ctype}, request_id=request_id
+        )
         return _read(lambda d: PoseAnswer.from_json(d, attempts, elapsed), resp, attempts)
 
     async def objects(self) -> list[ObjectInfo]:
