@@ -55,6 +55,7 @@ from urllib.parse import urlparse
 import httpx
 import numpy as np
 
+from dclpose.clients.client import encode_multipart
 from dclpose.core.imageio import encode_depth, encode_mask, encode_rgb
 from dclpose.runtime.sessions import cpu_summary
 
@@ -145,7 +146,7 @@ def client_forms(args, usable: list[dict]) -> list[dict]:
 
 async def worker(
     client: httpx.AsyncClient,
-    forms: list[dict],
+    forms: list[tuple[bytes, str]],
     k: int,
     stop_at: float,
     budget: list[int],
@@ -155,11 +156,11 @@ async def worker(
 ) -> None:
     while time.perf_counter() < stop_at and budget[0] > 0:
         budget[0] -= 1
-        form = forms[k % len(forms)]
+        body, ctype = forms[k % len(forms)]
         k += 1
         t0 = time.perf_counter()
-        try:
-            r = await client.post("/v1/pose", files=form, headers=headers)
+        try:  # the body encoded once, as PoseClient sends it (encode_multipart)
+            r = await client.post("/v1/pose", content=body, headers={**headers, "Content-Type": ctype})
             status = r.status_code
         except httpx.HTTPError as e:
             status = type(e).__name__
@@ -177,7 +178,7 @@ async def worker(
             await asyncio.sleep(min(float(r.headers.get("retry-after", 1)), retry_cap_s))
 
 
-async def phase(url: str, forms: list[dict], clients: int, args, headers: dict) -> dict:
+async def phase(url: str, forms: list[tuple[bytes, str]], clients: int, args, headers: dict) -> dict:
     """One closed-loop phase of ``clients`` clients; returns its summary."""
     limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
     async with httpx.AsyncClient(base_url=url, timeout=60, limits=limits) as client:
@@ -298,6 +299,7 @@ async def run(args, url: str) -> dict:
             r = await client.post("/v1/pose", files=forms[i % len(forms)], headers=headers)
             if r.status_code != 200:
                 sys.exit(f"warm-up request failed: {r.status_code} {r.text[:300]}")
+    encoded = [encode_multipart(f) for f in forms]  # (body, Content-Type), as PoseClient sends them
     n_targets = [len(json.loads(f["request"][1])["targets"]) for f in forms]
     sizes = [sum(len(p[1]) for name, p in f.items() if name != "request") for f in forms]
     summary = {
@@ -308,11 +310,11 @@ async def run(args, url: str) -> dict:
         "requests": len(forms),
         "targets_per_request": n_targets,
         "image_bytes_per_request": sizes,
-        "phases": [await phase(url, forms, args.clients, args, headers)],
+        "phases": [await phase(url, encoded, args.clients, args, headers)],
     }
     if args.overload > 1:
         n = min(MAX_CLIENTS, int(round(args.overload * args.clients)))
-        summary["phases"].append(await phase(url, forms, n, args, headers))
+        summary["phases"].append(await phase(url, encoded, n, args, headers))
         first, over = summary["phases"]
         refused = over["status_counts"].get("503", 0)
         if first["server_cpu_ms_per_object"] is not None and refused:
