@@ -146,3 +146,42 @@ def test_images_that_are_already_a_crop_are_cut_further(service, artefacts):
         )
     assert_same_answer(whole, crop)
     assert_same_answer(full, crop)  # and both are the full frame's answer
+
+
+def test_the_graph_vs_service_benchmark_runs_against_a_real_service(service, artefacts, tmp_path):
+    """bench/graph_vs_service.py end to end on the tiny model (service_bench.py once rotted unnoticed):
+    its ratios are the medians it reports, and the service's stages add up to less than its total."""
+    from bench_support import load_bench
+
+    out = tmp_path / "gvs.json"
+    argv = ["--artifacts", str(artefacts / "art"), "--bop", str(artefacts / "test" / "000000"), "--url", service]
+    assert (
+        load_bench("graph_vs_service").main(
+            [*argv, "--threads", "1", "--rounds", "2", "--per-round", "2", "--json", str(out)]
+        )
+        == 0
+    )
+    res = json.loads(out.read_text())
+    assert res["graph_p50_ms"] > 0 and res["e2e_p50_ms"] > 0
+    assert res["e2e_over_graph"] == pytest.approx(res["e2e_p50_ms"] / res["graph_p50_ms"], rel=1e-3)
+    stages = res["server_timing_p50_ms"]
+    assert res["inference_over_graph"] == pytest.approx(stages["inference"] / res["graph_p50_ms"], rel=1e-3)
+    assert stages["inference"] > 0 and stages["total"] >= stages["inference"]
+
+
+def test_the_service_benchmark_runs_end_to_end(artefacts, tmp_path):
+    """bench/service_bench.py on the tiny model, every step at its shortest: it crashed at its first
+    step for days once (an API it called had changed) without any test noticing."""
+    from bench_support import load_bench
+
+    out = tmp_path / "sb"
+    argv = ["--artifacts", str(artefacts / "art"), "--data", str(artefacts), "--split", "test", "--threads", "1"]
+    argv += ["--configs", "1:0", "--duration", "1", "--short-duration", "1", "--overload-duration", "1"]
+    argv += ["--overload-clients", "4", "--repeats", "2", "--min-px", str(MIN_PX), "--out", str(out)]
+    assert load_bench("service_bench").main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    points = res["configs"][0]["points"]
+    assert [p["clients"] for p in points] == [1, 4, 16]
+    assert all(p["requests_ok"] > 0 and set(p["status_counts"]) == {"200"} for p in points)
+    assert res["raw_after_c1"] and res["overload"]["alive_after"]
+    assert "end-to-end / pose graph" in (out / "tables.md").read_text()
