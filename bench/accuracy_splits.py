@@ -77,6 +77,8 @@ def run_split(args, split: str) -> Path:
         ]
         if args.icp:
             cmd += ["--icp", "--hypotheses", args.hypotheses]
+            if args.hypothesis_fit_refined is not None:
+                cmd += ["--hypothesis-fit-refined", str(args.hypothesis_fit_refined)]
         if args.refine_iters is not None:
             cmd += ["--refine-iters", str(args.refine_iters)]
         if not args.checkpoint:
@@ -104,6 +106,12 @@ def main(argv: list[str] | None = None) -> int:
         choices=("auto", "always", "off"),
         default="auto",
         help="with --icp: the rotation search after it (POSE_HYPOTHESES; auto, as served)",
+    )
+    ap.add_argument(
+        "--hypothesis-fit-refined",
+        type=float,
+        default=None,
+        help="with --icp: the search's bar for a trained object's ICP-refined pose (POSE_HYPOTHESIS_FIT_REFINED)",
     )
     ap.add_argument("--refine-iters", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1)

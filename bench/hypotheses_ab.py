@@ -53,6 +53,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--unseen", action="store_true", help="search the new objects as onboarded ones")
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
     ap.add_argument("--fit", type=float, default=0.95, help="auto searches below this fit score")
+    ap.add_argument(
+        "--fit-refined",
+        type=float,
+        default=None,
+        help="the bar for a trained object's ICP-refined pose (POSE_HYPOTHESIS_FIT_REFINED; "
+        "default --fit, the rule before 2026-12-24)",
+    )
     ap.add_argument("--min-gain", type=float, default=0.05, help="fit a refined seed must gain to be answered")
     ap.add_argument("--seeds", type=int, default=144, help="rotations spread over SO(3) about the network's pose")
     ap.add_argument("--refine", type=int, default=48, help="best-ranked seeds refined (coarse)")
@@ -94,7 +101,14 @@ def main(argv: list[str] | None = None) -> int:
                 min_visib_fract=0.1,
                 hypotheses="off"
                 if mode == "off"
-                else HypothesisPolicy(mode, args.fit, args.seeds, params(args.final), params(args.final_unseen)),
+                else HypothesisPolicy(
+                    mode,
+                    args.fit,
+                    args.seeds,
+                    params(args.final),
+                    params(args.final_unseen),
+                    min_fit_refined=args.fit if args.fit_refined is None else args.fit_refined,
+                ),
                 unseen_objects=new if args.unseen else frozenset(),
             )
             wall = time.perf_counter() - t0

@@ -172,18 +172,21 @@ def test_the_answered_fit_never_drops(duck):
 def test_the_policy_picks_when_and_which_seeds():
     p = HypothesisPolicy()
     assert p.mode == "auto" and p.min_fit == 0.95
-    assert p.plan(0.95, unseen=False)[0] == "good_fit"
-    reason, rots, params = p.plan(0.94, unseen=False)
+    # a pose the ICP refused: the network's, searched below min_fit
+    assert p.plan(0.95, unseen=False, icp_applied=False, icp_turn_deg=0.0)[0] == "good_fit"
+    reason, rots, params = p.plan(0.94, unseen=False, icp_applied=False, icp_turn_deg=0.0)
     assert reason is None and rots is spread_rotations(144) and (params.top_k, params.final_k) == (48, 2)
     assert (params.coarse_points, params.coarse_iterations) == (64, 5)
-    reason, rots, params = p.plan(0.99, unseen=True)
+    reason, rots, params = p.plan(0.99, unseen=True, icp_applied=False, icp_turn_deg=0.0)
     assert reason == "good_fit"
-    reason, rots, params = HypothesisPolicy("always").plan(1.0, unseen=True)
+    reason, rots, params = HypothesisPolicy("always").plan(1.0, unseen=True, icp_applied=True, icp_turn_deg=0.0)
     assert reason is None and len(rots) == 144 and (params.top_k, params.final_k) == (48, 4)
-    assert HypothesisPolicy("off").plan(0.0, unseen=True)[0] == "disabled"
+    assert HypothesisPolicy("off").plan(0.0, unseen=True, icp_applied=False, icp_turn_deg=0.0)[0] == "disabled"
     for bad in (
         lambda: HypothesisPolicy("sometimes"),
         lambda: HypothesisPolicy("auto", 1.5),
+        lambda: HypothesisPolicy(min_fit_refined=-0.1),
+        lambda: HypothesisPolicy(min_turn_deg=181.0),
         lambda: HypothesisPolicy(seeds=1),
         lambda: HypothesisParams(top_k=0),
         lambda: HypothesisParams(final_k=0),
@@ -194,16 +197,35 @@ def test_the_policy_picks_when_and_which_seeds():
             bad()
 
 
+def test_a_refined_pose_turned_little_is_searched_only_below_the_lower_bar():
+    """Background bled in through a loose mask lowers the fit of a right pose (the ICP refined it
+    and barely turned it): searched below min_fit_refined only. A pose the ICP turned far, one it
+    refused and an onboarded object's keep min_fit (docs/BENCHMARKS.md 0.14)."""
+    p = HypothesisPolicy(min_fit=0.95, min_fit_refined=0.85, min_turn_deg=4.0)  # explicit, not the defaults
+    assert p.plan(0.90, unseen=False, icp_applied=True, icp_turn_deg=3.9)[0] == "good_fit"
+    assert p.plan(0.84, unseen=False, icp_applied=True, icp_turn_deg=3.9)[0] is None
+    assert p.plan(0.90, unseen=False, icp_applied=True, icp_turn_deg=4.0)[0] is None  # turned far
+    assert p.plan(0.90, unseen=False, icp_applied=False, icp_turn_deg=0.0)[0] is None  # refused
+    assert p.plan(0.90, unseen=True, icp_applied=True, icp_turn_deg=0.0)[0] is None  # onboarded
+    assert p.plan(0.95, unseen=False, icp_applied=True, icp_turn_deg=30.0)[0] == "good_fit"
+    # the lower bar is never above min_fit: POSE_HYPOTHESIS_FIT=0.8 searches below 0.8 everywhere
+    low = HypothesisPolicy(min_fit=0.8, min_fit_refined=0.85)
+    assert low.bar(False, True, 0.0) == low.bar(False, False, 0.0) == 0.8
+    # min_fit_refined = min_fit: the rule before 2026-12-24 (the fit alone decides)
+    old = HypothesisPolicy(min_fit=0.95, min_fit_refined=0.95)
+    assert all(old.bar(u, a, d) == 0.95 for u in (False, True) for a in (False, True) for d in (0.0, 10.0))
+
+
 def test_search_if_needed_returns_the_answer_block(duck):
     _, _, _, model, pts = duck
     R_true, t, obs, tau = _case(duck, 13)
     fit0 = fit_score(obs, pts, R_true, t, tau)
     R, t2, fit, block, res = search_if_needed(
-        HypothesisPolicy("auto", min_fit=0.0), model, obs, pts, tau, R_true, t, R_true, t, fit0, False
+        HypothesisPolicy("auto", min_fit=0.0), model, obs, pts, tau, R_true, t, R_true, t, fit0, False, True, 0.0
     )
     assert res is None and block == not_searched("good_fit") and fit == fit0
     R, t2, fit, block, res = search_if_needed(
-        HypothesisPolicy("always"), model, obs, pts, tau, R_true, t, R_true, t, fit0, False
+        HypothesisPolicy("always"), model, obs, pts, tau, R_true, t, R_true, t, fit0, False, True, 0.0
     )
     assert res is not None and block["searched"] and block["seeds"] == 143 and block["refined"] == 48
     assert set(block) == set(not_searched("x"))

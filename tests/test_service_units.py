@@ -227,15 +227,21 @@ def test_settings_come_from_the_environment(monkeypatch):
     h = engine_config(Settings()).hypotheses
     assert (h.mode, h.min_fit, h.seeds, h.seen.top_k, h.unseen.top_k) == ("auto", 0.95, 144, 48, 48)
     assert (h.seen.final_k, h.unseen.final_k) == (2, 4)
+    assert (h.min_fit_refined, h.min_turn_deg) == (0.85, 3.0)
     monkeypatch.setenv("POSE_HYPOTHESES", "always")
     monkeypatch.setenv("POSE_HYPOTHESIS_FIT", "0.9")
     monkeypatch.setenv("POSE_HYPOTHESIS_REFINE", "8")
+    monkeypatch.setenv("POSE_HYPOTHESIS_FIT_REFINED", "0.8")
+    monkeypatch.setenv("POSE_HYPOTHESIS_TURN_DEG", "10")
     h = engine_config(Settings()).hypotheses
     assert (h.mode, h.min_fit, h.seen.top_k, h.unseen.top_k) == ("always", 0.9, 8, 8)
     assert (h.seen.final_k, h.unseen.final_k, h.seen.coarse_points) == (2, 4, 64)
+    assert (h.min_fit_refined, h.min_turn_deg) == (0.8, 10.0)
     for name, bad in (
         ("POSE_HYPOTHESES", "sometimes"),
         ("POSE_HYPOTHESIS_FIT", "1.5"),
+        ("POSE_HYPOTHESIS_FIT_REFINED", "-0.1"),
+        ("POSE_HYPOTHESIS_TURN_DEG", "200"),
         ("POSE_HYPOTHESIS_REFINE", "0"),
         ("POSE_HYPOTHESIS_REFINE", "144"),
     ):

@@ -111,6 +111,17 @@ class HypothesisPolicy:
     "always" every target, "off" none. Every object gets ``seeds`` rotations spread over SO(3) about
     the network's pose; an object the network was trained on is searched with ``seen``, one it
     never saw (onboarded only) with ``unseen`` (more poses verified: its rotation is a guess).
+
+    ``min_fit_refined`` (``POSE_HYPOTHESIS_FIT_REFINED``) and ``min_turn_deg``
+    (``POSE_HYPOTHESIS_TURN_DEG``): for a trained object whose pose the ICP refined (its guard rails
+    accepted the move) by turning the network's rotation less than ``min_turn_deg``, "auto" searches
+    only below the lower bar ``min_fit_refined``. A fit between the two bars there is most often
+    background bled in through a loose mask around a right pose, which no rotation fits better: on
+    the demo model's segmenter-like masks 257 of 334 searches found nothing, and 250 of those 257
+    poses were right already; the wrong poses the search does fix had mostly been turned far by the
+    ICP, or refused by it (docs/BENCHMARKS.md 0.14). A pose the ICP refused, one it turned by
+    ``min_turn_deg`` or more, and every onboarded object keep ``min_fit``. ``min_fit_refined`` >=
+    ``min_fit`` is the rule before 2026-12-24 (the lower bar is never above ``min_fit``).
     """
 
     mode: str = "auto"
@@ -118,12 +129,18 @@ class HypothesisPolicy:
     seeds: int = 144
     seen: HypothesisParams = field(default_factory=lambda: HypothesisParams(final_k=2))
     unseen: HypothesisParams = field(default_factory=lambda: HypothesisParams(final_k=4))
+    min_fit_refined: float = 0.85
+    min_turn_deg: float = 3.0
 
     def __post_init__(self):
         if self.mode not in HYPOTHESIS_MODES:
             raise ValueError(f"hypotheses mode must be one of {HYPOTHESIS_MODES}, got {self.mode!r}")
         if not 0.0 <= self.min_fit <= 1.0:
             raise ValueError(f"min_fit must be within [0, 1], got {self.min_fit}")
+        if not 0.0 <= self.min_fit_refined <= 1.0:
+            raise ValueError(f"min_fit_refined must be within [0, 1], got {self.min_fit_refined}")
+        if not 0.0 <= self.min_turn_deg <= 180.0:
+            raise ValueError(f"min_turn_deg must be within [0, 180], got {self.min_turn_deg}")
         if self.seeds < 2:
             raise ValueError(f"seeds must be >= 2 (the first is the network's own rotation), got {self.seeds}")
 
@@ -134,11 +151,22 @@ class HypothesisPolicy:
             return self
         return replace(self, seen=replace(self.seen, top_k=top_k), unseen=replace(self.unseen, top_k=top_k))
 
-    def plan(self, fit: float, unseen: bool) -> tuple[str | None, np.ndarray | None, HypothesisParams | None]:
-        """Returns (reason not to search or None, the seed rotations, their params) for a pose's fit."""
+    def bar(self, unseen: bool, icp_applied: bool, icp_turn_deg: float) -> float:
+        """The fit below which "auto" searches: ``min_fit_refined`` (never above ``min_fit``) for a
+        trained object the ICP refined by a turn under ``min_turn_deg``, else ``min_fit``."""
+        if icp_applied and not unseen and icp_turn_deg < self.min_turn_deg:
+            return min(self.min_fit_refined, self.min_fit)
+        return self.min_fit
+
+    def plan(
+        self, fit: float, unseen: bool, icp_applied: bool, icp_turn_deg: float
+    ) -> tuple[str | None, np.ndarray | None, HypothesisParams | None]:
+        """Returns (reason not to search or None, the seed rotations, their params) for a pose's fit
+        (``icp_applied``: the pose is the ICP's refinement of the network's; ``icp_turn_deg``: the
+        angle it turned the network's rotation by)."""
         if self.mode == "off":
             return "disabled", None, None
-        if self.mode == "auto" and fit >= self.min_fit:
+        if self.mode == "auto" and fit >= self.bar(unseen, icp_applied, icp_turn_deg):
             return "good_fit", None, None
         return None, spread_rotations(self.seeds), self.unseen if unseen else self.seen
 
@@ -281,15 +309,18 @@ def search_if_needed(
     t_pose_m,
     fit_pose: float,
     unseen: bool,
+    icp_applied: bool,
+    icp_turn_deg: float,
 ) -> tuple[np.ndarray, np.ndarray, float, dict, HypothesisResult | None]:
     """Returns (R, t, fit, the refinement.hypotheses block, the result or None) of one target.
 
-    The policy decides from the pose's fit whether to search; the fit score of a candidate is
-    :func:`dclpose.core.fit.fit_score` of all observed points against ``model_points_m`` (the answer's).
+    The policy decides from the pose's fit (and whether and how far the ICP turned it) whether to search; the
+    fit score of a candidate is :func:`dclpose.core.fit.fit_score` of all observed points against
+    ``model_points_m`` (the answer's).
     """
     from dclpose.core.fit import fit_score
 
-    reason, rotations, params = policy.plan(fit_pose, unseen)
+    reason, rotations, params = policy.plan(fit_pose, unseen, icp_applied, icp_turn_deg)
     if reason is not None or rotations is None or params is None:
         return np.asarray(R_pose), np.asarray(t_pose_m), fit_pose, not_searched(reason or "disabled"), None
     obs = np.asarray(points_cam_m, np.float64)

@@ -104,6 +104,8 @@ _CLEANUP_OFFSETS = [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (
 class IcpParams:
     """Settings of :func:`refine_pose` (lengths as fractions of the diameter or in metres)."""
 
+    # 6 was measured on 2026-12-24: 13-20 % fewer updates, the demo splits within 0.1 point, but a
+    # fine-tuned model lost a target (docs/BENCHMARKS.md 0.14): 10 stays
     max_iterations: int = 10
     trim_k: float = 4.0  # zero weight beyond trim_k x the median surface distance
     min_trim_m: float = 1e-3  # ... but never below this (or 1 % of the diameter, the larger)

@@ -24,6 +24,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -88,6 +89,8 @@ def evaluate_checkpoint(
     hypotheses: str | HypothesisPolicy = "auto",
     unseen_objects: frozenset[int] = frozenset(),
     hypothesis_refine: int | None = None,
+    hypothesis_fit_refined: float | None = None,
+    hypothesis_turn_deg: float | None = None,
 ):
     """Returns (summary dict, records, predictions) of a checkpoint (torch) or artefacts (onnxruntime).
 
@@ -126,6 +129,10 @@ def evaluate_checkpoint(
             policy = hypotheses
         elif hypotheses != "off":  # as the service runs it; hypothesis_refine: POSE_HYPOTHESIS_REFINE
             policy = HypothesisPolicy(hypotheses).refining(hypothesis_refine)
+            if hypothesis_fit_refined is not None:  # POSE_HYPOTHESIS_FIT_REFINED
+                policy = replace(policy, min_fit_refined=float(hypothesis_fit_refined))
+            if hypothesis_turn_deg is not None:  # POSE_HYPOTHESIS_TURN_DEG
+                policy = replace(policy, min_turn_deg=float(hypothesis_turn_deg))
         icp_eval = IcpEval(models, params, policy, frozenset(int(i) for i in unseen_objects))
         build_s = time.perf_counter() - t_b
     t0 = time.perf_counter()
@@ -284,6 +291,19 @@ def main(argv: list[str] | None = None) -> None:
         help="seeds refined (coarse) per search (POSE_HYPOTHESIS_REFINE; default 48)",
     )
     ap.add_argument(
+        "--hypothesis-fit-refined",
+        type=float,
+        default=None,
+        help="the fit below which a trained object's ICP-refined pose (turned less than "
+        "--hypothesis-turn-deg) is searched (POSE_HYPOTHESIS_FIT_REFINED; 0.95 = the rule before 2026-12-24)",
+    )
+    ap.add_argument(
+        "--hypothesis-turn-deg",
+        type=float,
+        default=None,
+        help="the ICP turn from which the search's main bar applies again (POSE_HYPOTHESIS_TURN_DEG)",
+    )
+    ap.add_argument(
         "--unseen-objects",
         default="",
         help="comma-separated object ids the network was not trained on (searched as the service "
@@ -312,6 +332,8 @@ def main(argv: list[str] | None = None) -> None:
         hypotheses=args.hypotheses,
         unseen_objects=_ids(args.unseen_objects, ap),
         hypothesis_refine=args.hypothesis_refine,
+        hypothesis_fit_refined=args.hypothesis_fit_refined,
+        hypothesis_turn_deg=args.hypothesis_turn_deg,
     )
     write_outputs(args.out, summary, records, preds)
     print((args.out / "metrics.md").read_text())

@@ -80,6 +80,8 @@ class IcpEval:
             res.t,
             fit,
             oid in self.unseen,
+            bool(res.applied),
+            float(res.moved_deg),
         )
         self.searches.append(block)
         self.search_seconds.append(0.0 if hres is None else hres.seconds)
@@ -107,6 +109,8 @@ class IcpEval:
             out["hypotheses"] = {
                 "mode": self.hypotheses.mode,
                 "min_fit": self.hypotheses.min_fit,
+                "min_fit_refined": self.hypotheses.min_fit_refined,
+                "min_turn_deg": self.hypotheses.min_turn_deg,
                 "unseen_objects": sorted(self.unseen),
                 "searched": len(sr),
                 "improved": sum(b["improved"] for b in sr),

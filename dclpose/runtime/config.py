@@ -154,6 +154,21 @@ class RuntimeSettings(BaseSettings):
     hypothesis_fit: float = Field(
         _D.hypotheses.min_fit, ge=0, le=1, description="'auto' searches targets whose fit score is below this"
     )
+    hypothesis_fit_refined: float = Field(
+        _D.hypotheses.min_fit_refined,
+        ge=0,
+        le=1,
+        description="... but a trained object whose pose the ICP refined, turning it less than "
+        "hypothesis_turn_deg, only below this (never above hypothesis_fit): a fit between the two is most "
+        "often background bled in through a loose mask around a right pose (docs/BENCHMARKS.md 0.14); "
+        "set it to hypothesis_fit for the rule before 2026-12-24",
+    )
+    hypothesis_turn_deg: float = Field(
+        _D.hypotheses.min_turn_deg,
+        ge=0,
+        le=180,
+        description="an ICP turn of the network's rotation from which hypothesis_fit applies again (degrees)",
+    )
     hypothesis_refine: int = Field(
         _D.hypotheses.seen.top_k,
         ge=1,
@@ -194,7 +209,12 @@ class RuntimeSettings(BaseSettings):
             max_targets=self.max_targets,
             limits=WarningLimits(self.min_fit_score, self.depth_range_m, self.border_px),
             icp=IcpConfig(self.icp),
-            hypotheses=HypothesisPolicy(self.hypotheses, self.hypothesis_fit).refining(self.hypothesis_refine),
+            hypotheses=HypothesisPolicy(
+                self.hypotheses,
+                self.hypothesis_fit,
+                min_fit_refined=self.hypothesis_fit_refined,
+                min_turn_deg=self.hypothesis_turn_deg,
+            ).refining(self.hypothesis_refine),
         )
 
     @property

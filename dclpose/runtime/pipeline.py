@@ -247,6 +247,8 @@ def search_target(
         t_m,
         fit,
         prep.entry.source == "onboarded",
+        bool(icp_info["applied"]),
+        float(icp_info.get("moved_deg") or 0.0),
     )
     return R, t_m, fit, block
 
