@@ -219,14 +219,19 @@ def _decode_npy_rgb(data: bytes, max_pixels: int, field: str) -> np.ndarray:
         raise PoseError(
             "image_too_large", f"{field} is {w}x{h} ({w * h} pixels), over the limit of {max_pixels} pixels", field
         )
-    if len(data) - offset < w * h * 3:
-        got = len(data) - offset
+    return np.ascontiguousarray(_load_npy(data, shape, dtype, offset, field), np.uint8)
+
+
+def _load_npy(data: bytes, shape: tuple[int, ...], dtype: np.dtype, offset: int, field: str) -> np.ndarray:
+    """The array of .npy bytes whose header said (shape, dtype, offset): refused as corrupt_image when
+    the bytes hold less data than the header declares (never read past their end) or do not load."""
+    got, need = len(data) - offset, int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if got < need:
         raise PoseError("corrupt_image", f"{field}: the .npy is truncated ({got} data bytes for shape {shape})", field)
     try:
-        arr = np.load(io.BytesIO(data), allow_pickle=False)
+        return np.load(io.BytesIO(data), allow_pickle=False)
     except (ValueError, OSError, EOFError) as e:
         raise PoseError("corrupt_image", f"{field}: corrupt .npy ({e})", field) from None
-    return np.ascontiguousarray(arr, np.uint8)
 
 
 def _is_uint16(dtype: np.dtype) -> bool:
@@ -295,16 +300,7 @@ def _decode_npy_depth(data: bytes, depth_unit: str, max_pixels: int, field: str)
             f"{field} is {shape[1]}x{shape[0]} ({size} pixels), over the limit of {max_pixels} pixels",
             field,
         )
-    if len(data) - offset < size * dtype.itemsize:
-        raise PoseError(
-            "corrupt_image",
-            f"{field}: the .npy is truncated ({len(data) - offset} data bytes for shape {shape})",
-            field,
-        )
-    try:
-        arr = np.load(io.BytesIO(data), allow_pickle=False)
-    except (ValueError, OSError, EOFError) as e:
-        raise PoseError("corrupt_image", f"{field}: corrupt .npy ({e})", field) from None
+    arr = _load_npy(data, shape, dtype, offset, field)
     return np.ascontiguousarray(arr, np.uint16 if depth_unit == "scaled" else np.float32)
 
 
